@@ -1,0 +1,22 @@
+"""Two-sided Lambertian BRDF, f = albedo / pi."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from .sampling import INV_PI, sample_cosine_hemisphere
+from .vec import dot, to_world
+
+
+def eval_lambert(albedo, normal, wi):
+    """BRDF times the cosine at the surface, ``albedo / pi * max(0, n . wi)``.
+
+    ``normal`` faces the side the path arrived from; ``wi`` is unit.
+    """
+    return albedo * (INV_PI * jnp.maximum(dot(normal, wi), 0.0))
+
+
+def sample_lambert(albedo, normal, u1, u2):
+    """Cosine-weighted direction about ``normal``; weight f cos / pdf = albedo."""
+    local, _ = sample_cosine_hemisphere(u1, u2)
+    return to_world(local, normal), albedo

@@ -1,0 +1,106 @@
+"""Homogeneous participating medium: transmittance and distance sampling.
+
+The medium fills an axis-aligned box with constant, grey (equal in R, G, B)
+coefficients in inverse scene units: ``sigma_t`` (extinction) and
+``sigma_s <= sigma_t`` (scattering); ``sigma_a = sigma_t - sigma_s``.  It does
+not emit.  The phase function lives in :mod:`jaxvpt.phase`.
+
+A ray segment ``[0, t_surface]`` meets the medium on ``[a, b]``
+(:func:`medium_segment`).  The surface event is always the geometric hit:
+the medium box only clips the *medium* part of the segment, so a wall that
+coincides with a face of the box can never be lost to rounding.
+
+Distance samplers (``ESTIMATORS``) pick either the surface at the end of the
+segment or a medium point ``t`` in ``[a, b]`` and return the Monte Carlo
+weight of that choice, i.e. (transport term) / (probability of the choice):
+
+* ``seed``: the seed derivation's estimator.  Surface or medium with
+  probability 1/2 each; a medium distance uniform on ``[a, b]`` (pdf 1/l).
+  Weights ``2 T(l)`` and ``2 l sigma_s T(t - a)``.  Where the segment has no
+  medium (l = 0) the surface is chosen with probability 1.  Its sampling does
+  not depend on sigma, so with a fixed key the image is a smooth function of
+  sigma.
+* ``freeflight``: exponential distance with pdf ``sigma_t exp(-sigma_t s)``;
+  a collision before ``b`` is a medium event with weight ``sigma_s/sigma_t``,
+  otherwise the surface with weight 1 (probability ``T(l)`` cancels).  The
+  sampled distance is detached and the weights are written
+  ``f / stop_gradient(pdf)``, so the same code gives unbiased gradients.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from .geometry import AABB, slab
+from .sampling import sample_exponential, sample_uniform_segment
+
+ESTIMATORS = ("seed", "freeflight")
+
+
+class HomogeneousMedium(eqx.Module):
+    sigma_s: Float[Array, ""]
+    sigma_t: Float[Array, ""]
+    bounds: AABB
+
+
+class Event(NamedTuple):
+    in_medium: Bool[Array, "*b"]  # medium event (else: the surface at the end)
+    t: Float[Array, "*b"]  # distance of a medium event (undefined otherwise)
+    weight: Float[Array, "*b"]  # transport / probability of the choice
+
+
+def medium_segment(medium: HomogeneousMedium, o, d, t_end):
+    """``(a, length)``: where the segment ``[0, t_end]`` is inside the medium."""
+    t0, t1 = slab(medium.bounds, o, d)
+    a = jnp.maximum(t0, 0.0)
+    b = jnp.minimum(t1, t_end)
+    return a, jnp.maximum(b - a, 0.0)
+
+
+def transmittance(medium: HomogeneousMedium, length):
+    """exp(-sigma_t * length) for a path length inside the medium."""
+    return jnp.exp(-medium.sigma_t * length)
+
+
+def shadow_transmittance(medium: HomogeneousMedium, o, d, dist):
+    """Transmittance along a shadow ray of unit direction to distance ``dist``."""
+    _, length = medium_segment(medium, o, d, dist)
+    return transmittance(medium, length)
+
+
+def seed_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
+    has = length > 0
+    in_medium = has & (u_branch < 0.5)
+    s = sample_uniform_segment(length, u_dist)
+    two = jnp.where(has, 2.0, 1.0).astype(length.dtype)
+    w_surface = two * transmittance(medium, length)
+    w_medium = 2.0 * length * medium.sigma_s * transmittance(medium, s)
+    return Event(in_medium, a + s, jnp.where(in_medium, w_medium, w_surface))
+
+
+def freeflight_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
+    del u_branch
+    st = medium.sigma_t
+    st0 = jax.lax.stop_gradient(st)
+    s = jax.lax.stop_gradient(sample_exponential(st0, u_dist))
+    in_medium = s < length
+    s_safe = jnp.where(in_medium, s, 0.0)
+    st_safe = jnp.where(st0 > 0, st0, 1.0)
+    # f / detach(pdf): values sigma_s / sigma_t and 1, gradients of T and sigma_s
+    w_medium = medium.sigma_s / st_safe * jnp.exp(-(st - st0) * s_safe)
+    w_surface = jnp.exp(-(st - st0) * length)
+    return Event(in_medium, a + s_safe, jnp.where(in_medium, w_medium, w_surface))
+
+
+def sample_event(estimator: str, medium, a, length, u_branch, u_dist) -> Event:
+    """Dispatch on the (static) estimator name."""
+    if estimator == "seed":
+        return seed_event(medium, a, length, u_branch, u_dist)
+    if estimator == "freeflight":
+        return freeflight_event(medium, a, length, u_branch, u_dist)
+    raise ValueError(f"unknown estimator {estimator!r}; expected one of {ESTIMATORS}")

@@ -1,0 +1,139 @@
+"""Pixels from paths: sample generation, chunking and accumulation.
+
+The ``H * W * spp`` paths of an image are numbered ``p = sample * H*W + pixel``
+and processed in chunks of ``scene.chunk`` paths, so memory is bounded by the
+chunk size, not by spp.  Every random number is a hash of (key, bounce,
+dimension, p), so an image depends only on the key, never on the chunking.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple, Optional
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from .camera import generate_rays
+from .integrator import N_DIMS, trace
+from .rng import seeds as make_seeds, uniforms
+
+
+class RenderStats(NamedTuple):
+    """Per-pixel sample mean and its standard error (both ``H W 3``)."""
+
+    mean: Float[Array, "h w 3"]
+    stderr: Float[Array, "h w 3"]
+    spp: int
+
+
+def _seeds(scene, key):
+    steps = max(scene.max_depth, 1)
+    return make_seeds(key, (steps + 1, N_DIMS))
+
+
+def chunk_sums(scene, seeds, start) -> tuple[Float[Array, "p 3"], Float[Array, "p 3"]]:
+    """Sum and sum of squares per pixel of the paths ``start .. start+chunk-1``."""
+    hw = scene.width * scene.height
+    total = hw * scene.spp
+    p = (start + jnp.arange(scene.chunk, dtype=jnp.uint32)).astype(jnp.uint32)
+    valid = p < total
+    pixel = (p % hw).astype(jnp.int32)
+    dtype = scene.camera.eye.dtype
+    u = uniforms(seeds[0, :2], p).astype(dtype)
+    o, d = generate_rays(scene.camera, pixel, u[0], u[1])
+    radiance = trace(scene, o, d, seeds[1:], p)
+    radiance = jnp.where(valid[:, None], radiance.stack(axis=-1), 0.0)
+    s = jax.ops.segment_sum(radiance, pixel, num_segments=hw)
+    s2 = jax.ops.segment_sum(radiance * radiance, pixel, num_segments=hw)
+    return s, s2
+
+
+def n_chunks(scene) -> int:
+    return -(-scene.width * scene.height * scene.spp // scene.chunk)
+
+
+def _sums(scene, key):
+    seeds = _seeds(scene, key)
+    hw = scene.width * scene.height
+    dtype = scene.camera.eye.dtype
+
+    def body(i, acc):
+        s, s2 = chunk_sums(scene, seeds, (i * scene.chunk).astype(jnp.uint32))
+        return acc[0] + s, acc[1] + s2
+
+    zero = jnp.zeros((hw, 3), dtype)
+    return jax.lax.fori_loop(0, n_chunks(scene), body, (zero, zero))
+
+
+def _finish(scene, s, s2) -> RenderStats:
+    n = scene.spp
+    mean = s / n
+    var = jnp.maximum(s2 / n - mean * mean, 0.0) * (n / max(n - 1, 1))
+    shape = (scene.height, scene.width, 3)
+    return RenderStats(mean.reshape(shape), jnp.sqrt(var / n).reshape(shape), n)
+
+
+@eqx.filter_jit
+def _render_stats(scene, key):
+    return _finish(scene, *_sums(scene, key))
+
+
+def _configure(scene, spp, max_depth, estimator):
+    return scene.replace(spp=spp, max_depth=max_depth, estimator=estimator)
+
+
+def render(scene, *, key: jax.Array, spp: Optional[int] = None, max_depth: Optional[int] = None,
+           estimator: Optional[str] = None) -> Float[Array, "h w 3"]:
+    """Render linear RGB radiance, ``(height, width, 3)``.
+
+    ``key`` is a JAX PRNG key (same key, same image).  ``spp``, ``max_depth``
+    and ``estimator`` override the scene's settings (None keeps them).  Pure
+    and jittable; vmap over scene *values* (e.g. a batch of sigma_t) works.
+    """
+    return _render_stats(_configure(scene, spp, max_depth, estimator), key).mean
+
+
+def render_stats(scene, *, key, spp=None, max_depth=None, estimator=None) -> RenderStats:
+    """Like :func:`render` but also returns the per-pixel standard error."""
+    return _render_stats(_configure(scene, spp, max_depth, estimator), key)
+
+
+_chunk_jit = eqx.filter_jit(chunk_sums)
+
+
+def render_progressive(scene, *, key, spp=None, max_depth=None, estimator=None, progress=True,
+                       callback=None) -> RenderStats:
+    """Host-driven render, one jitted call per chunk, with a progress bar.
+
+    Gives the same image as :func:`render` for the same key (same paths,
+    same random numbers; the sums may differ in the last float bits).
+    ``callback(i, n, stats)`` is called after every chunk with the partial
+    result, which lets a caller save work as it goes.
+    """
+    scene = _configure(scene, spp, max_depth, estimator)
+    seeds = _seeds(scene, key)
+    hw = scene.width * scene.height
+    dtype = scene.camera.eye.dtype
+    s = jnp.zeros((hw, 3), dtype)
+    s2 = jnp.zeros((hw, 3), dtype)
+    n = n_chunks(scene)
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n, unit="chunk", desc=f"{scene.width}x{scene.height} {scene.spp}spp", leave=False)
+    try:
+        for i in range(n):
+            a, b = _chunk_jit(scene, seeds, jnp.uint32(i * scene.chunk))
+            s, s2 = s + a, s2 + b
+            if bar is not None:
+                bar.update(1)
+            if callback is not None:
+                callback(i, n, s, s2)
+    finally:
+        if bar is not None:
+            bar.close()
+    return _finish(scene, s, s2)

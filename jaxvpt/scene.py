@@ -1,0 +1,252 @@
+"""The Scene pytree and ``load_scene`` (TOML -> validated Scene).
+
+A Scene's *structure* is static: how many quads and boxes there are,
+whether a medium exists (``medium is None`` or not), the estimator, the
+image size, samples per pixel, ``max_depth`` and the chunk size.  Changing
+any of these compiles a different program.  Its *values* (coefficients,
+albedos, radiance, camera and box placements) are array leaves, so
+``jax.grad``/``jax.jacfwd``/``jax.vmap`` work over them without retracing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from pathlib import Path
+from typing import Any, Optional
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+
+from .camera import Camera
+from .geometry import AABB, Boxes, Quads
+from .light import QuadLight
+from .medium import ESTIMATORS, HomogeneousMedium
+
+SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk")
+DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 14)
+
+
+class SceneError(ValueError):
+    """A scene file or override is invalid; the message names file and field."""
+
+
+class Scene(eqx.Module):
+    camera: Camera
+    quads: Quads
+    boxes: Boxes
+    light: QuadLight
+    medium: Optional[HomogeneousMedium]
+    spp: int = eqx.field(static=True)
+    max_depth: int = eqx.field(static=True)
+    estimator: str = eqx.field(static=True)
+    chunk: int = eqx.field(static=True)
+
+    @property
+    def width(self) -> int:
+        return self.camera.width
+
+    @property
+    def height(self) -> int:
+        return self.camera.height
+
+    def replace(self, **settings) -> "Scene":
+        """A copy with some static settings changed (None keeps the value)."""
+        settings = {k: v for k, v in settings.items() if v is not None}
+        unknown = set(settings) - set(SETTINGS)
+        if unknown:
+            raise SceneError(f"unknown setting(s) {sorted(unknown)}; expected {SETTINGS}")
+        current = {k: getattr(self, k) for k in SETTINGS}
+        merged = _check_settings("override", {**current, **settings})
+        cam = dataclasses.replace(self.camera, width=merged["width"], height=merged["height"])
+        s = dataclasses.replace(self, camera=cam)
+        return dataclasses.replace(
+            s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk")}
+        )
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def _fail(where: str, msg: str):
+    raise SceneError(f"{where}: {msg}")
+
+
+def _number(where, field, v, *, lo=None, hi=None, lo_open=False, hi_open=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        _fail(where, f"{field} = {v!r} must be a number")
+    if not math.isfinite(v):
+        _fail(where, f"{field} = {v!r} must be finite")
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        _fail(where, f"{field} = {v!r} must be {'>' if lo_open else '>='} {lo}")
+    if hi is not None and (v >= hi if hi_open else v > hi):
+        _fail(where, f"{field} = {v!r} must be {'<' if hi_open else '<='} {hi}")
+    return float(v)
+
+
+def _int(where, field, v, lo):
+    if isinstance(v, bool) or not isinstance(v, int):
+        _fail(where, f"{field} = {v!r} must be an integer")
+    if v < lo:
+        _fail(where, f"{field} = {v!r} must be >= {lo}")
+    return int(v)
+
+
+def _vec3(where, field, v, *, lo=None, hi=None):
+    if not isinstance(v, (list, tuple)) or len(v) != 3:
+        _fail(where, f"{field} = {v!r} must be a list of 3 numbers")
+    return np.array([_number(where, f"{field}[{i}]", x, lo=lo, hi=hi) for i, x in enumerate(v)])
+
+
+def _table(where, field, v, allowed, required):
+    if not isinstance(v, dict):
+        _fail(where, f"{field} must be a table")
+    unknown = sorted(set(v) - set(allowed))
+    if unknown:
+        _fail(where, f"unknown key {field}.{unknown[0]} (allowed: {', '.join(allowed)})")
+    for r in required:
+        if r not in v:
+            _fail(where, f"missing key {field}.{r}")
+    return v
+
+
+def _check_settings(where, s):
+    out = {}
+    out["width"] = _int(where, "width", s["width"], 1)
+    out["height"] = _int(where, "height", s["height"], 1)
+    out["spp"] = _int(where, "spp", s["spp"], 1)
+    out["max_depth"] = _int(where, "max_depth", s["max_depth"], 0)
+    out["chunk"] = _int(where, "chunk", s["chunk"], 1)
+    if s["estimator"] not in ESTIMATORS:
+        _fail(where, f"estimator = {s['estimator']!r} must be one of {', '.join(ESTIMATORS)}")
+    out["estimator"] = s["estimator"]
+    if out["width"] * out["height"] * out["spp"] >= 2**32:
+        _fail(where, "width * height * spp must be below 2**32 (path counter range)")
+    return out
+
+
+def _area(e1, e2):
+    return float(np.linalg.norm(np.cross(e1, e2)))
+
+
+def _inside_box(p, center, size, yaw):
+    c, s = math.cos(yaw), math.sin(yaw)
+    q = p - center
+    local = np.array([q[0] * c + q[2] * s, q[1], -q[0] * s + q[2] * c])
+    return bool(np.all(np.abs(local) < 0.5 * size))
+
+
+TOP_KEYS = SETTINGS + ("name", "camera", "quad", "box", "light", "medium")
+
+
+def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
+    """Validate a scene description (the TOML's dict) and build the Scene."""
+    _table(where, "<top>", data, TOP_KEYS, ("camera", "light"))
+    settings = dict(DEFAULTS)
+    settings.update({k: data[k] for k in SETTINGS if k in data})
+    bad = sorted(set(overrides) - set(SETTINGS))
+    if bad:
+        _fail(where, f"unknown override {bad[0]} (allowed: {', '.join(SETTINGS)})")
+    settings.update({k: v for k, v in overrides.items() if v is not None})
+    settings = _check_settings(where, settings)
+
+    cam = _table(where, "camera", data["camera"], ("eye", "look_at", "up", "fov"), ("eye", "look_at", "fov"))
+    eye = _vec3(where, "camera.eye", cam["eye"])
+    look = _vec3(where, "camera.look_at", cam["look_at"])
+    up = _vec3(where, "camera.up", cam.get("up", [0, 1, 0]))
+    fov = _number(where, "camera.fov", cam["fov"], lo=0, hi=180, lo_open=True, hi_open=True)
+    fwd = look - eye
+    if np.linalg.norm(fwd) == 0:
+        _fail(where, "camera.look_at equals camera.eye")
+    if np.linalg.norm(np.cross(fwd, up)) <= 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(up), 1e-300):
+        _fail(where, "camera.up is parallel to the viewing direction (or zero)")
+
+    quads = data.get("quad", [])
+    if not isinstance(quads, list):
+        _fail(where, "quad must be an array of tables ([[quad]])")
+    qc, q1, q2, qa = [], [], [], []
+    for i, q in enumerate(quads):
+        f = f"quad[{i}]"
+        _table(where, f, q, ("name", "corner", "edge1", "edge2", "albedo"), ("corner", "edge1", "edge2", "albedo"))
+        e1, e2 = _vec3(where, f + ".edge1", q["edge1"]), _vec3(where, f + ".edge2", q["edge2"])
+        if _area(e1, e2) <= 0:
+            _fail(where, f"{f}: edge1 and edge2 span zero area")
+        qc.append(_vec3(where, f + ".corner", q["corner"]))
+        q1.append(e1)
+        q2.append(e2)
+        qa.append(_vec3(where, f + ".albedo", q["albedo"], lo=0, hi=1))
+
+    boxes = data.get("box", [])
+    if not isinstance(boxes, list):
+        _fail(where, "box must be an array of tables ([[box]])")
+    bc, bs, by, ba = [], [], [], []
+    for i, b in enumerate(boxes):
+        f = f"box[{i}]"
+        _table(where, f, b, ("name", "center", "size", "yaw_deg", "albedo"), ("center", "size", "albedo"))
+        size = _vec3(where, f + ".size", b["size"])
+        if np.any(size <= 0):
+            _fail(where, f"{f}.size = {b['size']!r} must be positive in every component")
+        bc.append(_vec3(where, f + ".center", b["center"]))
+        bs.append(size)
+        by.append(math.radians(_number(where, f + ".yaw_deg", b.get("yaw_deg", 0.0))))
+        ba.append(_vec3(where, f + ".albedo", b["albedo"], lo=0, hi=1))
+        if _inside_box(eye, bc[-1], size, by[-1]):
+            _fail(where, f"camera.eye {eye.tolist()} is inside {f}")
+
+    lt = _table(where, "light", data["light"], ("corner", "edge1", "edge2", "radiance"), ("corner", "edge1", "edge2", "radiance"))
+    le1, le2 = _vec3(where, "light.edge1", lt["edge1"]), _vec3(where, "light.edge2", lt["edge2"])
+    if _area(le1, le2) <= 0:
+        _fail(where, "light: edge1 and edge2 span zero area (the light must have positive area)")
+    radiance = _vec3(where, "light.radiance", lt["radiance"], lo=0)
+
+    medium = None
+    if "medium" in data:
+        m = _table(where, "medium", data["medium"], ("sigma_s", "sigma_t", "box_min", "box_max"), ("sigma_s", "sigma_t", "box_min", "box_max"))
+        st = _number(where, "medium.sigma_t", m["sigma_t"], lo=0)
+        ss = _number(where, "medium.sigma_s", m["sigma_s"], lo=0)
+        if ss > st:
+            _fail(where, f"medium.sigma_s = {ss:g} exceeds medium.sigma_t = {st:g}")
+        lo, hi = _vec3(where, "medium.box_min", m["box_min"]), _vec3(where, "medium.box_max", m["box_max"])
+        if np.any(lo >= hi):
+            _fail(where, f"medium.box_min {lo.tolist()} must be below medium.box_max {hi.tolist()} in every axis")
+        medium = HomogeneousMedium(jnp.float32(ss), jnp.float32(st), AABB(_f32(lo), _f32(hi)))
+
+    def stack(rows, shape):
+        return _f32(np.array(rows).reshape(shape))
+
+    return Scene(
+        camera=Camera(_f32(eye), _f32(look), _f32(up), jnp.float32(fov), settings["width"], settings["height"]),
+        quads=Quads(stack(qc, (-1, 3)), stack(q1, (-1, 3)), stack(q2, (-1, 3)), stack(qa, (-1, 3))),
+        boxes=Boxes(stack(bc, (-1, 3)), stack(bs, (-1, 3)), _f32(np.array(by)), stack(ba, (-1, 3))),
+        light=QuadLight(_f32(lt_c := _vec3(where, "light.corner", lt["corner"])), _f32(le1), _f32(le2), _f32(radiance)),
+        medium=medium,
+        spp=settings["spp"],
+        max_depth=settings["max_depth"],
+        estimator=settings["estimator"],
+        chunk=settings["chunk"],
+    )
+
+
+def _f32(a):
+    return jnp.asarray(np.asarray(a, dtype=np.float32))
+
+
+def load_scene(path: str | Path, **overrides: Any) -> Scene:
+    """Load and validate a TOML scene; keyword overrides replace top-level settings.
+
+    ``load_scene("scenes/cornell_fog.toml", width=128, height=128, spp=16)``.
+    Raises :class:`SceneError` naming the file and the field on any problem.
+    """
+    path = Path(path)
+    where = path.name
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise SceneError(f"{path}: cannot read scene file ({e.strerror})") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{where}: not valid TOML ({e})") from None
+    return scene_from_dict(data, where, **overrides)

@@ -61,7 +61,8 @@ class Hit(NamedTuple):
     normal: V3  # unit, facing the incoming ray
     albedo: V3
     prim: Int[Array, "*b"]  # MISS where nothing is hit
-    emitter: Bool[Array, "*b"]  # the emitting face of a light
+    emitted: V3  # radiance of an emitting light face (0 elsewhere)
+    is_light: Bool[Array, "*b"]  # a light was hit (either side): the path ends
 
 
 def _safe_recip(x):
@@ -146,53 +147,64 @@ def slab(box: AABB, o: V3, d: V3):
     return t0, t1
 
 
-def closest_hit(quads: Quads, boxes: Boxes, light, o: V3, d: V3, exclude) -> Hit:
-    """Nearest surface along the ray: walls (quads), blocks (boxes), the light.
+def closest_hit(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, exclude) -> Hit:
+    """Nearest surface along the ray: walls (quads), blocks (boxes), lights.
 
-    Primitive ids: quads ``0..Q-1``, the light ``Q``, boxes ``Q+1..Q+B``.
-    ``exclude`` (int, per ray) is the id the ray leaves from.
+    Primitive ids: quads ``0..Q-1``, lights ``Q..Q+K-1``, boxes after them
+    (see :func:`box_id`).  ``exclude`` (int, per ray) is the id the ray
+    leaves from.
     """
     shape = jnp.shape(d.x)
     dtype = jnp.result_type(d.x)
     zero = jnp.zeros(shape, dtype)
     t_best = jnp.full(shape, jnp.inf, dtype)
-    nrm = alb = V3(zero, zero, zero)
+    nrm = alb = emitted = V3(zero, zero, zero)
     prim = jnp.full(shape, MISS, jnp.int32)
 
-    def take(t, pid, n, a):
-        nonlocal t_best, nrm, alb, prim
+    def take(t, pid, n, a, e=None):
+        nonlocal t_best, nrm, alb, prim, emitted
         closer = (t < t_best) & (exclude != pid)
         t_best = jnp.where(closer, t, t_best)
         nrm = where(closer, n, nrm)
         alb = where(closer, a, alb)
         prim = jnp.where(closer, pid, prim)
+        emitted = where(closer, e if e is not None else 0.0, emitted)
 
     for i in range(quads.count):
         t, n = intersect_quad(quads.corner[i], quads.edge1[i], quads.edge2[i], o, d)
         take(t, i, n, V3.of(quads.albedo[i]))
-    lid = quads.count
-    t, light_n = intersect_quad(light.corner, light.edge1, light.edge2, o, d)
-    take(t, lid, light_n, V3(0.0, 0.0, 0.0))
+    black = V3(0.0, 0.0, 0.0)
+    for k in range(lights.count):
+        t, n = intersect_quad(lights.corner[k], lights.edge1[k], lights.edge2[k], o, d)
+        front = dot(d, n) < 0
+        take(t, quads.count + k, n, black, where(front, V3.of(lights.radiance[k]), 0.0))
     for j in range(boxes.count):
         t, axis = intersect_box(boxes.center[j], boxes.size[j], boxes.yaw[j], o, d)
-        take(t, lid + 1 + j, box_normal(boxes.yaw[j], axis), V3.of(boxes.albedo[j]))
+        take(t, box_id(quads, lights, j), box_normal(boxes.yaw[j], axis), V3.of(boxes.albedo[j]))
 
-    cos = dot(nrm, d)
-    facing = jnp.where(cos > 0, -1.0, 1.0).astype(dtype)
-    emitter = (prim == lid) & (dot(d, light_n) < 0)
-    return Hit(t_best, nrm * facing, alb, prim, emitter)
+    facing = jnp.where(dot(nrm, d) > 0, -1.0, 1.0).astype(dtype)
+    is_light = (prim >= quads.count) & (prim < quads.count + lights.count)
+    return Hit(t_best, nrm * facing, alb, prim, emitted, is_light)
 
 
-def occluded(quads: Quads, boxes: Boxes, o: V3, d: V3, t_max, exclude) -> Bool[Array, "*b"]:
-    """Whether any wall or block lies strictly between t = 0 and ``t_max``.
+def box_id(quads: Quads, lights, j: int) -> int:
+    return quads.count + lights.count + j
 
-    The light is the shadow ray's target and is not an occluder.
+
+def occluded(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, t_max, exclude, target) -> Bool[Array, "*b"]:
+    """Whether any wall, block or light lies strictly between t = 0 and ``t_max``.
+
+    ``target`` is the index of the light the shadow ray aims at; that light
+    is skipped (the ray ends on it), the other lights occlude.
     """
     blocked = jnp.zeros(jnp.shape(d.x), bool)
     for i in range(quads.count):
         t, _ = intersect_quad(quads.corner[i], quads.edge1[i], quads.edge2[i], o, d)
         blocked = blocked | ((t < t_max) & (exclude != i))
+    for k in range(lights.count if lights.count > 1 else 0):
+        t, _ = intersect_quad(lights.corner[k], lights.edge1[k], lights.edge2[k], o, d)
+        blocked = blocked | ((t < t_max) & (target != k))
     for j in range(boxes.count):
         t, _ = intersect_box(boxes.center[j], boxes.size[j], boxes.yaw[j], o, d)
-        blocked = blocked | ((t < t_max) & (exclude != quads.count + 1 + j))
+        blocked = blocked | ((t < t_max) & (exclude != box_id(quads, lights, j)))
     return blocked

@@ -7,7 +7,7 @@ Depth convention: ``max_depth`` is the largest number of scattering events
 * ``max_depth = 1``: plus direct lighting (single scattering) by NEE.
 * ``max_depth = D``: paths with up to D scattering vertices.
 
-Each vertex does next-event estimation to the quad light (with analytic
+Each vertex does next-event estimation to the lights (with analytic
 transmittance on the shadow ray) and then samples a continuation direction
 (cosine-weighted at surfaces, isotropic in the medium).  Emitters hit by a
 continuation ray are *not* counted (NEE already counted them), so only the
@@ -47,31 +47,28 @@ def initial_state(origin: V3, direction: V3) -> PathState:
     n = jnp.shape(direction.x)
     one, zero = jnp.ones_like(direction.x), jnp.zeros_like(direction.x)
     return PathState(
-        origin,
-        direction,
-        V3(one, one, one),
-        V3(zero, zero, zero),
-        jnp.ones(n, bool),
-        jnp.full(n, geometry.MISS, jnp.int32),
+        origin, direction, V3(one, one, one), V3(zero, zero, zero),
+        jnp.ones(n, bool), jnp.full(n, geometry.MISS, jnp.int32),
     )
 
 
-def next_event(scene, x, normal, albedo, in_medium, prim, u1, u2):
-    """Radiance-per-throughput reaching vertex ``x`` directly from the light."""
-    lt = scene.light
-    wi, dist, geom = light_mod.sample_light(lt, x, u1, u2)
-    if scene.medium is None:
-        f = bsdf.eval_lambert(albedo, normal, wi)
-    else:
-        f_surface = bsdf.eval_lambert(albedo, normal, wi)
-        f_medium = phase.eval_phase(dist)
-        f = where(in_medium, f_medium, f_surface)
-    exclude = jnp.where(in_medium, geometry.MISS, prim) if scene.medium is not None else prim
-    blocked = geometry.occluded(scene.quads, scene.boxes, x, wi, dist, exclude)
+def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2) -> V3:
+    """Radiance per unit throughput arriving at ``x`` straight from a light.
+
+    Surface vertices weigh it by the Lambertian BRDF and cosine; medium
+    vertices by the phase function (sigma_s is already in the throughput).
+    """
+    wi, dist, geom, radiance, pick = light_mod.sample_light(scene.lights, x, u1, u2)
+    f = bsdf.eval_lambert(hit.albedo, hit.normal, wi)
+    exclude = hit.prim
+    if scene.medium is not None:
+        f = where(in_medium, phase.eval_phase(dist), f)
+        exclude = jnp.where(in_medium, geometry.MISS, hit.prim)
+    blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, exclude, pick)
     g = jnp.where(blocked, 0.0, geom)
     if scene.medium is not None:
         g = g * medium_mod.shadow_transmittance(scene.medium, x, wi, dist)
-    return f * (g * 1.0) * V3.of(lt.radiance)
+    return f * g * radiance
 
 
 def bounce(scene, state: PathState, u: Float[Array, "6 n"], first, scatter: bool) -> PathState:
@@ -82,43 +79,34 @@ def bounce(scene, state: PathState, u: Float[Array, "6 n"], first, scatter: bool
     for ``max_depth = 0``.
     """
     o, d, beta, L, alive, prim = state
-    hit = geometry.closest_hit(scene.quads, scene.boxes, scene.light, o, d, prim)
+    hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, prim)
     has_surface = jnp.isfinite(hit.t)
 
     if scene.medium is None:
         in_medium = jnp.zeros_like(alive)
         t_event = hit.t
-        weight = jnp.ones_like(hit.t)
     else:
         a, length = medium_mod.medium_segment(scene.medium, o, d, hit.t)
         ev = medium_mod.sample_event(scene.estimator, scene.medium, a, length, u[0], u[1])
-        in_medium, weight = ev.in_medium, ev.weight
+        in_medium = ev.in_medium
         t_event = jnp.where(in_medium, ev.t, hit.t)
+        beta = beta * ev.weight
 
     at_surface = alive & ~in_medium & has_surface
     in_medium = alive & in_medium
-    beta = beta * weight
-
-    emitted = first & at_surface & hit.emitter
-    L = L + where(emitted, beta * V3.of(scene.light.radiance), 0.0)
+    L = L + where(first & at_surface, beta * hit.emitted, 0.0)
 
     if not scatter:
         return PathState(o, d, beta, L, jnp.zeros_like(alive), prim)
 
-    vertex = in_medium | (at_surface & ~hit.emitter & (hit.prim != scene.quads.count))
+    vertex = in_medium | (at_surface & ~hit.is_light)
     x = o + d * jnp.where(vertex, t_event, 0.0)
+    L = L + where(vertex, beta * next_event(scene, x, hit, in_medium, u[2], u[3]), 0.0)
 
-    L = L + where(
-        vertex, beta * next_event(scene, x, hit.normal, hit.albedo, in_medium, hit.prim, u[2], u[3]), 0.0
-    )
-
-    wo_s, w_s = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
-    if scene.medium is None:
-        wo, w = wo_s, w_s
-    else:
+    wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
+    if scene.medium is not None:
         wo_m, w_m = phase.sample_phase(u[4], u[5])
-        wo = where(in_medium, wo_m, wo_s)
-        w = where(in_medium, w_m, w_s)
+        wo, w = where(in_medium, wo_m, wo), where(in_medium, w_m, w)
     beta = where(vertex, beta * w, 0.0)
     new_prim = jnp.where(in_medium, geometry.MISS, hit.prim)
     return PathState(x, wo, beta, L, vertex, new_prim)

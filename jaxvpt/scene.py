@@ -22,7 +22,7 @@ import numpy as np
 
 from .camera import Camera
 from .geometry import AABB, Boxes, Quads
-from .light import QuadLight
+from .light import QuadLights
 from .medium import ESTIMATORS, HomogeneousMedium
 
 SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk")
@@ -37,7 +37,7 @@ class Scene(eqx.Module):
     camera: Camera
     quads: Quads
     boxes: Boxes
-    light: QuadLight
+    lights: QuadLights
     medium: Optional[HomogeneousMedium]
     spp: int = eqx.field(static=True)
     max_depth: int = eqx.field(static=True)
@@ -195,11 +195,24 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         if _inside_box(eye, bc[-1], size, by[-1]):
             _fail(where, f"camera.eye {eye.tolist()} is inside {f}")
 
-    lt = _table(where, "light", data["light"], ("corner", "edge1", "edge2", "radiance"), ("corner", "edge1", "edge2", "radiance"))
-    le1, le2 = _vec3(where, "light.edge1", lt["edge1"]), _vec3(where, "light.edge2", lt["edge2"])
-    if _area(le1, le2) <= 0:
-        _fail(where, "light: edge1 and edge2 span zero area (the light must have positive area)")
-    radiance = _vec3(where, "light.radiance", lt["radiance"], lo=0)
+    lights = data["light"]
+    if isinstance(lights, dict):
+        lights, lname = [lights], (lambda i: "light")
+    elif isinstance(lights, list) and lights:
+        lname = lambda i: f"light[{i}]"  # noqa: E731
+    else:
+        _fail(where, "light must be a table ([light]) or a non-empty array of tables ([[light]])")
+    lc, l1, l2, lr = [], [], [], []
+    for i, lt in enumerate(lights):
+        f = lname(i)
+        _table(where, f, lt, ("name", "corner", "edge1", "edge2", "radiance"), ("corner", "edge1", "edge2", "radiance"))
+        le1, le2 = _vec3(where, f + ".edge1", lt["edge1"]), _vec3(where, f + ".edge2", lt["edge2"])
+        if _area(le1, le2) <= 0:
+            _fail(where, f"{f}: edge1 and edge2 span zero area (a light must have positive area)")
+        lc.append(_vec3(where, f + ".corner", lt["corner"]))
+        l1.append(le1)
+        l2.append(le2)
+        lr.append(_vec3(where, f + ".radiance", lt["radiance"], lo=0))
 
     medium = None
     if "medium" in data:
@@ -220,7 +233,7 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         camera=Camera(_f32(eye), _f32(look), _f32(up), jnp.float32(fov), settings["width"], settings["height"]),
         quads=Quads(stack(qc, (-1, 3)), stack(q1, (-1, 3)), stack(q2, (-1, 3)), stack(qa, (-1, 3))),
         boxes=Boxes(stack(bc, (-1, 3)), stack(bs, (-1, 3)), _f32(np.array(by)), stack(ba, (-1, 3))),
-        light=QuadLight(_f32(lt_c := _vec3(where, "light.corner", lt["corner"])), _f32(le1), _f32(le2), _f32(radiance)),
+        lights=QuadLights(stack(lc, (-1, 3)), stack(l1, (-1, 3)), stack(l2, (-1, 3)), stack(lr, (-1, 3))),
         medium=medium,
         spp=settings["spp"],
         max_depth=settings["max_depth"],

@@ -1,0 +1,106 @@
+"""Shared test helpers: scene builders, statistical comparisons."""
+
+from __future__ import annotations
+
+import copy
+import importlib
+import tomllib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy import special
+
+import jaxvpt
+from jaxvpt import integrator
+from jaxvpt.vec import V3
+
+render_mod = importlib.import_module("jaxvpt.render")
+ROOT = Path(__file__).resolve().parent.parent
+SCENES = ROOT / "scenes"
+
+
+def scene_dict(name: str = "cornell_fog") -> dict:
+    return tomllib.loads((SCENES / f"{name}.toml").read_text())
+
+
+def load(name: str = "cornell_fog", **kw) -> jaxvpt.Scene:
+    return jaxvpt.load_scene(SCENES / f"{name}.toml", **kw)
+
+
+def with_values(scene, **kw):
+    """A copy of ``scene`` with some medium/camera values replaced (same structure)."""
+    import equinox as eqx
+
+    for k, v in kw.items():
+        if k in ("sigma_s", "sigma_t"):
+            scene = eqx.tree_at(lambda s: getattr(s.medium, k), scene, jnp.asarray(v, jnp.float32))
+        elif k in ("eye", "look_at"):
+            scene = eqx.tree_at(lambda s: getattr(s.camera, k), scene, jnp.asarray(v, jnp.float32))
+        else:
+            raise KeyError(k)
+    return scene
+
+
+def sidak_alpha(n: int, alpha: float) -> float:
+    return 1.0 - (1.0 - alpha) ** (1.0 / n)
+
+
+def two_sided_p(z):
+    return special.erfc(np.abs(z) / np.sqrt(2.0))
+
+
+def assert_agree(m1, se1, m2, se2, alpha: float = 1e-3, what: str = ""):
+    """Per-entry z-test that two Monte Carlo means estimate the same value.
+
+    Sidak-corrected over all entries (familywise error ``alpha``).  Entries
+    where both standard errors are zero must agree exactly (up to float32).
+    """
+    m1, se1, m2, se2 = (np.asarray(a, np.float64).ravel() for a in (m1, se1, m2, se2))
+    se = np.sqrt(se1**2 + se2**2)
+    exact = se == 0
+    assert np.allclose(m1[exact], m2[exact], rtol=1e-5, atol=1e-7), f"{what}: zero-variance entries differ"
+    z = (m1[~exact] - m2[~exact]) / se[~exact]
+    p = two_sided_p(z)
+    thr = sidak_alpha(max(len(p), 1), alpha)
+    worst = int(np.argmin(p)) if len(p) else None
+    assert len(p) == 0 or p.min() >= thr, (
+        f"{what}: worst |z| = {abs(z[worst]):.2f} (p = {p[worst]:.2e} < {thr:.2e}), "
+        f"values {m1[~exact][worst]:.5g} vs {m2[~exact][worst]:.5g}"
+    )
+    return z
+
+
+def trace_ray(scene, origin, direction, n: int, key, chunk: int = 1 << 14):
+    """Mean and standard error of the radiance along one ray, from n paths."""
+    seeds = render_mod._seeds(scene, key)
+
+    @jax.jit
+    def run(start):
+        idx = start + jnp.arange(chunk, dtype=jnp.uint32)
+        o = V3(*(jnp.full(chunk, c, jnp.float32) for c in origin))
+        d = np.asarray(direction, np.float64)
+        d = d / np.linalg.norm(d)
+        dd = V3(*(jnp.full(chunk, c, jnp.float32) for c in d))
+        L = integrator.trace(scene, o, dd, seeds[1:], idx).stack(axis=-1)
+        return L.sum(0), (L * L).sum(0)
+
+    s = np.zeros(3)
+    s2 = np.zeros(3)
+    for i in range(n // chunk):
+        a, b = run(jnp.uint32(i * chunk))
+        s += np.asarray(a, np.float64)
+        s2 += np.asarray(b, np.float64)
+    m = s / n
+    var = (s2 / n - m * m) * n / (n - 1)
+    return m, np.sqrt(np.maximum(var, 0) / n)
+
+
+def stats(scene, seed: int = 0, **kw):
+    r = jaxvpt.render_stats(scene, key=jax.random.key(seed), **kw)
+    return np.asarray(r.mean), np.asarray(r.stderr)
+
+
+def deep(d):
+    return copy.deepcopy(d)

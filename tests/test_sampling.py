@@ -1,0 +1,151 @@
+"""Samplers: pdfs integrate to 1; chi-square goodness of fit of every warp.
+
+The uniforms come from jaxvpt's own counter-based hash, so these tests also
+check the random numbers the renderer uses.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy import integrate, stats
+
+from jaxvpt import medium as medium_mod, rng, sampling
+from jaxvpt.geometry import AABB
+
+N = 200_000
+ALPHA = 1e-3
+
+
+def _u(k, n=N):
+    s = rng.seeds(jax.random.key(k), (2,))
+    idx = jnp.arange(n, dtype=jnp.uint32)
+    return rng.hash_uniform(s[0], idx), rng.hash_uniform(s[1], idx)
+
+
+def _chi2(counts, expected):
+    counts, expected = np.asarray(counts, np.float64).ravel(), np.asarray(expected, np.float64).ravel()
+    expected = expected * counts.sum() / expected.sum()
+    assert expected.min() >= 5
+    p = stats.chisquare(counts, expected).pvalue
+    assert p > ALPHA, f"chi-square p = {p:.2e}"
+
+
+def test_hash_uniform_is_uniform_and_independent():
+    u1, u2 = _u(0)
+    u1, u2 = np.asarray(u1), np.asarray(u2)
+    assert u1.min() >= 0 and u1.max() < 1
+    h, _, _ = np.histogram2d(u1, u2, bins=20, range=[[0, 1], [0, 1]])
+    _chi2(h, np.ones_like(h))
+    # consecutive counters are not correlated
+    assert abs(np.corrcoef(u1[:-1], u1[1:])[0, 1]) < 5 / np.sqrt(N)
+
+
+def test_cosine_hemisphere_pdf_integrates_to_one():
+    val, _ = integrate.dblquad(
+        lambda th, ph: float(sampling.pdf_cosine_hemisphere(np.cos(th))) * np.sin(th), 0, 2 * np.pi, 0, np.pi / 2
+    )
+    assert abs(val - 1) < 1e-6
+
+
+def test_cosine_hemisphere_chi2():
+    u1, u2 = _u(1)
+    w, pdf = sampling.sample_cosine_hemisphere(u1, u2)
+    z = np.asarray(w.z)
+    phi = np.mod(np.arctan2(np.asarray(w.y), np.asarray(w.x)), 2 * np.pi)
+    assert np.allclose(np.asarray(pdf), z / np.pi, rtol=1e-5)
+    assert np.allclose(np.asarray(w.x) ** 2 + np.asarray(w.y) ** 2 + z**2, 1, atol=1e-5)
+    # bins in cos(theta) and phi; expected mass of [c0, c1] x [p0, p1] is (c1^2 - c0^2) (p1 - p0) / (2 pi)
+    cb = np.linspace(0, 1, 11)
+    pb = np.linspace(0, 2 * np.pi, 13)
+    h, _, _ = np.histogram2d(z, phi, bins=[cb, pb])
+    exp = np.outer(np.diff(cb**2), np.diff(pb) / (2 * np.pi))
+    _chi2(h, exp * N)
+
+
+def test_uniform_sphere_chi2_and_pdf():
+    u1, u2 = _u(2)
+    w, pdf = sampling.sample_uniform_sphere(u1, u2)
+    assert np.allclose(np.asarray(pdf) * 4 * np.pi, 1)
+    z = np.asarray(w.z)
+    phi = np.mod(np.arctan2(np.asarray(w.y), np.asarray(w.x)), 2 * np.pi)
+    h, _, _ = np.histogram2d(z, phi, bins=[10, 12], range=[[-1, 1], [0, 2 * np.pi]])
+    _chi2(h, np.ones_like(h))
+
+
+def test_parallelogram_chi2_and_pdf():
+    corner = jnp.array([343.0, 548.5, 227.0])
+    e1, e2 = jnp.array([0.0, 0.0, 105.0]), jnp.array([-130.0, 0.0, 0.0])
+    u1, u2 = _u(3)
+    p, pdf = sampling.sample_parallelogram(corner, e1, e2, u1, u2)
+    assert np.allclose(np.asarray(pdf), 1 / (105 * 130))
+    assert np.allclose(np.asarray(p.y), 548.5)
+    a = (np.asarray(p.z) - 227.0) / 105.0
+    b = (343.0 - np.asarray(p.x)) / 130.0
+    h, _, _ = np.histogram2d(a, b, bins=12, range=[[0, 1], [0, 1]])
+    _chi2(h, np.ones_like(h))
+
+
+@pytest.mark.parametrize("sigma", [1e-3, 0.5, 10.0])
+def test_exponential_pdf_and_chi2(sigma):
+    val, _ = integrate.quad(lambda s: float(sampling.pdf_exponential(sigma, s)), 0, np.inf)
+    assert abs(val - 1) < 1e-6
+    u1, _ = _u(4)
+    s = np.asarray(sampling.sample_exponential(jnp.float32(sigma), u1), np.float64)
+    # equal-probability bins under the exponential CDF
+    edges = -np.log1p(-np.linspace(0, 1, 21)[:-1]) / sigma
+    counts = np.histogram(s, bins=np.append(edges, np.inf))[0]
+    _chi2(counts, np.ones(20))
+
+
+def test_exponential_zero_sigma_never_collides():
+    u1, _ = _u(5, 1000)
+    assert np.all(np.isinf(np.asarray(sampling.sample_exponential(jnp.float32(0.0), u1))))
+
+
+def _segment_medium(st, ss):
+    return medium_mod.HomogeneousMedium(jnp.float32(ss), jnp.float32(st), AABB(jnp.zeros(3), jnp.ones(3)))
+
+
+@pytest.mark.parametrize("estimator", ["seed", "freeflight"])
+def test_distance_sampler_chi2(estimator):
+    """Medium events on a segment of length l follow the estimator's law.
+
+    seed: P(medium) = 1/2 and t uniform on [a, a + l]; freeflight: P(medium)
+    = 1 - T(l) and t - a truncated exponential.  One chi-square test on the
+    joint histogram (distance bins + the surface outcome).
+    """
+    st, length, a = 2e-3, 600.0, 100.0
+    med = _segment_medium(st, 0.8 * st)
+    u1, u2 = _u(6)
+    ev = medium_mod.sample_event(estimator, med, jnp.float32(a), jnp.full(N, length, jnp.float32), u1, u2)
+    t = np.asarray(ev.t, np.float64)[np.asarray(ev.in_medium)] - a
+    edges = np.linspace(0, length, 11)
+    if estimator == "seed":
+        mass = np.full(10, 0.5 / 10)
+        p_surface = 0.5
+    else:
+        cdf = 1 - np.exp(-st * edges)
+        mass = np.diff(cdf)
+        p_surface = np.exp(-st * length)
+    counts = np.append(np.histogram(t, bins=edges)[0], N - len(t))
+    _chi2(counts, np.append(mass, p_surface) * N)
+
+
+@pytest.mark.parametrize("estimator", ["seed", "freeflight"])
+def test_event_weights_are_unbiased(estimator):
+    """E[weight * 1{medium} * g(t)] = int sigma_s T(s) g ds and E[weight * 1{surface}] = T(l)."""
+    st, ss, length = 2e-3, 1.5e-3, 600.0
+    med = _segment_medium(st, ss)
+    u1, u2 = _u(7)
+    ev = medium_mod.sample_event(estimator, med, jnp.float32(0.0), jnp.full(N, length, jnp.float32), u1, u2)
+    w = np.asarray(ev.weight, np.float64)
+    m = np.asarray(ev.in_medium)
+    g = lambda s: 1.0 + np.cos(s / 100.0)  # noqa: E731
+    est_m = np.where(m, w * g(np.asarray(ev.t, np.float64)), 0.0)
+    est_s = np.where(m, 0.0, w)
+    ref_m = integrate.quad(lambda s: ss * np.exp(-st * s) * g(s), 0, length)[0]
+    ref_s = np.exp(-st * length)
+    for est, ref in ((est_m, ref_m), (est_s, ref_s)):
+        z = (est.mean() - ref) / (est.std() / np.sqrt(N))
+        assert abs(z) < 4.0, (est.mean(), ref, z)

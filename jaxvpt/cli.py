@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
 
@@ -23,17 +22,16 @@ def _render(args) -> None:
     if out.suffix.lower() != ".exr":
         raise ValueError(f"-o {out}: the output must be an .exr file (use --png for a preview)")
     key = jax.random.key(args.seed)
-    t0 = time.perf_counter()
     stats = render_progressive(scene, key=key, progress=not args.quiet)
     img = jax.device_get(stats.mean)
-    dt = time.perf_counter() - t0
     io.write_exr(out, img)
     if args.png:
         io.write_png(args.png, img, exposure=args.exposure)
     paths = scene.width * scene.height * scene.spp
     print(
         f"wrote {out}: {scene.width}x{scene.height}, {scene.spp} spp, max_depth {scene.max_depth}, "
-        f"{scene.estimator}; {dt:.2f} s including compilation, {paths / dt / 1e6:.3f} M paths/s"
+        f"{scene.estimator}; compile {stats.compile_s:.2f} s, render {stats.render_s:.2f} s, "
+        f"{paths / stats.render_s / 1e6:.3f} M paths/s"
     )
 
 

@@ -27,6 +27,8 @@ class RenderStats(NamedTuple):
     mean: Float[Array, "h w 3"]
     stderr: Float[Array, "h w 3"]
     spp: int
+    compile_s: Optional[float] = None  # set by render_progressive
+    render_s: Optional[float] = None  # wall time after compilation
 
 
 def _seeds(scene, key):
@@ -120,6 +122,9 @@ def render_progressive(scene, *, key, spp=None, max_depth=None, estimator=None, 
     s = jnp.zeros((hw, 3), dtype)
     s2 = jnp.zeros((hw, 3), dtype)
     n = n_chunks(scene)
+    t0 = time.perf_counter()
+    run = _chunk_jit.lower(scene, seeds, jnp.uint32(0)).compile()
+    t1 = time.perf_counter()
     bar = None
     if progress:
         from tqdm.auto import tqdm
@@ -127,7 +132,7 @@ def render_progressive(scene, *, key, spp=None, max_depth=None, estimator=None, 
         bar = tqdm(total=n, unit="chunk", desc=f"{scene.width}x{scene.height} {scene.spp}spp", leave=False)
     try:
         for i in range(n):
-            a, b = _chunk_jit(scene, seeds, jnp.uint32(i * scene.chunk))
+            a, b = run(scene, seeds, jnp.uint32(i * scene.chunk))
             s, s2 = s + a, s2 + b
             if bar is not None:
                 bar.update(1)
@@ -136,4 +141,6 @@ def render_progressive(scene, *, key, spp=None, max_depth=None, estimator=None, 
     finally:
         if bar is not None:
             bar.close()
-    return _finish(scene, s, s2)
+    out = _finish(scene, s, s2)
+    jax.block_until_ready(out)
+    return out._replace(compile_s=t1 - t0, render_s=time.perf_counter() - t1)

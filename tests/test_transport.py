@@ -1,0 +1,229 @@
+"""Light transport against analytic answers and between independent estimators."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.extend
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvpt
+from helpers import assert_agree, load, render_mod, stats, trace_ray, with_values
+from jaxvpt import integrator
+
+
+# ----------------------------------------------------------------------------- single scattering
+
+LIGHT_Y, FOG_TOP, ST, SS = 100.0, 80.0, 4e-3, 3e-3
+LE = np.array([2.0, 1.0, 0.5])
+
+
+def _single_scatter_scene(estimator):
+    d = dict(
+        width=1, height=1, spp=1, max_depth=1, estimator=estimator,
+        camera=dict(eye=[0.0, 0.0, -300.0], look_at=[0.0, 0.0, 0.0], fov=10.0),
+        light=dict(corner=[-50.0, LIGHT_Y, -50.0], edge1=[100.0, 0.0, 0.0], edge2=[0.0, 0.0, 100.0],
+                   radiance=LE.tolist()),
+        medium=dict(sigma_t=ST, sigma_s=SS, box_min=[-200.0, -200.0, -200.0], box_max=[200.0, FOG_TOP, 200.0]),
+    )
+    return jaxvpt.scene_from_dict(d, "single_scatter")
+
+
+def _single_scatter_reference():
+    """L along the ray (0,0,-300) + t (0,0,1) by Gauss-Legendre quadrature.
+
+    L = int_a^b T(t - a) sigma_s / (4 pi) int_light Le cos_l / r^2 T_shadow dA dt,
+    with the fog on z in [-200, 200] (t in [100, 500]) and the shadow ray in
+    fog for the fraction FOG_TOP / LIGHT_Y of its length (the ray starts at y = 0).
+    """
+    xt, wt = np.polynomial.legendre.leggauss(96)
+    xl, wl = np.polynomial.legendre.leggauss(48)
+    t = 100 + (xt + 1) * 200
+    wt = wt * 200
+    lx = (xl + 1) * 50 - 50
+    wl = wl * 50
+    z = -300 + t
+    X, Z, LX, LZ = np.meshgrid(np.zeros(1), z, lx, lx, indexing="ij")
+    W = (wt[:, None, None] * wl[None, :, None] * wl[None, None, :])[None]
+    r2 = (LX - X) ** 2 + LIGHT_Y**2 + (LZ - Z) ** 2
+    r = np.sqrt(r2)
+    cos_l = LIGHT_Y / r
+    t_shadow = np.exp(-ST * r * FOG_TOP / LIGHT_Y)
+    t_cam = np.exp(-ST * (t - 100))[None, :, None, None]
+    val = np.sum(W * t_cam * SS / (4 * np.pi) * cos_l / r2 * t_shadow)
+    return val * LE
+
+
+@pytest.mark.parametrize("estimator", ["seed", "freeflight"])
+def test_single_scattering_matches_quadrature(estimator):
+    scene = _single_scatter_scene(estimator)
+    m, se = trace_ray(scene, (0.0, 0.0, -300.0), (0.0, 0.0, 1.0), 1 << 18, jax.random.key(11))
+    ref = _single_scatter_reference()
+    z = (m - ref) / se
+    assert np.all(np.abs(z) < 4.0), (m, ref, z)
+    assert np.all(se < 0.02 * ref)  # the test has power: 2% resolution
+
+
+# ----------------------------------------------------------------------------- furnace
+
+FURNACE_L = np.array([1.0, 0.5, 0.25])
+
+
+def _furnace_scene(max_depth, sigma_t):
+    lights = []
+    for k in range(3):
+        e = np.eye(3) * 100.0
+        a, b = e[(k + 1) % 3], e[(k + 2) % 3]
+        lights.append(dict(corner=[0.0, 0.0, 0.0], edge1=a.tolist(), edge2=b.tolist(), radiance=FURNACE_L.tolist()))
+        lights.append(dict(corner=e[k].tolist(), edge1=b.tolist(), edge2=a.tolist(), radiance=FURNACE_L.tolist()))
+    d = dict(
+        width=3, height=3, spp=8192, max_depth=max_depth, estimator="freeflight",
+        camera=dict(eye=[50.0, 50.0, 50.0], look_at=[50.0, 50.0, 100.0], fov=90.0),
+        light=lights,
+        medium=dict(sigma_t=sigma_t, sigma_s=sigma_t, box_min=[0.0, 0.0, 0.0], box_max=[100.0, 100.0, 100.0]),
+    )
+    return jaxvpt.scene_from_dict(d, "furnace")
+
+
+@pytest.mark.parametrize("max_depth", [3, 48])
+def test_furnace_non_absorbing_fog(max_depth):
+    """A closed box of emitting, non-reflecting walls filled with white fog.
+
+    Every pixel is L exactly for infinite depth.  A path is cut when it needs
+    more than max_depth scatterings; each scattering happens with probability
+    at most q = 1 - exp(-sigma_t * diagonal), so L (1 - q^(D+1)) <= E <= L.
+    """
+    st = 0.01
+    scene = _furnace_scene(max_depth, st)
+    m, se = stats(scene, seed=3)
+    q = 1 - math.exp(-st * 100 * math.sqrt(3))
+    lo = FURNACE_L * (1 - q ** (max_depth + 1))
+    n = m.size
+    k = 4.5  # |z| bound, about 1e-3 familywise over 27 entries
+    assert np.all(m <= FURNACE_L + k * se), (m.max(), se.max())
+    assert np.all(m >= lo - k * se), (m.min(), lo)
+    assert np.all(se < 0.05 * FURNACE_L), "too few samples for the bound to mean anything"
+    if max_depth >= 48:
+        z = (m - FURNACE_L) / se
+        assert np.all(np.abs(z) < k), z
+
+
+# ----------------------------------------------------------------------------- estimators agree
+
+
+@pytest.fixture(scope="module")
+def small_fog():
+    return load("cornell_fog", width=12, height=12, spp=512, max_depth=8)
+
+
+def test_seed_and_freeflight_agree(small_fog):
+    m1, s1 = stats(small_fog, seed=1, estimator="seed")
+    m2, s2 = stats(small_fog, seed=2, estimator="freeflight")
+    assert_agree(m1, s1, m2, s2, alpha=1e-3, what="seed vs freeflight")
+    assert m1.mean() > 0.01  # not trivially black
+
+
+def test_vanishing_fog_equals_no_fog():
+    """With sigma_t -> 0 the fog scene equals the nofog scene pixel by pixel.
+
+    The fog box's faces coincide with the walls; a surface hit lost to
+    rounding at that boundary would darken the image.  freeflight with
+    sigma_t = 0 takes exactly the nofog paths (same random numbers), so the
+    two images must match to float rounding; sigma_t = 1e-12 with the seed
+    estimator (which still branches into the medium half the time) must
+    agree within statistical error.
+    """
+    kw = dict(width=12, height=12, spp=256, max_depth=6)
+    nofog = load("nofog", **kw)
+    fog = load("cornell_fog", **kw)
+    m0, s0 = stats(nofog, seed=5)
+    m_ff, _ = stats(with_values(fog, sigma_t=0.0, sigma_s=0.0), seed=5, estimator="freeflight")
+    assert np.allclose(m_ff, m0, rtol=2e-5, atol=1e-7)
+    m_seed, s_seed = stats(with_values(fog, sigma_t=1e-12, sigma_s=0.8e-12), seed=6, estimator="seed")
+    assert_agree(m_seed, s_seed, m0, s0, alpha=1e-3, what="seed sigma_t=1e-12 vs nofog")
+
+
+# ----------------------------------------------------------------------------- static structure
+
+
+def _primitive_counts(scene):
+    jaxpr = jax.make_jaxpr(lambda s, k: render_mod._render_stats(s, k).mean)(scene, jax.random.key(0))
+    counts = {}
+
+    def walk(j):
+        for eq in j.eqns:
+            counts[eq.primitive.name] = counts.get(eq.primitive.name, 0) + 1
+            for sub in jax.extend.core.jaxprs_in_params(eq.params):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    return counts
+
+
+def test_no_fog_compiles_no_medium_code():
+    kw = dict(width=4, height=4, spp=1, max_depth=2)
+    fog = _primitive_counts(load("cornell_fog", **kw))
+    nofog = _primitive_counts(load("nofog", **kw))
+    # transmittance (exp) and free-flight sampling (log1p) exist only with fog
+    assert fog.get("exp", 0) > 0 and fog.get("log1p", 0) > 0
+    assert nofog.get("exp", 0) == 0 and nofog.get("log1p", 0) == 0
+    assert sum(nofog.values()) < sum(fog.values())
+    seed = _primitive_counts(load("cornell_fog", estimator="seed", **kw))
+    assert seed.get("log1p", 0) == 0  # the seed estimator samples no exponential
+
+
+# ----------------------------------------------------------------------------- determinism and compilation
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    return load("cornell_fog", width=8, height=8, spp=4, max_depth=4)
+
+
+def test_same_key_same_bits_and_chunking_invariance(tiny):
+    a = np.asarray(jaxvpt.render(tiny, key=jax.random.key(7)))
+    b = np.asarray(jaxvpt.render(tiny, key=jax.random.key(7)))
+    c = np.asarray(jaxvpt.render(tiny, key=jax.random.key(8)))
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    d = np.asarray(jaxvpt.render(tiny.replace(chunk=37), key=jax.random.key(7)))
+    assert np.allclose(a, d, rtol=1e-5, atol=1e-7)  # same paths, other summation order
+    p = jaxvpt.render_progressive(tiny, key=jax.random.key(7), progress=False)
+    assert np.allclose(a, np.asarray(p.mean), rtol=1e-5, atol=1e-7)
+
+
+def test_no_retrace_for_new_values(tiny):
+    counted = eqx.debug.assert_max_traces(lambda s, k: render_mod._finish(s, *render_mod._sums(s, k)), max_traces=1)
+    f = eqx.filter_jit(counted)
+    for st in (1e-3, 2e-3, 5e-4):
+        f(with_values(tiny, sigma_t=st, sigma_s=0.5 * st), jax.random.key(0)).mean.block_until_ready()
+
+
+def test_bounce_carry_changes(tiny):
+    seeds = render_mod._seeds(tiny, jax.random.key(0))
+    n = 256
+    idx = jnp.arange(n, dtype=jnp.uint32)
+    from jaxvpt.camera import generate_rays
+    from jaxvpt.rng import uniforms
+
+    u = uniforms(seeds[0, :2], idx)
+    o, d = generate_rays(tiny.camera, jnp.arange(n) % 64, u[0], u[1])
+    s0 = integrator.initial_state(o, d)
+    s1 = integrator.bounce(tiny, s0, uniforms(seeds[1], idx), True, True)
+    s2 = integrator.bounce(tiny, s1, uniforms(seeds[2], idx), False, True)
+    for a, b in ((s0, s1), (s1, s2)):
+        assert not np.allclose(np.asarray(a.origin.stack()), np.asarray(b.origin.stack()))
+        assert not np.allclose(np.asarray(a.direction.stack()), np.asarray(b.direction.stack()))
+        assert not np.allclose(np.asarray(a.throughput.stack()), np.asarray(b.throughput.stack()))
+    assert np.asarray(s2.radiance.stack()).sum() > np.asarray(s0.radiance.stack()).sum()
+
+
+def test_vmap_over_sigma_matches_individual_renders(tiny):
+    sig = jnp.array([5e-4, 1e-3, 3e-3], jnp.float32)
+    key = jax.random.key(9)
+    batch = jax.vmap(lambda st: jaxvpt.render(with_values(tiny, sigma_t=st, sigma_s=0.8 * st), key=key))(sig)
+    for i, st in enumerate(np.asarray(sig)):
+        one = jaxvpt.render(with_values(tiny, sigma_t=float(st), sigma_s=0.8 * float(st)), key=key)
+        assert np.allclose(np.asarray(batch[i]), np.asarray(one), rtol=1e-4, atol=1e-6)

@@ -56,6 +56,19 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk):
     )
 
 
+def run_progressive(scene_name, estimator, size, spp, depth):
+    """The CLI's path: host-driven chunk groups spread over all cores."""
+    import jax
+
+    import jaxvpt
+
+    scene = jaxvpt.load_scene(ROOT / "scenes" / f"{scene_name}.toml", width=size, height=size, spp=spp,
+                              max_depth=depth, estimator=estimator)
+    r = jaxvpt.render_progressive(scene, key=jax.random.key(1), progress=False)
+    return dict(scene=scene_name, estimator=estimator, devices=len(jax.local_devices()),
+                compile_s=r.compile_s, render_s=r.render_s, mpaths_s=size * size * spp / r.render_s / 1e6)
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=128)
@@ -65,7 +78,11 @@ def main():
     ap.add_argument("--chunk", type=int, default=0, help="paths per chunk (0: the scene default)")
     ap.add_argument("--out", default=str(HERE / "results"))
     ap.add_argument("--one", nargs=2, metavar=("SCENE", "ESTIMATOR"), help=argparse.SUPPRESS)
+    ap.add_argument("--progressive", action="store_true", help=argparse.SUPPRESS)
     a = ap.parse_args()
+    if a.one and a.progressive:
+        print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth)))
+        return
     if a.one:
         print(json.dumps(run_one(*a.one, a.size, a.spp, a.max_depth, a.repeats, a.chunk)))
         return
@@ -92,6 +109,18 @@ def main():
             f"| {r['scene']} | {r['estimator']} | {r['mpaths_s']:.3f} | {r['ms_per_spp']:.1f} | "
             f"{r['compile_s']:.1f} | {r['peak_rss_mb']:.0f} | {rel:.2f}x |"
         )
+    cmd = [sys.executable, __file__, "--one", "cornell_fog", "freeflight", "--progressive", "--size", str(a.size),
+           "--spp", str(a.spp), "--max-depth", str(a.max_depth)]
+    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={os.cpu_count()}")
+    pr = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True, env=env).stdout.strip().splitlines()[-1])
+    rows.append(pr)
+    lines += [
+        "",
+        f"CLI path (`render_progressive`, chunk groups spread over {pr['devices']} CPU devices, one per core): "
+        f"cornell_fog freeflight {pr['mpaths_s']:.3f} M paths/s, "
+        f"{pr['mpaths_s'] / ff['cornell_fog']['mpaths_s']:.2f}x the single-program row above "
+        f"(compile {pr['compile_s']:.1f} s: one executable per device).",
+    ]
     table = "\n".join(lines)
     print(table)
     out = Path(a.out)
@@ -104,9 +133,9 @@ def main():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    labels = [f"{r['scene']}\n{r['estimator']}" for r in rows]
-    ax.bar(labels, [r["mpaths_s"] for r in rows], color=["#4477aa", "#66ccee", "#228833", "#ccbb44"])
+    fig, ax = plt.subplots(figsize=(7, 3.4))
+    labels = [f"{r['scene']}\n{r['estimator']}" + ("\nall cores" if "devices" in r else "") for r in rows]
+    ax.bar(labels, [r["mpaths_s"] for r in rows], color=["#4477aa", "#66ccee", "#228833", "#ccbb44", "#aa3377"])
     ax.set_ylabel("M paths / s")
     ax.set_title(f"forward render, {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}")
     fig.tight_layout()

@@ -3,11 +3,26 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 
 
+def use_all_cpu_cores() -> None:
+    """Expose each CPU core as a JAX device (before JAX is imported).
+
+    XLA runs one program on one core; ``render_progressive`` spreads chunk
+    groups over devices, so this is how the CLI uses every core.  It does
+    nothing if the user set the flag, and only affects the CPU platform.
+    """
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_force_host_platform_device_count" not in flags and "jax" not in sys.modules:
+        n = os.cpu_count() or 1
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+
+
 def _render(args) -> None:
+    use_all_cpu_cores()
     import jax
 
     from . import io

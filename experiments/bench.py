@@ -58,6 +58,9 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk):
 
 def run_progressive(scene_name, estimator, size, spp, depth):
     """The CLI's path: host-driven chunk groups spread over all cores."""
+    from jaxvpt.cli import use_all_cpu_cores
+
+    use_all_cpu_cores()
     import jax
 
     import jaxvpt
@@ -111,8 +114,7 @@ def main():
         )
     cmd = [sys.executable, __file__, "--one", "cornell_fog", "freeflight", "--progressive", "--size", str(a.size),
            "--spp", str(a.spp), "--max-depth", str(a.max_depth)]
-    env = dict(os.environ, XLA_FLAGS=f"--xla_force_host_platform_device_count={os.cpu_count()}")
-    pr = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True, env=env).stdout.strip().splitlines()[-1])
+    pr = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
     rows.append(pr)
     lines += [
         "",

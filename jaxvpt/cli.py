@@ -9,16 +9,18 @@ from pathlib import Path
 
 
 def use_all_cpu_cores() -> None:
-    """Expose each CPU core as a JAX device (before JAX is imported).
+    """Expose each CPU core as a JAX CPU device (before JAX's backends start).
 
     XLA runs one program on one core; ``render_progressive`` spreads chunk
-    groups over devices, so this is how the CLI uses every core.  It does
-    nothing if the user set the flag, and only affects the CPU platform.
+    groups over devices, so this is how the CLI uses every core.  It only
+    affects the CPU platform and does nothing once a backend is running.
     """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_force_host_platform_device_count" not in flags and "jax" not in sys.modules:
-        n = os.cpu_count() or 1
-        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={n}".strip()
+    import jax
+
+    try:
+        jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
+    except RuntimeError:  # backends already initialised (e.g. called from a notebook)
+        pass
 
 
 def _render(args) -> None:

@@ -7,9 +7,9 @@ is turned into one 32-bit seed per (bounce, dimension) with ``jax.random``, and
 each path's uniform is ``hash(seed, path_index)``.  The state is the key and
 the counters; there is no global generator.  Same key, same numbers.
 
-The hash is the 32-bit "lowbias32" integer finaliser of C. Wellons (bias
-about 1.7e-4 on the avalanche test), applied twice with the seed mixed in
-between, which passes the chi-square tests of every sampler in ``tests/``.
+The hash is the 32-bit "lowbias32" integer finaliser published by C. Wellons,
+applied twice with the seed mixed in between; the uniforms it gives pass the
+chi-square tests of every sampler in ``tests/``.
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from helpers import SCENES, load
+from helpers import SCENES
 from jaxvpt import cli, io
 
 

@@ -100,7 +100,6 @@ def test_furnace_non_absorbing_fog(max_depth):
     m, se = stats(scene, seed=3)
     q = 1 - math.exp(-st * 100 * math.sqrt(3))
     lo = FURNACE_L * (1 - q ** (max_depth + 1))
-    n = m.size
     k = 4.5  # |z| bound, about 1e-3 familywise over 27 entries
     assert np.all(m <= FURNACE_L + k * se), (m.max(), se.max())
     assert np.all(m >= lo - k * se), (m.min(), lo)

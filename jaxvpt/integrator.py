@@ -127,5 +127,8 @@ def trace(scene, origin: V3, direction: V3, seeds, index) -> V3:
         u = uniforms(seed_row, index).astype(dtype)
         return bounce(scene, state, u, k == 0, scatter), None
 
+    if scene.checkpoint:  # reverse mode stores only the carry between bounces
+        step = jax.checkpoint(step)
+
     state, _ = jax.lax.scan(step, initial_state(origin, direction), (jnp.arange(steps), seeds[:steps]))
     return state.radiance

@@ -25,11 +25,14 @@ weight of that choice, i.e. (transport term) / (probability of the choice):
   otherwise the surface with weight 1 (probability ``T(l)`` cancels).  The
   sampled distance is detached and the weights are written
   ``f / stop_gradient(pdf)``, so the same code gives unbiased gradients.
+  With ``sigma_sample`` set the pdf uses that value instead and the weights
+  become ``(sigma_s/sigma_0) exp(-(sigma_t - sigma_0) s)`` and
+  ``exp(-(sigma_t - sigma_0) l)``.
 """
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import equinox as eqx
 import jax
@@ -43,9 +46,20 @@ ESTIMATORS = ("seed", "freeflight")
 
 
 class HomogeneousMedium(eqx.Module):
+    """Constant coefficients in a box.
+
+    ``sigma_sample`` (optional) freezes the extinction that ``freeflight``
+    samples distances from (an importance-sampling proposal).  With it set,
+    the image for a fixed key is a smooth function of ``sigma_s`` and
+    ``sigma_t`` (what :func:`jaxvpt.fit` needs for common random numbers);
+    without it (None) distances follow the current ``sigma_t``.  Either way
+    the estimate is unbiased.
+    """
+
     sigma_s: Float[Array, ""]
     sigma_t: Float[Array, ""]
     bounds: AABB
+    sigma_sample: Optional[Float[Array, ""]] = None
 
 
 class Event(NamedTuple):
@@ -86,7 +100,7 @@ def seed_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
 def freeflight_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
     del u_branch
     st = medium.sigma_t
-    st0 = jax.lax.stop_gradient(st)
+    st0 = jax.lax.stop_gradient(st if medium.sigma_sample is None else medium.sigma_sample)
     s = jax.lax.stop_gradient(sample_exponential(st0, u_dist))
     in_medium = s < length
     s_safe = jnp.where(in_medium, s, 0.0)

@@ -66,6 +66,9 @@ def _sums(scene, key):
         s, s2 = chunk_sums(scene, seeds, (i * scene.chunk).astype(jnp.uint32))
         return acc[0] + s, acc[1] + s2
 
+    if scene.checkpoint:  # reverse mode stores only the running sums between chunks
+        body = jax.checkpoint(body)
+
     zero = jnp.zeros((hw, 3), dtype)
     return jax.lax.fori_loop(0, n_chunks(scene), body, (zero, zero))
 
@@ -83,24 +86,27 @@ def _render_stats(scene, key):
     return _finish(scene, *_sums(scene, key))
 
 
-def _configure(scene, spp, max_depth, estimator):
-    return scene.replace(spp=spp, max_depth=max_depth, estimator=estimator)
+def _configure(scene, spp, max_depth, estimator, checkpoint=None):
+    return scene.replace(spp=spp, max_depth=max_depth, estimator=estimator, checkpoint=checkpoint)
 
 
 def render(scene, *, key: jax.Array, spp: Optional[int] = None, max_depth: Optional[int] = None,
-           estimator: Optional[str] = None) -> Float[Array, "h w 3"]:
+           estimator: Optional[str] = None, checkpoint: Optional[bool] = None) -> Float[Array, "h w 3"]:
     """Render linear RGB radiance, ``(height, width, 3)``.
 
     ``key`` is a JAX PRNG key (same key, same image).  ``spp``, ``max_depth``
     and ``estimator`` override the scene's settings (None keeps them).  Pure
     and jittable; vmap over scene *values* (e.g. a batch of sigma_t) works.
+    ``jax.grad``/``jax.jacfwd``/``jax.jvp`` with respect to any value leaf
+    work; ``checkpoint=True`` makes reverse mode recompute each bounce and
+    chunk instead of storing them (memory independent of spp and depth).
     """
-    return _render_stats(_configure(scene, spp, max_depth, estimator), key).mean
+    return _render_stats(_configure(scene, spp, max_depth, estimator, checkpoint), key).mean
 
 
-def render_stats(scene, *, key, spp=None, max_depth=None, estimator=None) -> RenderStats:
+def render_stats(scene, *, key, spp=None, max_depth=None, estimator=None, checkpoint=None) -> RenderStats:
     """Like :func:`render` but also returns the per-pixel standard error."""
-    return _render_stats(_configure(scene, spp, max_depth, estimator), key)
+    return _render_stats(_configure(scene, spp, max_depth, estimator, checkpoint), key)
 
 
 def group_sums(scene, seeds, first, count: int):

@@ -25,8 +25,9 @@ from .geometry import AABB, Boxes, Quads
 from .light import QuadLights
 from .medium import ESTIMATORS, HomogeneousMedium
 
-SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk")
-DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 14)
+SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint")
+DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 14,
+                checkpoint=False)
 
 
 class SceneError(ValueError):
@@ -43,6 +44,8 @@ class Scene(eqx.Module):
     max_depth: int = eqx.field(static=True)
     estimator: str = eqx.field(static=True)
     chunk: int = eqx.field(static=True)
+    # reverse mode: recompute each bounce and chunk instead of storing them
+    checkpoint: bool = eqx.field(static=True, default=False)
 
     @property
     def width(self) -> int:
@@ -63,7 +66,7 @@ class Scene(eqx.Module):
         cam = dataclasses.replace(self.camera, width=merged["width"], height=merged["height"])
         s = dataclasses.replace(self, camera=cam)
         return dataclasses.replace(
-            s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk")}
+            s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk", "checkpoint")}
         )
 
 
@@ -122,6 +125,9 @@ def _check_settings(where, s):
     if s["estimator"] not in ESTIMATORS:
         _fail(where, f"estimator = {s['estimator']!r} must be one of {', '.join(ESTIMATORS)}")
     out["estimator"] = s["estimator"]
+    if not isinstance(s["checkpoint"], bool):
+        _fail(where, f"checkpoint = {s['checkpoint']!r} must be true or false")
+    out["checkpoint"] = s["checkpoint"]
     if out["width"] * out["height"] * out["spp"] >= 2**32:
         _fail(where, "width * height * spp must be below 2**32 (path counter range)")
     return out
@@ -239,6 +245,7 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         max_depth=settings["max_depth"],
         estimator=settings["estimator"],
         chunk=settings["chunk"],
+        checkpoint=settings["checkpoint"],
     )
 
 

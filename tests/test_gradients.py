@@ -1,0 +1,245 @@
+"""Gradients of the renderer: same-key finite differences, statistical checks, hard cases."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvpt
+from helpers import assert_agree, load, with_values
+
+SIGMA = (0.8e-3, 1e-3)  # cornell_fog's (sigma_s, sigma_t)
+
+
+def _to64(tree):
+    return jax.tree_util.tree_map(lambda x: x.astype(jnp.float64) if eqx.is_inexact_array(x) else x, tree)
+
+
+def _set_sigma(scene, p):
+    return eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t), scene, (p[0], p[1]))
+
+
+def _leaf_getters():
+    return {
+        "sigma": lambda s: (s.medium.sigma_s, s.medium.sigma_t),
+        "albedo": lambda s: (s.quads.albedo, s.boxes.albedo),
+        "radiance": lambda s: (s.lights.radiance,),
+    }
+
+
+# ----------------------------------------------------------------------------- same-key FD (x64)
+
+
+@pytest.mark.parametrize("leaf", ["sigma", "albedo", "radiance"])
+@pytest.mark.parametrize("estimator", ["seed", "freeflight-frozen"])
+def test_same_key_finite_differences_x64(leaf, estimator):
+    """For a fixed key these estimators are smooth in the values: AD = central FD."""
+    with jax.enable_x64(True):
+        scene = _to64(load("cornell_fog", width=8, height=8, spp=8, max_depth=3))
+        if estimator == "freeflight-frozen":
+            scene = eqx.tree_at(lambda s: s.medium.sigma_sample, scene, jnp.float64(1.3e-3),
+                                is_leaf=lambda x: x is None)
+            scene = scene.replace(estimator="freeflight")
+        else:
+            scene = scene.replace(estimator="seed")
+        get = _leaf_getters()[leaf]
+        x0 = get(scene)
+        rng = np.random.default_rng(0)
+        tangent = tuple(jnp.asarray(rng.normal(size=x.shape) * np.asarray(x) * 0.5) for x in x0)
+        key = jax.random.key(7)
+
+        def img(xs):
+            return jaxvpt.render(eqx.tree_at(get, scene, xs), key=key)
+
+        _, jvp = jax.jit(lambda xs, t: jax.jvp(img, (xs,), (t,)))(x0, tangent)
+        h = 1e-4
+
+        def shifted(c):
+            return img(tuple(x + c * h * t for x, t in zip(x0, tangent)))
+
+        fd = (shifted(1.0) - shifted(-1.0)) / (2 * h)
+        jvp, fd = np.asarray(jvp), np.asarray(fd)
+        assert np.abs(jvp).max() > 0
+        np.testing.assert_allclose(jvp, fd, rtol=1e-6, atol=1e-7 * np.abs(jvp).max())
+
+
+# ----------------------------------------------------------------------------- AD modes agree
+
+
+def test_grad_jacfwd_jvp_agree():
+    scene = load("cornell_fog", width=8, height=8, spp=8, max_depth=3)
+    key = jax.random.key(3)
+    p0 = jnp.array(SIGMA, jnp.float32)
+
+    def total(p):
+        return jaxvpt.render(_set_sigma(scene, p), key=key).sum()
+
+    g = jax.jit(jax.grad(total))(p0)
+    j = jax.jit(jax.jacfwd(total))(p0)
+    _, t0 = jax.jvp(total, (p0,), (jnp.array([1.0, 0.0], jnp.float32),))
+    np.testing.assert_allclose(g, j, rtol=2e-4)
+    np.testing.assert_allclose(g[0], t0, rtol=2e-4)
+
+
+def test_checkpoint_gives_the_same_gradient():
+    scene = load("cornell_fog", width=8, height=8, spp=8, max_depth=4, chunk=128)
+    key = jax.random.key(4)
+    p0 = jnp.array(SIGMA, jnp.float32)
+
+    def grad(checkpoint):
+        f = lambda p: jaxvpt.render(_set_sigma(scene, p), key=key, checkpoint=checkpoint).sum()  # noqa: E731
+        return np.asarray(jax.jit(jax.grad(f))(p0))
+
+    np.testing.assert_allclose(grad(True), grad(False), rtol=1e-5)
+
+
+# ----------------------------------------------------------------------------- statistical checks
+
+
+def _per_key_jacobians(scene, estimator, keys):
+    """Per-key forward-mode Jacobian of the image with respect to (sigma_s, sigma_t)."""
+    p0 = jnp.array(SIGMA, jnp.float32)
+    s = scene.replace(estimator=estimator)
+    jac = jax.jit(jax.jacfwd(lambda p, k: jaxvpt.render(_set_sigma(s, p), key=k)))
+    return np.stack([np.asarray(jac(p0, k), np.float64) for k in keys])
+
+
+def _mean_se(x):
+    return x.mean(0), x.std(0, ddof=1) / np.sqrt(x.shape[0])
+
+
+@pytest.fixture(scope="module")
+def grad_scene():
+    return load("cornell_fog", width=8, height=8, spp=32, max_depth=3)
+
+
+@pytest.fixture(scope="module")
+def freeflight_jacobians(grad_scene):
+    keys = jax.random.split(jax.random.key(11), 48)
+    return _per_key_jacobians(grad_scene, "freeflight", keys)
+
+
+def test_freeflight_gradient_matches_seed_gradient(grad_scene, freeflight_jacobians):
+    keys = jax.random.split(jax.random.key(12), 48)
+    seed = _per_key_jacobians(grad_scene, "seed", keys)
+    m1, se1 = _mean_se(freeflight_jacobians)
+    m2, se2 = _mean_se(seed)
+    assert_agree(m1, se1, m2, se2, what="d image / d sigma: freeflight vs seed")
+
+
+def test_freeflight_gradient_matches_fd_of_mean_image(grad_scene, freeflight_jacobians):
+    """Mean AD gradient vs central differences of the mean image (independent keys)."""
+    keys = jax.random.split(jax.random.key(13), 48)
+    s = grad_scene.replace(estimator="freeflight")
+    img = jax.jit(lambda p, k: jaxvpt.render(_set_sigma(s, p), key=k))
+    m_ad, se_ad = _mean_se(freeflight_jacobians)
+    for i in range(2):
+        h = 0.1 * SIGMA[i]
+        e = np.zeros(2, np.float32)
+        e[i] = h
+        p0 = np.array(SIGMA, np.float32)
+        fd = np.stack([
+            (np.asarray(img(jnp.asarray(p0 + e), k), np.float64) - np.asarray(img(jnp.asarray(p0 - e), k), np.float64))
+            / (2 * h)
+            for k in keys
+        ])
+        m_fd, se_fd = _mean_se(fd)
+        assert_agree(m_ad[..., i], se_ad[..., i], m_fd, se_fd, what=f"d image / d sigma[{i}]: AD vs FD")
+
+
+# ----------------------------------------------------------------------------- against an analytic answer
+
+
+def test_single_scattering_gradient_matches_quadrature():
+    """d L / d sigma of the single-scattering ray of test_transport, by quadrature."""
+    from test_transport import LE, LIGHT_Y, FOG_TOP, SS, ST, _single_scatter_scene
+
+    xt, wt = np.polynomial.legendre.leggauss(96)
+    xl, wl = np.polynomial.legendre.leggauss(48)
+    t = 100 + (xt + 1) * 200
+    lx = (xl + 1) * 50 - 50
+    z = -300 + t
+    Z, LX, LZ = np.meshgrid(z, lx, lx, indexing="ij")
+    W = (wt * 200)[:, None, None] * (wl * 50)[None, :, None] * (wl * 50)[None, None, :]
+    r2 = LX**2 + LIGHT_Y**2 + (LZ - Z) ** 2
+    r = np.sqrt(r2)
+    optical = (t - 100)[:, None, None] + r * FOG_TOP / LIGHT_Y  # path length in fog
+    f = W * SS / (4 * np.pi) * (LIGHT_Y / r) / r2 * np.exp(-ST * optical)
+    ref = np.array([f.sum() / SS, -(f * optical).sum()])[None, :] * LE[:, None]  # (3, 2)
+
+    from helpers import render_mod
+    from jaxvpt import integrator
+    from jaxvpt.vec import V3
+
+    scene = _single_scatter_scene("freeflight")
+    n, chunk = 1 << 18, 1 << 15
+
+    @jax.jit
+    def jac(p, start, key):
+        s = _set_sigma(scene, p)
+        seeds = render_mod._seeds(s, key)
+        idx = start + jnp.arange(chunk, dtype=jnp.uint32)
+        o = V3(*(jnp.full(chunk, c, jnp.float32) for c in (0.0, 0.0, -300.0)))
+        d = V3(*(jnp.full(chunk, c, jnp.float32) for c in (0.0, 0.0, 1.0)))
+
+        def L(p):
+            return integrator.trace(_set_sigma(scene, p), o, d, seeds[1:], idx).stack(axis=-1)
+
+        return jax.jacfwd(L)(p)  # (chunk, 3, 2)
+
+    p0 = jnp.array([SS, ST], jnp.float32)
+    acc, acc2 = np.zeros((3, 2)), np.zeros((3, 2))
+    for i in range(n // chunk):
+        j = np.asarray(jac(p0, jnp.uint32(i * chunk), jax.random.key(5)), np.float64)
+        acc += j.sum(0)
+        acc2 += (j * j).sum(0)
+    m = acc / n
+    se = np.sqrt((acc2 / n - m * m) / (n - 1))
+    assert_agree(m, se, ref, np.zeros_like(ref), what="single-scattering gradient vs quadrature")
+
+
+# ----------------------------------------------------------------------------- hard cases
+
+
+HARD = {
+    "sigma_t->0": dict(sigma_s=0.8e-12, sigma_t=1e-12),
+    "sigma_t=0": dict(sigma_s=0.0, sigma_t=0.0),
+    "sigma_s=0": dict(sigma_s=0.0, sigma_t=1e-3),
+    "sigma_s=sigma_t": dict(sigma_s=1e-3, sigma_t=1e-3),
+    "dense": dict(sigma_s=0.16, sigma_t=0.2),  # optical depth > 100 along every camera ray in the room
+    "max_depth=0": dict(max_depth=0),
+    "max_depth=1": dict(max_depth=1),
+    "grazing": dict(eye=(278.0, 0.0, -100.0), look_at=(278.0, 0.0, 300.0)),
+}
+
+
+@pytest.fixture(scope="module")
+def hard_base():
+    return load("cornell_fog", width=8, height=8, spp=4, max_depth=3)
+
+
+def _leaves(s):
+    return (s.medium.sigma_s, s.medium.sigma_t, s.quads.albedo, s.lights.radiance)
+
+
+@eqx.filter_jit
+def _both_modes(scene):
+    """Reverse- and forward-mode gradients of the image sum (one compile per structure)."""
+
+    def total(xs):
+        return jaxvpt.render(eqx.tree_at(_leaves, scene, xs), key=jax.random.key(0)).sum()
+
+    x0 = _leaves(scene)
+    return jax.grad(total)(x0), jax.jacfwd(total)(x0)
+
+
+@pytest.mark.parametrize("case", list(HARD), ids=list(HARD))
+def test_gradients_finite_in_hard_cases(hard_base, case):
+    kw = dict(HARD[case])
+    depth = kw.pop("max_depth", None)
+    scene = with_values(hard_base, **kw).replace(max_depth=depth)
+    for est in ("seed", "freeflight"):
+        for name, g in zip(("grad", "jacfwd"), _both_modes(scene.replace(estimator=est))):
+            for x, leaf in zip(g, ("sigma_s", "sigma_t", "albedo", "radiance")):
+                assert np.all(np.isfinite(np.asarray(x))), f"{case}, {est}, {name}: d/d{leaf} not finite"

@@ -1,4 +1,4 @@
-"""Command line: ``jaxvpt render`` and ``jaxvpt export``.  Parsing only."""
+"""Command line: ``jaxvpt render``, ``jaxvpt fit`` and ``jaxvpt export``.  Parsing only."""
 
 from __future__ import annotations
 
@@ -52,6 +52,58 @@ def _render(args) -> None:
     )
 
 
+def _parse_init(text):
+    out = {}
+    for item in filter(None, (text or "").split(",")):
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--init {text!r}: expected name=value pairs, e.g. sigma_s=1e-3,sigma_t=2e-3")
+        try:
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise ValueError(f"--init: {name.strip()} = {value!r} is not a number") from None
+    return out
+
+
+def _fit(args) -> None:
+    import jax
+
+    from . import io
+    from .fit import fit
+    from .scene import load_scene
+
+    scene = load_scene(args.scene, chunk=args.chunk)
+    params = tuple(p.strip() for p in args.params.split(",") if p.strip())
+    json_path = Path(args.json) if args.json else None
+    state = {}
+
+    def progress(info):
+        v = info["values"]
+        print(f"[solve {info['solve']}] iter {info['iteration']:3d}  loss {info['loss']:.6g}  "
+              + "  ".join(f"{p} {v[p]:.6g}" for p in params), flush=True)
+        state["last"] = info
+        if json_path is not None:
+            io.write_json(json_path, {"status": "running", **info})
+
+    result = fit(
+        scene, args.target, params=params, init=_parse_init(args.init), solver=args.solver, spp=args.spp,
+        max_depth=args.max_depth, key=jax.random.key(args.seed), restarts=args.restarts,
+        max_steps=args.max_steps, callback=progress,
+    )
+    print(result.table())
+    if json_path is not None:
+        io.write_json(json_path, {"status": "interrupted" if result.interrupted else "done",
+                                  "target": str(args.target), "scene": str(args.scene), **result.to_json()})
+        print(f"wrote {json_path}")
+    if args.plot:
+        from .plot import plot_fit
+
+        plot_fit(result, args.plot)
+        print(f"wrote {args.plot}")
+    if result.interrupted:
+        raise KeyboardInterrupt
+
+
 def _export(args) -> None:
     from . import io
     from .scene import load_scene
@@ -80,6 +132,22 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_render)
 
+    f = sub.add_parser("fit", help="fit sigma_s, sigma_t of a scene to a target EXR")
+    f.add_argument("target", help="target image (.exr, linear RGB, the scene's camera size)")
+    f.add_argument("--scene", required=True, help="scene TOML (its medium values are the default init)")
+    f.add_argument("--params", default="sigma_s,sigma_t", help="comma list (default sigma_s,sigma_t)")
+    f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
+    f.add_argument("--spp", type=int, help="samples per pixel per render (default 16)")
+    f.add_argument("--max-depth", type=int, help="path depth (default 24)")
+    f.add_argument("--solver", choices=("lm", "gn", "bfgs"), default="lm")
+    f.add_argument("--restarts", type=int, default=0, help="extra solves with fresh keys (spread = MC error)")
+    f.add_argument("--max-steps", type=int, default=64)
+    f.add_argument("--seed", type=int, default=1, help="the fit's random seed (default 1)")
+    f.add_argument("--chunk", type=int, help="paths per chunk (memory bound)")
+    f.add_argument("--json", help="write the result here (atomically, after every iteration)")
+    f.add_argument("--plot", help="convergence plot (.png/.pdf)")
+    f.set_defaults(func=_fit)
+
     e = sub.add_parser("export", help="export the analytic scene as a triangle mesh")
     e.add_argument("scene")
     e.add_argument("output", help="out.ply, out.obj or out.glb")
@@ -95,7 +163,8 @@ def main(argv=None) -> int:
         print(f"jaxvpt {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"jaxvpt {args.command}: interrupted; nothing written", file=sys.stderr)
+        what = "best result so far written" if args.command == "fit" else "nothing written"
+        print(f"jaxvpt {args.command}: interrupted; {what}", file=sys.stderr)
         return 130
     return 0
 

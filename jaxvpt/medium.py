@@ -49,17 +49,20 @@ class HomogeneousMedium(eqx.Module):
     """Constant coefficients in a box.
 
     ``sigma_sample`` (optional) freezes the extinction that ``freeflight``
-    samples distances from (an importance-sampling proposal).  With it set,
-    the image for a fixed key is a smooth function of ``sigma_s`` and
-    ``sigma_t`` (what :func:`jaxvpt.fit` needs for common random numbers);
-    without it (None) distances follow the current ``sigma_t``.  Either way
-    the estimate is unbiased.
+    samples distances from (an importance-sampling proposal): a scalar
+    ``sigma_0`` (exponential) or a pair ``(sigma_a, sigma_b)``, an equal
+    mixture of two exponentials (defensive: weights stay below 2 sigma_s /
+    sigma_a and 2 wherever sigma_t >= sigma_a).  With it set, the image for a
+    fixed key is a smooth function of ``sigma_s`` and ``sigma_t`` (what
+    :func:`jaxvpt.fit` needs for common random numbers); without it (None)
+    distances follow the current ``sigma_t``.  Either way the estimate is
+    unbiased.
     """
 
     sigma_s: Float[Array, ""]
     sigma_t: Float[Array, ""]
     bounds: AABB
-    sigma_sample: Optional[Float[Array, ""]] = None
+    sigma_sample: Optional[Float[Array, "*2"]] = None
 
 
 class Event(NamedTuple):
@@ -111,10 +114,27 @@ def freeflight_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> 
     return Event(in_medium, a + s_safe, jnp.where(in_medium, w_medium, w_surface))
 
 
+def mixture_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
+    """Free flight from a frozen equal mixture of two exponentials (log-space weights)."""
+    sa, sb = (jax.lax.stop_gradient(medium.sigma_sample[i]) for i in (0, 1))
+    sig = jnp.where(u_branch < 0.5, sa, sb)
+    s = jax.lax.stop_gradient(sample_exponential(sig, u_dist))
+    in_medium = s < length
+    s_safe = jnp.where(in_medium, s, 0.0)
+    log_half = jnp.log(jnp.asarray(0.5, length.dtype))
+    log_pdf = log_half + jnp.logaddexp(jnp.log(sa) - sa * s_safe, jnp.log(sb) - sb * s_safe)
+    log_surface = log_half + jnp.logaddexp(-sa * length, -sb * length)
+    w_medium = medium.sigma_s * jnp.exp(-medium.sigma_t * s_safe - log_pdf)
+    w_surface = jnp.exp(-medium.sigma_t * length - log_surface)
+    return Event(in_medium, a + s_safe, jnp.where(in_medium, w_medium, w_surface))
+
+
 def sample_event(estimator: str, medium, a, length, u_branch, u_dist) -> Event:
     """Dispatch on the (static) estimator name."""
     if estimator == "seed":
         return seed_event(medium, a, length, u_branch, u_dist)
     if estimator == "freeflight":
+        if medium.sigma_sample is not None and jnp.shape(medium.sigma_sample) == (2,):
+            return mixture_event(medium, a, length, u_branch, u_dist)
         return freeflight_event(medium, a, length, u_branch, u_dist)
     raise ValueError(f"unknown estimator {estimator!r}; expected one of {ESTIMATORS}")

@@ -1,0 +1,641 @@
+"""Inverse rendering: recover sigma_s and sigma_t from a target image.
+
+The residual is ``(render(scene(theta), key) - target) * mask / scale`` per
+pixel and channel; optimistix minimises its sum of squares with
+Levenberg-Marquardt (default), Gauss-Newton (both with a forward-mode
+Jacobian: two parameters, two tangents) or BFGS on the L2 loss.
+
+Parameterisation (unconstrained ``theta``, values reported in scene units):
+
+* both coefficients: ``theta = (log sigma_t, logit(sigma_s / sigma_t))``, so
+  ``sigma_t > 0`` and ``0 < sigma_s < sigma_t`` by construction;
+* ``sigma_t`` alone: ``theta = log(sigma_t - sigma_s)``;
+* ``sigma_s`` alone: ``theta = logit(sigma_s / sigma_t)``.
+
+Monte Carlo noise: within one solve the key is fixed (common random numbers)
+*and* free-flight distances are drawn from the extinction the solve started
+at (``HomogeneousMedium.sigma_sample``, an importance-sampling proposal), so
+the objective is a smooth, deterministic function of theta and its AD
+Jacobian is its exact derivative.  ``restarts`` re-solves from the first
+estimate with fresh keys (and the proposal moved there); the spread of the
+estimates across keys is the Monte Carlo error of the fit.
+
+Uncertainty: at the optimum the Gauss-Newton covariance
+``s^2 (J^T J)^-1``, ``s^2 = sum r^2 / (n - p)``, with J the Jacobian of the
+residual with respect to the coefficients in scene units, gives standard
+errors and the correlation.  It assumes independent pixel noise of equal
+variance.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import lineax as lx
+import optimistix as optx
+
+from .render import render
+
+PARAMS = ("sigma_s", "sigma_t")
+SOLVERS = ("lm", "gn", "bfgs")
+# Defaults chosen from the depth-truncation measurement in the README.
+FIT_DEFAULTS = dict(spp=16, max_depth=24)
+ALBEDO_CLIP = 1e-3  # init albedos are clipped into [ALBEDO_CLIP, 1 - ALBEDO_CLIP]
+
+
+class FitError(ValueError):
+    """A fit cannot start: bad target, init, mask or parameters."""
+
+
+@dataclasses.dataclass
+class FitResult:
+    """Fitted coefficients with their uncertainty and the history of the solve.
+
+    ``values``/``stderr``: scene units; ``correlation``: p x p, ordered as
+    ``params``.  ``restart_values``: one dict per solve (first from ``init``,
+    then one per restart); ``values`` is their mean and ``spread`` their
+    sample standard deviation (the Monte Carlo error of one fit; zero
+    restarts give none).  ``renders`` counts residual evaluations (each with
+    its Jacobian).  ``result`` is optimistix's result message
+    ("successful" when it terminated normally).
+    """
+
+    params: tuple
+    values: dict
+    stderr: dict
+    correlation: list
+    iterations: int
+    renders: int
+    wall_s: float
+    compile_s: float
+    loss_history: list
+    value_history: list
+    result: str
+    solver: str
+    spp: int
+    max_depth: int
+    estimator: str
+    restart_values: list = dataclasses.field(default_factory=list)
+    spread: Optional[dict] = None
+    interrupted: bool = False
+    warnings: list = dataclasses.field(default_factory=list)
+
+    @property
+    def success(self) -> bool:
+        return self.result == "successful" and not self.interrupted
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self) | {"success": self.success}
+
+    def table(self) -> str:
+        rows = [f"{'param':<8} {'value':>12} {'stderr':>11} {'rel':>7}" + ("  spread" if self.spread else "")]
+        for p in self.params:
+            v, e = self.values[p], self.stderr[p]
+            rel = e / abs(v) if v else float("inf")
+            line = f"{p:<8} {v:12.5g} {e:11.3g} {rel:7.2%}"
+            if self.spread:
+                line += f"  {self.spread[p]:.3g}"
+            rows.append(line)
+        if len(self.params) == 2:
+            rows.append(f"correlation {self.correlation[0][1]:+.3f}")
+        rows.append(
+            f"{self.solver}: {self.iterations} iterations, {self.renders} renders, {self.wall_s:.2f} s "
+            f"(+{self.compile_s:.2f} s compile), {self.result}" + (", interrupted" if self.interrupted else "")
+        )
+        rows += [f"warning: {w}" for w in self.warnings]
+        return "\n".join(rows)
+
+
+# ----------------------------------------------------------------------------- parameterisation
+
+
+def _check_params(params) -> tuple:
+    params = tuple(params)
+    if not params or len(set(params)) != len(params) or any(p not in PARAMS for p in params):
+        raise FitError(f"params = {params!r}: choose one or both of {PARAMS}, each once")
+    return tuple(p for p in PARAMS if p in params)  # canonical order
+
+
+def to_theta(params, sigma_s, sigma_t):
+    """Unconstrained coordinates of (sigma_s, sigma_t) for the fitted ``params``."""
+    c = ALBEDO_CLIP
+    if params == PARAMS:
+        a = min(max(sigma_s / sigma_t, c), 1 - c)
+        return np.array([math.log(sigma_t), math.log(a / (1 - a))])
+    if params == ("sigma_t",):
+        return np.array([math.log(sigma_t - sigma_s)])
+    a = min(max(sigma_s / sigma_t, c), 1 - c)
+    return np.array([math.log(a / (1 - a))])
+
+
+def from_theta(params, theta, fixed_s, fixed_t):
+    """(sigma_s, sigma_t) from theta; works on traced arrays."""
+    # log sigma_t is clipped to [-40, 5] (sigma_t below ~4e-18 or above ~148 per unit)
+    # so that no solver step can reach inf and produce NaN
+    if params == PARAMS:
+        st = jnp.exp(jnp.clip(theta[0], -40.0, 5.0))
+        return st * jax.nn.sigmoid(theta[1]), st
+    if params == ("sigma_t",):
+        return fixed_s, fixed_s + jnp.exp(jnp.clip(theta[0], -40.0, 5.0))
+    return fixed_t * jax.nn.sigmoid(theta[0]), fixed_t
+
+
+PROPOSAL_SPAN = 8.0  # the thin component of the distance proposal is sigma_t / PROPOSAL_SPAN
+
+
+def _proposal(sigma_t) -> np.ndarray:
+    """Frozen free-flight proposal for a solve that starts at ``sigma_t``.
+
+    An equal mixture of exponentials with ``sigma_t / 8`` and ``sigma_t``:
+    weights stay bounded for any true sigma_t >= sigma_t / 8, and the dense
+    component keeps the variance near that of plain free flight at the start.
+    """
+    return np.array([sigma_t / PROPOSAL_SPAN, sigma_t])
+
+
+def _with_sigma(scene, sigma_s, sigma_t, proposal):
+    return eqx.tree_at(
+        lambda s: (s.medium.sigma_s, s.medium.sigma_t, s.medium.sigma_sample),
+        scene,
+        (sigma_s, sigma_t, proposal),
+        is_leaf=lambda x: x is None,
+    )
+
+
+# ----------------------------------------------------------------------------- residuals
+
+
+class _Problem(eqx.Module):
+    """Everything the residual needs; arrays are traced, so restarts do not recompile."""
+
+    scene: Any
+    target: jax.Array
+    weight: jax.Array  # mask / scale
+    fixed: jax.Array  # (sigma_s, sigma_t) of the scene, for one-parameter fits
+    params: tuple = eqx.field(static=True)
+
+
+def _render_at(sigma, scene, key, proposal):
+    return render(_with_sigma(scene, sigma[0], sigma[1], proposal), key=key)
+
+
+@jax.custom_jvp
+def _image(sigma, scene, keys, proposal):
+    """The render at ``sigma`` with ``keys[0]``; its derivative comes from ``keys[1]``.
+
+    Decorrelating the Jacobian from the residual makes the Gauss-Newton
+    equations ``J^T r = 0`` unbiased for the mean image.  With one key for
+    both, the fit minimises ``|mean - target|^2 + variance(sigma)`` and drifts
+    toward coefficients that render with less noise (measured: sigma_s 3x too
+    low at 32x32, 16 spp, from a start at the truth).
+    """
+    return _render_at(sigma, scene, keys[0], proposal)
+
+
+@_image.defjvp
+def _image_jvp(primals, tangents):
+    sigma, scene, keys, proposal = primals
+    value = _render_at(sigma, scene, keys[0], proposal)
+    _, d = jax.jvp(lambda s: _render_at(s, scene, keys[1], proposal), (sigma,), (tangents[0],))
+    return value, d
+
+
+def _residual_sigma(sigma, problem: _Problem, keys, proposal):
+    return ((_image(sigma, problem.scene, keys, proposal) - problem.target) * problem.weight).ravel()
+
+
+def _residual(theta, args):
+    problem, key, proposal = args
+    ss, st = from_theta(problem.params, theta, problem.fixed[0], problem.fixed[1])
+    return _residual_sigma(jnp.stack([ss, st]), problem, key, proposal)
+
+
+def _loss(theta, args):
+    r = _residual(theta, args)
+    return 0.5 * jnp.sum(r * r), None
+
+
+NOISE_STREAM = 0x7FFFFFFF  # fold_in index of the key used for the noise estimate
+NOISE_FLOOR = 0.01  # standard deviations are floored at this fraction of the mean target
+
+
+def _pixel_noise(scene, ss, st, key):
+    """Mean and per-pixel standard deviation of one fit render at (ss, st).
+
+    Estimated from an independent render (its own key) with ``scene.spp``
+    samples per pixel; the sd is that of a ``scene.spp``-sample pixel mean.
+    """
+    from .render import render_stats
+
+    dtype = scene.medium.sigma_t.dtype
+    s = _with_sigma(scene, jnp.asarray(ss, dtype), jnp.asarray(st, dtype), jnp.asarray(_proposal(st), dtype))
+    stats = render_stats(s, key=key)
+    return np.asarray(stats.mean, np.float64), np.asarray(stats.stderr, np.float64)
+
+
+RELATIVE_FLOOR = 0.1
+
+
+def _relative_weights(target, mask, t_mean):
+    """``mask / (target + RELATIVE_FLOOR * mean)``: relative residuals (first solve)."""
+    # normalised convolution: masked-out pixels do not leak into their neighbours' weights
+    local = _blur(target * mask) / np.maximum(_blur(mask), 1e-12)
+    return (mask / (local + RELATIVE_FLOOR * t_mean)).astype(np.float32)
+
+
+def _blur(img, r: int = 1):
+    """Box filter of radius r (edge-replicated): weights from a less noisy target."""
+    p = np.pad(img, ((r, r), (r, r), (0, 0)), mode="edge")
+    out = np.zeros_like(img, dtype=np.float64)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            out += p[dy:dy + img.shape[0], dx:dx + img.shape[1]]
+    return out / (2 * r + 1) ** 2
+
+
+def _weights(sd, mask, t_mean):
+    """``mask / sd`` for weighted least squares, sd floored at NOISE_FLOOR * mean target."""
+    return (mask / np.sqrt(sd**2 + (NOISE_FLOOR * t_mean) ** 2)).astype(np.float32)
+
+
+class DampedGaussNewton(optx.AbstractGaussNewton):
+    """Gauss-Newton with a backtracking Armijo line search and an SVD solve.
+
+    The undamped step of ``optx.GaussNewton`` can leap to log sigma_t = -36
+    from a 5x-off start (measured); backtracking keeps the iteration in the
+    region where the linearisation holds, and the SVD (minimum-norm) solve
+    survives a rank-deficient Jacobian (a parameter the image ignores).
+    """
+
+    rtol: float
+    atol: float
+    norm: Callable = optx.max_norm
+    descent: optx.AbstractDescent = optx.NewtonDescent(linear_solver=lx.SVD())
+    search: optx.AbstractSearch = optx.BacktrackingArmijo()
+    verbose: Callable = lambda **kw: None  # noqa: E731
+
+
+def _make_solver(name, rtol, atol):
+    if name == "lm":
+        return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
+    if name == "gn":
+        return DampedGaussNewton(rtol=rtol, atol=atol)
+    if name == "bfgs":
+        return optx.BFGS(rtol=rtol, atol=atol)
+    raise FitError(f"solver = {name!r}: expected one of {SOLVERS}")
+
+
+def _result_message(result) -> str:
+    msg = optx.RESULTS[result]
+    return msg.strip().split(".")[0] if msg else "successful"
+
+
+@eqx.filter_jit
+def _covariance(sigma, problem, key, proposal):
+    """J (scene units, only fitted columns), residual at sigma."""
+    r = _residual_sigma(sigma, problem, key, proposal)
+    J = jax.jacfwd(_residual_sigma)(sigma, problem, key, proposal)
+    return r, J
+
+
+# ----------------------------------------------------------------------------- input checks
+
+
+def _load_target(target, scene):
+    where = "target"
+    if isinstance(target, (str, Path)):
+        from .io import read_exr
+
+        where = str(target)
+        try:
+            target = read_exr(target)
+        except Exception as e:  # OpenEXR raises several kinds
+            raise FitError(f"{where}: cannot read EXR ({e})") from None
+    t = np.asarray(target, np.float32)
+    if t.ndim == 3 and t.shape[-1] == 4:
+        t = t[..., :3]
+    want = (scene.height, scene.width, 3)
+    if t.shape != want:
+        raise FitError(
+            f"{where}: image is {t.shape} (height, width, channels) but the scene's camera renders "
+            f"{want}; set width/height to match"
+        )
+    bad = ~np.isfinite(t)
+    if bad.any():
+        n = int(bad.any(-1).sum())
+        raise FitError(f"{where}: {n} pixel(s) are NaN or infinite; mask them out or repair the image")
+    if (t < 0).any():
+        raise FitError(f"{where}: {int((t < 0).any(-1).sum())} pixel(s) are negative")
+    return t, where
+
+
+def _check_mask(mask, scene):
+    if mask is None:
+        return np.ones((scene.height, scene.width, 3), np.float32)
+    m = np.asarray(mask)
+    if m.shape == (scene.height, scene.width):
+        m = np.repeat(m[..., None], 3, -1)
+    if m.shape != (scene.height, scene.width, 3):
+        raise FitError(f"mask has shape {m.shape}; expected ({scene.height}, {scene.width}) or with 3 channels")
+    m = m.astype(np.float32)
+    if m.sum() < 3:
+        raise FitError("mask selects no pixels")
+    return m
+
+
+def _check_init(init, scene, params):
+    ss, st = float(scene.medium.sigma_s), float(scene.medium.sigma_t)
+    init = dict(init or {})
+    unknown = set(init) - set(PARAMS)
+    if unknown:
+        raise FitError(f"init has unknown key(s) {sorted(unknown)}; expected {PARAMS}")
+    for k, v in init.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise FitError(f"init {k} = {v!r} must be a finite number")
+    ss, st = float(init.get("sigma_s", ss)), float(init.get("sigma_t", st))
+    if st <= 0:
+        raise FitError(f"init sigma_t = {st:g} must be > 0 (the fit works with log sigma_t)")
+    if ss < 0:
+        raise FitError(f"init sigma_s = {ss:g} must be >= 0")
+    if ss > st:
+        raise FitError(f"init sigma_s = {ss:g} exceeds sigma_t = {st:g} (need sigma_s <= sigma_t)")
+    if params == ("sigma_t",) and st <= ss:
+        raise FitError(f"fitting sigma_t alone needs init sigma_t > sigma_s = {ss:g}")
+    return ss, st
+
+
+# ----------------------------------------------------------------------------- the fit
+
+
+def fit(
+    scene,
+    target,
+    *,
+    params: Sequence[str] = PARAMS,
+    init: Optional[dict] = None,
+    solver: str = "lm",
+    spp: Optional[int] = None,
+    max_depth: Optional[int] = None,
+    estimator: Optional[str] = None,
+    key: Optional[jax.Array] = None,
+    mask=None,
+    restarts: int = 0,
+    presearch: bool = True,
+    max_steps: int = 64,
+    rtol: float = 1e-4,
+    atol: float = 1e-8,
+    callback: Optional[Callable[[dict], None]] = None,
+) -> FitResult:
+    """Fit the fog coefficients of ``scene`` so that its render matches ``target``.
+
+    ``target``: ``(height, width, 3)`` linear radiance (array) or an EXR path;
+    its size must match the scene's camera.  ``init``: starting values in
+    scene units (default: the scene's own).  ``spp``/``max_depth`` default to
+    ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
+    than its standard error; see the README).  ``key``: the fit's PRNG key
+    (use a different one than any jaxvpt render that made the target).
+    ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
+    ``presearch``: first evaluate the loss on a coarse grid around ``init``
+    (sigma_t x 1/8 .. 8, several albedos) and start from the best point;
+    measured necessary for starts 5x off.
+    ``callback(info)`` is called after every iteration with a dict of
+    ``iteration``, ``solve``, ``loss``, ``values``, ``best_values``,
+    ``best_loss``.  Ctrl-C stops the fit and returns the best values so far
+    with ``interrupted=True``.
+    """
+    t_start = time.perf_counter()
+    if scene.medium is None:
+        raise FitError("the scene has no [medium]: there are no fog coefficients to fit")
+    params = _check_params(params)
+    if solver not in SOLVERS:
+        raise FitError(f"solver = {solver!r}: expected one of {SOLVERS}")
+    if not isinstance(restarts, int) or restarts < 0:
+        raise FitError(f"restarts = {restarts!r} must be a non-negative integer")
+    scene = scene.replace(
+        spp=spp or FIT_DEFAULTS["spp"],
+        max_depth=FIT_DEFAULTS["max_depth"] if max_depth is None else max_depth,
+        estimator=estimator,
+    )
+    tgt, where = _load_target(target, scene)
+    m = _check_mask(mask, scene)
+    ss0, st0 = _check_init(init, scene, params)
+    key = jax.random.key(0x5EED) if key is None else key
+    dtype = scene.medium.sigma_t.dtype
+
+    # weights: 1 / (per-pixel Monte Carlo standard deviation of the fit's render), estimated
+    # from an independent render at the start values (guarded: black targets fail clearly)
+    t_init = time.perf_counter()
+    init_mean, sd = _pixel_noise(scene, ss0, st0, jax.random.fold_in(key, NOISE_STREAM))
+    t_init = time.perf_counter() - t_init  # mostly compilation on a first fit
+    t_mean = float((tgt * m).sum() / m.sum())
+    r_mean = float((init_mean * m).sum() / m.sum())
+    if t_mean <= 1e-6 * max(r_mean, 1e-30):
+        raise FitError(
+            f"{where}: the target is black or nearly so (mean {t_mean:.3g} against {r_mean:.3g} rendered "
+            f"at the init): check its units/exposure and the scene's light"
+        )
+    problem = _Problem(
+        scene=scene, target=jnp.asarray(tgt), weight=jnp.asarray(_relative_weights(tgt, m, t_mean)),
+        fixed=jnp.asarray([ss0, st0], dtype), params=params,
+    )
+    opt = _make_solver(solver, rtol, atol)
+    minimiser = solver == "bfgs"
+    fn = _loss if minimiser else _residual_aux
+    tags = frozenset()
+    options: dict = {}
+    step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
+
+    def solve_once(theta0, solve_key, proposal, solve_index, history, best):
+        args = (problem, jax.random.split(solve_key), jnp.asarray(proposal, dtype))
+        y = jnp.asarray(theta0, dtype)
+        f_struct, aux_struct = jax.eval_shape(lambda: fn(y, args))
+        state = opt.init(fn, y, args, options, f_struct, aux_struct, tags)
+        done, result = False, optx.RESULTS.successful
+        steps = 0
+        while steps < max_steps:
+            y, state, _ = step(opt, fn, y, args, options, state, tags)
+            steps += 1
+            loss = float(state.f_info.f if minimiser else 0.5 * jnp.sum(state.f_info.residual**2))
+            ss, st = (float(v) for v in from_theta(params, y, problem.fixed[0], problem.fixed[1]))
+            vals = {"sigma_s": ss, "sigma_t": st}
+            if steps > 1:  # step 1 only evaluates the start
+                history["loss"].append(loss)
+                history["values"].append(vals)
+                if loss < best["loss"]:
+                    best.update(loss=loss, values=vals, theta=np.asarray(y))
+            if callback is not None and steps > 1:
+                callback(dict(iteration=len(history["loss"]), solve=solve_index, loss=loss, values=vals,
+                              best_values=best["values"], best_loss=best["loss"]))
+            done, result = terminate(opt, fn, y, args, options, state, tags)
+            if bool(done):
+                break
+        if not bool(done):
+            result = optx.RESULTS.nonlinear_max_steps_reached
+        return np.asarray(y), steps, _result_message(result)
+
+    history = {"loss": [], "values": []}
+    best = {"loss": math.inf, "values": {"sigma_s": ss0, "sigma_t": st0}, "theta": to_theta(params, ss0, st0)}
+    solves, total_steps, message, interrupted = [], 0, "successful", False
+    try:
+        theta = to_theta(params, ss0, st0)
+        proposal = _proposal(st0)
+        if presearch:
+            theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)))
+        for j in range(restarts + 1):
+            k = key if j == 0 else jax.random.fold_in(key, j)
+            theta_j, steps, msg = solve_once(theta if j == 0 else solves[0][0], k, proposal, j, history, best)
+            total_steps += steps
+            ss, st = (float(v) for v in from_theta(params, jnp.asarray(theta_j, dtype), problem.fixed[0], problem.fixed[1]))
+            solves.append((theta_j, {"sigma_s": ss, "sigma_t": st}, k, proposal))
+            message = msg if msg != "successful" else message
+            if j == 0 and restarts:
+                proposal = _proposal(st)  # restarts sample distances near the estimate
+                _, sd = _pixel_noise(scene, ss, st, jax.random.fold_in(key, NOISE_STREAM))
+                problem = eqx.tree_at(lambda p: p.weight, problem, jnp.asarray(_weights(sd, m, t_mean)))
+    except KeyboardInterrupt:
+        interrupted = True
+
+    if solves:
+        last_theta, last_vals, last_key, last_prop = solves[-1]
+        vals_list = [s[1] for s in solves]
+    else:  # interrupted during the first solve: report the best iterate
+        last_vals = best["values"]
+        last_key, last_prop = key, _proposal(st0)
+        vals_list = [last_vals]
+    values = {p: float(np.mean([v[p] for v in vals_list])) for p in ("sigma_s", "sigma_t")}
+    spread = None
+    if len(vals_list) > 1:
+        spread = {p: float(np.std([v[p] for v in vals_list], ddof=1)) for p in params}
+
+    sigma = jnp.asarray([last_vals["sigma_s"], last_vals["sigma_t"]], dtype)
+    r, J = covariance(sigma, problem, jax.random.split(last_key), jnp.asarray(last_prop, dtype))
+    r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)
+    cols = [PARAMS.index(p) for p in params]
+    J = J[:, cols]
+    n = int(m.sum())
+    dof = max(n - len(params), 1)
+    s2 = float(r @ r) / dof
+    JtJ = J.T @ J
+    warnings = []
+    try:
+        cov = s2 * np.linalg.inv(JtJ)
+        if not np.all(np.isfinite(cov)) or np.any(np.diag(cov) < 0):
+            raise np.linalg.LinAlgError
+    except np.linalg.LinAlgError:
+        cov = np.full((len(params), len(params)), np.inf)
+        warnings.append("the Jacobian is singular at the optimum: the image does not determine these parameters")
+    se = np.sqrt(np.diag(cov))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        corr = cov / np.outer(se, se)
+    corr = np.where(np.isfinite(corr), corr, 0.0)
+    np.fill_diagonal(corr, 1.0)
+
+    t_compile = step.compile_s + terminate.compile_s + (covariance.first or 0.0) - (np.mean(step.rest) if step.rest else 0.0)
+    t_compile = max(t_compile, 0.0) + t_init
+    fog_extent = float(np.linalg.norm(np.asarray(scene.medium.bounds.hi) - np.asarray(scene.medium.bounds.lo)))
+    no_fog = values["sigma_t"] * fog_extent < 1e-2
+    if "sigma_t" in params:
+        no_fog |= bool(se[params.index("sigma_t")] > values["sigma_t"])
+    if no_fog:
+        warnings.append(
+            f"the target shows little or no fog: sigma_t = {values['sigma_t']:.3g} gives optical depth "
+            f"{values['sigma_t'] * fog_extent:.2g} across the fog box; the coefficients are near 0 "
+            f"and poorly determined"
+        )
+    return FitResult(
+        params=params,
+        values={p: values[p] for p in params},
+        stderr={p: float(e) for p, e in zip(params, se)},
+        correlation=corr.tolist(),
+        iterations=len(history["loss"]),
+        renders=total_steps + 2,  # + the init render and the covariance Jacobian
+        wall_s=time.perf_counter() - t_start - t_compile,
+        compile_s=t_compile,
+        loss_history=history["loss"],
+        value_history=history["values"],
+        result=message,
+        solver=solver,
+        spp=scene.spp,
+        max_depth=scene.max_depth,
+        estimator=scene.estimator,
+        restart_values=[{p: s[1][p] for p in params} for s in solves],
+        spread=spread,
+        interrupted=interrupted,
+        warnings=warnings,
+    )
+
+
+PRESEARCH_SCALES = (1 / 8, 1 / 4, 1 / 2, 1.0, 2.0, 4.0, 8.0)
+PRESEARCH_ALBEDOS = (0.1, 0.3, 0.5, 0.7, 0.9, 0.99)
+
+
+@eqx.filter_jit
+def _loss_jit(theta, args):
+    return _loss(theta, args)[0]
+
+
+def _presearch(params, theta0, args):
+    """Best grid point (by loss) around theta0: log sigma_t shifts x logit albedo values."""
+    shifts = [math.log(c) for c in PRESEARCH_SCALES]
+    logits = [math.log(a / (1 - a)) for a in PRESEARCH_ALBEDOS]
+    if params == PARAMS:
+        grid = [np.array([theta0[0] + d, lg]) for d in shifts for lg in logits]
+    elif params == ("sigma_t",):
+        grid = [np.array([theta0[0] + d]) for d in shifts]
+    else:
+        grid = [np.array([lg]) for lg in logits]
+    grid.append(np.asarray(theta0))
+    dtype = args[0].fixed.dtype
+    losses = [float(_loss_jit(jnp.asarray(g, dtype), args)) for g in grid]
+    losses = [v if math.isfinite(v) else math.inf for v in losses]
+    return grid[int(np.argmin(losses))]
+
+
+class _Timed:
+    """Call a jitted function and estimate its compile time.
+
+    Compile time = first call minus the mean of the later calls (zero when
+    the executable was already cached from an earlier fit).
+    """
+
+    def __init__(self, f):
+        self.f, self.first, self.rest = f, None, []
+
+    def __call__(self, *a):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(self.f(*a))
+        dt = time.perf_counter() - t0
+        if self.first is None:
+            self.first = dt
+        else:
+            self.rest.append(dt)
+        return out
+
+    @property
+    def compile_s(self) -> float:
+        if self.first is None:
+            return 0.0
+        typical = float(np.mean(self.rest)) if self.rest else 0.0
+        return max(self.first - typical, 0.0)
+
+
+@eqx.filter_jit
+def _step_jit(opt, fn, y, args, options, state, tags):
+    return opt.step(fn, y, args, options, state, tags)
+
+
+@eqx.filter_jit
+def _terminate_jit(opt, fn, y, args, options, state, tags):
+    return opt.terminate(fn, y, args, options, state, tags)
+
+
+def _residual_aux(theta, args):
+    return _residual(theta, args), None

@@ -1,0 +1,191 @@
+"""The fit: parameterisation, recovery, uncertainty, hard inputs, CLI."""
+
+import json
+import math
+
+import jax
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import importlib
+
+import jaxvpt
+from helpers import load, with_values
+from jaxvpt import io
+
+F = importlib.import_module("jaxvpt.fit")
+TRUTH = {"sigma_s": 0.8e-3, "sigma_t": 1e-3}
+SIZE, DEPTH = 16, 6
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load("cornell_fog", width=SIZE, height=SIZE, max_depth=DEPTH)
+
+
+@pytest.fixture(scope="module")
+def target(scene):
+    return np.asarray(jaxvpt.render(scene, key=jax.random.key(99), spp=512))
+
+
+# ----------------------------------------------------------------------------- parameterisation
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(1e-7, 1.0), st.floats(0.0, 1.0))
+def test_theta_roundtrip_keeps_constraints(sigma_t, albedo):
+    ss = sigma_t * albedo
+    for params in (F.PARAMS, ("sigma_t",), ("sigma_s",)):
+        fixed_s, fixed_t = (ss * 0.5, sigma_t) if params == ("sigma_t",) else (ss, sigma_t)
+        theta = F.to_theta(params, fixed_s if params == ("sigma_t",) else ss, sigma_t)
+        s, t = (float(v) for v in F.from_theta(params, np.asarray(theta, np.float64), fixed_s, fixed_t))
+        assert 0 <= s <= t and t > 0
+        assert math.isclose(t, sigma_t, rel_tol=1e-6)
+        a = min(max(albedo, F.ALBEDO_CLIP), 1 - F.ALBEDO_CLIP)
+        if params != ("sigma_t",):
+            assert math.isclose(s / t, a, rel_tol=1e-6)
+
+
+# ----------------------------------------------------------------------------- recovery and uncertainty
+
+
+@pytest.fixture(scope="module")
+def fitted(scene, target):
+    init = {"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}
+    return F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), restarts=3,
+                 max_steps=24)
+
+
+def test_fit_recovers_within_its_error(fitted):
+    """Truth within 4 combined errors (GN stderr and the spread over keys) of each fitted value."""
+    assert fitted.iterations > 0 and len(fitted.restart_values) == 4
+    for p in F.PARAMS:
+        err = math.hypot(fitted.stderr[p], fitted.spread[p] / 2)
+        z = (fitted.values[p] - TRUTH[p]) / err
+        assert abs(z) < 4, f"{p}: {fitted.values[p]:.4g} vs {TRUTH[p]:.4g} (z = {z:.1f})"
+        assert fitted.stderr[p] < 0.3 * TRUTH[p]
+
+
+def test_fit_result_is_complete_and_json(fitted, tmp_path):
+    r = fitted
+    assert set(r.values) == set(r.stderr) == set(F.PARAMS)
+    c = np.asarray(r.correlation)
+    assert c.shape == (2, 2) and np.allclose(np.diag(c), 1) and abs(c[0, 1]) <= 1
+    assert len(r.loss_history) == len(r.value_history) == r.iterations
+    assert r.renders >= r.iterations and r.wall_s > 0 and r.compile_s >= 0
+    io.write_json(tmp_path / "r.json", r.to_json())
+    back = json.loads((tmp_path / "r.json").read_text())
+    assert back["values"] == r.values and back["result"] == r.result
+    assert "sigma_t" in r.table()
+
+
+@pytest.mark.parametrize("solver", ["gn", "bfgs"])
+def test_other_solvers_decrease_the_objective(scene, target, solver):
+    """Same key, same deterministic objective: each solver ends below where it started."""
+    init = {"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}
+    r = F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), solver=solver,
+              presearch=False, max_steps=16)
+    assert r.iterations > 0 and all(math.isfinite(v) for v in list(r.values.values()) + list(r.stderr.values()))
+    assert r.loss_history[-1] < r.loss_history[0]
+    assert min(r.loss_history) == r.loss_history[-1] or solver == "bfgs"
+
+
+def test_fit_one_parameter(scene, target):
+    r = F.fit(scene, target, params=("sigma_t",), init={"sigma_s": 0.8e-3, "sigma_t": 2e-3}, spp=16,
+              max_depth=DEPTH, key=jax.random.key(2), presearch=False)
+    assert r.params == ("sigma_t",)
+    assert abs(r.values["sigma_t"] - TRUTH["sigma_t"]) < 4 * r.stderr["sigma_t"] + 0.05 * TRUTH["sigma_t"]
+
+
+def test_mask_excludes_pixels(scene, target):
+    """A corrupted region is ignored when masked out."""
+    bad = target.copy()
+    bad[:4] *= 50.0
+    mask = np.ones((SIZE, SIZE), bool)
+    mask[:4] = False
+    kw = dict(init=TRUTH, spp=16, max_depth=DEPTH, key=jax.random.key(3), presearch=False)
+    a = F.fit(scene, bad, mask=mask, **kw)
+    b = F.fit(scene, target, mask=mask, **kw)
+    for p in F.PARAMS:
+        assert math.isclose(a.values[p], b.values[p], rel_tol=1e-5)
+
+
+def test_interrupt_returns_best_so_far(scene, target):
+    seen = []
+
+    def stop(info):
+        seen.append(info)
+        if info["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    r = F.fit(scene, target, init={"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}, spp=16, max_depth=DEPTH,
+              key=jax.random.key(1), callback=stop, presearch=False)
+    assert r.interrupted and not r.success
+    assert r.values == seen[-1]["best_values"] or r.values == {p: seen[-1]["best_values"][p] for p in r.params}
+
+
+# ----------------------------------------------------------------------------- hard inputs
+
+
+@pytest.mark.xfail(strict=True, reason="known limit (issue 3 note): MC noise leaves sigma_t ~2.5e-4 on a fog-free "
+                   "16x16 target, above the no-fog warning threshold")
+def test_fog_free_target_reports_sigma_near_zero(scene):
+    clear = np.asarray(jaxvpt.render(with_values(scene, sigma_s=0.0, sigma_t=0.0), key=jax.random.key(5), spp=256))
+    r = F.fit(scene, clear, spp=16, max_depth=DEPTH, key=jax.random.key(6), max_steps=24)
+    assert r.values["sigma_t"] < 0.3e-3  # well below the init (the scene's 1e-3), heading to 0
+    assert any("no fog" in w for w in r.warnings)
+    assert all(math.isfinite(v) for v in r.values.values())
+
+
+def test_bad_targets_get_clear_errors(scene, target, tmp_path):
+    with pytest.raises(F.FitError, match=r"\(8, 8, 3\).*\(16, 16, 3\)"):
+        F.fit(scene, target[:8, :8], max_depth=DEPTH)
+    nan = target.copy()
+    nan[3, 4, 1] = np.nan
+    path = tmp_path / "nan.exr"
+    io.write_exr(path, nan)
+    with pytest.raises(F.FitError, match=r"nan\.exr: 1 pixel\(s\) are NaN"):
+        F.fit(scene, path, max_depth=DEPTH)
+    with pytest.raises(F.FitError, match="black"):
+        F.fit(scene, np.zeros_like(target), max_depth=DEPTH)
+    with pytest.raises(F.FitError, match="cannot read"):
+        F.fit(scene, tmp_path / "missing.exr", max_depth=DEPTH)
+
+
+def test_bad_arguments_get_clear_errors(scene, target):
+    with pytest.raises(F.FitError, match="exceeds"):
+        F.fit(scene, target, init={"sigma_s": 2e-3, "sigma_t": 1e-3})
+    with pytest.raises(F.FitError, match="must be > 0"):
+        F.fit(scene, target, init={"sigma_s": 0.0, "sigma_t": 0.0})
+    with pytest.raises(F.FitError, match="params"):
+        F.fit(scene, target, params=("albedo",))
+    with pytest.raises(F.FitError, match="solver"):
+        F.fit(scene, target, solver="adam")
+    with pytest.raises(F.FitError, match="no \\[medium\\]"):
+        F.fit(load("nofog", width=SIZE, height=SIZE), target)
+    with pytest.raises(F.FitError, match="mask"):
+        F.fit(scene, target, mask=np.ones((3, 3)))
+
+
+# ----------------------------------------------------------------------------- CLI
+
+
+def test_cli_fit_writes_json_and_plot(scene, target, tmp_path):
+    from jaxvpt.cli import main
+
+    t = tmp_path / "t.exr"
+    io.write_exr(t, target)
+    toml = tmp_path / "s.toml"
+    toml.write_text(
+        (load.__globals__["SCENES"] / "cornell_fog.toml").read_text()
+        .replace("width = 256", f"width = {SIZE}").replace("height = 256", f"height = {SIZE}")
+    )
+    out, png = tmp_path / "fit.json", tmp_path / "fit.png"
+    rc = main(["fit", str(t), "--scene", str(toml), "--init", "sigma_s=5e-4,sigma_t=1.5e-3", "--spp", "16",
+               "--max-depth", str(DEPTH), "--max-steps", "6", "--json", str(out), "--plot", str(png)])
+    assert rc == 0
+    r = json.loads(out.read_text())
+    assert r["status"] == "done" and set(r["values"]) == set(F.PARAMS) and png.stat().st_size > 1000
+    assert main(["fit", str(t), "--scene", str(toml), "--init", "sigma_s=2e-3,sigma_t=1e-3"]) == 2
+    assert main(["fit", str(t), "--scene", str(toml), "--init", "sigma_s"]) == 2

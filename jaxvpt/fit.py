@@ -470,7 +470,7 @@ def fit(
                 history["loss"].append(loss)
                 history["values"].append(vals)
                 if loss < best["loss"]:
-                    best.update(loss=loss, values=vals, theta=np.asarray(y))
+                    best.update(loss=loss, values=vals)
             if callback is not None and steps > 1:
                 callback(dict(iteration=len(history["loss"]), solve=solve_index, loss=loss, values=vals,
                               best_values=best["values"], best_loss=best["loss"]))
@@ -482,7 +482,7 @@ def fit(
         return np.asarray(y), steps, _result_message(result)
 
     history = {"loss": [], "values": []}
-    best = {"loss": math.inf, "values": {"sigma_s": ss0, "sigma_t": st0}, "theta": to_theta(params, ss0, st0)}
+    best = {"loss": math.inf, "values": {"sigma_s": ss0, "sigma_t": st0}}
     solves, total_steps, message, interrupted = [], 0, "successful", False
     try:
         theta = to_theta(params, ss0, st0)
@@ -504,7 +504,7 @@ def fit(
         interrupted = True
 
     if solves:
-        last_theta, last_vals, last_key, last_prop = solves[-1]
+        _, last_vals, last_key, last_prop = solves[-1]
         vals_list = [s[1] for s in solves]
     else:  # interrupted during the first solve: report the best iterate
         last_vals = best["values"]

@@ -27,11 +27,27 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from . import bsdf, geometry, light as light_mod, medium as medium_mod, phase
+from . import bsdf, geometry, light as light_mod, medium as medium_mod, phase, sampling
 from .rng import uniforms
 from .vec import V3, where
 
 N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
+EQUIANGULAR_DIMS = 3  # equiangular estimators: light point (2), distance (1)
+
+
+def n_dims(scene) -> int:
+    """Uniforms per bounce for this scene's (static) structure.
+
+    The base 6, plus 3 for the equiangular estimate of in-scattering, plus 1
+    for Russian roulette; the extra ones come last, so the base estimators
+    draw the same numbers whatever is switched on.
+    """
+    n = N_DIMS
+    if scene.medium is not None and scene.estimator in medium_mod.EQUIANGULAR:
+        n += EQUIANGULAR_DIMS
+    if scene.rr_depth > 0:
+        n += 1
+    return n
 
 
 class PathState(NamedTuple):
@@ -52,35 +68,97 @@ def initial_state(origin: V3, direction: V3) -> PathState:
     )
 
 
-def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2) -> V3:
+def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2):
     """Radiance per unit throughput arriving at ``x`` straight from a light.
 
     Surface vertices weigh it by the Lambertian BRDF and cosine; medium
     vertices by the phase function (sigma_s is already in the throughput).
+    Returns the radiance and the light point (for MIS weights).
     """
-    wi, dist, geom, radiance, pick = light_mod.sample_light(scene.lights, x, u1, u2)
+    wi, dist, geom, radiance, lp = light_mod.sample_light(scene.lights, x, u1, u2)
     f = bsdf.eval_lambert(hit.albedo, hit.normal, wi)
     exclude = hit.prim
     if scene.medium is not None:
         f = where(in_medium, phase.eval_phase(dist), f)
         exclude = jnp.where(in_medium, geometry.MISS, hit.prim)
-    blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, exclude, pick)
+    blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, exclude, lp.pick)
     g = jnp.where(blocked, 0.0, geom)
     if scene.medium is not None:
         g = g * medium_mod.shadow_transmittance(scene.medium, x, wi, dist)
-    return f * g * radiance
+    return f * g * radiance, lp
 
 
-def bounce(scene, state: PathState, u: Float[Array, "6 n"], first, scatter: bool) -> PathState:
+def mis_weight(heuristic: str, p, q):
+    """Weight of the strategy with density ``p`` against one with density ``q``
+    (one sample each): balance ``p / (p + q)`` or power ``p^2 / (p^2 + q^2)``."""
+    if heuristic == "power":
+        p, q = p * p, q * q
+    s = p + q
+    return jnp.where(s > 0, p / jnp.where(s > 0, s, 1.0), 0.0)
+
+
+def equiangular_next_event(scene, o: V3, d: V3, a, length, u) -> V3:
+    """In-scattered light along the medium part ``[a, a + length]`` of a segment.
+
+    One light point y, then one distance by equiangular sampling about y on
+    the part of the segment in front of the light (Kulla and Fajardo 2012),
+    then NEE from there.  Per unit throughput at the segment's start:
+    ``T(t - a) sigma_s phase G T_shadow Le / (pdf_area pdf_t)`` times the MIS
+    weight against free flight's medium sample (``equiangular``: weight 1).
+    The distance pdf does not depend on sigma, so nothing here needs a
+    detached sample.
+    """
+    med = scene.medium
+    lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
+    a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
+    nonempty = b2 > a2
+    t, pdf_t = sampling.sample_equiangular(o, d, lp.point, a2, jnp.where(nonempty, b2, a2), u[2])
+    x = o + d * t
+    wi, dist, geom = light_mod.connect(x, lp)
+    blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, geometry.MISS, lp.pick)
+    ok = nonempty & (pdf_t > 0) & ~blocked
+    tr = medium_mod.transmittance(med, t - a) * medium_mod.shadow_transmittance(med, x, wi, dist)
+    if scene.estimator == "equiangular":
+        inv_pdf = 1.0 / jnp.where(ok, pdf_t, 1.0)
+    else:  # MIS weight / pdf
+        p_ff = medium_mod.freeflight_pdf(med, t - a)
+        inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
+    g = jnp.where(ok, med.sigma_s * phase.eval_phase(t) * geom * tr * inv_pdf, 0.0)
+    return lp.radiance * g
+
+
+def _freeflight_nee_weight(scene, o, d, a, length, t, lp):
+    """MIS weight of NEE at free flight's medium vertex ``t`` (light point ``lp``)."""
+    if scene.estimator == "equiangular":
+        return jnp.zeros_like(t)
+    a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
+    p_eq = sampling.pdf_equiangular(o, d, lp.point, a2, jnp.maximum(a2, b2), t)
+    p_ff = medium_mod.freeflight_pdf(scene.medium, t - a)
+    return mis_weight(scene.mis, p_ff, p_eq)
+
+
+def russian_roulette(beta: V3, u):
+    """Keep a path with probability q = min(1, max component of its throughput)
+    (detached) and divide by q; returns ``(beta, survived)``."""
+    m = jax.lax.stop_gradient(jnp.maximum(jnp.maximum(beta.x, beta.y), beta.z))
+    q = jnp.minimum(m, 1.0)
+    keep = u < q
+    inv = jnp.where(keep, 1.0 / jnp.where(keep, q, 1.0), 0.0)
+    return beta * inv, keep
+
+
+def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool) -> PathState:
     """Advance every path by one segment and (if ``scatter``) one vertex.
 
-    ``first`` (traced bool) marks the camera segment, the only one whose
-    directly hit emitters are counted.  ``scatter`` (static) is False only
-    for ``max_depth = 0``.
+    ``depth`` (traced int) is the index of the segment, 0 for the camera
+    segment, the only one whose directly hit emitters are counted.
+    ``scatter`` (static) is False only for ``max_depth = 0``.
     """
     o, d, beta, L, alive, prim = state
+    first = depth == 0
     hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, prim)
     has_surface = jnp.isfinite(hit.t)
+    equiangular = scene.medium is not None and scene.estimator in medium_mod.EQUIANGULAR
 
     if scene.medium is None:
         in_medium = jnp.zeros_like(alive)
@@ -90,6 +168,7 @@ def bounce(scene, state: PathState, u: Float[Array, "6 n"], first, scatter: bool
         ev = medium_mod.sample_event(scene.estimator, scene.medium, a, length, u[0], u[1])
         in_medium = ev.in_medium
         t_event = jnp.where(in_medium, ev.t, hit.t)
+        beta_segment = beta
         beta = beta * ev.weight
 
     at_surface = alive & ~in_medium & has_surface
@@ -101,34 +180,60 @@ def bounce(scene, state: PathState, u: Float[Array, "6 n"], first, scatter: bool
 
     vertex = in_medium | (at_surface & ~hit.is_light)
     x = o + d * jnp.where(vertex, t_event, 0.0)
-    L = L + where(vertex, beta * next_event(scene, x, hit, in_medium, u[2], u[3]), 0.0)
+    nee, lp = next_event(scene, x, hit, in_medium, u[2], u[3])
+    if equiangular:
+        a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
+        t_safe = jnp.where(in_medium, t_event, a)
+        w = _freeflight_nee_weight(scene, o, d, a, length, t_safe, lp)
+        nee = where(in_medium, nee * w, nee)
+        eq = equiangular_next_event(scene, o, d, a, length, u[6:9])
+        L = L + where(alive & (length > 0), beta_segment * eq, 0.0)
+    L = L + where(vertex, beta * nee, 0.0)
 
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
     if scene.medium is not None:
         wo_m, w_m = phase.sample_phase(u[4], u[5])
         wo, w = where(in_medium, wo_m, wo), where(in_medium, w_m, w)
     beta = where(vertex, beta * w, 0.0)
+    if scene.rr_depth > 0:  # after the rr_depth-th vertex, paths may end
+        beta_rr, keep = russian_roulette(beta, u[-1])
+        roulette = depth + 1 >= scene.rr_depth
+        beta = where(roulette, beta_rr, beta)
+        vertex = vertex & (keep | ~roulette)
     new_prim = jnp.where(in_medium, geometry.MISS, hit.prim)
     return PathState(x, wo, beta, L, vertex, new_prim)
 
 
-def trace(scene, origin: V3, direction: V3, seeds, index) -> V3:
+def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False) -> V3:
     """Radiance estimates for the rays ``(origin, direction)``.
 
-    ``seeds``: uint32 ``(steps, N_DIMS)``, one row per bounce (from the key);
-    ``index``: uint32 per path, the counter the uniforms are hashed from.
+    ``record=True`` returns the radiance gathered after each bounce instead
+    (leading axis: bounce), i.e. the estimate truncated at every max_depth up
+    to the scene's, from the same paths.
+
+    ``seeds``: uint32 ``(steps, n_dims(scene))``, one row per bounce (from
+    the key); ``index``: uint32 per path, the counter the uniforms are hashed
+    from.  With Russian roulette on, a bounce is skipped (``lax.cond``) once
+    every path of the batch has ended, which is where roulette saves time.
     """
     scatter = scene.max_depth > 0
     steps = max(scene.max_depth, 1)
     dtype = jnp.result_type(direction.x)
 
+    def advance(state, k, seed_row):
+        u = uniforms(seed_row, index).astype(dtype)
+        return bounce(scene, state, u, k, scatter)
+
     def step(state, xs):
         k, seed_row = xs
-        u = uniforms(seed_row, index).astype(dtype)
-        return bounce(scene, state, u, k == 0, scatter), None
+        if scene.rr_depth > 0:
+            state = jax.lax.cond(jnp.any(state.alive), advance, lambda s, *_: s, state, k, seed_row)
+        else:
+            state = advance(state, k, seed_row)
+        return state, (state.radiance if record else None)
 
     if scene.checkpoint:  # reverse mode stores only the carry between bounces
         step = jax.checkpoint(step)
 
-    state, _ = jax.lax.scan(step, initial_state(origin, direction), (jnp.arange(steps), seeds[:steps]))
-    return state.radiance
+    state, per_bounce = jax.lax.scan(step, initial_state(origin, direction), (jnp.arange(steps), seeds[:steps]))
+    return per_bounce if record else state.radiance

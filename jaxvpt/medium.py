@@ -28,6 +28,13 @@ weight of that choice, i.e. (transport term) / (probability of the choice):
   With ``sigma_sample`` set the pdf uses that value instead and the weights
   become ``(sigma_s/sigma_0) exp(-(sigma_t - sigma_0) s)`` and
   ``exp(-(sigma_t - sigma_0) l)``.
+* ``transmittance-branch``: the seed's rejected variant.  The surface with
+  probability ``T(l)`` (weight 1), else a medium distance uniform on
+  ``[a, b]`` with weight ``l sigma_s T(s) / (1 - T(l))``.  The branch
+  probability is detached, so gradients stay unbiased.
+* ``equiangular`` and ``freeflight+equiangular`` use free flight for this
+  choice (the path's continuation) and add an equiangular estimate of the
+  light scattered in along the segment (:mod:`jaxvpt.integrator`).
 """
 
 from __future__ import annotations
@@ -40,9 +47,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
 from .geometry import AABB, slab
-from .sampling import sample_exponential, sample_uniform_segment
+from .sampling import sample_exponential, sample_transmittance_branch, sample_uniform_segment
 
-ESTIMATORS = ("seed", "freeflight")
+ESTIMATORS = ("seed", "freeflight", "transmittance-branch", "equiangular", "freeflight+equiangular")
+# estimators that add the equiangular estimate of in-scattered light
+EQUIANGULAR = ("equiangular", "freeflight+equiangular")
 
 
 class HomogeneousMedium(eqx.Module):
@@ -129,11 +138,35 @@ def mixture_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Eve
     return Event(in_medium, a + s_safe, jnp.where(in_medium, w_medium, w_surface))
 
 
+def transmittance_branch_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
+    T = transmittance(medium, length)
+    T0 = jax.lax.stop_gradient(T)
+    in_medium, s = sample_transmittance_branch(length, T0, u_branch, u_dist)
+    one_minus = jax.lax.stop_gradient(-jnp.expm1(-medium.sigma_t * length))
+    safe = jnp.where(one_minus > 0, one_minus, 1.0)
+    w_medium = jnp.where(one_minus > 0, length * medium.sigma_s * transmittance(medium, s) / safe, 0.0)
+    w_surface = T / jnp.where(T0 > 0, T0, 1.0)
+    return Event(in_medium, a + s, jnp.where(in_medium, w_medium, w_surface))
+
+
+def freeflight_pdf(medium: HomogeneousMedium, s):
+    """Density (per unit length, detached) of free flight's medium event at
+    distance ``s`` past the medium entry, for the proposal ``freeflight`` uses."""
+    ss = medium.sigma_sample
+    if ss is not None and jnp.shape(ss) == (2,):
+        sa, sb = (jax.lax.stop_gradient(ss[i]) for i in (0, 1))
+        return 0.5 * (sa * jnp.exp(-sa * s) + sb * jnp.exp(-sb * s))
+    st0 = jax.lax.stop_gradient(medium.sigma_t if ss is None else ss)
+    return st0 * jnp.exp(-st0 * s)
+
+
 def sample_event(estimator: str, medium, a, length, u_branch, u_dist) -> Event:
     """Dispatch on the (static) estimator name."""
     if estimator == "seed":
         return seed_event(medium, a, length, u_branch, u_dist)
-    if estimator == "freeflight":
+    if estimator == "transmittance-branch":
+        return transmittance_branch_event(medium, a, length, u_branch, u_dist)
+    if estimator in ("freeflight",) + EQUIANGULAR:
         if medium.sigma_sample is not None and jnp.shape(medium.sigma_sample) == (2,):
             return mixture_event(medium, a, length, u_branch, u_dist)
         return freeflight_event(medium, a, length, u_branch, u_dist)

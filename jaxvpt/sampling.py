@@ -65,3 +65,66 @@ def pdf_exponential(sigma, s):
 def sample_uniform_segment(length, u):
     """Distance uniform on [0, length], pdf 1/length."""
     return u * length
+
+
+def sample_transmittance_branch(length, transmittance, u_branch, u_dist):
+    """The seed's rejected branch: the surface with probability T, else a medium
+    distance uniform on [0, length].  Returns ``(in_medium, s)``."""
+    in_medium = (length > 0) & (u_branch >= transmittance)
+    return in_medium, sample_uniform_segment(length, u_dist)
+
+
+# ----------------------------------------------------------------------------- equiangular
+
+
+def _equiangular_frame(o: V3, d: V3, y: V3, a, b):
+    """``(delta, D, alpha, dtheta)`` for the segment ``[a, b]`` of the ray o + t d.
+
+    ``delta``: ray parameter of the point closest to ``y``; ``D``: distance of
+    ``y`` from the ray, kept >= a tiny positive floor (a ray through ``y`` still
+    gets a proper pdf; the floor only changes which proper pdf is used);
+    ``alpha = a - delta``; ``dtheta``: the angle the segment subtends at ``y``,
+    computed as one ``atan2`` so it stays accurate for tiny ranges, and as
+    ``pi/2 - atan(alpha / D)`` for an infinite segment (b = inf).
+    """
+    w = y - o
+    delta = w.x * d.x + w.y * d.y + w.z * d.z
+    p = w - d * delta
+    D = jnp.sqrt(p.x * p.x + p.y * p.y + p.z * p.z)
+    alpha = a - delta
+    finite = jnp.isfinite(b)
+    length = jnp.where(finite, b - a, 0.0)
+    D = jnp.maximum(D, 1e-6 * (jnp.abs(alpha) + length) + 1e-30)
+    beta = jnp.where(finite, b, a) - delta
+    dtheta = jnp.where(finite, jnp.arctan2(D * length, D * D + alpha * beta), jnp.arctan2(D, alpha))
+    return delta, D, alpha, dtheta
+
+
+def sample_equiangular(o: V3, d: V3, y: V3, a, b, u):
+    """Distance t on ``[a, b]`` with pdf proportional to 1 / (D^2 + (t - delta)^2).
+
+    Kulla and Fajardo's equiangular sampling: uniform in the angle subtended
+    at the point ``y``, i.e. ``t = delta + D tan(theta_a + u dtheta)``, written
+    as ``a + tau (D^2 + alpha^2) / (D - alpha tau)`` with ``tau = tan(u dtheta)``
+    so that short segments far from ``y`` keep their precision.  Returns
+    ``(t, pdf)`` (per unit length); pdf = 0 where the segment is empty.
+    """
+    delta, D, alpha, dtheta = _equiangular_frame(o, d, y, a, b)
+    tau = jnp.tan(u * dtheta)
+    den = D - alpha * tau
+    den = jnp.where(den == 0, 1e-30, den)
+    t = jnp.clip(a + tau * (D * D + alpha * alpha) / den, a, b)
+    return t, _equiangular_density(delta, D, dtheta, t)
+
+
+def _equiangular_density(delta, D, dtheta, t):
+    ok = dtheta > 0
+    r = t - delta
+    return jnp.where(ok, D / (jnp.where(ok, dtheta, 1.0) * (D * D + r * r)), 0.0)
+
+
+def pdf_equiangular(o: V3, d: V3, y: V3, a, b, t):
+    """Density of :func:`sample_equiangular` at ``t`` (0 outside ``[a, b]``)."""
+    delta, D, _, dtheta = _equiangular_frame(o, d, y, a, b)
+    inside = (t >= a) & (t <= b)
+    return jnp.where(inside, _equiangular_density(delta, D, dtheta, t), 0.0)

@@ -25,9 +25,10 @@ from .geometry import AABB, Boxes, Quads
 from .light import QuadLights
 from .medium import ESTIMATORS, HomogeneousMedium
 
-SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint")
+SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth")
 DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 14,
-                checkpoint=False)
+                checkpoint=False, mis="balance", rr_depth=0)
+MIS_HEURISTICS = ("balance", "power")
 
 
 class SceneError(ValueError):
@@ -46,6 +47,10 @@ class Scene(eqx.Module):
     chunk: int = eqx.field(static=True)
     # reverse mode: recompute each bounce and chunk instead of storing them
     checkpoint: bool = eqx.field(static=True, default=False)
+    # freeflight+equiangular: MIS heuristic, "balance" or "power"
+    mis: str = eqx.field(static=True, default="balance")
+    # Russian roulette after this many vertices (0: off)
+    rr_depth: int = eqx.field(static=True, default=0)
 
     @property
     def width(self) -> int:
@@ -66,7 +71,7 @@ class Scene(eqx.Module):
         cam = dataclasses.replace(self.camera, width=merged["width"], height=merged["height"])
         s = dataclasses.replace(self, camera=cam)
         return dataclasses.replace(
-            s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk", "checkpoint")}
+            s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth")}
         )
 
 
@@ -128,6 +133,10 @@ def _check_settings(where, s):
     if not isinstance(s["checkpoint"], bool):
         _fail(where, f"checkpoint = {s['checkpoint']!r} must be true or false")
     out["checkpoint"] = s["checkpoint"]
+    if s["mis"] not in MIS_HEURISTICS:
+        _fail(where, f"mis = {s['mis']!r} must be one of {', '.join(MIS_HEURISTICS)}")
+    out["mis"] = s["mis"]
+    out["rr_depth"] = _int(where, "rr_depth", s["rr_depth"], 0)
     if out["width"] * out["height"] * out["spp"] >= 2**32:
         _fail(where, "width * height * spp must be below 2**32 (path counter range)")
     return out
@@ -246,6 +255,8 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         estimator=settings["estimator"],
         chunk=settings["chunk"],
         checkpoint=settings["checkpoint"],
+        mis=settings["mis"],
+        rr_depth=settings["rr_depth"],
     )
 
 

@@ -8,6 +8,7 @@ import pytest
 
 import jaxvpt
 from helpers import assert_agree, load, with_values
+from jaxvpt.medium import ESTIMATORS
 
 SIGMA = (0.8e-3, 1e-3)  # cornell_fog's (sigma_s, sigma_t)
 
@@ -31,16 +32,19 @@ def _leaf_getters():
 # ----------------------------------------------------------------------------- same-key FD (x64)
 
 
-@pytest.mark.parametrize("leaf", ["sigma", "albedo", "radiance"])
-@pytest.mark.parametrize("estimator", ["seed", "freeflight-frozen"])
+FD_CASES = [(e, leaf) for e in ("seed", "freeflight-frozen") for leaf in ("sigma", "albedo", "radiance")]
+FD_CASES += [("freeflight+equiangular-frozen", "sigma")]
+
+
+@pytest.mark.parametrize("estimator,leaf", FD_CASES)
 def test_same_key_finite_differences_x64(leaf, estimator):
     """For a fixed key these estimators are smooth in the values: AD = central FD."""
     with jax.enable_x64(True):
         scene = _to64(load("cornell_fog", width=8, height=8, spp=8, max_depth=3))
-        if estimator == "freeflight-frozen":
+        if estimator.endswith("-frozen"):
             scene = eqx.tree_at(lambda s: s.medium.sigma_sample, scene, jnp.float64(1.3e-3),
                                 is_leaf=lambda x: x is None)
-            scene = scene.replace(estimator="freeflight")
+            scene = scene.replace(estimator=estimator.removesuffix("-frozen"))
         else:
             scene = scene.replace(estimator="seed")
         get = _leaf_getters()[leaf]
@@ -128,6 +132,15 @@ def test_freeflight_gradient_matches_seed_gradient(grad_scene, freeflight_jacobi
     assert_agree(m1, se1, m2, se2, what="d image / d sigma: freeflight vs seed")
 
 
+@pytest.mark.parametrize("estimator", ["transmittance-branch", "freeflight+equiangular"])
+def test_other_estimators_gradient_matches_freeflight(grad_scene, freeflight_jacobians, estimator):
+    keys = jax.random.split(jax.random.key(14), 48)
+    other = _per_key_jacobians(grad_scene, estimator, keys)
+    m1, se1 = _mean_se(freeflight_jacobians)
+    m2, se2 = _mean_se(other)
+    assert_agree(m1, se1, m2, se2, what=f"d image / d sigma: freeflight vs {estimator}")
+
+
 def test_freeflight_gradient_matches_fd_of_mean_image(grad_scene, freeflight_jacobians):
     """Mean AD gradient vs central differences of the mean image (independent keys)."""
     keys = jax.random.split(jax.random.key(13), 48)
@@ -151,7 +164,8 @@ def test_freeflight_gradient_matches_fd_of_mean_image(grad_scene, freeflight_jac
 # ----------------------------------------------------------------------------- against an analytic answer
 
 
-def test_single_scattering_gradient_matches_quadrature():
+@pytest.mark.parametrize("estimator", ["freeflight", "transmittance-branch", "freeflight+equiangular"])
+def test_single_scattering_gradient_matches_quadrature(estimator):
     """d L / d sigma of the single-scattering ray of test_transport, by quadrature."""
     from test_transport import LE, LIGHT_Y, FOG_TOP, SS, ST, _single_scatter_scene
 
@@ -172,7 +186,7 @@ def test_single_scattering_gradient_matches_quadrature():
     from jaxvpt import integrator
     from jaxvpt.vec import V3
 
-    scene = _single_scatter_scene("freeflight")
+    scene = _single_scatter_scene(estimator)
     n, chunk = 1 << 18, 1 << 15
 
     @jax.jit
@@ -211,6 +225,7 @@ HARD = {
     "max_depth=0": dict(max_depth=0),
     "max_depth=1": dict(max_depth=1),
     "grazing": dict(eye=(278.0, 0.0, -100.0), look_at=(278.0, 0.0, 300.0)),
+    "roulette": dict(rr_depth=1),
 }
 
 
@@ -237,9 +252,11 @@ def _both_modes(scene):
 @pytest.mark.parametrize("case", list(HARD), ids=list(HARD))
 def test_gradients_finite_in_hard_cases(hard_base, case):
     kw = dict(HARD[case])
-    depth = kw.pop("max_depth", None)
-    scene = with_values(hard_base, **kw).replace(max_depth=depth)
-    for est in ("seed", "freeflight"):
+    depth, rr = kw.pop("max_depth", None), kw.pop("rr_depth", None)
+    scene = with_values(hard_base, **kw).replace(max_depth=depth, rr_depth=rr)
+    # roulette is independent of the distance sampler: two estimators suffice there
+    estimators = ("freeflight", "freeflight+equiangular") if rr else ESTIMATORS
+    for est in estimators:
         for name, g in zip(("grad", "jacfwd"), _both_modes(scene.replace(estimator=est))):
             for x, leaf in zip(g, ("sigma_s", "sigma_t", "albedo", "radiance")):
                 assert np.all(np.isfinite(np.asarray(x))), f"{case}, {est}, {name}: d/d{leaf} not finite"

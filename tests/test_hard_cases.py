@@ -8,6 +8,7 @@ import pytest
 
 import jaxvpt
 from helpers import load, with_values
+from jaxvpt.medium import ESTIMATORS
 
 
 def _ok(img):
@@ -22,7 +23,7 @@ def base():
     return load("cornell_fog", width=8, height=8, spp=4, max_depth=4)
 
 
-@pytest.mark.parametrize("estimator", ["seed", "freeflight"])
+@pytest.mark.parametrize("estimator", list(ESTIMATORS))
 @pytest.mark.parametrize("sigma_t", [0.0, 1e-12, 1e-3, 10.0])
 def test_sigma_extremes(base, estimator, sigma_t):
     s = with_values(base, sigma_t=sigma_t, sigma_s=0.8 * sigma_t)
@@ -40,9 +41,9 @@ def test_albedo_extremes(base, albedo):
     _ok(jaxvpt.render(s, key=jax.random.key(1)))
 
 
-@pytest.mark.parametrize("max_depth", [0, 1, 64])
-def test_depth_extremes(max_depth):
-    s = load("cornell_fog", width=16, height=16, spp=16, max_depth=max_depth)
+@pytest.mark.parametrize("max_depth,rr_depth", [(0, 0), (1, 0), (64, 0), (64, 1)])
+def test_depth_extremes(max_depth, rr_depth):
+    s = load("cornell_fog", width=16, height=16, spp=16, max_depth=max_depth, rr_depth=rr_depth)
     img = _ok(jaxvpt.render(s, key=jax.random.key(2)))
     if max_depth == 0:
         # only the directly visible light (top centre) can be non-zero
@@ -67,5 +68,5 @@ def test_one_sample_and_one_pixel():
 )
 def test_grazing_and_camera_placement(base, eye, look_at):
     s = with_values(base, eye=eye, look_at=look_at)
-    for est in ("seed", "freeflight"):
+    for est in ESTIMATORS:
         _ok(jaxvpt.render(s, key=jax.random.key(4), estimator=est))

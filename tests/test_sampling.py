@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from jaxvpt import medium as medium_mod, rng, sampling
+from jaxvpt import light as light_mod, medium as medium_mod, rng, sampling
 from jaxvpt.geometry import AABB
+from jaxvpt.vec import V3
 
 N = 200_000
 ALPHA = 1e-3
@@ -107,12 +108,13 @@ def _segment_medium(st, ss):
     return medium_mod.HomogeneousMedium(jnp.float32(ss), jnp.float32(st), AABB(jnp.zeros(3), jnp.ones(3)))
 
 
-@pytest.mark.parametrize("estimator", ["seed", "freeflight"])
+@pytest.mark.parametrize("estimator", ["seed", "freeflight", "transmittance-branch"])
 def test_distance_sampler_chi2(estimator):
     """Medium events on a segment of length l follow the estimator's law.
 
     seed: P(medium) = 1/2 and t uniform on [a, a + l]; freeflight: P(medium)
-    = 1 - T(l) and t - a truncated exponential.  One chi-square test on the
+    = 1 - T(l) and t - a truncated exponential; transmittance-branch:
+    P(medium) = 1 - T(l) and t uniform.  One chi-square test on the
     joint histogram (distance bins + the surface outcome).
     """
     st, length, a = 2e-3, 600.0, 100.0
@@ -124,6 +126,9 @@ def test_distance_sampler_chi2(estimator):
     if estimator == "seed":
         mass = np.full(10, 0.5 / 10)
         p_surface = 0.5
+    elif estimator == "transmittance-branch":
+        p_surface = np.exp(-st * length)
+        mass = np.full(10, (1 - p_surface) / 10)
     else:
         cdf = 1 - np.exp(-st * edges)
         mass = np.diff(cdf)
@@ -132,7 +137,7 @@ def test_distance_sampler_chi2(estimator):
     _chi2(counts, np.append(mass, p_surface) * N)
 
 
-@pytest.mark.parametrize("estimator", ["seed", "freeflight"])
+@pytest.mark.parametrize("estimator", list(medium_mod.ESTIMATORS))
 def test_event_weights_are_unbiased(estimator):
     """E[weight * 1{medium} * g(t)] = int sigma_s T(s) g ds and E[weight * 1{surface}] = T(l)."""
     st, ss, length = 2e-3, 1.5e-3, 600.0
@@ -149,3 +154,99 @@ def test_event_weights_are_unbiased(estimator):
     for est, ref in ((est_m, ref_m), (est_s, ref_s)):
         z = (est.mean() - ref) / (est.std() / np.sqrt(N))
         assert abs(z) < 4.0, (est.mean(), ref, z)
+
+
+# ----------------------------------------------------------------------------- equiangular
+
+
+def _ray(o, d, n=N):
+    d = np.asarray(d, np.float64) / np.linalg.norm(d)
+    return (V3(*(jnp.full(n, c, jnp.float32) for c in o)), V3(*(jnp.full(n, c, jnp.float32) for c in d)))
+
+
+def _eq_cdf(o, d, y, a, t):
+    """Equiangular CDF on [a, t] (unnormalised: the subtended angle), in float64."""
+    o, d, y = (np.asarray(v, np.float64) for v in (o, d, y))
+    d = d / np.linalg.norm(d)
+    delta = (y - o) @ d
+    D = np.linalg.norm(y - o - delta * d)
+    return np.arctan((t - delta) / D) - np.arctan((a - delta) / D)
+
+
+EQ_CASES = {  # o, d, light point y, a, b
+    "generic": ((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), (30.0, 50.0, 200.0), 10.0, 600.0),
+    "point-before-segment": ((0.0, 0.0, 0.0), (0.3, 0.1, 1.0), (0.0, 20.0, -50.0), 5.0, 900.0),
+    "tiny-range": ((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), (5000.0, 0.0, 0.0), 10.0, 10.01),  # angle ~2e-6
+    "infinite": ((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), (30.0, 50.0, 200.0), 10.0, np.inf),
+}
+
+
+@pytest.mark.parametrize("case", list(EQ_CASES), ids=list(EQ_CASES))
+def test_equiangular_chi2_and_pdf(case):
+    """Samples follow the equiangular law on [a, b] and the returned pdf is its density."""
+    o, d, y, a, b = EQ_CASES[case]
+    ro, rd = _ray(o, d)
+    yy = V3(*(jnp.float32(c) for c in y))
+    u1, _ = _u(8)
+    t, pdf = sampling.sample_equiangular(ro, rd, yy, jnp.float32(a), jnp.float32(b), u1)
+    t, pdf = np.asarray(t, np.float64), np.asarray(pdf, np.float64)
+    assert np.all(np.isfinite(t)) and np.all(np.isfinite(pdf)) and np.all(pdf > 0)
+    assert np.all((t >= np.float32(a)) & (t <= np.float32(b)))
+    total = _eq_cdf(o, d, y, a, b)
+    # equal-probability bins from the exact CDF (tan of equally spaced angles)
+    q = np.linspace(0, 1, 21)
+    w = np.asarray(d, np.float64) / np.linalg.norm(d)
+    delta = (np.asarray(y) - np.asarray(o)) @ w
+    D = np.linalg.norm(np.asarray(y) - np.asarray(o) - delta * w)
+    th_a = np.arctan((a - delta) / D)
+    edges = delta + D * np.tan(th_a + q * total)
+    edges[0], edges[-1] = -np.inf, np.inf
+    _chi2(np.histogram(t, bins=edges)[0], np.full(20, N / 20))
+    # the density the sampler reports is the exact one (relative 1e-3 in float32)
+    exact = D / (total * (D * D + (t - delta) ** 2))
+    assert np.allclose(pdf, exact, rtol=2e-3)
+    pdf_at = np.asarray(sampling.pdf_equiangular(ro, rd, yy, jnp.float32(a), jnp.float32(b), jnp.asarray(t, jnp.float32)))
+    assert np.allclose(pdf_at, pdf, rtol=1e-5)
+
+
+def test_equiangular_ray_through_the_light_point():
+    """D = 0 (the ray passes through y): still a proper, finite pdf on [a, b]."""
+    ro, rd = _ray((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), n=4096)
+    yy = V3(jnp.float32(0.0), jnp.float32(0.0), jnp.float32(300.0))
+    u1, _ = _u(9, 4096)
+    t, pdf = sampling.sample_equiangular(ro, rd, yy, jnp.float32(10.0), jnp.float32(600.0), u1)
+    t, pdf = np.asarray(t), np.asarray(pdf)
+    assert np.all(np.isfinite(t)) and np.all(np.isfinite(pdf)) and np.all(pdf > 0)
+    assert np.all((t >= 10.0) & (t <= 600.0))
+    # the angle it subtends is pi: half the samples on each side of y
+    assert abs(np.mean(t < 300.0) - 0.5) < 4 * 0.5 / np.sqrt(4096)
+
+
+def test_equiangular_empty_segment_has_zero_pdf():
+    ro, rd = _ray((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), n=8)
+    yy = V3(jnp.float32(30.0), jnp.float32(50.0), jnp.float32(200.0))
+    t, pdf = sampling.sample_equiangular(ro, rd, yy, jnp.float32(40.0), jnp.float32(40.0), jnp.full(8, 0.5, jnp.float32))
+    assert np.all(np.asarray(pdf) == 0) and np.all(np.asarray(t) == 40.0)
+
+
+@pytest.mark.parametrize(
+    "o,d,expect",
+    [
+        ((0.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 100.0)),  # rising toward the light: stops at its plane
+        ((0.0, 200.0, 0.0), (0.0, -1.0, 0.0), (100.0, 500.0)),  # starts behind the plane: starts there
+        ((0.0, 150.0, 0.0), (1.0, 0.0, 0.0), None),  # parallel, behind: empty
+        ((0.0, 50.0, 0.0), (1.0, 0.0, 0.0), (0.0, 500.0)),  # parallel, in front: unchanged
+    ],
+    ids=["rising", "from-behind", "parallel-behind", "parallel-front"],
+)
+def test_front_segment_clips_to_the_lit_side(o, d, expect):
+    """Only the part of a segment in front of a one-sided light can receive its light."""
+    lp = light_mod.LightPoint(V3(*(jnp.float32(c) for c in (0.0, 100.0, 0.0))),
+                              V3(jnp.float32(0.0), jnp.float32(-1.0), jnp.float32(0.0)), None, None, None)
+    ro, rd = _ray(o, d, n=1)
+    a2, b2 = light_mod.front_segment(lp, ro, rd, jnp.float32(0.0), jnp.float32(500.0))
+    a2, b2 = float(a2[0]), float(b2[0])
+    if expect is None:
+        assert b2 <= a2
+    else:
+        assert np.allclose((a2, b2), expect, atol=1e-3)

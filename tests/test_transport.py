@@ -12,6 +12,7 @@ import pytest
 import jaxvpt
 from helpers import assert_agree, load, render_mod, stats, trace_ray, with_values
 from jaxvpt import integrator
+from jaxvpt.medium import ESTIMATORS
 
 
 # ----------------------------------------------------------------------------- single scattering
@@ -56,9 +57,10 @@ def _single_scatter_reference():
     return val * LE
 
 
-@pytest.mark.parametrize("estimator", ["seed", "freeflight"])
+@pytest.mark.parametrize("estimator", list(ESTIMATORS) + ["freeflight+equiangular/power"])
 def test_single_scattering_matches_quadrature(estimator):
-    scene = _single_scatter_scene(estimator)
+    estimator, _, mis = estimator.partition("/")
+    scene = _single_scatter_scene(estimator).replace(mis=mis or None)
     m, se = trace_ray(scene, (0.0, 0.0, -300.0), (0.0, 0.0, 1.0), 1 << 18, jax.random.key(11))
     ref = _single_scatter_reference()
     z = (m - ref) / se
@@ -117,10 +119,29 @@ def small_fog():
     return load("cornell_fog", width=12, height=12, spp=512, max_depth=8)
 
 
-def test_seed_and_freeflight_agree(small_fog):
-    m1, s1 = stats(small_fog, seed=1, estimator="seed")
-    m2, s2 = stats(small_fog, seed=2, estimator="freeflight")
-    assert_agree(m1, s1, m2, s2, alpha=1e-3, what="seed vs freeflight")
+@pytest.fixture(scope="module")
+def freeflight_reference(small_fog):
+    return stats(small_fog, seed=2, estimator="freeflight")
+
+
+AGREE = {  # estimator, static settings
+    "seed": ("seed", {}),
+    "transmittance-branch": ("transmittance-branch", {}),
+    "equiangular": ("equiangular", {}),
+    "freeflight+equiangular": ("freeflight+equiangular", {}),
+    "freeflight+equiangular/power": ("freeflight+equiangular", dict(mis="power")),
+    "freeflight/roulette": ("freeflight", dict(rr_depth=2)),
+    "freeflight+equiangular/roulette": ("freeflight+equiangular", dict(rr_depth=3)),
+}
+
+
+@pytest.mark.parametrize("case", list(AGREE), ids=list(AGREE))
+def test_estimators_agree_with_freeflight(small_fog, freeflight_reference, case):
+    """Every estimator (and Russian roulette) renders the same image as freeflight, per pixel."""
+    est, settings = AGREE[case]
+    m1, s1 = stats(small_fog.replace(**settings), seed=1, estimator=est)
+    m2, s2 = freeflight_reference
+    assert_agree(m1, s1, m2, s2, alpha=1e-3, what=f"{case} vs freeflight")
     assert m1.mean() > 0.01  # not trivially black
 
 
@@ -173,6 +194,22 @@ def test_no_fog_compiles_no_medium_code():
     assert seed.get("log1p", 0) == 0  # the seed estimator samples no exponential
 
 
+def test_only_requested_effects_are_compiled():
+    """Equiangular sampling (tan, atan2) and roulette (cond) exist only where asked for."""
+    kw = dict(width=4, height=4, spp=1, max_depth=2)
+    ff = _primitive_counts(load("cornell_fog", **kw))
+    eq = _primitive_counts(load("cornell_fog", estimator="freeflight+equiangular", **kw))
+    rr = _primitive_counts(load("cornell_fog", rr_depth=1, **kw))
+    nofog_eq = _primitive_counts(load("nofog", estimator="freeflight+equiangular", **kw))
+    nofog = _primitive_counts(load("nofog", **kw))
+    assert eq.get("atan2", 0) > 0 and eq.get("tan", 0) > ff.get("tan", 0)  # (the camera has a tan)
+    for c, base in ((ff, ff), (rr, ff), (nofog_eq, nofog)):
+        assert c.get("atan2", 0) == 0 and c.get("tan", 0) == base.get("tan", 0)
+    assert nofog_eq == nofog
+    assert rr.get("cond", 0) > 0 and ff.get("cond", 0) == 0 and eq.get("cond", 0) == 0
+    assert nofog_eq.get("exp", 0) == 0  # a fog-free scene has no medium code, whatever the estimator
+
+
 # ----------------------------------------------------------------------------- determinism and compilation
 
 
@@ -210,8 +247,8 @@ def test_bounce_carry_changes(tiny):
     u = uniforms(seeds[0, :2], idx)
     o, d = generate_rays(tiny.camera, jnp.arange(n) % 64, u[0], u[1])
     s0 = integrator.initial_state(o, d)
-    s1 = integrator.bounce(tiny, s0, uniforms(seeds[1], idx), True, True)
-    s2 = integrator.bounce(tiny, s1, uniforms(seeds[2], idx), False, True)
+    s1 = integrator.bounce(tiny, s0, uniforms(seeds[1], idx), 0, True)
+    s2 = integrator.bounce(tiny, s1, uniforms(seeds[2], idx), 1, True)
     for a, b in ((s0, s1), (s1, s2)):
         assert not np.allclose(np.asarray(a.origin.stack()), np.asarray(b.origin.stack()))
         assert not np.allclose(np.asarray(a.direction.stack()), np.asarray(b.direction.stack()))

@@ -1,0 +1,32 @@
+"""The study scripts run end to end at a tiny size (they cannot rot)."""
+
+import importlib.util
+import json
+
+from helpers import ROOT
+
+
+def _module(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_accuracy_vs_time_smoke(tmp_path):
+    avt = _module("accuracy_vs_time")
+    argv = ["--size", "4", "--spp-max", "32", "--depths", "2", "--scenes", "thin", "--ref-spp", "64",
+            "--ref-depth", "4", "--bias-spp", "16", "--repeats-small", "2", "--estimators",
+            "freeflight,freeflight+equiangular", "--out", str(tmp_path), "--no-progress"]
+    avt.main(argv)
+    res = json.loads((tmp_path / "accuracy_vs_time.json").read_text())
+    runs = res["scenes"]["thin"]["runs"]
+    assert {r["estimator"] for r in runs} == {"freeflight", "freeflight+equiangular"}
+    assert {r["spp"] for r in runs} == {1, 2, 16, 32}
+    assert all(r["seconds"] > 0 and r["rel_rmse"] >= 0 for r in runs)
+    for f in ("accuracy_vs_time.md", "accuracy_vs_time.png", "depth_bias.png"):
+        assert (tmp_path / f).stat().st_size > 0
+    assert list((tmp_path / "reference").glob("thin_4x4_*.exr"))
+    # a second run reuses the cached reference
+    avt.main(argv)
+    assert json.loads((tmp_path / "accuracy_vs_time.json").read_text())["scenes"]["thin"]["reference_wall_s"] is None

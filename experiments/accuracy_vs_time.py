@@ -21,7 +21,12 @@ For each scene (cornell_fog, thin, dense, white):
    separately (ahead-of-time ``lower().compile()``) and excluded.
 
 The error is the relative RMSE: sqrt(mean over pixels and channels of
-(estimate - reference)^2) / mean(reference).  Efficiency is 1 / (MSE x time).
+(estimate - reference)^2) / mean(reference), over the pixels that do not
+see the light directly (``rel_rmse``).  The light's own edge pixels are
+excluded because their variance comes from the pixel filter (a sample sees
+the light or the ceiling), is the same for every estimator, and was measured
+at 81-85% of the whole image's variance at 32x32; ``rel_rmse_all`` keeps
+them.  Efficiency is 1 / (MSE x time).
 Outputs (under ``--out``): ``accuracy_vs_time.json`` (every measurement),
 ``accuracy_vs_time.md`` (tables), ``accuracy_vs_time.png`` (error vs time per
 scene, one curve per estimator: its Pareto front over spp and max_depth; the
@@ -104,13 +109,20 @@ def reference(name, args):
     return np.asarray(r.mean, np.float64), np.asarray(r.stderr, np.float64), wall
 
 
-def depth_bias(name, args, ref_mean):
+def light_mask(name, args):
+    """True where a pixel never sees an emitter directly (max_depth 0 image is black)."""
+    scene = load(name, args.size, spp=256, max_depth=0, chunk=min(1 << 14, args.size * args.size * 256))
+    direct = np.asarray(jaxvpt.render(scene, key=jax.random.key(5)))
+    return np.all(direct == 0, axis=-1, keepdims=True) & np.ones(direct.shape, bool)
+
+
+def depth_bias(name, args, ref_mean, mask):
     """Relative RMS truncation bias of max_depth 1 .. ref_depth, and its standard error."""
     scene = load(name, args.size, spp=args.bias_spp, max_depth=args.ref_depth, estimator="freeflight+equiangular",
                  chunk=min(1 << 14, args.size * args.size * args.bias_spp))
     _, bias, se = render_depths(scene, key=jax.random.key(777))
-    b, s = np.asarray(bias, np.float64), np.asarray(se, np.float64)
-    scale = ref_mean.mean()
+    b, s = np.asarray(bias, np.float64)[:, mask], np.asarray(se, np.float64)[:, mask]
+    scale = ref_mean[mask].mean()
     ms = np.maximum((b * b - s * s).reshape(len(b), -1).mean(1), 0.0)  # unbiased squared bias
     return np.sqrt(ms) / scale, np.sqrt((s * s).reshape(len(s), -1).mean(1)) / scale
 
@@ -128,7 +140,7 @@ def timed(fn, scene, key):
     return m, time.perf_counter() - t
 
 
-def measure(scene_small, scene_block, fns, ref_mean, ref_var, args, seed):
+def measure(scene_small, scene_block, fns, ref_mean, ref_se, mask, args, seed):
     """Relative RMSE and seconds for N in SMALL and 16 .. spp_max."""
     f1, fb = fns
     key = jax.random.key(seed)
@@ -136,26 +148,32 @@ def measure(scene_small, scene_block, fns, ref_mean, ref_var, args, seed):
     blocks = [timed(fb, scene_block, jax.random.fold_in(key, 10_000 + i)) for i in range(args.spp_max // BLOCK)]
     t1 = statistics.median(t for _, t in small)
     tb = statistics.median(t for _, t in blocks)
-    scale = ref_mean.mean()
     rows = []
 
-    def err(images, n_per):
+    def err(images, n_per, sel=mask):
         groups = len(images) // n_per
-        mse = [np.mean((np.mean(images[g * n_per:(g + 1) * n_per], axis=0) - ref_mean) ** 2) for g in range(groups)]
-        return float(np.sqrt(max(np.mean(mse) - ref_var, 0.0)) / scale), groups
+        mse = [np.mean(((np.mean(images[g * n_per:(g + 1) * n_per], axis=0) - ref_mean)[sel]) ** 2) for g in range(groups)]
+        ref_var = np.mean(ref_se[sel] ** 2)
+        return float(np.sqrt(max(np.mean(mse) - ref_var, 0.0)) / ref_mean[sel].mean()), groups
+
+    everything = np.ones(mask.shape, bool)
 
     imgs1 = [m for m, _ in small]
     for n in SMALL:
         if n <= len(imgs1):
             e, g = err(imgs1, n)
-            rows.append(dict(spp=n, rel_rmse=e, seconds=n * t1, groups=g))
+            rows.append(dict(spp=n, rel_rmse=e, rel_rmse_all=err(imgs1, n, everything)[0], seconds=n * t1, groups=g))
     imgsb = [m for m, _ in blocks]
     n = 1
     while n * BLOCK <= args.spp_max:
         e, g = err(imgsb, n)
-        rows.append(dict(spp=n * BLOCK, rel_rmse=e, seconds=n * tb, groups=g))
+        rows.append(dict(spp=n * BLOCK, rel_rmse=e, rel_rmse_all=err(imgsb, n, everything)[0], seconds=n * tb, groups=g))
         n *= 2
-    return rows, t1, tb
+    # pooled per-path variance (relative): 16 x the per-pixel variance of the 16-spp block means,
+    # averaged over the pixels; uses every path, so it is the steadiest efficiency figure
+    var_blocks = np.var(np.stack(imgsb), axis=0, ddof=1)[mask]
+    rel_var = float(BLOCK * var_blocks.mean() / ref_mean[mask].mean() ** 2)
+    return rows, t1, tb, rel_var
 
 
 def pareto(points):
@@ -188,12 +206,13 @@ def run(args):
     bar = tqdm(total=total, desc="configs", disable=args.no_progress or tqdm is None) if tqdm else None
     for name in args.scenes:
         ref_mean, ref_se, ref_wall = reference(name, args)
-        ref_var = float(np.mean(ref_se**2))
-        bias, bias_se = depth_bias(name, args, ref_mean)
-        entry = dict(reference_rel_stderr=float(np.sqrt(ref_var) / ref_mean.mean()), reference_wall_s=ref_wall,
+        mask = light_mask(name, args)
+        bias, bias_se = depth_bias(name, args, ref_mean, mask)
+        entry = dict(reference_rel_stderr=float(np.sqrt(np.mean(ref_se[mask] ** 2)) / ref_mean[mask].mean()),
+                     reference_wall_s=ref_wall, pixels_excluded=int((~mask[..., 0]).sum()),
                      depth_bias={str(d): float(bias[d - 1]) for d in range(1, args.ref_depth + 1)},
                      depth_bias_stderr={str(d): float(bias_se[d - 1]) for d in range(1, args.ref_depth + 1)},
-                     runs=[])
+                     runs=[], variance=[])
         for est in args.estimators:
             for depth in args.depths:
                 s1 = load(name, args.size, spp=1, max_depth=depth, estimator=est, chunk=hw)
@@ -203,7 +222,10 @@ def run(args):
                     (c1, t1), (cb, tb) = compile_for(s1), compile_for(sb)
                     compiled[k] = (c1, cb)
                     results["compile_s"][f"{est}/d{depth}"] = dict(spp1=t1, spp16=tb)
-                rows, t1, tb = measure(s1, sb, compiled[k], ref_mean, ref_var, args, seed=hash((name, est, depth)) % 2**31)
+                seed = (SCENES.index(name) if name in SCENES else 9) * 1000 + ESTIMATORS.index(est) * 100 + depth
+                rows, t1, tb, rel_var = measure(s1, sb, compiled[k], ref_mean, ref_se, mask, args, seed=seed)
+                entry["variance"].append(dict(estimator=est, max_depth=depth, rel_var_per_path=rel_var,
+                                              seconds_per_spp=tb / BLOCK, rel_bias=float(bias[depth - 1])))
                 for r in rows:
                     r.update(estimator=est, max_depth=depth, rel_bias=float(bias[depth - 1]))
                 entry["runs"].extend(rows)
@@ -217,25 +239,21 @@ def run(args):
     return results
 
 
-def efficiency_table(results):
-    """Markdown: per scene, best efficiency 1/(MSE t) of each estimator relative to freeflight."""
-    lines = []
+def efficiency_table(results, depth):
+    """Markdown: per scene, 1 / (relative variance per path x seconds per spp) relative to freeflight.
+
+    The variance is pooled over every path of the configuration (see measure);
+    this is the efficiency of the variance part, the same at every spp.
+    """
     ests = results["config"]["estimators"]
-    lines.append("| scene | " + " | ".join(ests) + " |")
-    lines.append("|---|" + "---|" * len(ests))
+    lines = ["| scene | " + " | ".join(ests) + " |", "|---|" + "---|" * len(ests)]
     for name, entry in results["scenes"].items():
-        cells = []
-        best = {}
-        for e in ests:
-            runs = [r for r in entry["runs"] if r["estimator"] == e and r["spp"] >= BLOCK and r["rel_rmse"] > 0]
-            # variance-dominated efficiency at the deepest depth: 1 / (MSE x time), averaged over spp >= 16
-            deepest = max(r["max_depth"] for r in runs) if runs else None
-            vals = [1.0 / (r["rel_rmse"] ** 2 * r["seconds"]) for r in runs if r["max_depth"] == deepest]
-            best[e] = float(np.exp(np.mean(np.log(vals)))) if vals else float("nan")
-        base = best.get("freeflight", float("nan"))
-        for e in ests:
-            cells.append(f"{best[e] / base:.2f}")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        eff = {}
+        for v in entry["variance"]:
+            if v["max_depth"] == depth:
+                eff[v["estimator"]] = 1.0 / (v["rel_var_per_path"] * v["seconds_per_spp"])
+        base = eff.get("freeflight", float("nan"))
+        lines.append(f"| {name} | " + " | ".join(f"{eff.get(e, float('nan')) / base:.2f}" for e in ests) + " |")
     return "\n".join(lines)
 
 
@@ -265,8 +283,12 @@ def write_report(results, out: Path):
         f"# Accuracy vs time ({cfg['size']}x{cfg['size']}, reference {cfg['ref_spp']} spp at max_depth "
         f"{cfg['ref_depth']})", "",
         f"Machine: {results['machine']['platform']}, {results['machine']['device']}, jax {results['machine']['jax']}.", "",
-        f"## Efficiency 1 / (MSE x time) relative to freeflight (max_depth {max(cfg['depths'])}, "
-        "geometric mean over spp >= 16)", "", efficiency_table(results), "",
+        "## Efficiency 1 / (variance x time) relative to freeflight, same max_depth", "",
+        "Variance per path pooled over all paths of a configuration; pixels that see the light directly excluded.", "",
+    ]
+    for d in sorted({8, max(cfg["depths"])} & set(cfg["depths"])):
+        md += [f"max_depth {d}:", "", efficiency_table(results, d), ""]
+    md += [
         "## Relative RMSE and time at 64 spp, max_depth 8", "", error_table(results, 64, 8), "",
         "## Relative RMS depth-truncation bias (vs the reference depth)", "",
         bias_table(results, [d for d in cfg["depths"]]), "",

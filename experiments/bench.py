@@ -1,7 +1,7 @@
-"""Forward-render benchmark: paths/s, ms per spp, compile time, peak memory.
+"""Benchmark: forward paths/s per estimator, roulette, gradients and a fit to 1%.
 
-    python experiments/bench.py                 # 128x128, 64 spp, max_depth 8
-    python experiments/bench.py --spp 16 --size 64 --repeats 2   # quicker
+    python experiments/bench.py                 # 128x128, 64 spp, max_depth 8 (gradient rows 64x64, 16 spp)
+    python experiments/bench.py --spp 16 --size 64 --repeats 2 --skip-fit   # quicker
 
 Each configuration runs in its own process (so peak memory is its own) and
 is timed as the median of ``--repeats`` renders after compilation.  Prints a
@@ -23,16 +23,20 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-CONFIGS = [("cornell_fog", "freeflight"), ("cornell_fog", "seed"), ("nofog", "freeflight"), ("nofog", "seed")]
+CONFIGS = [("cornell_fog", "freeflight"), ("cornell_fog", "seed"), ("cornell_fog", "transmittance-branch"),
+           ("cornell_fog", "equiangular"), ("cornell_fog", "freeflight+equiangular"),
+           ("nofog", "freeflight"), ("nofog", "seed")]
+# Russian roulette: deep paths with and without it (max_depth 64)
+RR_CONFIGS = [("cornell_fog", "freeflight", 0), ("cornell_fog", "freeflight", 4)]
 
 
-def run_one(scene_name, estimator, size, spp, depth, repeats, chunk):
+def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0):
     import jax
 
     import jaxvpt
     from jaxvpt.render import _render_stats
 
-    kw = dict(width=size, height=size, spp=spp, max_depth=depth, estimator=estimator)
+    kw = dict(width=size, height=size, spp=spp, max_depth=depth, estimator=estimator, rr_depth=rr_depth)
     if chunk:
         kw["chunk"] = chunk
     scene = jaxvpt.load_scene(ROOT / "scenes" / f"{scene_name}.toml", **kw)
@@ -50,10 +54,69 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk):
     dt = statistics.median(times)
     paths = size * size * spp
     return dict(
-        scene=scene_name, estimator=estimator, size=size, spp=spp, max_depth=depth, chunk=scene.chunk,
+        scene=scene_name, estimator=estimator, size=size, spp=spp, max_depth=depth, chunk=scene.chunk, rr_depth=rr_depth,
         compile_s=compile_s, render_s=dt, mpaths_s=paths / dt / 1e6, ms_per_spp=dt / spp * 1e3,
         peak_rss_mb=rss1 / 1024, rss_growth_mb=(rss1 - rss0) / 1024, device=str(jax.devices()[0]),
     )
+
+
+def run_gradients(size, spp, depth, repeats, checkpoint):
+    """Forward render, forward-mode Jacobian (2 params) and reverse-mode gradient, same settings.
+
+    Peak RSS is this process's (it runs alone): compile plus the largest run.
+    """
+    import equinox as eqx
+    import jax
+    import jax.numpy as jnp
+
+    import jaxvpt
+
+    scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size, spp=spp, max_depth=depth,
+                              checkpoint=checkpoint)
+
+    def img(p, k):
+        s = eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t), scene, (p[0], p[1]))
+        return jaxvpt.render(s, key=k)
+
+    p0 = jnp.array([float(scene.medium.sigma_s), float(scene.medium.sigma_t)], jnp.float32)
+    fns = dict(render=jax.jit(img), jacfwd=jax.jit(jax.jacfwd(img)),
+               grad=jax.jit(jax.grad(lambda p, k: img(p, k).sum())))
+    out = dict(size=size, spp=spp, max_depth=depth, checkpoint=checkpoint)
+    for name, f in fns.items():
+        if checkpoint and name != "grad":
+            continue
+        jax.block_until_ready(f(p0, jax.random.key(0)))
+        times = []
+        for i in range(repeats):
+            t = time.perf_counter()
+            jax.block_until_ready(f(p0, jax.random.key(i + 1)))
+            times.append(time.perf_counter() - t)
+        out[f"{name}_s"] = statistics.median(times)
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    return out
+
+
+def run_fit_to_1pct(size, spp):
+    """Wall time until both coefficients are within 1% of the truth, 5x-too-dense start (LM)."""
+    import jax
+
+    import jaxvpt
+
+    scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size)
+    truth = (float(scene.medium.sigma_s), float(scene.medium.sigma_t))
+    target = jaxvpt.render(scene, key=jax.random.key(2024), spp=1024, max_depth=64, estimator="freeflight+equiangular")
+    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=2, presearch=False)  # compile
+    times = []
+    t0 = time.perf_counter()
+    r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp,
+                   key=jax.random.key(7), callback=lambda info: times.append(time.perf_counter() - t0))
+    ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01 for v in r.value_history]
+    first = ok.index(True) if True in ok else None
+    return dict(size=size, spp=spp, max_depth=r.max_depth, wall_s=r.wall_s, compile_s=r.compile_s,
+                iterations=r.iterations, err_s=r.values["sigma_s"] / truth[0] - 1,
+                err_t=r.values["sigma_t"] / truth[1] - 1,
+                first_1pct_s=None if first is None else times[first] - r.compile_s,
+                settled=bool(first is not None and all(ok[first:])))
 
 
 def run_progressive(scene_name, estimator, size, spp, depth):
@@ -82,13 +145,31 @@ def main():
     ap.add_argument("--out", default=str(HERE / "results"))
     ap.add_argument("--one", nargs=2, metavar=("SCENE", "ESTIMATOR"), help=argparse.SUPPRESS)
     ap.add_argument("--progressive", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--rr", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--grad", type=int, default=-1, help=argparse.SUPPRESS)
+    ap.add_argument("--fit", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--grad-size", type=int, default=64, help="image size of the gradient rows (default 64)")
+    ap.add_argument("--grad-spp", type=int, default=16, help="spp of the gradient rows (default 16)")
+    ap.add_argument("--skip-fit", action="store_true", help="skip the time-to-1%% fit row")
     a = ap.parse_args()
+    if a.grad >= 0:
+        print(json.dumps(run_gradients(a.size, a.spp, a.max_depth, a.repeats, bool(a.grad))))
+        return
+    if a.fit:
+        print(json.dumps(run_fit_to_1pct(a.size, a.spp)))
+        return
     if a.one and a.progressive:
         print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth)))
         return
     if a.one:
-        print(json.dumps(run_one(*a.one, a.size, a.spp, a.max_depth, a.repeats, a.chunk)))
+        print(json.dumps(run_one(*a.one, a.size, a.spp, a.max_depth, a.repeats, a.chunk, a.rr)))
         return
+
+    def sub(*extra):
+        cmd = [sys.executable, __file__, *extra]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
     rows = []
     for sc, est in CONFIGS:
         cmd = [sys.executable, __file__, "--one", sc, est, "--size", str(a.size), "--spp", str(a.spp),
@@ -96,7 +177,7 @@ def main():
         out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
         r = rows[-1]
-        print(f"  {sc:12s} {est:10s} {r['mpaths_s']:.3f} M paths/s", file=sys.stderr)
+        print(f"  {sc:12s} {est:22s} {r['mpaths_s']:.3f} M paths/s", file=sys.stderr)
     ff = {r["scene"]: r for r in rows if r["estimator"] == "freeflight"}
     lines = [
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {rows[0]['device']}; "
@@ -123,6 +204,37 @@ def main():
         f"{pr['mpaths_s'] / ff['cornell_fog']['mpaths_s']:.2f}x the single-program row above "
         f"(compile {pr['compile_s']:.1f} s: one executable per device).",
     ]
+    # Russian roulette at max_depth 64
+    rr_rows = [sub("--one", sc, est, "--rr", str(rr), "--size", str(a.size), "--spp", str(a.spp), "--max-depth", "64",
+                   "--repeats", str(a.repeats), "--chunk", str(a.chunk)) for sc, est, rr in RR_CONFIGS]
+    lines += ["", "Russian roulette, cornell_fog freeflight, max_depth 64 (same image size and spp):", "",
+              "| rr_depth | M paths/s | ms per spp | speed vs no roulette |", "|---|---|---|---|"]
+    for r in rr_rows:
+        lines.append(f"| {r['rr_depth'] or 'off'} | {r['mpaths_s']:.3f} | {r['ms_per_spp']:.1f} | "
+                     f"{r['mpaths_s'] / rr_rows[0]['mpaths_s']:.2f}x |")
+    rows += rr_rows
+    # gradients: forward-mode Jacobian and reverse mode (with and without checkpointing), own processes
+    g = [sub("--grad", str(c), "--size", str(a.grad_size), "--spp", str(a.grad_spp), "--max-depth", str(a.max_depth),
+             "--repeats", str(a.repeats)) for c in (0, 1)]
+    lines += ["", f"Gradients, cornell_fog freeflight, {a.grad_size}x{a.grad_size}, {a.grad_spp} spp, max_depth "
+              f"{a.max_depth} (each in its own process; peak RSS includes compilation):", "",
+              "| what | seconds | vs forward render | peak RSS MB |", "|---|---|---|---|",
+              f"| forward render | {g[0]['render_s']:.3f} | 1.00x | |",
+              f"| Jacobian, 2 params, forward mode (jacfwd) | {g[0]['jacfwd_s']:.3f} | "
+              f"{g[0]['jacfwd_s'] / g[0]['render_s']:.2f}x | {g[0]['peak_rss_mb']:.0f} (whole process) |",
+              f"| reverse-mode grad of the image sum | {g[0]['grad_s']:.3f} | {g[0]['grad_s'] / g[0]['render_s']:.2f}x | "
+              f"{g[0]['peak_rss_mb']:.0f} (whole process) |",
+              f"| reverse-mode grad, checkpoint = true | {g[1]['grad_s']:.3f} | {g[1]['grad_s'] / g[0]['render_s']:.2f}x | "
+              f"{g[1]['peak_rss_mb']:.0f} |"]
+    rows += g
+    if not a.skip_fit:
+        f = sub("--fit", "--size", "64", "--spp", "16")
+        rows.append(f)
+        first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
+        lines += ["", f"Fit, cornell_fog 64x64, LM, {f['spp']} spp, max_depth {f['max_depth']}, start 5x too dense, "
+                  f"target 1024 spp at max_depth 64: final errors sigma_s {f['err_s']:+.1%}, sigma_t {f['err_t']:+.1%}; "
+                  f"{f['iterations']} iterations in {f['wall_s']:.1f} s (+{f['compile_s']:.1f} s compile); both within 1% "
+                  f"first after: {first}; settled there: {'yes' if f['settled'] else 'no'}."]
     table = "\n".join(lines)
     print(table)
     out = Path(a.out)
@@ -135,9 +247,12 @@ def main():
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.4))
-    labels = [f"{r['scene']}\n{r['estimator']}" + ("\nall cores" if "devices" in r else "") for r in rows]
-    ax.bar(labels, [r["mpaths_s"] for r in rows], color=["#4477aa", "#66ccee", "#228833", "#ccbb44", "#aa3377"])
+    fig, ax = plt.subplots(figsize=(9, 3.6))
+    bars = [r for r in rows if "mpaths_s" in r and not r.get("rr_depth") and r.get("max_depth", a.max_depth) == a.max_depth]
+    labels = [r["scene"] + "\n" + r["estimator"].replace("+", "+\n") + ("\nall cores" if "devices" in r else "")
+              for r in bars]
+    ax.bar(labels, [r["mpaths_s"] for r in bars], color="#4477aa")
+    ax.tick_params(axis="x", labelsize=6)
     ax.set_ylabel("M paths / s")
     ax.set_title(f"forward render, {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}")
     fig.tight_layout()

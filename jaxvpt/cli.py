@@ -7,6 +7,8 @@ import os
 import sys
 from pathlib import Path
 
+from .fit import SOLVERS
+
 
 def use_all_cpu_cores() -> None:
     """Expose each CPU core as a JAX CPU device (before JAX's backends start).
@@ -139,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
     f.add_argument("--spp", type=int, help="samples per pixel per render (default 16)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
-    f.add_argument("--solver", choices=("lm", "gn", "bfgs"), default="lm")
+    f.add_argument("--solver", choices=SOLVERS, default="lm")
     f.add_argument("--restarts", type=int, default=0, help="extra solves with fresh keys (spread = MC error)")
     f.add_argument("--max-steps", type=int, default=64)
     f.add_argument("--seed", type=int, default=1, help="the fit's random seed (default 1)")

@@ -3,7 +3,8 @@
 The residual is ``(render(scene(theta), key) - target) * mask / scale`` per
 pixel and channel; optimistix minimises its sum of squares with
 Levenberg-Marquardt (default), Gauss-Newton (both with a forward-mode
-Jacobian: two parameters, two tangents) or BFGS on the L2 loss.
+Jacobian: two parameters, two tangents), BFGS on the L2 loss, or (as a
+first-order baseline) optax's Adam through ``optx.OptaxMinimiser``.
 
 Parameterisation (unconstrained ``theta``, values reported in scene units):
 
@@ -45,7 +46,8 @@ import optimistix as optx
 from .render import render
 
 PARAMS = ("sigma_s", "sigma_t")
-SOLVERS = ("lm", "gn", "bfgs")
+SOLVERS = ("lm", "gn", "bfgs", "adam")
+ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of experiments/fit_fog.py)
 # Defaults chosen from the depth-truncation measurement in the README.
 FIT_DEFAULTS = dict(spp=16, max_depth=24)
 ALBEDO_CLIP = 1e-3  # init albedos are clipped into [ALBEDO_CLIP, 1 - ALBEDO_CLIP]
@@ -200,12 +202,31 @@ def _image(sigma, scene, keys, proposal):
     return _render_at(sigma, scene, keys[0], proposal)
 
 
+JACOBIAN_BLUR = 2  # box-filter radius (pixels) applied to the Jacobian images
+
+
+def _box_blur(img, r: int):
+    """Normalised box filter of radius r over the two image axes (linear in img)."""
+    if r <= 0:
+        return img
+    ones = jnp.ones(img.shape[:2] + (1,), img.dtype)
+    win = (2 * r + 1, 2 * r + 1, 1)
+
+    def box(x):
+        return jax.lax.reduce_window(x, 0.0, jax.lax.add, win, (1, 1, 1), "SAME")
+
+    return box(img) / box(ones)
+
+
 @_image.defjvp
 def _image_jvp(primals, tangents):
     sigma, scene, keys, proposal = primals
     value = _render_at(sigma, scene, keys[0], proposal)
     _, d = jax.jvp(lambda s: _render_at(s, scene, keys[1], proposal), (sigma,), (tangents[0],))
-    return value, d
+    # dI/dsigma is smooth across the image (sigma is global); blurring it removes most of its
+    # Monte Carlo noise, which would otherwise inflate J^T J and shrink every Gauss-Newton step.
+    # Any Jacobian independent of keys[0] keeps J^T r = 0 unbiased at the truth.
+    return value, _box_blur(d, JACOBIAN_BLUR)
 
 
 def _residual_sigma(sigma, problem: _Problem, keys, proposal):
@@ -266,20 +287,45 @@ def _weights(sd, mask, t_mean):
     return (mask / np.sqrt(sd**2 + (NOISE_FLOOR * t_mean) ** 2)).astype(np.float32)
 
 
-class DampedGaussNewton(optx.AbstractGaussNewton):
-    """Gauss-Newton with a backtracking Armijo line search and an SVD solve.
+class ClippedNewtonDescent(optx.AbstractDescent):
+    """The Gauss-Newton (SVD, minimum-norm) step, shortened to at most ``max_step``
+    in every coordinate of theta (log sigma_t, logit albedo): a trust region
+    that needs no loss comparison."""
 
-    The undamped step of ``optx.GaussNewton`` can leap to log sigma_t = -36
-    from a 5x-off start (measured); backtracking keeps the iteration in the
-    region where the linearisation holds, and the SVD (minimum-norm) solve
-    survives a rank-deficient Jacobian (a parameter the image ignores).
+    max_step: float = 0.5
+    inner: optx.NewtonDescent = optx.NewtonDescent(linear_solver=lx.SVD())
+
+    def init(self, y, f_info_struct):
+        return self.inner.init(y, f_info_struct)
+
+    def query(self, y, f_info, state):
+        state = self.inner.query(y, f_info, state)
+        size = jnp.max(jnp.abs(state.newton))
+        scale = jnp.minimum(1.0, self.max_step / jnp.maximum(size, 1e-30))
+        return eqx.tree_at(lambda s: s.newton, state, state.newton * scale)
+
+    def step(self, step_size, state):
+        return self.inner.step(step_size, state)
+
+
+class UnbiasedGaussNewton(optx.AbstractGaussNewton):
+    """Gauss-Newton that takes every (clipped) step: no line search, no trust-region test.
+
+    With Monte Carlo noise the fixed-key loss is ``|mean - target|^2 +
+    variance(sigma)``, and its minimum is not the truth (measured: sigma_t
+    1.3-1.4x too high at 32x32, 16 spp).  Any solver that accepts or rejects
+    steps by that loss (Levenberg-Marquardt, Armijo, BFGS) stops near that
+    minimum.  The Gauss-Newton equations ``J^T r = 0`` with the Jacobian from
+    an independent key are unbiased for the mean image, so iterating their
+    step to its fixed point removes the variance term's pull.  Steps are
+    clipped (:class:`ClippedNewtonDescent`) so a far start cannot leap.
     """
 
     rtol: float
     atol: float
     norm: Callable = optx.max_norm
-    descent: optx.AbstractDescent = optx.NewtonDescent(linear_solver=lx.SVD())
-    search: optx.AbstractSearch = optx.BacktrackingArmijo()
+    descent: optx.AbstractDescent = ClippedNewtonDescent()
+    search: optx.AbstractSearch = optx.LearningRate(1.0)
     verbose: Callable = lambda **kw: None  # noqa: E731
 
 
@@ -287,9 +333,13 @@ def _make_solver(name, rtol, atol):
     if name == "lm":
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
     if name == "gn":
-        return DampedGaussNewton(rtol=rtol, atol=atol)
+        return UnbiasedGaussNewton(rtol=rtol, atol=atol)
     if name == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
+    if name == "adam":  # first-order baseline (what Mitsuba-style inverse rendering uses)
+        import optax
+
+        return optx.OptaxMinimiser(optax.adam(ADAM_LR), rtol=rtol, atol=atol)
     raise FitError(f"solver = {name!r}: expected one of {SOLVERS}")
 
 
@@ -447,15 +497,21 @@ def fit(
         fixed=jnp.asarray([ss0, st0], dtype), params=params,
     )
     opt = _make_solver(solver, rtol, atol)
-    minimiser = solver == "bfgs"
+    minimiser = solver in ("bfgs", "adam")
     fn = _loss if minimiser else _residual_aux
     tags = frozenset()
-    options: dict = {}
     step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
 
     def solve_once(theta0, solve_key, proposal, solve_index, history, best):
+        if solver == "adam":  # optax mixes Python floats and int32 step counts
+            with jax.numpy_dtype_promotion("standard"):
+                return _solve_once(theta0, solve_key, proposal, solve_index, history, best)
+        return _solve_once(theta0, solve_key, proposal, solve_index, history, best)
+
+    def _solve_once(theta0, solve_key, proposal, solve_index, history, best):
         args = (problem, jax.random.split(solve_key), jnp.asarray(proposal, dtype))
         y = jnp.asarray(theta0, dtype)
+        options: dict = {}
         f_struct, aux_struct = jax.eval_shape(lambda: fn(y, args))
         state = opt.init(fn, y, args, options, f_struct, aux_struct, tags)
         done, result = False, optx.RESULTS.successful
@@ -463,7 +519,10 @@ def fit(
         while steps < max_steps:
             y, state, _ = step(opt, fn, y, args, options, state, tags)
             steps += 1
-            loss = float(state.f_info.f if minimiser else 0.5 * jnp.sum(state.f_info.residual**2))
+            if solver == "adam":
+                loss = float(state.f)  # the loss at the step's input point
+            else:
+                loss = float(state.f_info.f if minimiser else 0.5 * jnp.sum(state.f_info.residual**2))
             ss, st = (float(v) for v in from_theta(params, y, problem.fixed[0], problem.fixed[1]))
             vals = {"sigma_s": ss, "sigma_t": st}
             if steps > 1:  # step 1 only evaluates the start

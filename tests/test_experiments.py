@@ -27,6 +27,24 @@ def test_accuracy_vs_time_smoke(tmp_path):
     for f in ("accuracy_vs_time.md", "accuracy_vs_time.png", "depth_bias.png"):
         assert (tmp_path / f).stat().st_size > 0
     assert list((tmp_path / "reference").glob("thin_4x4_*.exr"))
+    assert res["scenes"]["thin"]["reference_wall_s"] is not None
     # a second run reuses the cached reference
-    avt.main(argv)
-    assert json.loads((tmp_path / "accuracy_vs_time.json").read_text())["scenes"]["thin"]["reference_wall_s"] is None
+    assert avt.reference("thin", avt.parse_args(argv))[2] is None
+
+
+def test_notebook_runs_at_a_tiny_size(tmp_path):
+    """experiments/fit_fog.ipynb executes top to bottom (parameters cell replaced)."""
+    import nbclient
+    import nbformat
+
+    nb = nbformat.read(ROOT / "experiments" / "fit_fog.ipynb", as_version=4)
+    params = [c for c in nb.cells if c.cell_type == "code"][0]
+    assert "SIZE" in params.source
+    params.source = "SIZE = 8\nTARGET_SPP = 16\nFIT_SPP = 2\nRESTARTS = 0"
+    for c in nb.cells:  # run from a temporary copy of experiments/
+        if c.cell_type == "code":
+            c.source = c.source.replace('"../scenes/', f'"{ROOT}/scenes/')
+    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    assert (tmp_path / "fit_convergence.png").stat().st_size > 0
+    outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
+    assert "sigma_s" in outputs and "sigma_t" in outputs

@@ -80,7 +80,7 @@ def test_fit_result_is_complete_and_json(fitted, tmp_path):
     assert "sigma_t" in r.table()
 
 
-@pytest.mark.parametrize("solver", ["gn", "bfgs"])
+@pytest.mark.parametrize("solver", ["lm", "bfgs"])
 def test_other_solvers_decrease_the_objective(scene, target, solver):
     """Same key, same deterministic objective: each solver ends below where it started."""
     init = {"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}
@@ -89,6 +89,21 @@ def test_other_solvers_decrease_the_objective(scene, target, solver):
     assert r.iterations > 0 and all(math.isfinite(v) for v in list(r.values.values()) + list(r.stderr.values()))
     assert r.loss_history[-1] < r.loss_history[0]
     assert min(r.loss_history) == r.loss_history[-1] or solver == "bfgs"
+
+
+@pytest.mark.parametrize("solver", ["gn", "adam"])
+def test_gn_and_adam_run_and_report(scene, target, solver):
+    """gn (unbiased clipped Gauss-Newton) and the Adam baseline run and give finite, complete results.
+
+    Neither minimises the fixed-key loss (gn solves the unbiased normal equations, Adam
+    takes fixed-size steps), so no loss decrease is asserted; recovery is measured in
+    experiments/fit_fog.py.
+    """
+    r = F.fit(scene, target, init={"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}, spp=16, max_depth=DEPTH,
+              key=jax.random.key(1), solver=solver, presearch=False, max_steps=8)
+    assert r.iterations > 0 and r.solver == solver
+    assert all(math.isfinite(v) for v in list(r.values.values()) + list(r.stderr.values()))
+    assert len(r.loss_history) == r.iterations and all(math.isfinite(v) for v in r.loss_history)
 
 
 def test_fit_one_parameter(scene, target):
@@ -161,7 +176,7 @@ def test_bad_arguments_get_clear_errors(scene, target):
     with pytest.raises(F.FitError, match="params"):
         F.fit(scene, target, params=("albedo",))
     with pytest.raises(F.FitError, match="solver"):
-        F.fit(scene, target, solver="adam")
+        F.fit(scene, target, solver="newton")
     with pytest.raises(F.FitError, match="no \\[medium\\]"):
         F.fit(load("nofog", width=SIZE, height=SIZE), target)
     with pytest.raises(F.FitError, match="mask"):

@@ -1,0 +1,269 @@
+"""jaxvpt side by side with Mitsuba 3 on the same foggy Cornell box.
+
+    pip install -e '.[mitsuba]'      # the optional extra (Mitsuba 3 and Dr.Jit)
+    python experiments/compare_mitsuba.py                 # 64x64, 256 spp, max_depth 8
+    python experiments/compare_mitsuba.py --size 32 --spp 64 --scene thin
+
+Builds the jaxvpt scene in Mitsuba (``volpath``): walls and blocks two-sided
+diffuse, the light a one-sided ``area`` emitter on a black rectangle, the fog
+a ``homogeneous`` isotropic medium attached as interior and exterior of every
+shape and as the sensor's medium, bounded by a null-BSDF box around the fog
+region (0.5 units outside the walls, so that its faces never coincide with a
+wall).  jaxvpt's max_depth D (scattering events) is Mitsuba's max_depth D + 1;
+Russian roulette is off in both.  Renders both at equal settings in the same
+run and reports:
+
+(a) the per-pixel z-test of the two images (Mitsuba's per-pixel standard
+    error from ``--mi-passes`` independent passes);
+(b) paths/s of each (compile/JIT warm-up excluded: each is timed on its
+    second render) and the relative RMSE of each at equal time against a
+    high-spp jaxvpt reference (``freeflight+equiangular``).
+
+Mitsuba's ``llvm_ad_rgb`` variant needs a libLLVM newer than Debian's LLVM 15.
+Dr.Jit takes one from ``DRJIT_LIBLLVM_PATH``; if that is unset this script
+looks for the one the Rust toolchain ships (``~/.rustup/.../libLLVM*.so``).
+If none loads it falls back to ``scalar_rgb`` and says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import math
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(ROOT))
+
+
+def libllvm_candidates():
+    """DRJIT_LIBLLVM_PATH if set, else the libLLVMs the Rust toolchains ship, else Dr.Jit's default."""
+    if os.environ.get("DRJIT_LIBLLVM_PATH"):
+        return [os.environ["DRJIT_LIBLLVM_PATH"]]
+    found = glob.glob(os.path.expanduser("~/.rustup/toolchains/*/lib/libLLVM*.so*"))
+    return sorted(found, key=lambda f: (".so." not in f, f)) + [None]
+
+
+PROBE = """
+import mitsuba as mi
+mi.set_variant("llvm_ad_rgb")
+d = mi.cornell_box()
+d["integrator"] = {"type": "volpath"}
+d["sensor"]["film"]["width"] = d["sensor"]["film"]["height"] = 8
+mi.render(mi.load_dict(d), spp=1)
+"""
+
+
+def pick_variant(want):
+    """Set Mitsuba's variant; llvm_ad_rgb only if a probe render in a child process works
+    (a too-old libLLVM aborts the process, which no try/except can catch)."""
+    import subprocess
+
+    note = None
+    if want == "llvm_ad_rgb":
+        errors = []
+        for lib in libllvm_candidates():
+            env = dict(os.environ, **({"DRJIT_LIBLLVM_PATH": lib} if lib else {}))
+            r = subprocess.run([sys.executable, "-c", PROBE], env=env, capture_output=True, text=True, timeout=300)
+            if r.returncode == 0:
+                if lib:
+                    os.environ["DRJIT_LIBLLVM_PATH"] = lib  # before Dr.Jit is imported
+                break
+            errors.append(f"{lib or 'default libLLVM'}: {(r.stderr.strip().splitlines() or ['no output'])[0][:100]}")
+        else:
+            note = "llvm_ad_rgb unavailable (" + "; ".join(errors) + "); fell back to scalar_rgb"
+            want = "scalar_rgb"
+    import mitsuba as mi
+
+    mi.set_variant(want)
+    return mi, want, note
+
+
+def _frame(mi, corner, e1, e2):
+    """Transform taking Mitsuba's rectangle ([-1, 1]^2, normal +z) onto corner + u e1 + v e2."""
+    c = np.asarray(corner, np.float64) + 0.5 * (np.asarray(e1) + np.asarray(e2))
+    n = np.cross(e1, e2)
+    n = n / np.linalg.norm(n)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = 0.5 * np.asarray(e1), 0.5 * np.asarray(e2), n, c
+    return mi.ScalarTransform4f(m.tolist())
+
+
+def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
+    """The jaxvpt Scene (values read back from its leaves) as a Mitsuba scene dict."""
+    med = scene.medium
+    q, b, lt, cam = scene.quads, scene.boxes, scene.lights, scene.camera
+    d = {"type": "scene"}
+    medium_ref = None
+    if med is not None:
+        st, ss = float(med.sigma_t), float(med.sigma_s)
+        d["fog"] = {"type": "homogeneous", "sigma_t": st, "albedo": {"type": "rgb", "value": [ss / st if st > 0 else 0.0] * 3},
+                    "phase": {"type": "isotropic"}, "scale": 1.0}
+        medium_ref = {"type": "ref", "id": "fog"}
+        lo, hi = np.asarray(med.bounds.lo, np.float64) - pad, np.asarray(med.bounds.hi, np.float64) + pad
+        m = np.eye(4)
+        m[:3, :3] = np.diag(0.5 * (hi - lo))
+        m[:3, 3] = 0.5 * (hi + lo)
+        d["fog_boundary"] = {"type": "cube", "to_world": mi.ScalarTransform4f(m.tolist()), "bsdf": {"type": "null"},
+                             "interior": medium_ref}
+
+    def media(shape):
+        if medium_ref is not None:
+            shape["interior"] = medium_ref
+            shape["exterior"] = medium_ref
+        return shape
+
+    def diffuse(rgb):
+        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [float(x) for x in rgb]}}}
+
+    for i in range(q.count):
+        d[f"quad{i}"] = media({"type": "rectangle", "to_world": _frame(mi, q.corner[i], q.edge1[i], q.edge2[i]),
+                               "bsdf": diffuse(q.albedo[i])})
+    for j in range(b.count):
+        c, s, yaw = np.asarray(b.center[j], np.float64), np.asarray(b.size[j], np.float64), float(b.yaw[j])
+        # jaxvpt's local->world: x = u cos - w sin, z = u sin + w cos (a rotation by -yaw about +y)
+        T = mi.ScalarTransform4f().translate(c.tolist()) @ mi.ScalarTransform4f().rotate([0, 1, 0], -math.degrees(yaw)) \
+            @ mi.ScalarTransform4f().scale((0.5 * s).tolist())
+        d[f"box{j}"] = media({"type": "cube", "to_world": T, "bsdf": diffuse(b.albedo[j])})
+    for k in range(lt.count):
+        d[f"light{k}"] = media({"type": "rectangle", "to_world": _frame(mi, lt.corner[k], lt.edge1[k], lt.edge2[k]),
+                                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}},
+                                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [float(x) for x in lt.radiance[k]]}}})
+    sensor = {
+        "type": "perspective", "fov": float(cam.fov), "fov_axis": "y",
+        "to_world": mi.ScalarTransform4f().look_at(origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.look_at],
+                                                   up=[float(x) for x in cam.up]),
+        "sampler": {"type": "independent", "sample_count": spp},
+        "film": {"type": "hdrfilm", "width": scene.width, "height": scene.height, "rfilter": {"type": "box"},
+                 "pixel_format": "rgb"},
+    }
+    if medium_ref is not None:
+        sensor["medium"] = medium_ref
+    d["sensor"] = sensor
+    d["integrator"] = {"type": "volpath" if med is not None else "path", "max_depth": max_depth + 1,
+                       "rr_depth": max_depth + 100}
+    return d
+
+
+def mitsuba_render(mi, scene_dict, spp, seed):
+    s = mi.load_dict(scene_dict)
+    t = time.perf_counter()
+    img = np.asarray(mi.render(s, spp=spp, seed=seed), np.float64)[..., :3]
+    return img, time.perf_counter() - t
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scene", default="cornell_fog")
+    p.add_argument("--size", type=int, default=64)
+    p.add_argument("--spp", type=int, default=256)
+    p.add_argument("--max-depth", type=int, default=8)
+    p.add_argument("--mi-passes", type=int, default=8, help="independent Mitsuba passes (for its per-pixel stderr)")
+    p.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb (falls back to scalar_rgb) or scalar_rgb")
+    p.add_argument("--estimator", default="freeflight+equiangular", help="jaxvpt estimator")
+    p.add_argument("--ref-spp", type=int, default=4096)
+    p.add_argument("--out", type=Path, default=HERE / "results")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    try:
+        mi, variant, note = pick_variant(args.variant)
+    except ImportError:
+        sys.exit("compare_mitsuba.py needs Mitsuba 3: pip install -e '.[mitsuba]'")
+    import jax
+
+    import jaxvpt
+    from jaxvpt import io
+    from jaxvpt.render import _render_stats
+
+    kw = dict(width=args.size, height=args.size, max_depth=args.max_depth)
+    scene = jaxvpt.load_scene(ROOT / "scenes" / f"{args.scene}.toml", spp=args.spp, estimator=args.estimator, **kw)
+    paths = args.size * args.size * args.spp
+
+    # jaxvpt: compile, then time a render with another key
+    _render_stats(scene, jax.random.key(0)).mean.block_until_ready()
+    t = time.perf_counter()
+    jr = _render_stats(scene, jax.random.key(1))
+    jm, jse = np.asarray(jr.mean, np.float64), np.asarray(jr.stderr, np.float64)
+    t_j = time.perf_counter() - t
+
+    # Mitsuba: passes of spp / passes each (first one warms the JIT), per-pixel stderr from the passes
+    d = mitsuba_scene(mi, scene, args.spp // args.mi_passes, args.max_depth)
+    per = args.spp // args.mi_passes
+    mitsuba_render(mi, d, per, seed=999)  # warm-up (kernel compilation)
+    imgs, times = [], []
+    for i in range(args.mi_passes):
+        img, dt = mitsuba_render(mi, d, per, seed=i)
+        imgs.append(img)
+        times.append(dt)
+    mm = np.mean(imgs, axis=0)
+    mse_ = np.std(imgs, axis=0, ddof=1) / np.sqrt(len(imgs))
+    t_m = sum(times)
+
+    se = np.sqrt(jse**2 + mse_**2)
+    ok = se > 0
+    z = (jm[ok] - mm[ok]) / se[ok]
+    from scipy import special
+
+    p = special.erfc(np.abs(z) / np.sqrt(2))
+    n = int(ok.sum())
+    sidak = 1 - (1 - 1e-3) ** (1 / max(n, 1))
+
+    # equal-time error against a converged jaxvpt reference
+    ref_scene = jaxvpt.load_scene(ROOT / "scenes" / f"{args.scene}.toml", spp=args.ref_spp,
+                                  estimator="freeflight+equiangular", **kw)
+    ref = jaxvpt.render_progressive(ref_scene, key=jax.random.key(4242), progress=True)
+    rm, rvar = np.asarray(ref.mean, np.float64), float(np.mean(np.asarray(ref.stderr, np.float64) ** 2))
+
+    def rel_rmse(img):
+        return float(np.sqrt(max(np.mean((img - rm) ** 2) - rvar, 0.0)) / rm.mean())
+
+    e_j, e_m = rel_rmse(jm), rel_rmse(mm)
+    # at equal time T: error scales as 1/sqrt(time) (variance-dominated at this spp)
+    eff_j, eff_m = 1 / (e_j**2 * t_j), 1 / (e_m**2 * t_m)
+    rows = [
+        ("renderer", "jaxvpt " + args.estimator, f"Mitsuba 3 {variant} volpath"),
+        ("paths/s (M)", f"{paths / t_j / 1e6:.3f}", f"{paths / t_m / 1e6:.3f}"),
+        ("render time (s)", f"{t_j:.2f}", f"{t_m:.2f}"),
+        ("relative RMSE at this spp", f"{e_j:.4f}", f"{e_m:.4f}"),
+        ("relative RMSE at equal time (jaxvpt's time)", f"{e_j:.4f}", f"{e_m * math.sqrt(t_m / t_j):.4f}"),
+        ("efficiency 1/(MSE t), relative", f"{eff_j / eff_m:.2f}", "1.00"),
+    ]
+    md = [f"# jaxvpt vs Mitsuba 3: {args.scene}, {args.size}x{args.size}, {args.spp} spp, max_depth {args.max_depth}", ""]
+    if note:
+        md += [f"Note: {note}.", ""]
+    md += ["| | " + rows[0][1] + " | " + rows[0][2] + " |", "|---|---|---|"]
+    md += [f"| {a} | {b} | {c} |" for a, b, c in rows[1:]]
+    md += ["", f"Per-pixel z-test over {n} pixel channels: worst |z| = {np.abs(z).max():.2f}, "
+           f"min p = {p.min():.2e} (Sidak threshold {sidak:.2e} at familywise 1e-3): "
+           f"{'AGREE' if p.min() >= sidak else 'DISAGREE'}; mean z = {z.mean():+.3f}.",
+           f"Image means: jaxvpt {jm.mean():.5f}, Mitsuba {mm.mean():.5f}, reference {rm.mean():.5f}.",
+           f"Machine: {os.cpu_count()} CPU threads; jax {jax.__version__}, mitsuba {mi.__version__}."]
+    text = "\n".join(md) + "\n"
+    print(text)
+    args.out.mkdir(parents=True, exist_ok=True)
+    stem = f"compare_mitsuba_{args.scene}"
+    with io.atomic_path(args.out / f"{stem}.md") as f:
+        Path(f).write_text(text)
+    io.write_json(args.out / f"{stem}.json", dict(variant=variant, note=note, paths=paths, jaxvpt_s=t_j, mitsuba_s=t_m,
+                                                  rel_rmse_jaxvpt=e_j, rel_rmse_mitsuba=e_m, worst_abs_z=float(np.abs(z).max()),
+                                                  min_p=float(p.min()), sidak=sidak, mean_z=float(z.mean()),
+                                                  size=args.size, spp=args.spp, max_depth=args.max_depth,
+                                                  estimator=args.estimator))
+    try:
+        io.write_png(args.out / f"{stem}.png", np.concatenate([jm, mm], axis=1))
+    except Exception:  # pragma: no cover - preview only
+        pass
+
+
+if __name__ == "__main__":
+    main()

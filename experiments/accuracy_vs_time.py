@@ -73,6 +73,7 @@ def parse_args(argv=None):
     p.add_argument("--repeats-small", type=int, default=8, help="1-spp renders per configuration")
     p.add_argument("--out", type=Path, default=HERE / "results")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--report-only", action="store_true", help="redraw tables and plots from --out's JSON")
     a = p.parse_args(argv)
     a.depths = [int(x) for x in a.depths.split(",")]
     a.scenes = a.scenes.split(",")
@@ -257,6 +258,21 @@ def efficiency_table(results, depth):
     return "\n".join(lines)
 
 
+def equal_time_table(results, budget):
+    """Markdown: best relative RMSE each estimator reaches within ``budget`` seconds (any spp and
+    max_depth: the Pareto front), and the MSE ratio freeflight / estimator (efficiency at equal time)."""
+    ests = results["config"]["estimators"]
+    lines = ["| scene | " + " | ".join(ests) + " |", "|---|" + "---|" * len(ests)]
+    for name, entry in results["scenes"].items():
+        best = {}
+        for e in ests:
+            errs = [r["rel_rmse"] for r in entry["runs"] if r["estimator"] == e and 0 < r["rel_rmse"] and r["seconds"] <= budget]
+            best[e] = min(errs) if errs else float("nan")
+        base = best.get("freeflight", float("nan"))
+        lines.append(f"| {name} | " + " | ".join(f"{best[e]:.3f} ({(base / best[e]) ** 2:.1f}x)" for e in ests) + " |")
+    return "\n".join(lines)
+
+
 def error_table(results, spp=64, depth=8):
     ests = results["config"]["estimators"]
     lines = [f"| scene | " + " | ".join(f"{e}: rel. RMSE / time" for e in ests) + " |",
@@ -283,7 +299,15 @@ def write_report(results, out: Path):
         f"# Accuracy vs time ({cfg['size']}x{cfg['size']}, reference {cfg['ref_spp']} spp at max_depth "
         f"{cfg['ref_depth']})", "",
         f"Machine: {results['machine']['platform']}, {results['machine']['device']}, jax {results['machine']['jax']}.", "",
+        "## Equal time: best relative RMSE within the budget (MSE ratio freeflight / estimator)", "",
+        "Over every spp and max_depth measured (the estimator's Pareto front); bias from depth truncation included.", "",
+    ]
+    for budget in (0.1, 1.0):
+        md += [f"Budget {budget} s:", "", equal_time_table(results, budget), ""]
+    md += [
         "## Efficiency 1 / (variance x time) relative to freeflight, same max_depth", "",
+        "Variance per path pooled over all paths of a configuration (pixels that see the light directly "
+        "excluded). Heavy tails (rare very bright paths) make this figure unsteady: compare depth 8 with 64.", "",
         "Variance per path pooled over all paths of a configuration; pixels that see the light directly excluded.", "",
     ]
     for d in sorted({8, max(cfg["depths"])} & set(cfg["depths"])):
@@ -355,10 +379,13 @@ def plot(results, out: Path):
 
 def main(argv=None):
     args = parse_args(argv)
-    t = time.perf_counter()
-    results = run(args)
-    results["wall_s"] = time.perf_counter() - t
-    io.write_json(args.out / "accuracy_vs_time.json", results)
+    if args.report_only:
+        results = json.loads((args.out / "accuracy_vs_time.json").read_text())
+    else:
+        t = time.perf_counter()
+        results = run(args)
+        results["wall_s"] = time.perf_counter() - t
+        io.write_json(args.out / "accuracy_vs_time.json", results)
     print(write_report(results, args.out))
     plot(results, args.out)
     print(f"wrote {args.out}/accuracy_vs_time.{{json,md,png}} and depth_bias.png in {results['wall_s']:.0f} s")

@@ -85,6 +85,9 @@ def run_gradients(size, spp, depth, repeats, checkpoint):
     for name, f in fns.items():
         if checkpoint and name != "grad":
             continue
+        compiled = f.lower(p0, jax.random.key(0)).compile()
+        mem = compiled.memory_analysis()
+        out[f"{name}_temp_mb"] = (mem.temp_size_in_bytes / 2**20) if mem is not None else None
         jax.block_until_ready(f(p0, jax.random.key(0)))
         times = []
         for i in range(repeats):
@@ -96,7 +99,7 @@ def run_gradients(size, spp, depth, repeats, checkpoint):
     return out
 
 
-def run_fit_to_1pct(size, spp):
+def run_fit_to_1pct(size, spp, solver):
     """Wall time until both coefficients are within 1% of the truth, 5x-too-dense start (LM)."""
     import jax
 
@@ -105,14 +108,14 @@ def run_fit_to_1pct(size, spp):
     scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size)
     truth = (float(scene.medium.sigma_s), float(scene.medium.sigma_t))
     target = jaxvpt.render(scene, key=jax.random.key(2024), spp=1024, max_depth=64, estimator="freeflight+equiangular")
-    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=2, presearch=False)  # compile
+    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=2, presearch=False, solver=solver)  # compile
     times = []
     t0 = time.perf_counter()
-    r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp,
+    r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp, solver=solver,
                    key=jax.random.key(7), callback=lambda info: times.append(time.perf_counter() - t0))
     ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01 for v in r.value_history]
     first = ok.index(True) if True in ok else None
-    return dict(size=size, spp=spp, max_depth=r.max_depth, wall_s=r.wall_s, compile_s=r.compile_s,
+    return dict(size=size, spp=spp, solver=solver, max_depth=r.max_depth, wall_s=r.wall_s, compile_s=r.compile_s,
                 iterations=r.iterations, err_s=r.values["sigma_s"] / truth[0] - 1,
                 err_t=r.values["sigma_t"] / truth[1] - 1,
                 first_1pct_s=None if first is None else times[first] - r.compile_s,
@@ -147,7 +150,7 @@ def main():
     ap.add_argument("--progressive", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--rr", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--grad", type=int, default=-1, help=argparse.SUPPRESS)
-    ap.add_argument("--fit", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--fit", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--grad-size", type=int, default=64, help="image size of the gradient rows (default 64)")
     ap.add_argument("--grad-spp", type=int, default=16, help="spp of the gradient rows (default 16)")
     ap.add_argument("--skip-fit", action="store_true", help="skip the time-to-1%% fit row")
@@ -156,7 +159,7 @@ def main():
         print(json.dumps(run_gradients(a.size, a.spp, a.max_depth, a.repeats, bool(a.grad))))
         return
     if a.fit:
-        print(json.dumps(run_fit_to_1pct(a.size, a.spp)))
+        print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit)))
         return
     if a.one and a.progressive:
         print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth)))
@@ -218,23 +221,28 @@ def main():
              "--repeats", str(a.repeats)) for c in (0, 1)]
     lines += ["", f"Gradients, cornell_fog freeflight, {a.grad_size}x{a.grad_size}, {a.grad_spp} spp, max_depth "
               f"{a.max_depth} (each in its own process; peak RSS includes compilation):", "",
-              "| what | seconds | vs forward render | peak RSS MB |", "|---|---|---|---|",
-              f"| forward render | {g[0]['render_s']:.3f} | 1.00x | |",
+              "| what | seconds | vs forward render | XLA temp buffers MB |", "|---|---|---|---|",
+              f"| forward render | {g[0]['render_s']:.3f} | 1.00x | {g[0]['render_temp_mb']:.1f} |",
               f"| Jacobian, 2 params, forward mode (jacfwd) | {g[0]['jacfwd_s']:.3f} | "
-              f"{g[0]['jacfwd_s'] / g[0]['render_s']:.2f}x | {g[0]['peak_rss_mb']:.0f} (whole process) |",
+              f"{g[0]['jacfwd_s'] / g[0]['render_s']:.2f}x | {g[0]['jacfwd_temp_mb']:.1f} |",
               f"| reverse-mode grad of the image sum | {g[0]['grad_s']:.3f} | {g[0]['grad_s'] / g[0]['render_s']:.2f}x | "
-              f"{g[0]['peak_rss_mb']:.0f} (whole process) |",
+              f"{g[0]['grad_temp_mb']:.1f} |",
               f"| reverse-mode grad, checkpoint = true | {g[1]['grad_s']:.3f} | {g[1]['grad_s'] / g[0]['render_s']:.2f}x | "
-              f"{g[1]['peak_rss_mb']:.0f} |"]
+              f"{g[1]['grad_temp_mb']:.1f} |",
+              "", f"Peak RSS of the two processes (compilation included): {g[0]['peak_rss_mb']:.0f} and "
+              f"{g[1]['peak_rss_mb']:.0f} MB."]
     rows += g
     if not a.skip_fit:
-        f = sub("--fit", "--size", "64", "--spp", "16")
-        rows.append(f)
-        first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
-        lines += ["", f"Fit, cornell_fog 64x64, LM, {f['spp']} spp, max_depth {f['max_depth']}, start 5x too dense, "
-                  f"target 1024 spp at max_depth 64: final errors sigma_s {f['err_s']:+.1%}, sigma_t {f['err_t']:+.1%}; "
-                  f"{f['iterations']} iterations in {f['wall_s']:.1f} s (+{f['compile_s']:.1f} s compile); both within 1% "
-                  f"first after: {first}; settled there: {'yes' if f['settled'] else 'no'}."]
+        lines += ["", "Fit of cornell_fog at 64x64 from a start 5x too dense (both coefficients), 16 spp per render, "
+                  "target 1024 spp at max_depth 64, one key:", "",
+                  "| solver | sigma_s error | sigma_t error | iterations | wall s | compile s | first within 1% | settled |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for solver in ("lm", "gn"):
+            f = sub("--fit", solver, "--size", "64", "--spp", "16")
+            rows.append(f)
+            first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
+            lines.append(f"| {solver} | {f['err_s']:+.1%} | {f['err_t']:+.1%} | {f['iterations']} | {f['wall_s']:.1f} | "
+                         f"{f['compile_s']:.1f} | {first} | {'yes' if f['settled'] else 'no'} |")
     table = "\n".join(lines)
     print(table)
     out = Path(a.out)

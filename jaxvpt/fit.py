@@ -325,7 +325,9 @@ class UnbiasedGaussNewton(optx.AbstractGaussNewton):
     atol: float
     norm: Callable = optx.max_norm
     descent: optx.AbstractDescent = ClippedNewtonDescent()
-    search: optx.AbstractSearch = optx.LearningRate(1.0)
+    # a factory: LearningRate holds an array, and an array made at import would start
+    # JAX's backend before the CLI can expose every CPU core as a device
+    search: optx.AbstractSearch = eqx.field(default_factory=lambda: optx.LearningRate(1.0))
     verbose: Callable = lambda **kw: None  # noqa: E731
 
 

@@ -88,3 +88,15 @@ def test_cli_rejects_bad_output_and_args(tmp_path):
                         "--spp", "0", "-o", str(tmp_path / "x.exr")], capture_output=True, text=True)
     assert r.returncode == 2 and r.stderr.strip().splitlines() == [
         "jaxvpt render: error: cornell_fog.toml: spp = 0 must be >= 1"]
+
+
+def test_importing_jaxvpt_leaves_the_cpu_cores_to_the_cli():
+    """Nothing at import time starts JAX's backend, so the CLI can expose every core as a device."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import jaxvpt, jaxvpt.cli as c; c.use_all_cpu_cores(); import jax; "
+            "print(len(jax.local_devices()))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert int(out.stdout.strip().splitlines()[-1]) == (os.cpu_count() or 1)

@@ -15,9 +15,10 @@ cached as EXR under ``--out/fit_targets/``.
   the first iteration at which both are within 1% (and whether they stay
   there), iterations, renders and wall time (compile time separately: a
   warm-up fit compiles first).
-* ``--part sweep``: the default truth from the 5x-too-dense start with LM,
-  over spp x image size x max_depth, three fit keys each: the RMS relative
-  error of each coefficient against wall time.
+* ``--part sweep``: the default truth from the 5x-too-dense start with the
+  first of ``--solvers``, over spp x image size x max_depth, ``--sweep-keys``
+  fit keys each: the RMS relative error of each coefficient against wall
+  time.
 
 Outputs under ``--out``: ``fit_fog_{part}.json``, ``.md`` and ``.png``.
 """
@@ -150,10 +151,10 @@ def sweep(args):
         scene = load(name, size)
         for spp, depth in itertools.product(spps, depths):
             jaxvpt.fit(scene, tgt, spp=spp, max_depth=depth, estimator=args.estimator, key=jax.random.key(99),
-                       max_steps=2, presearch=False)  # compile
+                       max_steps=2, presearch=False, solver=args.solvers[0])  # compile
             es, et, ws = [], [], []
             for k in range(args.sweep_keys):
-                r, _ = one_fit(scene, tgt, dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), "lm", args,
+                r, _ = one_fit(scene, tgt, dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), args.solvers[0], args,
                                jax.random.key(100 + k), spp=spp, max_depth=depth)
                 es.append(r.values["sigma_s"] / truth[0] - 1)
                 et.append(r.values["sigma_t"] / truth[1] - 1)
@@ -181,7 +182,8 @@ def report_recovery(rows, args):
 
 
 def report_sweep(rows, args):
-    md = ["# Fit error vs settings (cornell_fog, LM, start 5x too dense)", "",
+    md = [f"# Fit error vs settings (cornell_fog, {args.solvers[0]}, start 5x too dense, {args.sweep_keys} keys, "
+          f"at most {args.max_steps} steps)", "",
           "| size | spp | max_depth | RMS error sigma_s | RMS error sigma_t | mean error sigma_s | mean error sigma_t | wall s |",
           "|---|---|---|---|---|---|---|---|"]
     for r in rows:

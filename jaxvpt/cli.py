@@ -8,6 +8,8 @@ import sys
 from pathlib import Path
 
 from .fit import SOLVERS
+from .medium import ESTIMATORS
+from .scene import MIS_HEURISTICS
 
 
 def use_all_cpu_cores() -> None:
@@ -35,7 +37,7 @@ def _render(args) -> None:
 
     scene = load_scene(
         args.scene, width=args.width, height=args.height, spp=args.spp, max_depth=args.max_depth,
-        estimator=args.estimator, chunk=args.chunk,
+        estimator=args.estimator, chunk=args.chunk, mis=args.mis, rr_depth=args.rr_depth,
     )
     out = Path(args.output)
     if out.suffix.lower() != ".exr":
@@ -126,7 +128,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--exposure", type=float, default=1.0, help="PNG exposure multiplier (default 1)")
     r.add_argument("--spp", type=int)
     r.add_argument("--max-depth", type=int)
-    r.add_argument("--estimator", choices=("seed", "freeflight"))
+    r.add_argument("--estimator", choices=ESTIMATORS)
+    r.add_argument("--mis", choices=MIS_HEURISTICS, help="MIS heuristic of freeflight+equiangular")
+    r.add_argument("--rr-depth", type=int, help="Russian roulette after this many scattering events (0: off)")
     r.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     r.add_argument("--width", type=int)
     r.add_argument("--height", type=int)

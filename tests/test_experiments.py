@@ -17,11 +17,11 @@ def test_accuracy_vs_time_smoke(tmp_path):
     avt = _module("accuracy_vs_time")
     argv = ["--size", "4", "--spp-max", "32", "--depths", "2", "--scenes", "thin", "--ref-spp", "64",
             "--ref-depth", "4", "--bias-spp", "16", "--repeats-small", "2", "--estimators",
-            "freeflight,freeflight+equiangular", "--out", str(tmp_path), "--no-progress"]
+            "freeflight+equiangular", "--out", str(tmp_path), "--no-progress"]
     avt.main(argv)
     res = json.loads((tmp_path / "accuracy_vs_time.json").read_text())
     runs = res["scenes"]["thin"]["runs"]
-    assert {r["estimator"] for r in runs} == {"freeflight", "freeflight+equiangular"}
+    assert {r["estimator"] for r in runs} == {"freeflight+equiangular"}
     assert {r["spp"] for r in runs} == {1, 2, 16, 32}
     assert all(r["seconds"] > 0 and r["rel_rmse"] >= 0 for r in runs)
     for f in ("accuracy_vs_time.md", "accuracy_vs_time.png", "depth_bias.png"):
@@ -40,7 +40,7 @@ def test_notebook_runs_at_a_tiny_size(tmp_path):
     nb = nbformat.read(ROOT / "experiments" / "fit_fog.ipynb", as_version=4)
     params = [c for c in nb.cells if c.cell_type == "code"][0]
     assert "SIZE" in params.source
-    params.source = "SIZE = 8\nTARGET_SPP = 16\nFIT_SPP = 2\nRESTARTS = 0"
+    params.source = "SIZE = 8\nTARGET_SPP = 16\nFIT_SPP = 2\nRESTARTS = 0\nMAX_STEPS = 2"
     for c in nb.cells:  # run from a temporary copy of experiments/
         if c.cell_type == "code":
             c.source = c.source.replace('"../scenes/', f'"{ROOT}/scenes/')

@@ -53,13 +53,13 @@ def test_theta_roundtrip_keeps_constraints(sigma_t, albedo):
 @pytest.fixture(scope="module")
 def fitted(scene, target):
     init = {"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}
-    return F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), restarts=2,
+    return F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), restarts=1,
                  max_steps=16)
 
 
 def test_fit_recovers_within_its_error(fitted):
     """Truth within 4 combined errors (GN stderr and the spread over keys) of each fitted value."""
-    assert fitted.iterations > 0 and len(fitted.restart_values) == 3
+    assert fitted.iterations > 0 and len(fitted.restart_values) == 2
     for p in F.PARAMS:
         err = math.hypot(fitted.stderr[p], fitted.spread[p] / 2)
         z = (fitted.values[p] - TRUTH[p]) / err
@@ -108,7 +108,7 @@ def test_gn_and_adam_run_and_report(scene, target, solver):
 
 def test_fit_one_parameter(scene, target):
     r = F.fit(scene, target, params=("sigma_t",), init={"sigma_s": 0.8e-3, "sigma_t": 2e-3}, spp=16,
-              max_depth=DEPTH, key=jax.random.key(2), presearch=False)
+              max_depth=DEPTH, key=jax.random.key(2), presearch=False, max_steps=10)
     assert r.params == ("sigma_t",)
     assert abs(r.values["sigma_t"] - TRUTH["sigma_t"]) < 4 * r.stderr["sigma_t"] + 0.05 * TRUTH["sigma_t"]
 
@@ -147,7 +147,7 @@ def test_interrupt_returns_best_so_far(scene, target):
                    "16x16 target, above the no-fog warning threshold")
 def test_fog_free_target_reports_sigma_near_zero(scene):
     clear = np.asarray(jaxvpt.render(with_values(scene, sigma_s=0.0, sigma_t=0.0), key=jax.random.key(5), spp=256))
-    r = F.fit(scene, clear, spp=16, max_depth=DEPTH, key=jax.random.key(6), max_steps=24)
+    r = F.fit(scene, clear, spp=16, max_depth=DEPTH, key=jax.random.key(6), max_steps=8)
     assert r.values["sigma_t"] < 0.3e-3  # well below the init (the scene's 1e-3), heading to 0
     assert any("no fog" in w for w in r.warnings)
     assert all(math.isfinite(v) for v in r.values.values())

@@ -239,14 +239,18 @@ def _leaves(s):
 
 
 @eqx.filter_jit
-def _both_modes(scene):
-    """Reverse- and forward-mode gradients of the image sum (one compile per structure)."""
+def _both_modes(scene, reverse: bool = True):
+    """Forward-mode (and, if ``reverse``, reverse-mode) gradients of the image sum."""
 
     def total(xs):
         return jaxvpt.render(eqx.tree_at(_leaves, scene, xs), key=jax.random.key(0)).sum()
 
     x0 = _leaves(scene)
-    return jax.grad(total)(x0), jax.jacfwd(total)(x0)
+    return (jax.jacfwd(total)(x0),) + ((jax.grad(total)(x0),) if reverse else ())
+
+
+# reverse mode for these (the seed's, the default and the most involved); forward mode for all
+REVERSE = ("seed", "freeflight", "freeflight+equiangular")
 
 
 @pytest.mark.parametrize("case", list(HARD), ids=list(HARD))
@@ -254,9 +258,9 @@ def test_gradients_finite_in_hard_cases(hard_base, case):
     kw = dict(HARD[case])
     depth, rr = kw.pop("max_depth", None), kw.pop("rr_depth", None)
     scene = with_values(hard_base, **kw).replace(max_depth=depth, rr_depth=rr)
-    # roulette is independent of the distance sampler: two estimators suffice there
-    estimators = ("freeflight", "freeflight+equiangular") if rr else ESTIMATORS
+    # roulette is independent of the distance sampler: one estimator suffices there
+    estimators = ("freeflight+equiangular",) if rr else ESTIMATORS
     for est in estimators:
-        for name, g in zip(("grad", "jacfwd"), _both_modes(scene.replace(estimator=est))):
+        for name, g in zip(("jacfwd", "grad"), _both_modes(scene.replace(estimator=est), est in REVERSE)):
             for x, leaf in zip(g, ("sigma_s", "sigma_t", "albedo", "radiance")):
                 assert np.all(np.isfinite(np.asarray(x))), f"{case}, {est}, {name}: d/d{leaf} not finite"

@@ -53,13 +53,13 @@ def test_theta_roundtrip_keeps_constraints(sigma_t, albedo):
 @pytest.fixture(scope="module")
 def fitted(scene, target):
     init = {"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}
-    return F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), restarts=1,
-                 max_steps=16)
+    return F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), restarts=3,
+                 max_steps=24)
 
 
 def test_fit_recovers_within_its_error(fitted):
     """Truth within 4 combined errors (GN stderr and the spread over keys) of each fitted value."""
-    assert fitted.iterations > 0 and len(fitted.restart_values) == 2
+    assert fitted.iterations > 0 and len(fitted.restart_values) == 4
     for p in F.PARAMS:
         err = math.hypot(fitted.stderr[p], fitted.spread[p] / 2)
         z = (fitted.values[p] - TRUTH[p]) / err

@@ -275,7 +275,7 @@ def equal_time_table(results, budget):
 
 def error_table(results, spp=64, depth=8):
     ests = results["config"]["estimators"]
-    lines = [f"| scene | " + " | ".join(f"{e}: rel. RMSE / time" for e in ests) + " |",
+    lines = ["| scene | " + " | ".join(f"{e}: rel. RMSE / time" for e in ests) + " |",
              "|---|" + "---|" * len(ests)]
     for name, entry in results["scenes"].items():
         cells = []

@@ -88,11 +88,11 @@ def run_gradients(size, spp, depth, repeats, checkpoint):
         compiled = f.lower(p0, jax.random.key(0)).compile()
         mem = compiled.memory_analysis()
         out[f"{name}_temp_mb"] = (mem.temp_size_in_bytes / 2**20) if mem is not None else None
-        jax.block_until_ready(f(p0, jax.random.key(0)))
+        jax.block_until_ready(compiled(p0, jax.random.key(0)))
         times = []
         for i in range(repeats):
             t = time.perf_counter()
-            jax.block_until_ready(f(p0, jax.random.key(i + 1)))
+            jax.block_until_ready(compiled(p0, jax.random.key(i + 1)))
             times.append(time.perf_counter() - t)
         out[f"{name}_s"] = statistics.median(times)
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -31,7 +31,6 @@ import argparse
 import glob
 import math
 import os
-import statistics
 import sys
 import time
 from pathlib import Path
@@ -152,8 +151,7 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
     return d
 
 
-def mitsuba_render(mi, scene_dict, spp, seed):
-    s = mi.load_dict(scene_dict)
+def mitsuba_render(mi, s, spp, seed):
     t = time.perf_counter()
     img = np.asarray(mi.render(s, spp=spp, seed=seed), np.float64)[..., :3]
     return img, time.perf_counter() - t
@@ -197,8 +195,8 @@ def main(argv=None):
     t_j = time.perf_counter() - t
 
     # Mitsuba: passes of spp / passes each (first one warms the JIT), per-pixel stderr from the passes
-    d = mitsuba_scene(mi, scene, args.spp // args.mi_passes, args.max_depth)
     per = args.spp // args.mi_passes
+    d = mi.load_dict(mitsuba_scene(mi, scene, per, args.max_depth))  # loaded once, rendered per pass
     mitsuba_render(mi, d, per, seed=999)  # warm-up (kernel compilation)
     imgs, times = [], []
     for i in range(args.mi_passes):

@@ -35,6 +35,11 @@ N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
 EQUIANGULAR_DIMS = 3  # equiangular estimators: light point (2), distance (1)
 
 
+def uses_equiangular(scene) -> bool:
+    """Static: whether this scene's program adds the equiangular in-scattering estimate."""
+    return scene.medium is not None and scene.estimator in medium_mod.EQUIANGULAR
+
+
 def n_dims(scene) -> int:
     """Uniforms per bounce for this scene's (static) structure.
 
@@ -43,7 +48,7 @@ def n_dims(scene) -> int:
     draw the same numbers whatever is switched on.
     """
     n = N_DIMS
-    if scene.medium is not None and scene.estimator in medium_mod.EQUIANGULAR:
+    if uses_equiangular(scene):
         n += EQUIANGULAR_DIMS
     if scene.rr_depth > 0:
         n += 1
@@ -158,7 +163,6 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     first = depth == 0
     hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, prim)
     has_surface = jnp.isfinite(hit.t)
-    equiangular = scene.medium is not None and scene.estimator in medium_mod.EQUIANGULAR
 
     if scene.medium is None:
         in_medium = jnp.zeros_like(alive)
@@ -181,7 +185,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     vertex = in_medium | (at_surface & ~hit.is_light)
     x = o + d * jnp.where(vertex, t_event, 0.0)
     nee, lp = next_event(scene, x, hit, in_medium, u[2], u[3])
-    if equiangular:
+    if uses_equiangular(scene):
         a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
         t_safe = jnp.where(in_medium, t_event, a)
         w = _freeflight_nee_weight(scene, o, d, a, length, t_safe, lp)

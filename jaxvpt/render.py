@@ -36,16 +36,21 @@ def _seeds(scene, key):
     return make_seeds(key, (steps + 1, n_dims(scene)))
 
 
+def _chunk_paths(scene, seeds, start):
+    """Path counters, validity, pixels and camera rays of the chunk starting at path ``start``."""
+    hw = scene.width * scene.height
+    p = (start + jnp.arange(scene.chunk, dtype=jnp.uint32)).astype(jnp.uint32)
+    valid = p < hw * scene.spp
+    pixel = (p % hw).astype(jnp.int32)
+    u = uniforms(seeds[0, :2], p).astype(scene.camera.eye.dtype)
+    o, d = generate_rays(scene.camera, pixel, u[0], u[1])
+    return p, valid, pixel, o, d
+
+
 def chunk_sums(scene, seeds, start) -> tuple[Float[Array, "p 3"], Float[Array, "p 3"]]:
     """Sum and sum of squares per pixel of the paths ``start .. start+chunk-1``."""
     hw = scene.width * scene.height
-    total = hw * scene.spp
-    p = (start + jnp.arange(scene.chunk, dtype=jnp.uint32)).astype(jnp.uint32)
-    valid = p < total
-    pixel = (p % hw).astype(jnp.int32)
-    dtype = scene.camera.eye.dtype
-    u = uniforms(seeds[0, :2], p).astype(dtype)
-    o, d = generate_rays(scene.camera, pixel, u[0], u[1])
+    p, valid, pixel, o, d = _chunk_paths(scene, seeds, start)
     radiance = trace(scene, o, d, seeds[1:], p)
     radiance = jnp.where(valid[:, None], radiance.stack(axis=-1), 0.0)
     s = jax.ops.segment_sum(radiance, pixel, num_segments=hw)
@@ -117,11 +122,7 @@ def _depth_sums(scene, key):
     dtype = scene.camera.eye.dtype
 
     def body(i, acc):
-        p = (i * scene.chunk + jnp.arange(scene.chunk, dtype=jnp.uint32)).astype(jnp.uint32)
-        valid = p < hw * scene.spp
-        pixel = (p % hw).astype(jnp.int32)
-        u = uniforms(seeds[0, :2], p).astype(dtype)
-        o, d = generate_rays(scene.camera, pixel, u[0], u[1])
+        p, valid, pixel, o, d = _chunk_paths(scene, seeds, (i * scene.chunk).astype(jnp.uint32))
         per = trace(scene, o, d, seeds[1:], p, record=True).stack(axis=-1)  # (steps, chunk, 3)
         per = jnp.where(valid[None, :, None], per, 0.0)
         last = per[-1]

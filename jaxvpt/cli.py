@@ -82,9 +82,10 @@ def _fit(args) -> None:
     state = {}
 
     def progress(info):
-        v = info["values"]
+        v, b = info["values"], info["best_values"]
         print(f"[solve {info['solve']}] iter {info['iteration']:3d}  loss {info['loss']:.6g}  "
-              + "  ".join(f"{p} {v[p]:.6g}" for p in params), flush=True)
+              + "  ".join(f"{p} {v[p]:.6g}" for p in params)
+              + ("  estimate " + " ".join(f"{b[p]:.6g}" for p in params) if b != v else ""), flush=True)
         state["last"] = info
         if json_path is not None:
             io.write_json(json_path, {"status": "running", **info})
@@ -92,7 +93,7 @@ def _fit(args) -> None:
     result = fit(
         scene, args.target, params=params, init=_parse_init(args.init), solver=args.solver, spp=args.spp,
         max_depth=args.max_depth, key=jax.random.key(args.seed), restarts=args.restarts,
-        max_steps=args.max_steps, callback=progress,
+        max_steps=args.max_steps, tol=args.tol, callback=progress,
     )
     print(result.table())
     if json_path is not None:
@@ -145,7 +146,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
     f.add_argument("--spp", type=int, help="samples per pixel per render (default 16)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
-    f.add_argument("--solver", choices=SOLVERS, default="lm")
+    f.add_argument("--solver", choices=SOLVERS, default="gn",
+                   help="gn: stochastic Gauss-Newton with averaging (default, unbiased); lm, bfgs, adam: "
+                        "optimistix on one fixed-key objective")
+    f.add_argument("--tol", type=float, default=0.005,
+                   help="gn: stop when the Monte Carlo error of the estimate is below this fraction (default 0.005)")
     f.add_argument("--restarts", type=int, default=0, help="extra solves with fresh keys (spread = MC error)")
     f.add_argument("--max-steps", type=int, default=64)
     f.add_argument("--seed", type=int, default=1, help="the fit's random seed (default 1)")

@@ -34,13 +34,12 @@ import dataclasses
 import math
 import time
 from pathlib import Path
-from typing import Any, Callable, Optional, Sequence
+from typing import Any, Callable, NamedTuple, Optional, Sequence
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import lineax as lx
 import optimistix as optx
 
 from .render import render
@@ -65,9 +64,15 @@ class FitResult:
     ``params``.  ``restart_values``: one dict per solve (first from ``init``,
     then one per restart); ``values`` is their mean and ``spread`` their
     sample standard deviation (the Monte Carlo error of one fit; zero
-    restarts give none).  ``renders`` counts residual evaluations (each with
-    its Jacobian).  ``result`` is optimistix's result message
-    ("successful" when it terminated normally).
+    restarts give none).  ``mc_stderr`` (solver ``gn``): the Monte Carlo
+    standard error of the averaged estimate, from the spread of its iterates
+    (corrected for their autocorrelation); the total error of a gn fit is
+    about ``hypot(stderr, mc_stderr)``.  ``renders`` counts renders (each
+    with its Jacobian).  ``result`` is optimistix's result message
+    ("successful" when it terminated normally; for gn: when ``tol`` was met).
+    ``value_history``: the iterates; ``estimate_history``: the estimate
+    after each iteration (gn: the running average after burn-in);
+    ``time_history``: seconds since the fit started (compilation included).
     """
 
     params: tuple
@@ -87,6 +92,9 @@ class FitResult:
     estimator: str
     restart_values: list = dataclasses.field(default_factory=list)
     spread: Optional[dict] = None
+    mc_stderr: Optional[dict] = None
+    estimate_history: list = dataclasses.field(default_factory=list)
+    time_history: list = dataclasses.field(default_factory=list)
     interrupted: bool = False
     warnings: list = dataclasses.field(default_factory=list)
 
@@ -98,11 +106,14 @@ class FitResult:
         return dataclasses.asdict(self) | {"success": self.success}
 
     def table(self) -> str:
-        rows = [f"{'param':<8} {'value':>12} {'stderr':>11} {'rel':>7}" + ("  spread" if self.spread else "")]
+        rows = [f"{'param':<8} {'value':>12} {'stderr':>11} {'rel':>7}" + ("  MC error" if self.mc_stderr else "")
+                + ("  spread" if self.spread else "")]
         for p in self.params:
             v, e = self.values[p], self.stderr[p]
             rel = e / abs(v) if v else float("inf")
             line = f"{p:<8} {v:12.5g} {e:11.3g} {rel:7.2%}"
+            if self.mc_stderr:
+                line += f"  {self.mc_stderr[p]:8.3g}"
             if self.spread:
                 line += f"  {self.spread[p]:.3g}"
             rows.append(line)
@@ -148,6 +159,19 @@ def from_theta(params, theta, fixed_s, fixed_t):
     if params == ("sigma_t",):
         return fixed_s, fixed_s + jnp.exp(jnp.clip(theta[0], -40.0, 5.0))
     return fixed_t * jax.nn.sigmoid(theta[0]), fixed_t
+
+
+def _sigma_host(params, theta, fixed) -> tuple:
+    """:func:`from_theta` in numpy on the host (no device dispatch per iteration)."""
+    th = np.asarray(theta, np.float64)
+    sig = lambda x: 1.0 / (1.0 + math.exp(-float(x)))  # noqa: E731
+    fs, ft = fixed
+    if params == PARAMS:
+        st = math.exp(float(np.clip(th[0], -40.0, 5.0)))
+        return st * sig(th[1]), st
+    if params == ("sigma_t",):
+        return float(fs), float(fs) + math.exp(float(np.clip(th[0], -40.0, 5.0)))
+    return float(ft) * sig(th[0]), float(ft)
 
 
 PROPOSAL_SPAN = 8.0  # the thin component of the distance proposal is sigma_t / PROPOSAL_SPAN
@@ -287,55 +311,100 @@ def _weights(sd, mask, t_mean):
     return (mask / np.sqrt(sd**2 + (NOISE_FLOOR * t_mean) ** 2)).astype(np.float32)
 
 
-class ClippedNewtonDescent(optx.AbstractDescent):
-    """The Gauss-Newton (SVD, minimum-norm) step, shortened to at most ``max_step``
-    in every coordinate of theta (log sigma_t, logit albedo): a trust region
-    that needs no loss comparison."""
-
-    max_step: float = 0.5
-    inner: optx.NewtonDescent = optx.NewtonDescent(linear_solver=lx.SVD())
-
-    def init(self, y, f_info_struct):
-        return self.inner.init(y, f_info_struct)
-
-    def query(self, y, f_info, state):
-        state = self.inner.query(y, f_info, state)
-        size = jnp.max(jnp.abs(state.newton))
-        scale = jnp.minimum(1.0, self.max_step / jnp.maximum(size, 1e-30))
-        return eqx.tree_at(lambda s: s.newton, state, state.newton * scale)
-
-    def step(self, step_size, state):
-        return self.inner.step(step_size, state)
+# ----------------------------------------------------------------------------- stochastic Gauss-Newton
 
 
-class UnbiasedGaussNewton(optx.AbstractGaussNewton):
-    """Gauss-Newton that takes every (clipped) step: no line search, no trust-region test.
+class GNIteration(NamedTuple):
+    theta: jax.Array  # after the step
+    image: jax.Array  # mean of the two renders (h, w, 3)
+    d_sigma: jax.Array  # their mean derivative image per fitted coefficient, scene units (p, h, w, 3)
+    half_sq_diff: jax.Array  # (I_a - I_b)^2 / 2: an unbiased per-pixel variance of one render
+    loss: jax.Array  # half the mean of the two weighted sums of squares
+    step: jax.Array  # the (clipped) step in theta
 
-    With Monte Carlo noise the fixed-key loss is ``|mean - target|^2 +
-    variance(sigma)``, and its minimum is not the truth (measured: sigma_t
-    1.3-1.4x too high at 32x32, 16 spp).  Any solver that accepts or rejects
-    steps by that loss (Levenberg-Marquardt, Armijo, BFGS) stops near that
-    minimum.  The Gauss-Newton equations ``J^T r = 0`` with the Jacobian from
-    an independent key are unbiased for the mean image, so iterating their
-    step to its fixed point removes the variance term's pull.  Steps are
-    clipped (:class:`ClippedNewtonDescent`) so a far start cannot leap.
+
+GN_MAX_STEP = 0.5  # largest step per coordinate of theta (log sigma_t, logit albedo)
+GN_VARIANCE_BLUR = 2  # box radius (pixels) over which the per-pixel variance is averaged
+GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
+
+
+@eqx.filter_jit
+def _gn_iteration(theta, problem: _Problem, key, proposal, weight) -> GNIteration:
+    """One stochastic Gauss-Newton step from two independent renders a, b with their
+    forward-mode Jacobians (one tangent per fitted coordinate of theta).
+
+    ``g = (J_a^T r_b + J_b^T r_a) / 2`` pairs each residual with the other
+    render's Jacobian, so ``E[g] = 0`` exactly where the mean image equals the
+    target; ``H = (J_a^T J_a + J_b^T J_b) / 2``.  The Jacobian images are
+    box-blurred (sigma is global, so dI/dsigma is smooth; the blur removes
+    most of its noise).  The step ``-H^+ g`` is clipped to ``GN_MAX_STEP``.
     """
+    params = problem.params
 
-    rtol: float
-    atol: float
-    norm: Callable = optx.max_norm
-    descent: optx.AbstractDescent = ClippedNewtonDescent()
-    # a factory: LearningRate holds an array, and an array made at import would start
-    # JAX's backend before the CLI can expose every CPU core as a device
-    search: optx.AbstractSearch = eqx.field(default_factory=lambda: optx.LearningRate(1.0))
-    verbose: Callable = lambda **kw: None  # noqa: E731
+    def sigma_of(th):
+        return jnp.stack(from_theta(params, th, problem.fixed[0], problem.fixed[1]))
+
+    sigma = sigma_of(theta)
+    dsig = jax.jacfwd(sigma_of)(theta)  # (2, p): d(sigma_s, sigma_t) / d theta
+    ka, kb = jax.random.split(key)
+
+    def linearise(k):
+        f = lambda s: _render_at(s, problem.scene, k, proposal)  # noqa: E731
+        img, d = jax.vmap(lambda t: jax.jvp(f, (sigma,), (t,)), in_axes=1, out_axes=(None, 0))(dsig)
+        return img, jax.vmap(lambda x: _box_blur(x, JACOBIAN_BLUR))(d)  # d: (p, h, w, 3) per theta
+
+    ia, da = linearise(ka)
+    ib, db = linearise(kb)
+    w = weight
+
+    def res(img):
+        return ((img - problem.target) * w).ravel()
+
+    def jac(d):
+        return (d * w[None]).reshape(d.shape[0], -1).T
+
+    ra, rb, Ja, Jb = res(ia), res(ib), jac(da), jac(db)
+    g = 0.5 * (Ja.T @ rb + Jb.T @ ra)
+    H = 0.5 * (Ja.T @ Ja + Jb.T @ Jb)
+    step = -jnp.linalg.pinv(H) @ g
+    step = step * jnp.minimum(1.0, GN_MAX_STEP / jnp.maximum(jnp.max(jnp.abs(step)), 1e-30))
+    step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
+    # derivative images in scene units of the fitted coefficients: d/dsigma = d/dtheta (dsigma/dtheta)^-1
+    cols = jnp.asarray([PARAMS.index(p) for p in params])
+    inv = jnp.linalg.inv(dsig[cols])  # (p, p)
+    d_sigma = jnp.einsum("jhwc,jk->khwc", 0.5 * (da + db), inv)
+    return GNIteration(
+        theta=theta + step, image=0.5 * (ia + ib), d_sigma=d_sigma, half_sq_diff=0.5 * (ia - ib) ** 2,
+        loss=0.25 * (ra @ ra + rb @ rb), step=step,
+    )
+
+
+def _burned_in(steps: list) -> bool:
+    """Burn-in ends once every coordinate's step has changed sign (the iterate
+    has crossed the fixed point and now moves by noise)."""
+    if len(steps) < 2:
+        return False
+    s = np.sign(np.asarray(steps))
+    return bool(np.all(np.any(s[1:] * s[0] < 0, axis=0)))
+
+
+def _mc_stderr(samples: np.ndarray) -> np.ndarray:
+    """Standard error of the mean of autocorrelated iterates (rows): sd / sqrt(K),
+    inflated by (1 + rho) / (1 - rho) with rho the lag-1 autocorrelation
+    (clipped to [0, 0.9])."""
+    k = samples.shape[0]
+    if k < 3:
+        return np.full(samples.shape[1], np.inf)
+    x = samples - samples.mean(0)
+    var = (x * x).sum(0) / (k - 1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rho = np.clip(np.nan_to_num((x[1:] * x[:-1]).sum(0) / (x * x).sum(0)), 0.0, 0.9)
+    return np.sqrt(var / k * (1 + rho) / (1 - rho))
 
 
 def _make_solver(name, rtol, atol):
     if name == "lm":
         return optx.LevenbergMarquardt(rtol=rtol, atol=atol)
-    if name == "gn":
-        return UnbiasedGaussNewton(rtol=rtol, atol=atol)
     if name == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
     if name == "adam":  # first-order baseline (what Mitsuba-style inverse rendering uses)
@@ -433,15 +502,16 @@ def fit(
     *,
     params: Sequence[str] = PARAMS,
     init: Optional[dict] = None,
-    solver: str = "lm",
+    solver: str = "gn",
     spp: Optional[int] = None,
     max_depth: Optional[int] = None,
     estimator: Optional[str] = None,
     key: Optional[jax.Array] = None,
     mask=None,
     restarts: int = 0,
-    presearch: bool = True,
+    presearch: Optional[bool] = None,
     max_steps: int = 64,
+    tol: float = 0.005,
     rtol: float = 1e-4,
     atol: float = 1e-8,
     callback: Optional[Callable[[dict], None]] = None,
@@ -469,6 +539,8 @@ def fit(
     params = _check_params(params)
     if solver not in SOLVERS:
         raise FitError(f"solver = {solver!r}: expected one of {SOLVERS}")
+    if not isinstance(max_steps, int) or max_steps < 1:
+        raise FitError(f"max_steps = {max_steps!r} must be a positive integer")
     if not isinstance(restarts, int) or restarts < 0:
         raise FitError(f"restarts = {restarts!r} must be a non-negative integer")
     scene = scene.replace(
@@ -498,13 +570,74 @@ def fit(
         scene=scene, target=jnp.asarray(tgt), weight=jnp.asarray(_relative_weights(tgt, m, t_mean)),
         fixed=jnp.asarray([ss0, st0], dtype), params=params,
     )
-    opt = _make_solver(solver, rtol, atol)
+    opt = None if solver == "gn" else _make_solver(solver, rtol, atol)
     minimiser = solver in ("bfgs", "adam")
     fn = _loss if minimiser else _residual_aux
     tags = frozenset()
     step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
 
+    gn_iter = _Timed(_gn_iteration)
+    gn_out: dict = {}
+
+    def solve_gn(theta0, solve_key, solve_index, history, best):
+        """Stochastic Gauss-Newton: fresh keys every iteration, weights from the measured
+        per-pixel variance, and the estimate averaged over the iterates after burn-in."""
+        y = jnp.asarray(theta0, dtype)
+        weight = problem.weight
+        var_sum, n_var = np.zeros(tgt.shape), 0
+        steps_seen, tail, img_sum, d_sum, se = [], [], None, None, None
+        est = {"sigma_s": ss0, "sigma_t": st0}
+        message = _result_message(optx.RESULTS.nonlinear_max_steps_reached)
+        fixed = (ss0, st0)
+        for i in range(max_steps):
+            ss, st = _sigma_host(params, y, fixed)
+            it = gn_iter(y, problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype), weight)
+            var_sum += np.asarray(it.half_sq_diff, np.float64)
+            n_var += 1
+            # the next iteration's weights: 1 / (one render's sd), measured so far (independent of its keys)
+            var = _blur(var_sum / n_var, GN_VARIANCE_BLUR)
+            weight = jnp.asarray((m / np.sqrt(var + (NOISE_FLOOR * t_mean) ** 2)).astype(np.float32))
+            if tail:  # averaging: this iteration's renders were made at the previous estimate
+                img_sum = img_sum + np.asarray(it.image, np.float64)
+                d_sum = d_sum + np.asarray(it.d_sigma, np.float64)
+            y = it.theta
+            ss, st = _sigma_host(params, y, fixed)
+            vals = {"sigma_s": ss, "sigma_t": st}
+            steps_seen.append(np.asarray(it.step))
+            if not tail and (_burned_in(steps_seen) or i + 1 >= max_steps // 2):
+                img_sum, d_sum = np.zeros(tgt.shape), np.zeros((len(params),) + tgt.shape)
+            if img_sum is not None:
+                tail.append([vals[p] for p in params])
+            est = dict(vals)
+            se = None
+            if tail:
+                mean = np.mean(tail, axis=0)
+                est.update({p: float(v) for p, v in zip(params, mean)})
+                se = _mc_stderr(np.asarray(tail))
+            loss = float(it.loss)
+            history["loss"].append(loss)
+            history["values"].append(vals)
+            history["estimates"].append(est)
+            history["time"].append(time.perf_counter() - t_start)
+            best.update(loss=loss, values=est)
+            if callback is not None:
+                callback(dict(iteration=len(history["loss"]), solve=solve_index, loss=loss, values=vals,
+                              best_values=est, best_loss=loss))
+            if se is not None and len(tail) >= GN_MIN_AVERAGE and all(
+                    e <= tol * abs(est[p]) for p, e in zip(params, se)):
+                message = "successful"
+                break
+        gn_out.update(
+            mc_stderr=None if se is None else {p: float(e) for p, e in zip(params, se)},
+            image=None if not tail or len(tail) < 2 else img_sum / (len(tail) - 1),
+            d_sigma=None if not tail or len(tail) < 2 else d_sum / (len(tail) - 1),
+            weight=np.asarray(weight, np.float64), tail=len(tail),
+        )
+        return to_theta(params, est["sigma_s"], est["sigma_t"]), i + 1, message
+
     def solve_once(theta0, solve_key, proposal, solve_index, history, best):
+        if solver == "gn":
+            return solve_gn(theta0, solve_key, solve_index, history, best)
         if solver == "adam":  # optax mixes Python floats and int32 step counts
             with jax.numpy_dtype_promotion("standard"):
                 return _solve_once(theta0, solve_key, proposal, solve_index, history, best)
@@ -530,6 +663,8 @@ def fit(
             if steps > 1:  # step 1 only evaluates the start
                 history["loss"].append(loss)
                 history["values"].append(vals)
+                history["estimates"].append(vals)
+                history["time"].append(time.perf_counter() - t_start)
                 if loss < best["loss"]:
                     best.update(loss=loss, values=vals)
             if callback is not None and steps > 1:
@@ -542,13 +677,13 @@ def fit(
             result = optx.RESULTS.nonlinear_max_steps_reached
         return np.asarray(y), steps, _result_message(result)
 
-    history = {"loss": [], "values": []}
+    history = {"loss": [], "values": [], "estimates": [], "time": []}
     best = {"loss": math.inf, "values": {"sigma_s": ss0, "sigma_t": st0}}
     solves, total_steps, message, interrupted = [], 0, "successful", False
     try:
         theta = to_theta(params, ss0, st0)
         proposal = _proposal(st0)
-        if presearch:
+        if presearch if presearch is not None else solver != "gn":
             theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)))
         for j in range(restarts + 1):
             k = key if j == 0 else jax.random.fold_in(key, j)
@@ -557,7 +692,7 @@ def fit(
             ss, st = (float(v) for v in from_theta(params, jnp.asarray(theta_j, dtype), problem.fixed[0], problem.fixed[1]))
             solves.append((theta_j, {"sigma_s": ss, "sigma_t": st}, k, proposal))
             message = msg if msg != "successful" else message
-            if j == 0 and restarts:
+            if j == 0 and restarts and solver != "gn":  # (gn measures its weights as it goes)
                 proposal = _proposal(st)  # restarts sample distances near the estimate
                 _, sd = _pixel_noise(scene, ss, st, jax.random.fold_in(key, NOISE_STREAM))
                 problem = eqx.tree_at(lambda p: p.weight, problem, jnp.asarray(_weights(sd, m, t_mean)))
@@ -576,11 +711,15 @@ def fit(
     if len(vals_list) > 1:
         spread = {p: float(np.std([v[p] for v in vals_list], ddof=1)) for p in params}
 
-    sigma = jnp.asarray([last_vals["sigma_s"], last_vals["sigma_t"]], dtype)
-    r, J = covariance(sigma, problem, jax.random.split(last_key), jnp.asarray(last_prop, dtype))
-    r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)
     cols = [PARAMS.index(p) for p in params]
-    J = J[:, cols]
+    if gn_out.get("image") is not None:  # the averaged image and derivative of the last solve
+        w = gn_out["weight"]
+        r = ((gn_out["image"] - tgt) * w).ravel()
+        J = (gn_out["d_sigma"] * w).reshape(len(params), -1).T
+    else:
+        sigma = jnp.asarray([last_vals["sigma_s"], last_vals["sigma_t"]], dtype)
+        r, J = covariance(sigma, problem, jax.random.split(last_key), jnp.asarray(last_prop, dtype))
+        r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)[:, cols]
     n = int(m.sum())
     dof = max(n - len(params), 1)
     s2 = float(r @ r) / dof
@@ -599,7 +738,8 @@ def fit(
     corr = np.where(np.isfinite(corr), corr, 0.0)
     np.fill_diagonal(corr, 1.0)
 
-    t_compile = step.compile_s + terminate.compile_s + (covariance.first or 0.0) - (np.mean(step.rest) if step.rest else 0.0)
+    t_compile = step.compile_s + terminate.compile_s + gn_iter.compile_s
+    t_compile += (covariance.first or 0.0) - (np.mean(step.rest) if step.rest else 0.0)
     t_compile = max(t_compile, 0.0) + t_init
     fog_extent = float(np.linalg.norm(np.asarray(scene.medium.bounds.hi) - np.asarray(scene.medium.bounds.lo)))
     no_fog = values["sigma_t"] * fog_extent < 1e-2
@@ -617,7 +757,9 @@ def fit(
         stderr={p: float(e) for p, e in zip(params, se)},
         correlation=corr.tolist(),
         iterations=len(history["loss"]),
-        renders=total_steps + 2,  # + the init render and the covariance Jacobian
+        # gn: two renders (with Jacobians) per iteration; others: one per step, + the covariance Jacobian;
+        # both + the init render
+        renders=2 * total_steps + 1 if solver == "gn" else total_steps + 2,
         wall_s=time.perf_counter() - t_start - t_compile,
         compile_s=t_compile,
         loss_history=history["loss"],
@@ -629,6 +771,9 @@ def fit(
         estimator=scene.estimator,
         restart_values=[{p: s[1][p] for p in params} for s in solves],
         spread=spread,
+        mc_stderr=gn_out.get("mc_stderr"),
+        estimate_history=history["estimates"],
+        time_history=history["time"],
         interrupted=interrupted,
         warnings=warnings,
     )

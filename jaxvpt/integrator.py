@@ -9,9 +9,17 @@ Depth convention: ``max_depth`` is the largest number of scattering events
 
 Each vertex does next-event estimation to the lights (with analytic
 transmittance on the shadow ray) and then samples a continuation direction
-(cosine-weighted at surfaces, isotropic in the medium).  Emitters hit by a
-continuation ray are *not* counted (NEE already counted them), so only the
-camera segment adds emission.  The scan runs ``max(max_depth, 1)`` steps;
+(cosine-weighted at surfaces, isotropic in the medium).  Direct light is
+estimated by two strategies combined with multiple importance sampling
+(``scene.mis``): the light sample of NEE, and the continuation ray when it
+hits an emitter.  Without the second, NEE from fog points next to the light
+(``cos / r^2``) has infinite variance; with it every weighted contribution
+is bounded.  Each pdf is per solid angle and independent of the scene's
+values.  The last vertex (``max_depth``) has no traced continuation, so its
+NEE weight is 1; the camera segment's emitter hits have weight 1.  With the
+equiangular estimators, medium vertices keep their own MIS (free flight
+against equiangular, which already bounds the near-light terms) and their
+continuation hits count nothing.  The scan runs ``max(max_depth, 1)`` steps;
 dead paths are masked with ``alive`` and stop contributing.
 
 Only the effects the scene calls for are traced: without a medium the
@@ -29,7 +37,8 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import bsdf, geometry, light as light_mod, medium as medium_mod, phase, sampling
 from .rng import uniforms
-from .vec import V3, where
+from .sampling import INV_4PI, INV_PI
+from .vec import V3, dot, where
 
 N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
 EQUIANGULAR_DIMS = 3  # equiangular estimators: light point (2), distance (1)
@@ -62,6 +71,7 @@ class PathState(NamedTuple):
     radiance: V3  # RGB radiance gathered so far
     alive: Bool[Array, " n"]
     prim: Int[Array, " n"]  # primitive the ray leaves from (MISS: none)
+    pdf: Float[Array, " n"]  # solid-angle pdf of the direction (0: its emitter hits count nothing)
 
 
 def initial_state(origin: V3, direction: V3) -> PathState:
@@ -69,7 +79,7 @@ def initial_state(origin: V3, direction: V3) -> PathState:
     one, zero = jnp.ones_like(direction.x), jnp.zeros_like(direction.x)
     return PathState(
         origin, direction, V3(one, one, one), V3(zero, zero, zero),
-        jnp.ones(n, bool), jnp.full(n, geometry.MISS, jnp.int32),
+        jnp.ones(n, bool), jnp.full(n, geometry.MISS, jnp.int32), zero,
     )
 
 
@@ -78,7 +88,9 @@ def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2):
 
     Surface vertices weigh it by the Lambertian BRDF and cosine; medium
     vertices by the phase function (sigma_s is already in the throughput).
-    Returns the radiance and the light point (for MIS weights).
+    Returns the radiance, the light point, and the MIS weight of this light
+    sample against sampling the BSDF/phase function toward it
+    (:func:`light_sample_weight`).
     """
     wi, dist, geom, radiance, lp = light_mod.sample_light(scene.lights, x, u1, u2)
     f = bsdf.eval_lambert(hit.albedo, hit.normal, wi)
@@ -90,7 +102,30 @@ def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2):
     g = jnp.where(blocked, 0.0, geom)
     if scene.medium is not None:
         g = g * medium_mod.shadow_transmittance(scene.medium, x, wi, dist)
-    return f * g * radiance, lp
+    p_scatter = INV_PI * jnp.maximum(dot(hit.normal, wi), 0.0)
+    if scene.medium is not None:
+        p_scatter = jnp.where(in_medium, INV_4PI, p_scatter)
+    return f * g * radiance, lp, light_sample_weight(scene.mis, geom, p_scatter)
+
+
+def light_sample_weight(heuristic: str, geom, p_scatter):
+    """MIS weight of a light sample with ``geom = cos_l / (r^2 pdf_area)``
+    (= 1 / its solid-angle pdf) against a scattering pdf ``p_scatter``.
+
+    Written with both pdfs multiplied by ``geom``, so nothing divides by 0.
+    """
+    return mis_weight(heuristic, jnp.ones_like(geom), p_scatter * geom)
+
+
+def emitter_hit_weight(heuristic: str, lights, quads_count: int, hit: geometry.Hit, d: V3, p_scatter):
+    """MIS weight of an emitter hit by a continuation ray sampled with solid-angle
+    pdf ``p_scatter`` against NEE's light sample of the same point
+    (``pdf_area t^2 / cos_l`` per solid angle)."""
+    pick = hit.prim - quads_count
+    pdf_area = light_mod.area_pdf(lights, pick)
+    cos_l = jnp.abs(dot(hit.normal, d))
+    t = jnp.where(jnp.isfinite(hit.t), hit.t, 0.0)
+    return mis_weight(heuristic, p_scatter * cos_l, pdf_area * t * t)
 
 
 def mis_weight(heuristic: str, p, q):
@@ -159,7 +194,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     segment, the only one whose directly hit emitters are counted.
     ``scatter`` (static) is False only for ``max_depth = 0``.
     """
-    o, d, beta, L, alive, prim = state
+    o, d, beta, L, alive, prim, pdf_dir = state
     first = depth == 0
     hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, prim)
     has_surface = jnp.isfinite(hit.t)
@@ -177,14 +212,21 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
 
     at_surface = alive & ~in_medium & has_surface
     in_medium = alive & in_medium
-    L = L + where(first & at_surface, beta * hit.emitted, 0.0)
+    w_hit = emitter_hit_weight(scene.mis, scene.lights, scene.quads.count, hit, d, pdf_dir)
+    w_hit = jnp.where(first, 1.0, w_hit)
+    L = L + where(at_surface & hit.is_light, beta * hit.emitted * w_hit, 0.0)
 
     if not scatter:
-        return PathState(o, d, beta, L, jnp.zeros_like(alive), prim)
+        return PathState(o, d, beta, L, jnp.zeros_like(alive), prim, pdf_dir)
 
     vertex = in_medium | (at_surface & ~hit.is_light)
     x = o + d * jnp.where(vertex, t_event, 0.0)
-    nee, lp = next_event(scene, x, hit, in_medium, u[2], u[3])
+    nee, lp, w_light = next_event(scene, x, hit, in_medium, u[2], u[3])
+    last = depth + 1 >= scene.max_depth  # no continuation is traced from here
+    w_light = jnp.where(last, 1.0, w_light)
+    if uses_equiangular(scene):  # medium vertices: free flight against equiangular instead
+        w_light = jnp.where(in_medium, 1.0, w_light)
+    nee = nee * w_light
     if uses_equiangular(scene):
         a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
         t_safe = jnp.where(in_medium, t_event, a)
@@ -195,9 +237,13 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     L = L + where(vertex, beta * nee, 0.0)
 
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
+    pdf_wo = INV_PI * jnp.maximum(dot(hit.normal, wo), 0.0)
     if scene.medium is not None:
         wo_m, w_m = phase.sample_phase(u[4], u[5])
         wo, w = where(in_medium, wo_m, wo), where(in_medium, w_m, w)
+        # equiangular estimators: a medium vertex's emitter hits are already in its two estimates
+        pdf_m = 0.0 if uses_equiangular(scene) else INV_4PI
+        pdf_wo = jnp.where(in_medium, pdf_m, pdf_wo)
     beta = where(vertex, beta * w, 0.0)
     if scene.rr_depth > 0:  # after the rr_depth-th vertex, paths may end
         beta_rr, keep = russian_roulette(beta, u[-1])
@@ -205,7 +251,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         beta = where(roulette, beta_rr, beta)
         vertex = vertex & (keep | ~roulette)
     new_prim = jnp.where(in_medium, geometry.MISS, hit.prim)
-    return PathState(x, wo, beta, L, vertex, new_prim)
+    return PathState(x, wo, beta, L, vertex, new_prim, pdf_wo)
 
 
 def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False) -> V3:

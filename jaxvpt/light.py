@@ -83,6 +83,17 @@ def connect(x: V3, lp: LightPoint):
     return wi, dist, geom
 
 
+def area_pdf(lights: QuadLights, pick):
+    """Per-unit-area density with which :func:`sample_light_point` picks a point
+    on light ``pick`` (traced int array): ``1 / (K area_pick)``."""
+    K = lights.count
+    n = jnp.cross(lights.edge1, lights.edge2)
+    pdf = 1.0 / (K * jnp.sqrt(jnp.sum(n * n, axis=-1)))  # (K,)
+    if K == 1:
+        return jnp.full(jnp.shape(pick), pdf[0])
+    return pdf[jnp.clip(pick, 0, K - 1)]
+
+
 def sample_light(lights: QuadLights, x: V3, u1, u2):
     """Sample a light point seen from ``x`` (:func:`sample_light_point` + :func:`connect`).
 

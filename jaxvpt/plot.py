@@ -25,6 +25,9 @@ def plot_fit(result, path, truth=None) -> None:
     axes[0].set_ylabel("loss (0.5 sum r^2)")
     for ax, p in zip(axes[1:], params):
         ax.plot(it, [v[p] for v in r["value_history"]], ".-", label="iterate")
+        est = r.get("estimate_history") or []
+        if est and est != r["value_history"]:
+            ax.plot(it, [v[p] for v in est], "-", color="C2", label="estimate (running average)")
         v, e = r["values"][p], r["stderr"][p]
         ax.axhspan(v - e, v + e, color="C1", alpha=0.3, label="fit +/- stderr")
         if truth and p in truth:

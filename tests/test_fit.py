@@ -52,19 +52,19 @@ def test_theta_roundtrip_keeps_constraints(sigma_t, albedo):
 
 @pytest.fixture(scope="module")
 def fitted(scene, target):
-    init = {"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}
-    return F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), restarts=3,
-                 max_steps=24)
+    init = {"sigma_s": 4e-3, "sigma_t": 5e-3}  # 5x too dense
+    return F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), max_steps=40)
 
 
 def test_fit_recovers_within_its_error(fitted):
-    """Truth within 4 combined errors (GN stderr and the spread over keys) of each fitted value."""
-    assert fitted.iterations > 0 and len(fitted.restart_values) == 4
+    """gn from a 5x-off start: the truth is within 4 combined errors (GN stderr and the
+    Monte Carlo error of the averaged estimate) of each fitted value, and those are small."""
+    assert fitted.iterations > 0 and fitted.solver == "gn" and fitted.mc_stderr is not None
     for p in F.PARAMS:
-        err = math.hypot(fitted.stderr[p], fitted.spread[p] / 2)
+        err = math.hypot(fitted.stderr[p], fitted.mc_stderr[p])
         z = (fitted.values[p] - TRUTH[p]) / err
         assert abs(z) < 4, f"{p}: {fitted.values[p]:.4g} vs {TRUTH[p]:.4g} (z = {z:.1f})"
-        assert fitted.stderr[p] < 0.3 * TRUTH[p]
+        assert err < 0.1 * TRUTH[p]
 
 
 def test_fit_result_is_complete_and_json(fitted, tmp_path):
@@ -91,13 +91,12 @@ def test_other_solvers_decrease_the_objective(scene, target, solver):
     assert min(r.loss_history) == r.loss_history[-1] or solver == "bfgs"
 
 
-@pytest.mark.parametrize("solver", ["gn", "adam"])
-def test_gn_and_adam_run_and_report(scene, target, solver):
-    """gn (unbiased clipped Gauss-Newton) and the Adam baseline run and give finite, complete results.
+@pytest.mark.parametrize("solver", ["adam"])
+def test_adam_runs_and_reports(scene, target, solver):
+    """The Adam baseline runs and gives finite, complete results.
 
-    Neither minimises the fixed-key loss (gn solves the unbiased normal equations, Adam
-    takes fixed-size steps), so no loss decrease is asserted; recovery is measured in
-    experiments/fit_fog.py.
+    It takes fixed-size steps and does not minimise the fixed-key loss, so no loss
+    decrease is asserted; recovery is measured in experiments/fit_fog.py.
     """
     r = F.fit(scene, target, init={"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}, spp=16, max_depth=DEPTH,
               key=jax.random.key(1), solver=solver, presearch=False, max_steps=8)

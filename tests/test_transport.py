@@ -263,3 +263,20 @@ def test_vmap_over_sigma_matches_individual_renders(tiny):
     for i, st in enumerate(np.asarray(sig)):
         one = jaxvpt.render(with_values(tiny, sigma_t=float(st), sigma_s=0.8 * float(st)), key=key)
         assert np.allclose(np.asarray(batch[i]), np.asarray(one), rtol=1e-4, atol=1e-6)
+
+
+def test_light_and_scatter_mis_agrees_with_nee_only(monkeypatch):
+    """The MIS of NEE with emitter hits (power heuristic) renders the NEE-only image.
+
+    The reference switches the combination off (light samples weight 1, emitter
+    hits after the camera segment weight 0: the estimator without MIS, which is
+    unbiased but has infinite variance next to the light).
+    """
+    scene = load("cornell_fog", width=10, height=10, spp=1024, max_depth=4, estimator="freeflight")
+    m1, s1 = stats(scene.replace(mis="power"), seed=3)
+    jax.clear_caches()
+    monkeypatch.setattr(integrator, "light_sample_weight", lambda h, geom, p: jnp.ones_like(geom))
+    monkeypatch.setattr(integrator, "emitter_hit_weight", lambda h, lights, q, hit, d, p: jnp.zeros_like(hit.t))
+    m0, s0 = stats(scene, seed=4)
+    jax.clear_caches()
+    assert_agree(m1, s1, m0, s0, alpha=1e-3, what="MIS vs NEE only")

@@ -99,8 +99,9 @@ def run_gradients(size, spp, depth, repeats, checkpoint):
     return out
 
 
-def run_fit_to_1pct(size, spp, solver):
-    """Wall time until both coefficients are within 1% of the truth, 5x-too-dense start (LM)."""
+def run_fit_to_1pct(size, spp, solver, max_steps=64):
+    """Wall time until both estimates are within 1% of the truth (and whether they stay
+    there), from a start 5x too dense; a first fit compiles, the timed one reuses it."""
     import jax
 
     import jaxvpt
@@ -108,18 +109,22 @@ def run_fit_to_1pct(size, spp, solver):
     scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size)
     truth = (float(scene.medium.sigma_s), float(scene.medium.sigma_t))
     target = jaxvpt.render(scene, key=jax.random.key(2024), spp=1024, max_depth=64, estimator="freeflight+equiangular")
-    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=2, presearch=False, solver=solver)  # compile
-    times = []
     t0 = time.perf_counter()
+    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=2, presearch=False, solver=solver)
+    compile_s = time.perf_counter() - t0  # (two iterations included)
     r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp, solver=solver,
-                   key=jax.random.key(7), callback=lambda info: times.append(time.perf_counter() - t0))
-    ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01 for v in r.value_history]
+                   key=jax.random.key(7), max_steps=max_steps, tol=0.0)
+    ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01
+          for v in r.estimate_history]
+    # first iteration from which every later estimate stays within 1%
+    settle = next((i for i in range(len(ok)) if all(ok[i:])), None)
     first = ok.index(True) if True in ok else None
-    return dict(size=size, spp=spp, solver=solver, max_depth=r.max_depth, wall_s=r.wall_s, compile_s=r.compile_s,
+    t = [x - r.compile_s for x in r.time_history]
+    return dict(size=size, spp=spp, solver=solver, max_depth=r.max_depth, wall_s=r.wall_s, compile_s=compile_s,
                 iterations=r.iterations, err_s=r.values["sigma_s"] / truth[0] - 1,
-                err_t=r.values["sigma_t"] / truth[1] - 1,
-                first_1pct_s=None if first is None else times[first] - r.compile_s,
-                settled=bool(first is not None and all(ok[first:])))
+                err_t=r.values["sigma_t"] / truth[1] - 1, per_iteration_s=r.wall_s / max(r.iterations, 1),
+                first_1pct_s=None if first is None else t[first],
+                settled_1pct_s=None if settle is None else t[settle], settled=settle is not None)
 
 
 def run_progressive(scene_name, estimator, size, spp, depth):
@@ -235,14 +240,16 @@ def main():
     if not a.skip_fit:
         lines += ["", "Fit of cornell_fog at 64x64 from a start 5x too dense (both coefficients), 16 spp per render, "
                   "target 1024 spp at max_depth 64, one key:", "",
-                  "| solver | sigma_s error | sigma_t error | iterations | wall s | compile s | first within 1% | settled |",
-                  "|---|---|---|---|---|---|---|---|"]
-        for solver in ("lm", "gn"):
+                  "| solver | sigma_s error | sigma_t error | iterations | s / iteration | wall s | compile s | "
+                  "first within 1% | settled within 1% from |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for solver in ("gn", "lm"):
             f = sub("--fit", solver, "--size", "64", "--spp", "16")
             rows.append(f)
             first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
-            lines.append(f"| {solver} | {f['err_s']:+.1%} | {f['err_t']:+.1%} | {f['iterations']} | {f['wall_s']:.1f} | "
-                         f"{f['compile_s']:.1f} | {first} | {'yes' if f['settled'] else 'no'} |")
+            settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
+            lines.append(f"| {solver} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
+                         f"{f['per_iteration_s']:.2f} | {f['wall_s']:.1f} | {f['compile_s']:.1f} | {first} | {settled} |")
     table = "\n".join(lines)
     print(table)
     out = Path(a.out)

@@ -10,8 +10,8 @@ cached as EXR under ``--out/fit_targets/``.
 
 * ``--part recovery``: for each truth (the scenes thin, cornell_fog, dense,
   white) and each start (both coefficients 5x too large, both 5x too small),
-  fit with every solver (``lm``, ``gn``, ``bfgs`` and the first-order
-  baseline ``adam``).  Reports the final relative error of each coefficient,
+  fit with every solver (``gn``, the default; ``lm``, ``bfgs`` and the
+  first-order baseline ``adam``).  Reports the final relative error of each coefficient,
   the first iteration at which both are within 1% (and whether they stay
   there), iterations, renders and wall time (compile time separately: a
   warm-up fit compiles first).
@@ -58,6 +58,7 @@ def parse_args(argv=None):
     p.add_argument("--solvers", default=",".join(SOLVERS))
     p.add_argument("--restarts", type=int, default=0)
     p.add_argument("--max-steps", type=int, default=64)
+    p.add_argument("--tol", type=float, default=0.005, help="gn's stopping tolerance (see jaxvpt.fit)")
     p.add_argument("--target-spp", type=int, default=1024)
     p.add_argument("--target-depth", type=int, default=64)
     p.add_argument("--sweep-spp", default="4,16,64")
@@ -92,21 +93,22 @@ def truth_of(name):
 
 
 def one_fit(scene, tgt, init, solver, args, key, spp=None, max_depth=None):
-    times = []
-    t0 = time.perf_counter()
     r = jaxvpt.fit(scene, tgt, init=init, solver=solver, spp=spp or args.spp, max_depth=max_depth or args.max_depth,
                    estimator=args.estimator, key=key, restarts=args.restarts, max_steps=args.max_steps,
-                   callback=lambda info: times.append(time.perf_counter() - t0))
-    return r, times
+                   tol=args.tol)
+    return r, [t - r.compile_s for t in r.time_history]
 
 
 def within_1pct(r, truth, times):
-    """(first iteration both within 1%, seconds to it, stays within 1% afterwards)."""
-    ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01 for v in r.value_history]
+    """(first iteration both estimates are within 1%, seconds to it, they stay within 1% afterwards).
+
+    The estimate is what the fit would return if stopped there (gn: the running average)."""
+    ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01
+          for v in r.estimate_history]
     if True not in ok:
         return None, None, False
     i = ok.index(True)
-    return i + 1, (times[i] - r.compile_s) if i < len(times) else None, all(ok[i:])
+    return i + 1, times[i] if i < len(times) else None, all(ok[i:])
 
 
 def recovery(args):

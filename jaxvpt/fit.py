@@ -49,6 +49,7 @@ SOLVERS = ("lm", "gn", "bfgs", "adam")
 ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of experiments/fit_fog.py)
 # Defaults chosen from the depth-truncation measurement in the README.
 FIT_DEFAULTS = dict(spp=16, max_depth=24)
+NO_FOG_DEPTH = 0.1  # below this optical depth across the fog box's diagonal the fit warns "no fog"
 ALBEDO_CLIP = 1e-3  # init albedos are clipped into [ALBEDO_CLIP, 1 - ALBEDO_CLIP]
 
 
@@ -314,13 +315,14 @@ def _weights(sd, mask, t_mean):
 # ----------------------------------------------------------------------------- stochastic Gauss-Newton
 
 
-class GNIteration(NamedTuple):
-    theta: jax.Array  # after the step
-    image: jax.Array  # mean of the two renders (h, w, 3)
-    d_sigma: jax.Array  # their mean derivative image per fitted coefficient, scene units (p, h, w, 3)
-    half_sq_diff: jax.Array  # (I_a - I_b)^2 / 2: an unbiased per-pixel variance of one render
-    loss: jax.Array  # half the mean of the two weighted sums of squares
-    step: jax.Array  # the (clipped) step in theta
+class GNRenders(NamedTuple):
+    """Two independent renders at theta and their derivative images."""
+
+    image_a: jax.Array  # (h, w, 3)
+    image_b: jax.Array
+    d_a: jax.Array  # d image / d theta_j, box-blurred: (p, h, w, 3)
+    d_b: jax.Array
+    dsigma: jax.Array  # d (sigma_s, sigma_t) / d theta: (2, p)
 
 
 GN_MAX_STEP = 0.5  # largest step per coordinate of theta (log sigma_t, logit albedo)
@@ -329,54 +331,77 @@ GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
 
 
 @eqx.filter_jit
-def _gn_iteration(theta, problem: _Problem, key, proposal, weight) -> GNIteration:
-    """One stochastic Gauss-Newton step from two independent renders a, b with their
-    forward-mode Jacobians (one tangent per fitted coordinate of theta).
-
-    ``g = (J_a^T r_b + J_b^T r_a) / 2`` pairs each residual with the other
-    render's Jacobian, so ``E[g] = 0`` exactly where the mean image equals the
-    target; ``H = (J_a^T J_a + J_b^T J_b) / 2``.  The Jacobian images are
-    box-blurred (sigma is global, so dI/dsigma is smooth; the blur removes
-    most of its noise).  The step ``-H^+ g`` is clipped to ``GN_MAX_STEP``.
-    """
+def _gn_renders(theta, problem: _Problem, key, proposal) -> GNRenders:
+    """Two renders with independent keys and their forward-mode Jacobians (one tangent
+    per fitted coordinate of theta), the Jacobian images box-blurred: sigma is
+    global, so dI/dsigma is smooth and the blur removes most of its noise."""
     params = problem.params
 
     def sigma_of(th):
         return jnp.stack(from_theta(params, th, problem.fixed[0], problem.fixed[1]))
 
     sigma = sigma_of(theta)
-    dsig = jax.jacfwd(sigma_of)(theta)  # (2, p): d(sigma_s, sigma_t) / d theta
+    dsig = jax.jacfwd(sigma_of)(theta)  # (2, p)
     ka, kb = jax.random.split(key)
 
     def linearise(k):
         f = lambda s: _render_at(s, problem.scene, k, proposal)  # noqa: E731
         img, d = jax.vmap(lambda t: jax.jvp(f, (sigma,), (t,)), in_axes=1, out_axes=(None, 0))(dsig)
-        return img, jax.vmap(lambda x: _box_blur(x, JACOBIAN_BLUR))(d)  # d: (p, h, w, 3) per theta
+        return img, jax.vmap(lambda x: _box_blur(x, JACOBIAN_BLUR))(d)
 
     ia, da = linearise(ka)
     ib, db = linearise(kb)
-    w = weight
+    return GNRenders(ia, ib, da, db, dsig)
 
-    def res(img):
-        return ((img - problem.target) * w).ravel()
 
-    def jac(d):
-        return (d * w[None]).reshape(d.shape[0], -1).T
+def _gn_step(r: GNRenders, target, weight, d_mean_sigma=None):
+    """The Gauss-Newton step in theta (numpy, float64), clipped to ``GN_MAX_STEP``.
 
-    ra, rb, Ja, Jb = res(ia), res(ib), jac(da), jac(db)
-    g = 0.5 * (Ja.T @ rb + Jb.T @ ra)
-    H = 0.5 * (Ja.T @ Ja + Jb.T @ Jb)
-    step = -jnp.linalg.pinv(H) @ g
-    step = step * jnp.minimum(1.0, GN_MAX_STEP / jnp.maximum(jnp.max(jnp.abs(step)), 1e-30))
-    step = jnp.where(jnp.all(jnp.isfinite(step)), step, 0.0)
-    # derivative images in scene units of the fitted coefficients: d/dsigma = d/dtheta (dsigma/dtheta)^-1
-    cols = jnp.asarray([PARAMS.index(p) for p in params])
-    inv = jnp.linalg.inv(dsig[cols])  # (p, p)
-    d_sigma = jnp.einsum("jhwc,jk->khwc", 0.5 * (da + db), inv)
-    return GNIteration(
-        theta=theta + step, image=0.5 * (ia + ib), d_sigma=d_sigma, half_sq_diff=0.5 * (ia - ib) ** 2,
-        loss=0.25 * (ra @ ra + rb @ rb), step=step,
-    )
+    Without ``d_mean_sigma``: ``g = (J_a^T r_b + J_b^T r_a) / 2`` pairs each
+    residual with the other render's Jacobian (so ``E[g] = 0`` where the mean
+    image equals the target) and ``H = (J_a^T J_a + J_b^T J_b) / 2``, which
+    the Jacobians' noise inflates (shorter steps).  With ``d_mean_sigma`` (the
+    mean derivative images in scene units over earlier iterations, independent
+    of these renders): ``J`` from it, ``g = J^T (r_a + r_b) / 2``,
+    ``H = J^T J``: nearly noise-free, so the step is a full Gauss-Newton step
+    and successive iterates are nearly independent.
+    Returns ``(step, loss)``.
+    """
+    f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
+    t, w = f64(target), f64(weight)
+    ra, rb = ((f64(r.image_a) - t) * w).ravel(), ((f64(r.image_b) - t) * w).ravel()
+    p = r.d_a.shape[0]
+    if d_mean_sigma is None:
+        Ja = (f64(r.d_a) * w).reshape(p, -1).T
+        Jb = (f64(r.d_b) * w).reshape(p, -1).T
+        g = 0.5 * (Ja.T @ rb + Jb.T @ ra)
+        H = 0.5 * (Ja.T @ Ja + Jb.T @ Jb)
+    else:
+        cols = _fitted_rows(p, r)
+        J = (d_mean_sigma * w).reshape(p, -1).T @ f64(r.dsigma)[cols]  # scene units -> theta
+        g = J.T @ (0.5 * (ra + rb))
+        H = J.T @ J
+    step = -np.linalg.pinv(H) @ g
+    if not np.all(np.isfinite(step)):
+        step = np.zeros(p)
+    step = step * min(1.0, GN_MAX_STEP / max(float(np.max(np.abs(step))), 1e-30))
+    return step, 0.25 * float(ra @ ra + rb @ rb)
+
+
+def _fitted_rows(p: int, r: GNRenders):
+    """Rows of dsigma for the fitted coefficients (both, or the one that moves)."""
+    if p == 2:
+        return [0, 1]
+    ds = np.abs(np.asarray(r.dsigma, np.float64)[:, 0])
+    return [int(np.argmax(ds))]
+
+
+def _d_sigma(r: GNRenders):
+    """Mean derivative images of the two renders in scene units of the fitted coefficients."""
+    p = r.d_a.shape[0]
+    ds = np.asarray(r.dsigma, np.float64)[_fitted_rows(p, r)]  # (p, p): d sigma_fitted / d theta
+    d = 0.5 * (np.asarray(r.d_a, np.float64) + np.asarray(r.d_b, np.float64))
+    return np.einsum("jhwc,jk->khwc", d, np.linalg.inv(ds))
 
 
 def _burned_in(steps: list) -> bool:
@@ -390,15 +415,17 @@ def _burned_in(steps: list) -> bool:
 
 def _mc_stderr(samples: np.ndarray) -> np.ndarray:
     """Standard error of the mean of autocorrelated iterates (rows): sd / sqrt(K),
-    inflated by (1 + rho) / (1 - rho) with rho the lag-1 autocorrelation
-    (clipped to [0, 0.9])."""
+    inflated by (1 + rho) / (1 - rho), with rho the lag-1 autocorrelation
+    corrected for its small-sample bias (``+ (1 + 3 rho) / K``, Kendall's
+    approximation) and clipped to [0, 0.9]."""
     k = samples.shape[0]
     if k < 3:
         return np.full(samples.shape[1], np.inf)
     x = samples - samples.mean(0)
     var = (x * x).sum(0) / (k - 1)
     with np.errstate(invalid="ignore", divide="ignore"):
-        rho = np.clip(np.nan_to_num((x[1:] * x[:-1]).sum(0) / (x * x).sum(0)), 0.0, 0.9)
+        rho = np.nan_to_num((x[1:] * x[:-1]).sum(0) / (x * x).sum(0))
+    rho = np.clip(rho + (1 + 3 * rho) / k, 0.0, 0.9)
     return np.sqrt(var / k * (1 + rho) / (1 - rho))
 
 
@@ -576,45 +603,46 @@ def fit(
     tags = frozenset()
     step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
 
-    gn_iter = _Timed(_gn_iteration)
+    gn_iter = _Timed(_gn_renders)
     gn_out: dict = {}
 
     def solve_gn(theta0, solve_key, solve_index, history, best):
         """Stochastic Gauss-Newton: fresh keys every iteration, weights from the measured
         per-pixel variance, and the estimate averaged over the iterates after burn-in."""
-        y = jnp.asarray(theta0, dtype)
-        weight = problem.weight
+        y = np.asarray(theta0, np.float64)
+        weight = np.asarray(problem.weight, np.float64)
         var_sum, n_var = np.zeros(tgt.shape), 0
-        steps_seen, tail, img_sum, d_sum, se = [], [], None, None, None
-        est = {"sigma_s": ss0, "sigma_t": st0}
         message = _result_message(optx.RESULTS.nonlinear_max_steps_reached)
+        steps_seen, after, images, derivs, se, start = [], [], [], [], None, None
+        est = {"sigma_s": ss0, "sigma_t": st0}
         fixed = (ss0, st0)
         for i in range(max_steps):
             ss, st = _sigma_host(params, y, fixed)
-            it = gn_iter(y, problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype), weight)
-            var_sum += np.asarray(it.half_sq_diff, np.float64)
+            rr = gn_iter(jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype))
+            d_now = _d_sigma(rr)
+            step, loss = _gn_step(rr, tgt, weight, np.mean(derivs, 0) if derivs else None)
+            ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
+            var_sum += 0.5 * (ia - ib) ** 2  # unbiased per-pixel variance of one render
             n_var += 1
             # the next iteration's weights: 1 / (one render's sd), measured so far (independent of its keys)
             var = _blur(var_sum / n_var, GN_VARIANCE_BLUR)
-            weight = jnp.asarray((m / np.sqrt(var + (NOISE_FLOOR * t_mean) ** 2)).astype(np.float32))
-            if tail:  # averaging: this iteration's renders were made at the previous estimate
-                img_sum = img_sum + np.asarray(it.image, np.float64)
-                d_sum = d_sum + np.asarray(it.d_sigma, np.float64)
-            y = it.theta
+            weight = (m / np.sqrt(var + (NOISE_FLOOR * t_mean) ** 2))
+            if start is not None:  # renders made at the previous (averaged-over) iterate
+                images.append(0.5 * (ia + ib))
+                derivs.append(d_now)
+            y = np.asarray(y, np.float64) + step
             ss, st = _sigma_host(params, y, fixed)
             vals = {"sigma_s": ss, "sigma_t": st}
-            steps_seen.append(np.asarray(it.step))
-            if not tail and (_burned_in(steps_seen) or i + 1 >= max_steps // 2):
-                img_sum, d_sum = np.zeros(tgt.shape), np.zeros((len(params),) + tgt.shape)
-            if img_sum is not None:
-                tail.append([vals[p] for p in params])
+            steps_seen.append(step)
+            if start is None and (_burned_in(steps_seen) or i + 1 >= max_steps // 2):
+                start = i + 1  # iterates from here on are averaged
+            elif start is not None:
+                after.append([vals[p] for p in params])
             est = dict(vals)
-            se = None
-            if tail:
-                mean = np.mean(tail, axis=0)
-                est.update({p: float(v) for p, v in zip(params, mean)})
-                se = _mc_stderr(np.asarray(tail))
-            loss = float(it.loss)
+            if after:  # the mean of the iterates since burn-in
+                window = np.asarray(after)
+                est.update({p: float(v) for p, v in zip(params, window.mean(0))})
+                se = _mc_stderr(window)
             history["loss"].append(loss)
             history["values"].append(vals)
             history["estimates"].append(est)
@@ -623,15 +651,15 @@ def fit(
             if callback is not None:
                 callback(dict(iteration=len(history["loss"]), solve=solve_index, loss=loss, values=vals,
                               best_values=est, best_loss=loss))
-            if se is not None and len(tail) >= GN_MIN_AVERAGE and all(
+            if se is not None and len(after) >= GN_MIN_AVERAGE and all(
                     e <= tol * abs(est[p]) for p, e in zip(params, se)):
                 message = "successful"
                 break
         gn_out.update(
             mc_stderr=None if se is None else {p: float(e) for p, e in zip(params, se)},
-            image=None if not tail or len(tail) < 2 else img_sum / (len(tail) - 1),
-            d_sigma=None if not tail or len(tail) < 2 else d_sum / (len(tail) - 1),
-            weight=np.asarray(weight, np.float64), tail=len(tail),
+            image=np.mean(images, 0) if len(images) >= 2 else None,
+            d_sigma=np.mean(derivs, 0) if len(derivs) >= 2 else None,
+            weight=np.asarray(weight, np.float64), averaged=len(after),
         )
         return to_theta(params, est["sigma_s"], est["sigma_t"]), i + 1, message
 
@@ -742,7 +770,7 @@ def fit(
     t_compile += (covariance.first or 0.0) - (np.mean(step.rest) if step.rest else 0.0)
     t_compile = max(t_compile, 0.0) + t_init
     fog_extent = float(np.linalg.norm(np.asarray(scene.medium.bounds.hi) - np.asarray(scene.medium.bounds.lo)))
-    no_fog = values["sigma_t"] * fog_extent < 1e-2
+    no_fog = values["sigma_t"] * fog_extent < NO_FOG_DEPTH
     if "sigma_t" in params:
         no_fog |= bool(se[params.index("sigma_t")] > values["sigma_t"])
     if no_fog:

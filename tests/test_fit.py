@@ -142,11 +142,10 @@ def test_interrupt_returns_best_so_far(scene, target):
 # ----------------------------------------------------------------------------- hard inputs
 
 
-@pytest.mark.xfail(strict=True, reason="known limit (issue 3 note): MC noise leaves sigma_t ~2.5e-4 on a fog-free "
-                   "16x16 target, above the no-fog warning threshold")
 def test_fog_free_target_reports_sigma_near_zero(scene):
+    """A fog-free target: sigma_t heads to 0 and the fit warns (optical depth < NO_FOG_DEPTH)."""
     clear = np.asarray(jaxvpt.render(with_values(scene, sigma_s=0.0, sigma_t=0.0), key=jax.random.key(5), spp=256))
-    r = F.fit(scene, clear, spp=16, max_depth=DEPTH, key=jax.random.key(6), max_steps=8)
+    r = F.fit(scene, clear, spp=16, max_depth=DEPTH, key=jax.random.key(6), max_steps=24)
     assert r.values["sigma_t"] < 0.3e-3  # well below the init (the scene's 1e-3), heading to 0
     assert any("no fog" in w for w in r.warnings)
     assert all(math.isfinite(v) for v in r.values.values())
@@ -203,3 +202,25 @@ def test_cli_fit_writes_json_and_plot(scene, target, tmp_path):
     assert r["status"] == "done" and set(r["values"]) == set(F.PARAMS) and png.stat().st_size > 1000
     assert main(["fit", str(t), "--scene", str(toml), "--init", "sigma_s=2e-3,sigma_t=1e-3"]) == 2
     assert main(["fit", str(t), "--scene", str(toml), "--init", "sigma_s"]) == 2
+
+
+# ----------------------------------------------------------------------------- gn's statistics
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.3])
+def test_mc_stderr_is_calibrated_on_ar1_iterates(rho):
+    """z = mean / _mc_stderr over 1000 AR(1) series of 24 iterates has variance ~1."""
+    rng = np.random.default_rng(1)
+    k, n = 24, 1000
+    e = rng.standard_normal((n, k + 40, 2))
+    x = np.zeros_like(e)
+    for i in range(1, k + 40):
+        x[:, i] = rho * x[:, i - 1] + e[:, i]
+    z = np.array([s[40:].mean(0) / F._mc_stderr(s[40:]) for s in x])
+    assert 0.75 < float(np.mean(z * z)) < 1.35
+
+
+def test_burn_in_waits_for_every_coordinate_to_turn():
+    assert not F._burned_in([np.array([-0.5, 0.2])])
+    assert not F._burned_in([np.array([-0.5, 0.2]), np.array([0.1, 0.3])])  # only the first turned
+    assert F._burned_in([np.array([-0.5, 0.2]), np.array([0.1, 0.3]), np.array([-0.1, -0.2])])

@@ -83,14 +83,14 @@ def initial_state(origin: V3, direction: V3) -> PathState:
     )
 
 
-def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2):
+def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off):
     """Radiance per unit throughput arriving at ``x`` straight from a light.
 
     Surface vertices weigh it by the Lambertian BRDF and cosine; medium
     vertices by the phase function (sigma_s is already in the throughput).
-    Returns the radiance, the light point, and the MIS weight of this light
-    sample against sampling the BSDF/phase function toward it
-    (:func:`light_sample_weight`).
+    The light sample is weighted by MIS against sampling the BSDF/phase
+    function toward it (:func:`light_sample_weight`), except where
+    ``mis_off`` (weight 1).  Returns the radiance and the light point.
     """
     wi, dist, geom, radiance, lp = light_mod.sample_light(scene.lights, x, u1, u2)
     f = bsdf.eval_lambert(hit.albedo, hit.normal, wi)
@@ -102,19 +102,23 @@ def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2):
     g = jnp.where(blocked, 0.0, geom)
     if scene.medium is not None:
         g = g * medium_mod.shadow_transmittance(scene.medium, x, wi, dist)
+    # MIS against sampling the BSDF / phase function toward the light (off where mis_off)
     p_scatter = INV_PI * jnp.maximum(dot(hit.normal, wi), 0.0)
     if scene.medium is not None:
         p_scatter = jnp.where(in_medium, INV_4PI, p_scatter)
-    return f * g * radiance, lp, light_sample_weight(scene.mis, geom, p_scatter)
+    p_scatter = jnp.where(mis_off, 0.0, p_scatter)
+    return f * (g * light_sample_weight(scene.mis, geom, p_scatter)) * radiance, lp
 
 
 def light_sample_weight(heuristic: str, geom, p_scatter):
     """MIS weight of a light sample with ``geom = cos_l / (r^2 pdf_area)``
     (= 1 / its solid-angle pdf) against a scattering pdf ``p_scatter``.
 
-    Written with both pdfs multiplied by ``geom``, so nothing divides by 0.
+    Written with both pdfs multiplied by ``geom`` (``1 / (1 + q)``, ``q >= 0``),
+    so nothing divides by 0.
     """
-    return mis_weight(heuristic, jnp.ones_like(geom), p_scatter * geom)
+    q = p_scatter * geom
+    return 1.0 / (1.0 + (q * q if heuristic == "power" else q))
 
 
 def emitter_hit_weight(heuristic: str, lights, quads_count: int, hit: geometry.Hit, d: V3, p_scatter):
@@ -221,12 +225,10 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
 
     vertex = in_medium | (at_surface & ~hit.is_light)
     x = o + d * jnp.where(vertex, t_event, 0.0)
-    nee, lp, w_light = next_event(scene, x, hit, in_medium, u[2], u[3])
-    last = depth + 1 >= scene.max_depth  # no continuation is traced from here
-    w_light = jnp.where(last, 1.0, w_light)
+    mis_off = jnp.broadcast_to(depth + 1 >= scene.max_depth, jnp.shape(alive))  # no continuation traced
     if uses_equiangular(scene):  # medium vertices: free flight against equiangular instead
-        w_light = jnp.where(in_medium, 1.0, w_light)
-    nee = nee * w_light
+        mis_off = mis_off | in_medium
+    nee, lp = next_event(scene, x, hit, in_medium, u[2], u[3], mis_off)
     if uses_equiangular(scene):
         a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
         t_safe = jnp.where(in_medium, t_event, a)

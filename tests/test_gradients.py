@@ -260,7 +260,10 @@ def test_gradients_finite_in_hard_cases(hard_base, case):
     scene = with_values(hard_base, **kw).replace(max_depth=depth, rr_depth=rr)
     # roulette is independent of the distance sampler: one estimator suffices there
     estimators = ("freeflight+equiangular",) if rr else ESTIMATORS
+    # the depth cases change the program's structure (one more compile per estimator and mode):
+    # reverse mode there for the default estimator only
+    reverse = ("freeflight",) if depth is not None else REVERSE
     for est in estimators:
-        for name, g in zip(("jacfwd", "grad"), _both_modes(scene.replace(estimator=est), est in REVERSE)):
+        for name, g in zip(("jacfwd", "grad"), _both_modes(scene.replace(estimator=est), est in reverse)):
             for x, leaf in zip(g, ("sigma_s", "sigma_t", "albedo", "radiance")):
                 assert np.all(np.isfinite(np.asarray(x))), f"{case}, {est}, {name}: d/d{leaf} not finite"

@@ -108,7 +108,7 @@ def run_fit_to_1pct(size, spp, solver, max_steps=64):
 
     scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size)
     truth = (float(scene.medium.sigma_s), float(scene.medium.sigma_t))
-    target = jaxvpt.render(scene, key=jax.random.key(2024), spp=1024, max_depth=64, estimator="freeflight+equiangular")
+    target = fit_target(scene, size)
     t0 = time.perf_counter()
     jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=2, presearch=False, solver=solver)
     compile_s = time.perf_counter() - t0  # (two iterations included)
@@ -125,6 +125,49 @@ def run_fit_to_1pct(size, spp, solver, max_steps=64):
                 err_t=r.values["sigma_t"] / truth[1] - 1, per_iteration_s=r.wall_s / max(r.iterations, 1),
                 first_1pct_s=None if first is None else t[first],
                 settled_1pct_s=None if settle is None else t[settle], settled=settle is not None)
+
+
+FIT_TARGET_SPP, FIT_TARGET_DEPTH = 4096, 64
+
+
+def fit_target(scene, size):
+    """The deep, high-spp target of the fit rows, cached as EXR (the same cache as fit_fog.py)."""
+    import jax
+
+    import jaxvpt
+    from jaxvpt import io
+
+    path = HERE / "results" / "fit_targets" / f"cornell_fog_{size}x{size}_spp{FIT_TARGET_SPP}_d{FIT_TARGET_DEPTH}.exr"
+    if path.exists():
+        return io.read_exr(path)[..., :3]
+    img = jaxvpt.render(scene, key=jax.random.key(2024), spp=FIT_TARGET_SPP, max_depth=FIT_TARGET_DEPTH,
+                        estimator="freeflight+equiangular")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    io.write_exr(path, img)
+    return io.read_exr(path)[..., :3]
+
+
+def fit_rows(a, sub):
+    """Time-to-1% fit rows (each fit in its own process); also written to bench_fit.{md,json}."""
+    lines = [f"Fit of cornell_fog at 64x64 from a start 5x too dense (both coefficients), 16 spp per render, "
+             f"target {FIT_TARGET_SPP} spp at max_depth {FIT_TARGET_DEPTH} (cached EXR), {a.fit_steps} iterations, "
+             "one key; times exclude compilation (a first fit compiles):", "",
+             "| solver | sigma_s error | sigma_t error | iterations | s / iteration | wall s | compile s | "
+             "first within 1% | settled within 1% from |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    rows = []
+    for solver in ("gn", "lm"):
+        f = sub("--fit", solver, "--size", "64", "--spp", "16", "--fit-steps", str(a.fit_steps))
+        rows.append(f)
+        first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
+        settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
+        lines.append(f"| {solver} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
+                     f"{f['per_iteration_s']:.2f} | {f['wall_s']:.1f} | {f['compile_s']:.1f} | {first} | {settled} |")
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_fit.md").write_text("\n".join(lines) + "\n")
+    (out / "bench_fit.json").write_text(json.dumps(rows, indent=2) + "\n")
+    return lines, rows
 
 
 def run_progressive(scene_name, estimator, size, spp, depth):
@@ -158,13 +201,15 @@ def main():
     ap.add_argument("--fit", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--grad-size", type=int, default=64, help="image size of the gradient rows (default 64)")
     ap.add_argument("--grad-spp", type=int, default=16, help="spp of the gradient rows (default 16)")
-    ap.add_argument("--skip-fit", action="store_true", help="skip the time-to-1%% fit row")
+    ap.add_argument("--skip-fit", action="store_true", help="skip the time-to-1%% fit rows")
+    ap.add_argument("--fit-only", action="store_true", help="only the fit rows (bench_fit.{md,json})")
+    ap.add_argument("--fit-steps", type=int, default=96, help="iterations of each timed fit (default 96)")
     a = ap.parse_args()
     if a.grad >= 0:
         print(json.dumps(run_gradients(a.size, a.spp, a.max_depth, a.repeats, bool(a.grad))))
         return
     if a.fit:
-        print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit)))
+        print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit, a.fit_steps)))
         return
     if a.one and a.progressive:
         print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth)))
@@ -177,6 +222,11 @@ def main():
         cmd = [sys.executable, __file__, *extra]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ)
         return json.loads(out.stdout.strip().splitlines()[-1])
+
+    if a.fit_only:
+        fl, fr = fit_rows(a, sub)
+        print("\n".join(fl))
+        return
 
     rows = []
     for sc, est in CONFIGS:
@@ -238,18 +288,9 @@ def main():
               f"{g[1]['peak_rss_mb']:.0f} MB."]
     rows += g
     if not a.skip_fit:
-        lines += ["", "Fit of cornell_fog at 64x64 from a start 5x too dense (both coefficients), 16 spp per render, "
-                  "target 1024 spp at max_depth 64, one key:", "",
-                  "| solver | sigma_s error | sigma_t error | iterations | s / iteration | wall s | compile s | "
-                  "first within 1% | settled within 1% from |",
-                  "|---|---|---|---|---|---|---|---|---|"]
-        for solver in ("gn", "lm"):
-            f = sub("--fit", solver, "--size", "64", "--spp", "16")
-            rows.append(f)
-            first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
-            settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
-            lines.append(f"| {solver} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
-                         f"{f['per_iteration_s']:.2f} | {f['wall_s']:.1f} | {f['compile_s']:.1f} | {first} | {settled} |")
+        fl, fr = fit_rows(a, sub)
+        lines += [""] + fl
+        rows += fr
     table = "\n".join(lines)
     print(table)
     out = Path(a.out)

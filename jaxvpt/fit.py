@@ -49,7 +49,7 @@ SOLVERS = ("lm", "gn", "bfgs", "adam")
 ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of experiments/fit_fog.py)
 # Defaults chosen from the depth-truncation measurement in the README.
 FIT_DEFAULTS = dict(spp=16, max_depth=24)
-NO_FOG_DEPTH = 0.1  # below this optical depth across the fog box's diagonal the fit warns "no fog"
+NO_FOG_DEPTH = 0.2  # below this optical depth across the fog box's diagonal the fit warns "no fog"
 ALBEDO_CLIP = 1e-3  # init albedos are clipped into [ALBEDO_CLIP, 1 - ALBEDO_CLIP]
 
 
@@ -413,6 +413,21 @@ def _burned_in(steps: list) -> bool:
     return bool(np.all(np.any(s[1:] * s[0] < 0, axis=0)))
 
 
+GN_DRIFT_Z = 3.0  # halves of the averaging window differing by more than this many errors: drift
+
+
+def _drifting(window: np.ndarray) -> bool:
+    """Whether the iterates still trend: the means of the window's two halves differ
+    by more than ``GN_DRIFT_Z`` combined standard errors in some coordinate
+    (a Geweke-style check; needs 8 iterates)."""
+    k = window.shape[0]
+    if k < GN_MIN_AVERAGE:
+        return False
+    a, b = window[: k // 2], window[k // 2:]
+    se = np.hypot(_mc_stderr(a), _mc_stderr(b))
+    return bool(np.any(np.abs(b.mean(0) - a.mean(0)) > GN_DRIFT_Z * se))
+
+
 def _mc_stderr(samples: np.ndarray) -> np.ndarray:
     """Standard error of the mean of autocorrelated iterates (rows): sd / sqrt(K),
     inflated by (1 + rho) / (1 - rho), with rho the lag-1 autocorrelation
@@ -536,7 +551,7 @@ def fit(
     key: Optional[jax.Array] = None,
     mask=None,
     restarts: int = 0,
-    presearch: Optional[bool] = None,
+    presearch: bool = True,
     max_steps: int = 64,
     tol: float = 0.005,
     rtol: float = 1e-4,
@@ -613,14 +628,14 @@ def fit(
         weight = np.asarray(problem.weight, np.float64)
         var_sum, n_var = np.zeros(tgt.shape), 0
         message = _result_message(optx.RESULTS.nonlinear_max_steps_reached)
-        steps_seen, after, images, derivs, se, start = [], [], [], [], None, None
+        steps_seen, after, images, derivs, se, start, w0 = [], [], [], [], None, None, 0
         est = {"sigma_s": ss0, "sigma_t": st0}
         fixed = (ss0, st0)
         for i in range(max_steps):
             ss, st = _sigma_host(params, y, fixed)
             rr = gn_iter(jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype))
             d_now = _d_sigma(rr)
-            step, loss = _gn_step(rr, tgt, weight, np.mean(derivs, 0) if derivs else None)
+            step, loss = _gn_step(rr, tgt, weight, np.mean(derivs[w0:], 0) if len(derivs) > w0 else None)
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
             var_sum += 0.5 * (ia - ib) ** 2  # unbiased per-pixel variance of one render
             n_var += 1
@@ -639,8 +654,12 @@ def fit(
             elif start is not None:
                 after.append([vals[p] for p in params])
             est = dict(vals)
-            if after:  # the mean of the iterates since burn-in
-                window = np.asarray(after)
+            drifting = False
+            if after:  # the mean of the iterates in the window (since burn-in, less any drift)
+                if _drifting(np.asarray(after[w0:])):
+                    w0 += (len(after) - w0) // 2  # still converging: forget the older half
+                    drifting = True
+                window = np.asarray(after[w0:])
                 est.update({p: float(v) for p, v in zip(params, window.mean(0))})
                 se = _mc_stderr(window)
             history["loss"].append(loss)
@@ -651,15 +670,21 @@ def fit(
             if callback is not None:
                 callback(dict(iteration=len(history["loss"]), solve=solve_index, loss=loss, values=vals,
                               best_values=est, best_loss=loss))
-            if se is not None and len(after) >= GN_MIN_AVERAGE and all(
+            if se is not None and not drifting and len(after) - w0 >= GN_MIN_AVERAGE and all(
                     e <= tol * abs(est[p]) for p, e in zip(params, se)):
                 message = "successful"
                 break
         gn_out.update(
             mc_stderr=None if se is None else {p: float(e) for p, e in zip(params, se)},
-            image=np.mean(images, 0) if len(images) >= 2 else None,
-            d_sigma=np.mean(derivs, 0) if len(derivs) >= 2 else None,
-            weight=np.asarray(weight, np.float64), averaged=len(after),
+            image=np.mean(images[w0:], 0) if len(images) - w0 >= 2 else None,
+            d_sigma=np.mean(derivs[w0:], 0) if len(derivs) - w0 >= 2 else None,
+            weight=np.asarray(weight, np.float64), averaged=len(after) - w0,
+            # still trending at the end: the sign of the last step in log sigma_t (params' first
+            # theta coordinate is log sigma_t or logit albedo; steps_seen holds theta steps)
+            drifting=bool(_drifting(np.asarray(after[-2 * GN_MIN_AVERAGE:])) if len(after) >= GN_MIN_AVERAGE
+                          else message != "successful"),
+            falling=bool(np.mean([st_ < 0 for st_ in np.asarray(steps_seen[-8:])[:, 0]]) > 0.5)
+            if steps_seen and params != ("sigma_s",) else False,
         )
         return to_theta(params, est["sigma_s"], est["sigma_t"]), i + 1, message
 
@@ -711,7 +736,7 @@ def fit(
     try:
         theta = to_theta(params, ss0, st0)
         proposal = _proposal(st0)
-        if presearch if presearch is not None else solver != "gn":
+        if presearch is None or presearch:
             theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)))
         for j in range(restarts + 1):
             k = key if j == 0 else jax.random.fold_in(key, j)
@@ -773,6 +798,10 @@ def fit(
     no_fog = values["sigma_t"] * fog_extent < NO_FOG_DEPTH
     if "sigma_t" in params:
         no_fog |= bool(se[params.index("sigma_t")] > values["sigma_t"])
+    if gn_out.get("drifting"):
+        warnings.append(f"the estimate was still moving when the fit stopped after {max_steps} iterations: "
+                        "it has not converged; raise max_steps")
+        no_fog |= gn_out.get("falling", False) and values["sigma_t"] * fog_extent < 1.0
     if no_fog:
         warnings.append(
             f"the target shows little or no fog: sigma_t = {values['sigma_t']:.3g} gives optical depth "

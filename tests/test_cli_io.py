@@ -100,3 +100,13 @@ def test_importing_jaxvpt_leaves_the_cpu_cores_to_the_cli():
             "print(len(jax.local_devices()))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert int(out.stdout.strip().splitlines()[-1]) == (os.cpu_count() or 1)
+
+
+def test_atomic_write_gives_an_ordinary_file_mode(tmp_path):
+    """Atomically written files get 0666 minus the umask, not mkstemp's 0600."""
+    umask = os.umask(0o022)
+    try:
+        io.write_json(tmp_path / "r.json", {"a": 1})
+        assert (tmp_path / "r.json").stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(umask)

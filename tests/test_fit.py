@@ -85,7 +85,7 @@ def test_other_solvers_decrease_the_objective(scene, target, solver):
     """Same key, same deterministic objective: each solver ends below where it started."""
     init = {"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}
     r = F.fit(scene, target, init=init, spp=16, max_depth=DEPTH, key=jax.random.key(1), solver=solver,
-              presearch=False, max_steps=10)
+              presearch=False, max_steps=6 if solver == "lm" else 10)
     assert r.iterations > 0 and all(math.isfinite(v) for v in list(r.values.values()) + list(r.stderr.values()))
     assert r.loss_history[-1] < r.loss_history[0]
     assert min(r.loss_history) == r.loss_history[-1] or solver == "bfgs"

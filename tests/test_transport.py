@@ -274,9 +274,8 @@ def test_light_and_scatter_mis_agrees_with_nee_only(monkeypatch):
     """
     scene = load("cornell_fog", width=10, height=10, spp=1024, max_depth=4, estimator="freeflight")
     m1, s1 = stats(scene.replace(mis="power"), seed=3)
-    jax.clear_caches()
     monkeypatch.setattr(integrator, "light_sample_weight", lambda h, geom, p: jnp.ones_like(geom))
     monkeypatch.setattr(integrator, "emitter_hit_weight", lambda h, lights, q, hit, d, p: jnp.zeros_like(hit.t))
-    m0, s0 = stats(scene, seed=4)
-    jax.clear_caches()
+    # a chunk size (static) no other test uses: a fresh trace that sees the patched weights
+    m0, s0 = stats(scene.replace(chunk=3 * 1024), seed=4)
     assert_agree(m1, s1, m0, s0, alpha=1e-3, what="MIS vs NEE only")

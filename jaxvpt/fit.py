@@ -1,10 +1,22 @@
 """Inverse rendering: recover sigma_s and sigma_t from a target image.
 
-The residual is ``(render(scene(theta), key) - target) * mask / scale`` per
-pixel and channel; optimistix minimises its sum of squares with
-Levenberg-Marquardt (default), Gauss-Newton (both with a forward-mode
-Jacobian: two parameters, two tangents), BFGS on the L2 loss, or (as a
-first-order baseline) optax's Adam through ``optx.OptaxMinimiser``.
+The residual is ``(render(scene(theta), key) - target) * weight`` per pixel
+and channel.  Solvers:
+
+* ``gn`` (default): stochastic Gauss-Newton.  Every iteration renders twice
+  with fresh independent keys, each with a forward-mode Jacobian; residuals
+  are weighted by the per-pixel noise measured so far; after burn-in the
+  step uses the window's mean Jacobian, and the estimate is the mean of the
+  iterates in the window (dropped in halves while they still drift).  It
+  converges to the coefficients whose *mean* image matches the target.
+* ``lm``, ``bfgs``, ``adam``: optimistix's Levenberg-Marquardt, BFGS (on
+  the L2 loss) and optax's Adam through ``optx.OptaxMinimiser``, each on one
+  fixed-key objective.  Within one solve the key is fixed (common random
+  numbers) and free-flight distances are drawn from the extinction the solve
+  started at (``HomogeneousMedium.sigma_sample``), so the objective is a
+  smooth, deterministic function of theta.  Its minimum is that of
+  ``|mean - target|^2 + variance(theta)``, not the truth: these solvers are
+  biased at low spp and kept for comparison.
 
 Parameterisation (unconstrained ``theta``, values reported in scene units):
 
@@ -13,19 +25,12 @@ Parameterisation (unconstrained ``theta``, values reported in scene units):
 * ``sigma_t`` alone: ``theta = log(sigma_t - sigma_s)``;
 * ``sigma_s`` alone: ``theta = logit(sigma_s / sigma_t)``.
 
-Monte Carlo noise: within one solve the key is fixed (common random numbers)
-*and* free-flight distances are drawn from the extinction the solve started
-at (``HomogeneousMedium.sigma_sample``, an importance-sampling proposal), so
-the objective is a smooth, deterministic function of theta and its AD
-Jacobian is its exact derivative.  ``restarts`` re-solves from the first
-estimate with fresh keys (and the proposal moved there); the spread of the
-estimates across keys is the Monte Carlo error of the fit.
-
-Uncertainty: at the optimum the Gauss-Newton covariance
-``s^2 (J^T J)^-1``, ``s^2 = sum r^2 / (n - p)``, with J the Jacobian of the
-residual with respect to the coefficients in scene units, gives standard
-errors and the correlation.  It assumes independent pixel noise of equal
-variance.
+Uncertainty: the Gauss-Newton covariance ``s^2 (J^T J)^-1``,
+``s^2 = sum r^2 / (n - p)``, with J the Jacobian of the residual with respect
+to the coefficients in scene units, gives ``stderr`` and the correlation
+(for ``gn`` on the window's mean image and Jacobian).  ``gn`` also reports
+``mc_stderr``, the Monte Carlo error of its averaged estimate; the total
+error is about ``hypot(stderr, mc_stderr)``.
 """
 
 from __future__ import annotations
@@ -569,11 +574,14 @@ def fit(
     ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
     ``presearch``: first evaluate the loss on a coarse grid around ``init``
     (sigma_t x 1/8 .. 8, several albedos) and start from the best point;
-    measured necessary for starts 5x off.
+    measured necessary for starts 5x off.  ``tol`` (``gn``): stop once the
+    Monte Carlo error of the estimate is below ``tol`` relative for every
+    coefficient (``max_steps`` bounds the iterations of every solver).
     ``callback(info)`` is called after every iteration with a dict of
     ``iteration``, ``solve``, ``loss``, ``values``, ``best_values``,
-    ``best_loss``.  Ctrl-C stops the fit and returns the best values so far
-    with ``interrupted=True``.
+    ``best_loss`` (for ``gn``, ``best_values`` is the current estimate).
+    Ctrl-C stops the fit and returns the best values so far (``gn``: the
+    current estimate) with ``interrupted=True``.
     """
     t_start = time.perf_counter()
     if scene.medium is None:

@@ -314,7 +314,7 @@ def _blur(img, r: int = 1):
 
 def _weights(sd, mask, t_mean):
     """``mask / sd`` for weighted least squares, sd floored at NOISE_FLOOR * mean target."""
-    return (mask / np.sqrt(sd**2 + (NOISE_FLOOR * t_mean) ** 2)).astype(np.float32)
+    return mask / np.sqrt(sd**2 + (NOISE_FLOOR * t_mean) ** 2)
 
 
 # ----------------------------------------------------------------------------- stochastic Gauss-Newton
@@ -649,7 +649,7 @@ def fit(
             n_var += 1
             # the next iteration's weights: 1 / (one render's sd), measured so far (independent of its keys)
             var = _blur(var_sum / n_var, GN_VARIANCE_BLUR)
-            weight = (m / np.sqrt(var + (NOISE_FLOOR * t_mean) ** 2))
+            weight = _weights(np.sqrt(var), m, t_mean)
             if start is not None:  # renders made at the previous (averaged-over) iterate
                 images.append(0.5 * (ia + ib))
                 derivs.append(d_now)
@@ -756,7 +756,7 @@ def fit(
             if j == 0 and restarts and solver != "gn":  # (gn measures its weights as it goes)
                 proposal = _proposal(st)  # restarts sample distances near the estimate
                 _, sd = _pixel_noise(scene, ss, st, jax.random.fold_in(key, NOISE_STREAM))
-                problem = eqx.tree_at(lambda p: p.weight, problem, jnp.asarray(_weights(sd, m, t_mean)))
+                problem = eqx.tree_at(lambda p: p.weight, problem, jnp.asarray(_weights(sd, m, t_mean), np.float32))
     except KeyboardInterrupt:
         interrupted = True
 

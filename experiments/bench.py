@@ -110,8 +110,9 @@ def run_fit_to_1pct(size, spp, solver, max_steps=64):
     truth = (float(scene.medium.sigma_s), float(scene.medium.sigma_t))
     target = fit_target(scene, size)
     t0 = time.perf_counter()
-    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=2, presearch=False, solver=solver)
-    compile_s = time.perf_counter() - t0  # (two iterations included)
+    # warm-up from the truth: compiles the presearch and every program of the solver (gn: past burn-in)
+    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=12 if solver == "gn" else 2, solver=solver)
+    compile_s = time.perf_counter() - t0  # (the warm-up's iterations included)
     r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp, solver=solver,
                    key=jax.random.key(7), max_steps=max_steps, tol=0.0)
     ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01

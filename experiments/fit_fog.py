@@ -111,6 +111,12 @@ def within_1pct(r, truth, times):
     return i + 1, times[i] if i < len(times) else None, all(ok[i:])
 
 
+def warm_steps(solver):
+    """Iterations of a warm-up fit that compile all of a solver's programs (gn: past burn-in,
+    where it switches to renders without derivatives; the presearch runs in every fit)."""
+    return 12 if solver == "gn" else 2
+
+
 def recovery(args):
     rows = []
     for name in args.truths:
@@ -119,7 +125,7 @@ def recovery(args):
         scene = load(name, args.size)
         for solver in args.solvers:  # warm-up: compile this solver's programs once
             jaxvpt.fit(scene, tgt, solver=solver, spp=args.spp, max_depth=args.max_depth, estimator=args.estimator,
-                       key=jax.random.key(99), max_steps=2, presearch=False)
+                       key=jax.random.key(99), max_steps=warm_steps(solver))
         for start, solver in itertools.product(args.starts, args.solvers):
             f = STARTS[start]
             init = dict(sigma_s=truth[0] * f, sigma_t=truth[1] * f)
@@ -153,7 +159,7 @@ def sweep(args):
         scene = load(name, size)
         for spp, depth in itertools.product(spps, depths):
             jaxvpt.fit(scene, tgt, spp=spp, max_depth=depth, estimator=args.estimator, key=jax.random.key(99),
-                       max_steps=2, presearch=False, solver=args.solvers[0])  # compile
+                       max_steps=warm_steps(args.solvers[0]), solver=args.solvers[0])  # compile
             es, et, ws = [], [], []
             for k in range(args.sweep_keys):
                 r, _ = one_fit(scene, tgt, dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), args.solvers[0], args,

@@ -333,6 +333,20 @@ class GNRenders(NamedTuple):
 GN_MAX_STEP = 0.5  # largest step per coordinate of theta (log sigma_t, logit albedo)
 GN_VARIANCE_BLUR = 2  # box radius (pixels) over which the per-pixel variance is averaged
 GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
+# after burn-in, derivative images are rendered every GN_JACOBIAN_EVERY-th iteration only (the step uses
+# the window's mean Jacobian); the others render the two images alone, at 0.66x the cost
+# (64x64, 16 spp, max_depth 24: python experiments/fit_parts.py)
+GN_JACOBIAN_EVERY = 4
+
+
+def _window_mean(derivs: list, w0: int):
+    """Mean of the derivative images from index ``w0`` on (entries may be None:
+    iterations without them); the latest one if the window has none; None if
+    there is none at all."""
+    have = [d for d in derivs[w0:] if d is not None]
+    if not have:
+        have = [d for d in derivs if d is not None][-1:]
+    return np.mean(have, 0) if have else None
 
 
 @eqx.filter_jit
@@ -359,6 +373,23 @@ def _gn_renders(theta, problem: _Problem, key, proposal) -> GNRenders:
     return GNRenders(ia, ib, da, db, dsig)
 
 
+@eqx.filter_jit
+def _gn_images(theta, problem: _Problem, key, proposal) -> GNRenders:
+    """:func:`_gn_renders` without the derivative images (``d_a = d_b = None``): the
+    iterations after burn-in that reuse the window's mean Jacobian.  Same keys,
+    so the images equal those of :func:`_gn_renders`."""
+    params = problem.params
+
+    def sigma_of(th):
+        return jnp.stack(from_theta(params, th, problem.fixed[0], problem.fixed[1]))
+
+    sigma = sigma_of(theta)
+    ka, kb = jax.random.split(key)
+    ia = _render_at(sigma, problem.scene, ka, proposal)
+    ib = _render_at(sigma, problem.scene, kb, proposal)
+    return GNRenders(ia, ib, None, None, jax.jacfwd(sigma_of)(theta))
+
+
 def _gn_step(r: GNRenders, target, weight, d_mean_sigma=None):
     """The Gauss-Newton step in theta (numpy, float64), clipped to ``GN_MAX_STEP``.
 
@@ -375,7 +406,7 @@ def _gn_step(r: GNRenders, target, weight, d_mean_sigma=None):
     f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
     t, w = f64(target), f64(weight)
     ra, rb = ((f64(r.image_a) - t) * w).ravel(), ((f64(r.image_b) - t) * w).ravel()
-    p = r.d_a.shape[0]
+    p = r.dsigma.shape[1]
     if d_mean_sigma is None:
         Ja = (f64(r.d_a) * w).reshape(p, -1).T
         Jb = (f64(r.d_b) * w).reshape(p, -1).T
@@ -402,7 +433,10 @@ def _fitted_rows(p: int, r: GNRenders):
 
 
 def _d_sigma(r: GNRenders):
-    """Mean derivative images of the two renders in scene units of the fitted coefficients."""
+    """Mean derivative images of the two renders in scene units of the fitted coefficients
+    (None for renders without them)."""
+    if r.d_a is None:
+        return None
     p = r.d_a.shape[0]
     ds = np.asarray(r.dsigma, np.float64)[_fitted_rows(p, r)]  # (p, p): d sigma_fitted / d theta
     d = 0.5 * (np.asarray(r.d_a, np.float64) + np.asarray(r.d_b, np.float64))
@@ -626,7 +660,7 @@ def fit(
     tags = frozenset()
     step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
 
-    gn_iter = _Timed(_gn_renders)
+    gn_iter, gn_images, grid_loss = _Timed(_gn_renders), _Timed(_gn_images), _Timed(_loss_jit)
     gn_out: dict = {}
 
     def solve_gn(theta0, solve_key, solve_index, history, best):
@@ -641,9 +675,13 @@ def fit(
         fixed = (ss0, st0)
         for i in range(max_steps):
             ss, st = _sigma_host(params, y, fixed)
-            rr = gn_iter(jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype))
+            # burn-in pairs each render's residual with the other's Jacobian; afterwards the step uses
+            # the window's mean Jacobian, refreshed every GN_JACOBIAN_EVERY-th iteration
+            jac = start is None or (i - start) % GN_JACOBIAN_EVERY == 0 or _window_mean(derivs, w0) is None
+            rr = (gn_iter if jac else gn_images)(
+                jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype))
             d_now = _d_sigma(rr)
-            step, loss = _gn_step(rr, tgt, weight, np.mean(derivs[w0:], 0) if len(derivs) > w0 else None)
+            step, loss = _gn_step(rr, tgt, weight, None if start is None else _window_mean(derivs, w0))
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
             var_sum += 0.5 * (ia - ib) ** 2  # unbiased per-pixel variance of one render
             n_var += 1
@@ -685,7 +723,7 @@ def fit(
         gn_out.update(
             mc_stderr=None if se is None else {p: float(e) for p, e in zip(params, se)},
             image=np.mean(images[w0:], 0) if len(images) - w0 >= 2 else None,
-            d_sigma=np.mean(derivs[w0:], 0) if len(derivs) - w0 >= 2 else None,
+            d_sigma=_window_mean(derivs, w0) if len(images) - w0 >= 2 else None,
             weight=np.asarray(weight, np.float64), averaged=len(after) - w0,
             # still trending at the end: the sign of the last step in log sigma_t (params' first
             # theta coordinate is log sigma_t or logit albedo; steps_seen holds theta steps)
@@ -744,8 +782,9 @@ def fit(
     try:
         theta = to_theta(params, ss0, st0)
         proposal = _proposal(st0)
-        if presearch is None or presearch:
-            theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)))
+        if presearch is None or presearch:  # on a cheaper render (fewer spp) than the fit's
+            coarse = eqx.tree_at(lambda p: p.scene, problem, scene.replace(spp=min(scene.spp, PRESEARCH_SPP)))
+            theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
         for j in range(restarts + 1):
             k = key if j == 0 else jax.random.fold_in(key, j)
             theta_j, steps, msg = solve_once(theta if j == 0 else solves[0][0], k, proposal, j, history, best)
@@ -799,7 +838,7 @@ def fit(
     corr = np.where(np.isfinite(corr), corr, 0.0)
     np.fill_diagonal(corr, 1.0)
 
-    t_compile = step.compile_s + terminate.compile_s + gn_iter.compile_s
+    t_compile = step.compile_s + terminate.compile_s + gn_iter.compile_s + gn_images.compile_s + grid_loss.compile_s
     t_compile += (covariance.first or 0.0) - (np.mean(step.rest) if step.rest else 0.0)
     t_compile = max(t_compile, 0.0) + t_init
     fog_extent = float(np.linalg.norm(np.asarray(scene.medium.bounds.hi) - np.asarray(scene.medium.bounds.lo)))
@@ -846,6 +885,10 @@ def fit(
 
 PRESEARCH_SCALES = (1 / 8, 1 / 4, 1 / 2, 1.0, 2.0, 4.0, 8.0)
 PRESEARCH_ALBEDOS = (0.1, 0.3, 0.5, 0.7, 0.9, 0.99)
+# spp of the presearch's renders: neighbouring grid points differ by 2x in sigma_t, far more than
+# 4-spp noise moves the loss; at 64x64 its 43 renders take 3.1 s, against 11.1 s at the fit's 16 spp
+# (python experiments/fit_parts.py)
+PRESEARCH_SPP = 4
 
 
 @eqx.filter_jit
@@ -853,8 +896,8 @@ def _loss_jit(theta, args):
     return _loss(theta, args)[0]
 
 
-def _presearch(params, theta0, args):
-    """Best grid point (by loss) around theta0: log sigma_t shifts x logit albedo values."""
+def _presearch(params, theta0, args, loss=_loss_jit):
+    """Best grid point (by ``loss``) around theta0: log sigma_t shifts x logit albedo values."""
     shifts = [math.log(c) for c in PRESEARCH_SCALES]
     logits = [math.log(a / (1 - a)) for a in PRESEARCH_ALBEDOS]
     if params == PARAMS:
@@ -865,7 +908,7 @@ def _presearch(params, theta0, args):
         grid = [np.array([lg]) for lg in logits]
     grid.append(np.asarray(theta0))
     dtype = args[0].fixed.dtype
-    losses = [float(_loss_jit(jnp.asarray(g, dtype), args)) for g in grid]
+    losses = [float(loss(jnp.asarray(g, dtype), args)) for g in grid]
     losses = [v if math.isfinite(v) else math.inf for v in losses]
     return grid[int(np.argmin(losses))]
 

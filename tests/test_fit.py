@@ -224,3 +224,13 @@ def test_burn_in_waits_for_every_coordinate_to_turn():
     assert not F._burned_in([np.array([-0.5, 0.2])])
     assert not F._burned_in([np.array([-0.5, 0.2]), np.array([0.1, 0.3])])  # only the first turned
     assert F._burned_in([np.array([-0.5, 0.2]), np.array([0.1, 0.3]), np.array([-0.1, -0.2])])
+
+
+def test_window_mean_skips_iterations_without_derivatives():
+    """After burn-in only every GN_JACOBIAN_EVERY-th iteration renders derivative images;
+    the window's mean uses those in the window, else the latest one before it."""
+    a, b, c = (np.full((2, 1, 1, 3), v) for v in (1.0, 2.0, 4.0))
+    assert F._window_mean([], 0) is None and F._window_mean([None, None], 0) is None
+    assert np.allclose(F._window_mean([a, None, b, None], 0), 1.5)
+    assert np.allclose(F._window_mean([a, None, b, None, c], 2), 3.0)
+    assert np.allclose(F._window_mean([a, None, b, None, None], 3), 2.0)  # none in the window: the latest

@@ -307,8 +307,7 @@ def write_report(results, out: Path):
     md += [
         "## Efficiency 1 / (variance x time) relative to freeflight, same max_depth", "",
         "Variance per path pooled over all paths of a configuration (pixels that see the light directly "
-        "excluded). Heavy tails (rare very bright paths) make this figure unsteady: compare depth 8 with 64.", "",
-        "Variance per path pooled over all paths of a configuration; pixels that see the light directly excluded.", "",
+        "excluded). Rare very bright paths make this figure unsteady: compare depth 8 with 64.", "",
     ]
     for d in sorted({8, max(cfg["depths"])} & set(cfg["depths"])):
         md += [f"max_depth {d}:", "", efficiency_table(results, d), ""]

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import resource
@@ -99,9 +100,10 @@ def run_gradients(size, spp, depth, repeats, checkpoint):
     return out
 
 
-def run_fit_to_1pct(size, spp, solver, max_steps=64):
+def run_fit_to_1pct(size, spp, solver, max_steps=64, keys=(7,)):
     """Wall time until both estimates are within 1% of the truth (and whether they stay
-    there), from a start 5x too dense; a first fit compiles, the timed one reuses it."""
+    there), from a start 5x too dense, one fit per key; a first fit compiles, the timed
+    ones reuse it."""
     import jax
 
     import jaxvpt
@@ -113,19 +115,24 @@ def run_fit_to_1pct(size, spp, solver, max_steps=64):
     # warm-up from the truth: compiles the presearch and every program of the solver (gn: past burn-in)
     jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=12 if solver == "gn" else 2, solver=solver)
     compile_s = time.perf_counter() - t0  # (the warm-up's iterations included)
-    r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp, solver=solver,
-                   key=jax.random.key(7), max_steps=max_steps, tol=0.0)
-    ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01
-          for v in r.estimate_history]
-    # first iteration from which every later estimate stays within 1%
-    settle = next((i for i in range(len(ok)) if all(ok[i:])), None)
-    first = ok.index(True) if True in ok else None
-    t = [x - r.compile_s for x in r.time_history]
-    return dict(size=size, spp=spp, solver=solver, max_depth=r.max_depth, wall_s=r.wall_s, compile_s=compile_s,
-                iterations=r.iterations, err_s=r.values["sigma_s"] / truth[0] - 1,
-                err_t=r.values["sigma_t"] / truth[1] - 1, per_iteration_s=r.wall_s / max(r.iterations, 1),
-                first_1pct_s=None if first is None else t[first],
-                settled_1pct_s=None if settle is None else t[settle], settled=settle is not None)
+    rows = []
+    for k in keys:
+        r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp, solver=solver,
+                       key=jax.random.key(k), max_steps=max_steps, tol=0.0)
+        ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01
+              for v in r.estimate_history]
+        # first iteration from which every later estimate stays within 1%
+        settle = next((i for i in range(len(ok)) if all(ok[i:])), None)
+        first = ok.index(True) if True in ok else None
+        t = [x - r.compile_s for x in r.time_history]
+        rows.append(dict(size=size, spp=spp, solver=solver, key=k, max_depth=r.max_depth, wall_s=r.wall_s,
+                         compile_s=compile_s, iterations=r.iterations, err_s=r.values["sigma_s"] / truth[0] - 1,
+                         err_t=r.values["sigma_t"] / truth[1] - 1, per_iteration_s=r.wall_s / max(r.iterations, 1),
+                         mc_stderr_s=(r.mc_stderr or {}).get("sigma_s", float("nan")) / truth[0],
+                         mc_stderr_t=(r.mc_stderr or {}).get("sigma_t", float("nan")) / truth[1],
+                         first_1pct_s=None if first is None else t[first],
+                         settled_1pct_s=None if settle is None else t[settle], settled=settle is not None))
+    return rows
 
 
 FIT_TARGET_SPP, FIT_TARGET_DEPTH = 4096, 64
@@ -152,18 +159,27 @@ def fit_rows(a, sub):
     """Time-to-1% fit rows (each fit in its own process); also written to bench_fit.{md,json}."""
     lines = [f"Fit of cornell_fog at 64x64 from a start 5x too dense (both coefficients), 16 spp per render, "
              f"target {FIT_TARGET_SPP} spp at max_depth {FIT_TARGET_DEPTH} (cached EXR), {a.fit_steps} iterations, "
-             "one key; times exclude compilation (a first fit compiles):", "",
-             "| solver | sigma_s error | sigma_t error | iterations | s / iteration | wall s | compile s | "
+             "one fit per key; times exclude compilation (a first fit compiles):", "",
+             "| solver | key | sigma_s error | sigma_t error | iterations | s / iteration | wall s | compile s | "
              "first within 1% | settled within 1% from |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     rows = []
     for solver in ("gn", "lm"):
-        f = sub("--fit", solver, "--size", "64", "--spp", "16", "--fit-steps", str(a.fit_steps))
-        rows.append(f)
-        first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
-        settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
-        lines.append(f"| {solver} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
-                     f"{f['per_iteration_s']:.2f} | {f['wall_s']:.1f} | {f['compile_s']:.1f} | {first} | {settled} |")
+        keys = [str(7 + i) for i in range(a.fit_keys if solver == "gn" else 1)]
+        for f in sub("--fit", solver, "--size", "64", "--spp", "16", "--fit-steps", str(a.fit_steps), "--fit-key", *keys):
+            rows.append(f)
+            first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
+            settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
+            lines.append(f"| {solver} | {f['key']} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
+                         f"{f['per_iteration_s']:.2f} | {f['wall_s']:.1f} | {f['compile_s']:.1f} | {first} | {settled} |")
+    gn = [f for f in rows if f["solver"] == "gn"]
+    med = lambda xs: statistics.median(xs) if xs else None  # noqa: E731
+    firsts = [f["first_1pct_s"] if f["first_1pct_s"] is not None else math.inf for f in gn]
+    settles = [f["settled_1pct_s"] if f["settled"] else math.inf for f in gn]
+    lines += ["", f"gn over {len(gn)} keys: median first within 1% {med(firsts):.1f} s, median settled from "
+              f"{med(settles):.1f} s, {sum(f['settled'] for f in gn)} of {len(gn)} settled; RMS final error "
+              f"sigma_s {math.sqrt(statistics.mean(f['err_s'] ** 2 for f in gn)):.2%}, "
+              f"sigma_t {math.sqrt(statistics.mean(f['err_t'] ** 2 for f in gn)):.2%}."]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_fit.md").write_text("\n".join(lines) + "\n")
@@ -205,12 +221,14 @@ def main():
     ap.add_argument("--skip-fit", action="store_true", help="skip the time-to-1%% fit rows")
     ap.add_argument("--fit-only", action="store_true", help="only the fit rows (bench_fit.{md,json})")
     ap.add_argument("--fit-steps", type=int, default=96, help="iterations of each timed fit (default 96)")
+    ap.add_argument("--fit-keys", type=int, default=4, help="gn fits (keys) in the fit rows (default 4)")
+    ap.add_argument("--fit-key", type=int, nargs="+", default=[7], help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.grad >= 0:
         print(json.dumps(run_gradients(a.size, a.spp, a.max_depth, a.repeats, bool(a.grad))))
         return
     if a.fit:
-        print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit, a.fit_steps)))
+        print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit, a.fit_steps, a.fit_key)))
         return
     if a.one and a.progressive:
         print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth)))

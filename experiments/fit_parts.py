@@ -1,9 +1,16 @@
-"""Where a gn fit's time goes: one iteration with and without derivative images, and the presearch.
+"""Where a gn fit's time goes, and how much one render tells it.
 
-    python experiments/fit_parts.py            # cornell_fog, 64x64, 16 spp, max_depth 24 (about 1 minute)
+    python experiments/fit_parts.py            # cornell_fog, 64x64, 16 spp, max_depth 24 (about 2 minutes)
 
-Times are medians of 7 calls after compilation (the presearch: one call after a
-compiling one).  Prints a markdown table.
+1. Times: one gn iteration with and without derivative images, and the
+   presearch at the fit's spp and at ``PRESEARCH_SPP`` (medians of 7 calls
+   after compilation; the presearch: one call after a compiling one).
+2. Information per render: at the truth, the Gauss-Newton step from each of
+   ``--renders`` independent renders, with gn's weights (per-pixel variance
+   from 8 other render pairs, box-blurred) and a mean Jacobian from 16
+   derivative renders.  The spread of those steps is the error of a fit
+   that uses one render; a fit that averages N renders has about
+   spread / sqrt(N).  Prints markdown tables.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ def main():
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--spp", type=int, default=F.FIT_DEFAULTS["spp"])
     ap.add_argument("--max-depth", type=int, default=F.FIT_DEFAULTS["max_depth"])
+    ap.add_argument("--renders", type=int, default=64, help="renders for the information measurement (default 64)")
     a = ap.parse_args()
     sc = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=a.size, height=a.size, spp=a.spp,
                            max_depth=a.max_depth)
@@ -55,18 +63,46 @@ def main():
     images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal))
     rows = [("gn iteration: two renders with derivative images", full, 1.0),
             ("gn iteration: two renders, images only", images, images / full)]
-    for spp in sorted({a.spp, F.PRESEARCH_SPP}, reverse=True):
+    # the presearch now (two renders of presearch_spp per grid point) and before (one at the fit's spp)
+    for label, spp, loss in ((f"presearch: 43 points x 2 renders at {F.presearch_spp(sc, a.spp)} spp",
+                              F.presearch_spp(sc, a.spp), F._grid_loss),
+                             (f"presearch before: 43 points x 1 render at {a.spp} spp", a.spp,
+                              F.eqx.filter_jit(lambda th, ar: F._loss(th, ar)[0]))):
         coarse = F.eqx.tree_at(lambda p: p.scene, problem, sc.replace(spp=spp))
         args = (coarse, jax.random.split(jax.random.key(1)), proposal)
-        F._presearch(F.PARAMS, np.asarray(theta), args)  # compile
+        F._presearch(F.PARAMS, np.asarray(theta), args, loss)  # compile
         t = time.perf_counter()
-        F._presearch(F.PARAMS, np.asarray(theta), args)
+        F._presearch(F.PARAMS, np.asarray(theta), args, loss)
         dt = time.perf_counter() - t
-        rows.append((f"presearch, 43 renders at {spp} spp", dt, dt / full))
+        rows.append((label, dt, dt / full))
     print(f"cornell_fog {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {jax.devices()[0]}\n")
     print("| part | seconds | vs an iteration with derivatives |\n|---|---|---|")
     for name, t, r in rows:
         print(f"| {name} | {t:.3f} | {r:.2f}x |")
+    spread = information(sc, problem, theta, proposal, a.renders)
+    one = median_time(lambda i: jaxvpt.render(F._with_sigma(sc, jnp.float32(ss), jnp.float32(st), proposal),
+                                              key=jax.random.key(i)))
+    print(f"\nOne render ({one:.3f} s): spread of the sigma_s / sigma_t estimate from it, over {a.renders} renders: "
+          f"{spread[0]:.2%} / {spread[1]:.2%}.")
+    for goal in (0.01, 0.01 / 3):
+        n = (max(spread) / goal) ** 2
+        print(f"- a standard error of {goal:.2%} needs the mean of about {n:.0f} renders: {n * one:.1f} s of rendering")
+
+
+def information(sc, problem, theta, proposal, n):
+    """Relative spread (sigma_s, sigma_t) of the one-render Gauss-Newton estimate at the truth."""
+    ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
+    d = np.mean([F._d_sigma(F._gn_renders(theta, problem, jax.random.key(900 + i), proposal)) for i in range(8)], 0)
+    scene = F._with_sigma(sc, jnp.float32(ss), jnp.float32(st), proposal)
+    img = lambda k: np.asarray(jaxvpt.render(scene, key=jax.random.key(k)), np.float64)  # noqa: E731
+    var = np.mean([(img(2000 + 2 * i) - img(2001 + 2 * i)) ** 2 / 2 for i in range(8)], 0)
+    renders = np.array([img(3000 + i) for i in range(n)])
+    mean = renders.mean(0)
+    w = F._weights(np.sqrt(F._blur(var, F.GN_VARIANCE_BLUR)), np.ones_like(mean), float(mean.mean()))
+    J = (d * w).reshape(2, -1).T
+    R = ((renders - mean) * w).reshape(n, -1)
+    steps = -(np.linalg.inv(J.T @ J) @ J.T @ R.T).T / np.array([ss, st])
+    return steps.std(0, ddof=1)
 
 
 if __name__ == "__main__":

@@ -334,7 +334,7 @@ GN_MAX_STEP = 0.5  # largest step per coordinate of theta (log sigma_t, logit al
 GN_VARIANCE_BLUR = 2  # box radius (pixels) over which the per-pixel variance is averaged
 GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
 # after burn-in, derivative images are rendered every GN_JACOBIAN_EVERY-th iteration only (the step uses
-# the window's mean Jacobian); the others render the two images alone, at 0.66x the cost
+# the window's mean Jacobian); the others render the two images alone, at 0.66-0.71x the cost
 # (64x64, 16 spp, max_depth 24: python experiments/fit_parts.py)
 GN_JACOBIAN_EVERY = 4
 
@@ -660,7 +660,7 @@ def fit(
     tags = frozenset()
     step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
 
-    gn_iter, gn_images, grid_loss = _Timed(_gn_renders), _Timed(_gn_images), _Timed(_loss_jit)
+    gn_iter, gn_images, grid_loss = _Timed(_gn_renders), _Timed(_gn_images), _Timed(_grid_loss)
     gn_out: dict = {}
 
     def solve_gn(theta0, solve_key, solve_index, history, best):
@@ -783,7 +783,7 @@ def fit(
         theta = to_theta(params, ss0, st0)
         proposal = _proposal(st0)
         if presearch is None or presearch:  # on a cheaper render (fewer spp) than the fit's
-            coarse = eqx.tree_at(lambda p: p.scene, problem, scene.replace(spp=min(scene.spp, PRESEARCH_SPP)))
+            coarse = eqx.tree_at(lambda p: p.scene, problem, scene.replace(spp=presearch_spp(scene, scene.spp)))
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
         for j in range(restarts + 1):
             k = key if j == 0 else jax.random.fold_in(key, j)
@@ -885,18 +885,37 @@ def fit(
 
 PRESEARCH_SCALES = (1 / 8, 1 / 4, 1 / 2, 1.0, 2.0, 4.0, 8.0)
 PRESEARCH_ALBEDOS = (0.1, 0.3, 0.5, 0.7, 0.9, 0.99)
-# spp of the presearch's renders: neighbouring grid points differ by 2x in sigma_t, far more than
-# 4-spp noise moves the loss; at 64x64 its 43 renders take 3.1 s, against 11.1 s at the fit's 16 spp
-# (python experiments/fit_parts.py)
-PRESEARCH_SPP = 4
+# spp of each of the presearch's two renders per grid point: the signal-to-noise ratio of
+# :func:`_grid_loss` grows like spp * sqrt(pixels), so spp = PRESEARCH_SPP_PIXELS / sqrt(h * w)
+# (4 at 64x64, 8 at 32x32, 16 at 16x16), at most the fit's spp.  At 64x64 the grid's 43 points
+# take 5.2 s, against 9.5 s with one 16-spp render (python experiments/fit_parts.py).
+PRESEARCH_SPP_PIXELS = 256
+
+
+def presearch_spp(scene, spp: int) -> int:
+    """spp of each presearch render for this image size, at most ``spp``."""
+    return int(min(spp, max(1, round(PRESEARCH_SPP_PIXELS / math.sqrt(scene.width * scene.height)))))
 
 
 @eqx.filter_jit
-def _loss_jit(theta, args):
-    return _loss(theta, args)[0]
+def _grid_loss(theta, args):
+    """``sum (w (I_a - T)) (w (I_b - T)) / 2`` over two renders with independent keys.
+
+    Its expectation is the squared mismatch of the *mean* image, without the
+    variance term of a one-render loss, which favours coefficients that render
+    with less noise (denser, darker fog) and grows as spp falls: with one
+    4-spp render per point the presearch picked sigma_t 1.6x the truth in
+    dense fog (experiments/fit_fog.py, dense from 5x too thin).
+    """
+    problem, keys, proposal = args
+    ss, st = from_theta(problem.params, theta, problem.fixed[0], problem.fixed[1])
+    sigma = jnp.stack([ss, st])
+    ra = (_render_at(sigma, problem.scene, keys[0], proposal) - problem.target) * problem.weight
+    rb = (_render_at(sigma, problem.scene, keys[1], proposal) - problem.target) * problem.weight
+    return 0.5 * jnp.sum(ra * rb)
 
 
-def _presearch(params, theta0, args, loss=_loss_jit):
+def _presearch(params, theta0, args, loss=_grid_loss):
     """Best grid point (by ``loss``) around theta0: log sigma_t shifts x logit albedo values."""
     shifts = [math.log(c) for c in PRESEARCH_SCALES]
     logits = [math.log(a / (1 - a)) for a in PRESEARCH_ALBEDOS]

@@ -608,7 +608,9 @@ def fit(
     ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
     ``presearch``: first evaluate the loss on a coarse grid around ``init``
     (sigma_t x 1/8 .. 8, several albedos) and start from the best point;
-    measured necessary for starts 5x off.  ``tol`` (``gn``): stop once the
+    measured necessary for starts 5x off (``gn``: the mismatch of the mean
+    image, from two cheaper renders per point; the other solvers: their own
+    fixed-key loss).  ``tol`` (``gn``): stop once the
     Monte Carlo error of the estimate is below ``tol`` relative for every
     coefficient (``max_steps`` bounds the iterations of every solver).
     ``callback(info)`` is called after every iteration with a dict of
@@ -660,7 +662,8 @@ def fit(
     tags = frozenset()
     step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
 
-    gn_iter, gn_images, grid_loss = _Timed(_gn_renders), _Timed(_gn_images), _Timed(_grid_loss)
+    gn_iter, gn_images = _Timed(_gn_renders), _Timed(_gn_images)
+    grid_loss, fixed_loss = _Timed(_grid_loss), _Timed(_loss_jit)
     gn_out: dict = {}
 
     def solve_gn(theta0, solve_key, solve_index, history, best):
@@ -782,9 +785,11 @@ def fit(
     try:
         theta = to_theta(params, ss0, st0)
         proposal = _proposal(st0)
-        if presearch is None or presearch:  # on a cheaper render (fewer spp) than the fit's
+        if (presearch is None or presearch) and solver == "gn":  # the mean image's mismatch, cheaper renders
             coarse = eqx.tree_at(lambda p: p.scene, problem, scene.replace(spp=presearch_spp(scene, scene.spp)))
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
+        elif presearch is None or presearch:  # fixed-key solvers: the best start for their own objective
+            theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)), fixed_loss)
         for j in range(restarts + 1):
             k = key if j == 0 else jax.random.fold_in(key, j)
             theta_j, steps, msg = solve_once(theta if j == 0 else solves[0][0], k, proposal, j, history, best)
@@ -839,6 +844,7 @@ def fit(
     np.fill_diagonal(corr, 1.0)
 
     t_compile = step.compile_s + terminate.compile_s + gn_iter.compile_s + gn_images.compile_s + grid_loss.compile_s
+    t_compile += fixed_loss.compile_s
     t_compile += (covariance.first or 0.0) - (np.mean(step.rest) if step.rest else 0.0)
     t_compile = max(t_compile, 0.0) + t_init
     fog_extent = float(np.linalg.norm(np.asarray(scene.medium.bounds.hi) - np.asarray(scene.medium.bounds.lo)))
@@ -895,6 +901,12 @@ PRESEARCH_SPP_PIXELS = 256
 def presearch_spp(scene, spp: int) -> int:
     """spp of each presearch render for this image size, at most ``spp``."""
     return int(min(spp, max(1, round(PRESEARCH_SPP_PIXELS / math.sqrt(scene.width * scene.height)))))
+
+
+@eqx.filter_jit
+def _loss_jit(theta, args):
+    """The fixed-key loss of ``lm``/``bfgs``/``adam`` (their presearch)."""
+    return _loss(theta, args)[0]
 
 
 @eqx.filter_jit

@@ -118,7 +118,7 @@ def test_mask_excludes_pixels(scene, target):
     bad[:4] *= 50.0
     mask = np.ones((SIZE, SIZE), bool)
     mask[:4] = False
-    kw = dict(init=TRUTH, spp=16, max_depth=DEPTH, key=jax.random.key(3), presearch=False)
+    kw = dict(init=TRUTH, spp=16, max_depth=DEPTH, key=jax.random.key(3), presearch=False, max_steps=12)
     a = F.fit(scene, bad, mask=mask, **kw)
     b = F.fit(scene, target, mask=mask, **kw)
     for p in F.PARAMS:

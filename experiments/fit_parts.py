@@ -2,9 +2,10 @@
 
     python experiments/fit_parts.py            # cornell_fog, 64x64, 16 spp, max_depth 24 (about 2 minutes)
 
-1. Times: one gn iteration with and without derivative images, and the
-   presearch at the fit's spp and at ``PRESEARCH_SPP`` (medians of 7 calls
-   after compilation; the presearch: one call after a compiling one).
+1. Times: one gn iteration with and without derivative images, and gn's
+   presearch (two renders of ``presearch_spp`` per grid point) against the
+   earlier one (one render at the fit's spp) (medians of 7 calls after
+   compilation; the presearch: one call after a compiling one).
 2. Information per render: at the truth, the Gauss-Newton step from each of
    ``--renders`` independent renders, with gn's weights (per-pixel variance
    from 8 other render pairs, box-blurred) and a mean Jacobian from 16
@@ -67,7 +68,7 @@ def main():
     for label, spp, loss in ((f"presearch: 43 points x 2 renders at {F.presearch_spp(sc, a.spp)} spp",
                               F.presearch_spp(sc, a.spp), F._grid_loss),
                              (f"presearch before: 43 points x 1 render at {a.spp} spp", a.spp,
-                              F.eqx.filter_jit(lambda th, ar: F._loss(th, ar)[0]))):
+                              F._loss_jit)):
         coarse = F.eqx.tree_at(lambda p: p.scene, problem, sc.replace(spp=spp))
         args = (coarse, jax.random.split(jax.random.key(1)), proposal)
         F._presearch(F.PARAMS, np.asarray(theta), args, loss)  # compile

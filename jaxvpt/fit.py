@@ -349,16 +349,17 @@ def _window_mean(derivs: list, w0: int):
     return np.mean(have, 0) if have else None
 
 
+def _sigma_of(problem: _Problem):
+    """theta -> (sigma_s, sigma_t) as one array, for the fitted ``problem.params``."""
+    return lambda th: jnp.stack(from_theta(problem.params, th, problem.fixed[0], problem.fixed[1]))
+
+
 @eqx.filter_jit
 def _gn_renders(theta, problem: _Problem, key, proposal) -> GNRenders:
     """Two renders with independent keys and their forward-mode Jacobians (one tangent
     per fitted coordinate of theta), the Jacobian images box-blurred: sigma is
     global, so dI/dsigma is smooth and the blur removes most of its noise."""
-    params = problem.params
-
-    def sigma_of(th):
-        return jnp.stack(from_theta(params, th, problem.fixed[0], problem.fixed[1]))
-
+    sigma_of = _sigma_of(problem)
     sigma = sigma_of(theta)
     dsig = jax.jacfwd(sigma_of)(theta)  # (2, p)
     ka, kb = jax.random.split(key)
@@ -378,11 +379,7 @@ def _gn_images(theta, problem: _Problem, key, proposal) -> GNRenders:
     """:func:`_gn_renders` without the derivative images (``d_a = d_b = None``): the
     iterations after burn-in that reuse the window's mean Jacobian.  Same keys,
     so the images equal those of :func:`_gn_renders`."""
-    params = problem.params
-
-    def sigma_of(th):
-        return jnp.stack(from_theta(params, th, problem.fixed[0], problem.fixed[1]))
-
+    sigma_of = _sigma_of(problem)
     sigma = sigma_of(theta)
     ka, kb = jax.random.split(key)
     ia = _render_at(sigma, problem.scene, ka, proposal)
@@ -680,11 +677,12 @@ def fit(
             ss, st = _sigma_host(params, y, fixed)
             # burn-in pairs each render's residual with the other's Jacobian; afterwards the step uses
             # the window's mean Jacobian, refreshed every GN_JACOBIAN_EVERY-th iteration
-            jac = start is None or (i - start) % GN_JACOBIAN_EVERY == 0 or _window_mean(derivs, w0) is None
+            j_mean = None if start is None else _window_mean(derivs, w0)
+            jac = j_mean is None or (i - start) % GN_JACOBIAN_EVERY == 0
             rr = (gn_iter if jac else gn_images)(
                 jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype))
             d_now = _d_sigma(rr)
-            step, loss = _gn_step(rr, tgt, weight, None if start is None else _window_mean(derivs, w0))
+            step, loss = _gn_step(rr, tgt, weight, j_mean)
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
             var_sum += 0.5 * (ia - ib) ** 2  # unbiased per-pixel variance of one render
             n_var += 1

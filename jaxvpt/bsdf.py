@@ -13,7 +13,12 @@ def eval_lambert(albedo, normal, wi):
 
     ``normal`` faces the side the path arrived from; ``wi`` is unit.
     """
-    return albedo * (INV_PI * jnp.maximum(dot(normal, wi), 0.0))
+    return albedo * lambert_cosine(normal, wi)
+
+
+def lambert_cosine(normal, wi):
+    """The grey part of :func:`eval_lambert`, ``max(0, n . wi) / pi``."""
+    return INV_PI * jnp.maximum(dot(normal, wi), 0.0)
 
 
 def sample_lambert(albedo, normal, u1, u2):

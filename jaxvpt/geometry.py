@@ -20,6 +20,7 @@ import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
+from .stage import stage
 from .vec import V3, dot, where
 
 MISS = -1  # primitive id of "no primitive" (camera, medium vertices)
@@ -147,44 +148,73 @@ def slab(box: AABB, o: V3, d: V3):
     return t0, t1
 
 
-def closest_hit(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, exclude) -> Hit:
+def nearest(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, exclude):
+    """``(t, prim, axis)`` of the nearest primitive along the ray: distance (inf
+    on a miss), primitive id (:data:`MISS` on a miss) and, for boxes, the local
+    slab entered.  ``exclude`` (int, per ray) is the id the ray leaves from."""
+    shape = jnp.shape(d.x)
+    dtype = jnp.result_type(d.x)
+    t_best = jnp.full(shape, jnp.inf, dtype)
+    prim = jnp.full(shape, MISS, jnp.int32)
+    axis_best = jnp.zeros(shape, jnp.int32)
+
+    def take(t, pid, axis=None):
+        nonlocal t_best, prim, axis_best
+        closer = (t < t_best) & (exclude != pid)
+        t_best = jnp.where(closer, t, t_best)
+        prim = jnp.where(closer, pid, prim)
+        if axis is not None:
+            axis_best = jnp.where(closer, axis, axis_best)
+
+    for i in range(quads.count):
+        take(intersect_quad(quads.corner[i], quads.edge1[i], quads.edge2[i], o, d)[0], i)
+    for k in range(lights.count):
+        take(intersect_quad(lights.corner[k], lights.edge1[k], lights.edge2[k], o, d)[0], quads.count + k)
+    for j in range(boxes.count):
+        t, axis = intersect_box(boxes.center[j], boxes.size[j], boxes.yaw[j], o, d)
+        take(t, box_id(quads, lights, j), axis)
+    return t_best, prim, axis_best
+
+
+def surface(quads: Quads, boxes: Boxes, lights, d: V3, t, prim, axis) -> Hit:
+    """The hit record of primitive ``prim`` reached at ``t`` along direction ``d``."""
+    zero = jnp.zeros(jnp.shape(prim), jnp.result_type(d.x))
+    nrm = alb = emitted = V3(zero, zero, zero)
+
+    def pick(sel, n, a, e=None):
+        nonlocal nrm, alb, emitted
+        nrm = where(sel, n, nrm)
+        alb = where(sel, a, alb)
+        if e is not None:
+            emitted = where(sel, e, emitted)
+
+    for i in range(quads.count):
+        pick(prim == i, quad_frame(quads.corner[i], quads.edge1[i], quads.edge2[i])[0], V3.of(quads.albedo[i]))
+    black = V3(0.0, 0.0, 0.0)
+    for k in range(lights.count):
+        n = quad_frame(lights.corner[k], lights.edge1[k], lights.edge2[k])[0]
+        front = dot(d, n) < 0
+        pick(prim == quads.count + k, n, black, where(front, V3.of(lights.radiance[k]), 0.0))
+    for j in range(boxes.count):
+        pick(prim == box_id(quads, lights, j), box_normal(boxes.yaw[j], axis), V3.of(boxes.albedo[j]))
+
+    facing = jnp.where(dot(nrm, d) > 0, -1.0, 1.0).astype(zero.dtype)
+    is_light = (prim >= quads.count) & (prim < quads.count + lights.count)
+    return Hit(t, nrm * facing, alb, prim, emitted, is_light)
+
+
+def closest_hit(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, exclude, go=True) -> Hit:
     """Nearest surface along the ray: walls (quads), blocks (boxes), lights.
 
     Primitive ids: quads ``0..Q-1``, lights ``Q..Q+K-1``, boxes after them
     (see :func:`box_id`).  ``exclude`` (int, per ray) is the id the ray
-    leaves from.
+    leaves from.  The search (:func:`nearest`) runs as its own stage
+    (:func:`jaxvpt.stage.stage`, with ``go`` its always-true predicate), so
+    the compiled program tests each primitive once, not once per field of
+    the hit record.
     """
-    shape = jnp.shape(d.x)
-    dtype = jnp.result_type(d.x)
-    zero = jnp.zeros(shape, dtype)
-    t_best = jnp.full(shape, jnp.inf, dtype)
-    nrm = alb = emitted = V3(zero, zero, zero)
-    prim = jnp.full(shape, MISS, jnp.int32)
-
-    def take(t, pid, n, a, e=None):
-        nonlocal t_best, nrm, alb, prim, emitted
-        closer = (t < t_best) & (exclude != pid)
-        t_best = jnp.where(closer, t, t_best)
-        nrm = where(closer, n, nrm)
-        alb = where(closer, a, alb)
-        prim = jnp.where(closer, pid, prim)
-        emitted = where(closer, e if e is not None else 0.0, emitted)
-
-    for i in range(quads.count):
-        t, n = intersect_quad(quads.corner[i], quads.edge1[i], quads.edge2[i], o, d)
-        take(t, i, n, V3.of(quads.albedo[i]))
-    black = V3(0.0, 0.0, 0.0)
-    for k in range(lights.count):
-        t, n = intersect_quad(lights.corner[k], lights.edge1[k], lights.edge2[k], o, d)
-        front = dot(d, n) < 0
-        take(t, quads.count + k, n, black, where(front, V3.of(lights.radiance[k]), 0.0))
-    for j in range(boxes.count):
-        t, axis = intersect_box(boxes.center[j], boxes.size[j], boxes.yaw[j], o, d)
-        take(t, box_id(quads, lights, j), box_normal(boxes.yaw[j], axis), V3.of(boxes.albedo[j]))
-
-    facing = jnp.where(dot(nrm, d) > 0, -1.0, 1.0).astype(dtype)
-    is_light = (prim >= quads.count) & (prim < quads.count + lights.count)
-    return Hit(t_best, nrm * facing, alb, prim, emitted, is_light)
+    t, prim, axis = stage(go, lambda o, d, e: nearest(quads, boxes, lights, o, d, e), o, d, exclude)
+    return surface(quads, boxes, lights, d, t, prim, axis)
 
 
 def box_id(quads: Quads, lights, j: int) -> int:

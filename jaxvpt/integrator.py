@@ -38,6 +38,7 @@ from jaxtyping import Array, Bool, Float, Int
 from . import bsdf, geometry, light as light_mod, medium as medium_mod, phase, sampling
 from .rng import uniforms
 from .sampling import INV_4PI, INV_PI
+from .stage import stage
 from .vec import V3, dot, where
 
 N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
@@ -83,31 +84,44 @@ def initial_state(origin: V3, direction: V3) -> PathState:
     )
 
 
-def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off):
+def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off, go=True):
     """Radiance per unit throughput arriving at ``x`` straight from a light.
 
     Surface vertices weigh it by the Lambertian BRDF and cosine; medium
     vertices by the phase function (sigma_s is already in the throughput).
     The light sample is weighted by MIS against sampling the BSDF/phase
     function toward it (:func:`light_sample_weight`), except where
-    ``mis_off`` (weight 1).  Returns the radiance and the light point.
+    ``mis_off`` (weight 1).  Everything but the colours (albedo, light
+    radiance) is one grey factor, computed as one stage (:mod:`jaxvpt.stage`)
+    so that the shadow ray is traced once for the three channels.  Returns
+    the radiance and the light point.
     """
-    wi, dist, geom, radiance, lp = light_mod.sample_light(scene.lights, x, u1, u2)
-    f = bsdf.eval_lambert(hit.albedo, hit.normal, wi)
-    exclude = hit.prim
+    lp = light_mod.sample_light_point(scene.lights, u1, u2)
+    grey = stage(go, lambda *a: _next_event_factor(scene, *a), x, hit.normal, hit.prim, in_medium, mis_off, lp)
+    albedo = hit.albedo
     if scene.medium is not None:
-        f = where(in_medium, phase.eval_phase(dist), f)
-        exclude = jnp.where(in_medium, geometry.MISS, hit.prim)
+        albedo = where(in_medium, 1.0, albedo)  # the phase function is grey
+    return albedo * (grey * lp.radiance), lp
+
+
+def _next_event_factor(scene, x, normal, prim, in_medium, mis_off, lp):
+    """``f G V T w / pdf`` of NEE at ``x`` without the albedo and radiance."""
+    wi, dist, geom = light_mod.connect(x, lp)
+    f = bsdf.lambert_cosine(normal, wi)
+    exclude = prim
+    if scene.medium is not None:
+        f = jnp.where(in_medium, phase.eval_phase(dist), f)
+        exclude = jnp.where(in_medium, geometry.MISS, prim)
     blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, exclude, lp.pick)
     g = jnp.where(blocked, 0.0, geom)
     if scene.medium is not None:
         g = g * medium_mod.shadow_transmittance(scene.medium, x, wi, dist)
     # MIS against sampling the BSDF / phase function toward the light (off where mis_off)
-    p_scatter = INV_PI * jnp.maximum(dot(hit.normal, wi), 0.0)
+    p_scatter = INV_PI * jnp.maximum(dot(normal, wi), 0.0)
     if scene.medium is not None:
         p_scatter = jnp.where(in_medium, INV_4PI, p_scatter)
     p_scatter = jnp.where(mis_off, 0.0, p_scatter)
-    return f * (g * light_sample_weight(scene.mis, geom, p_scatter)) * radiance, lp
+    return f * (g * light_sample_weight(scene.mis, geom, p_scatter))
 
 
 def light_sample_weight(heuristic: str, geom, p_scatter):
@@ -141,7 +155,7 @@ def mis_weight(heuristic: str, p, q):
     return jnp.where(s > 0, p / jnp.where(s > 0, s, 1.0), 0.0)
 
 
-def equiangular_next_event(scene, o: V3, d: V3, a, length, u) -> V3:
+def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True) -> V3:
     """In-scattered light along the medium part ``[a, a + length]`` of a segment.
 
     One light point y, then one distance by equiangular sampling about y on
@@ -150,13 +164,17 @@ def equiangular_next_event(scene, o: V3, d: V3, a, length, u) -> V3:
     ``T(t - a) sigma_s phase G T_shadow Le / (pdf_area pdf_t)`` times the MIS
     weight against free flight's medium sample (``equiangular``: weight 1).
     The distance pdf does not depend on sigma, so nothing here needs a
-    detached sample.
+    detached sample.  The grey factor is one stage (:mod:`jaxvpt.stage`).
     """
-    med = scene.medium
     lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
+    return lp.radiance * stage(go, lambda *a: _equiangular_factor(scene, *a), o, d, a, length, u[2], lp)
+
+
+def _equiangular_factor(scene, o, d, a, length, u, lp):
+    med = scene.medium
     a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
     nonempty = b2 > a2
-    t, pdf_t = sampling.sample_equiangular(o, d, lp.point, a2, jnp.where(nonempty, b2, a2), u[2])
+    t, pdf_t = sampling.sample_equiangular(o, d, lp.point, a2, jnp.where(nonempty, b2, a2), u)
     x = o + d * t
     wi, dist, geom = light_mod.connect(x, lp)
     blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, geometry.MISS, lp.pick)
@@ -167,8 +185,7 @@ def equiangular_next_event(scene, o: V3, d: V3, a, length, u) -> V3:
     else:  # MIS weight / pdf
         p_ff = medium_mod.freeflight_pdf(med, t - a)
         inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
-    g = jnp.where(ok, med.sigma_s * phase.eval_phase(t) * geom * tr * inv_pdf, 0.0)
-    return lp.radiance * g
+    return jnp.where(ok, med.sigma_s * phase.eval_phase(t) * geom * tr * inv_pdf, 0.0)
 
 
 def _freeflight_nee_weight(scene, o, d, a, length, t, lp):
@@ -191,6 +208,12 @@ def russian_roulette(beta: V3, u):
     return beta * inv, keep
 
 
+def _segment_event(scene, o, d, t_surface, u_branch, u_dist):
+    """The medium part ``(a, length)`` of the segment and the sampled event on it."""
+    a, length = medium_mod.medium_segment(scene.medium, o, d, t_surface)
+    return a, length, medium_mod.sample_event(scene.estimator, scene.medium, a, length, u_branch, u_dist)
+
+
 def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool) -> PathState:
     """Advance every path by one segment and (if ``scatter``) one vertex.
 
@@ -200,15 +223,15 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     """
     o, d, beta, L, alive, prim, pdf_dir = state
     first = depth == 0
-    hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, prim)
+    go = depth >= 0
+    hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, prim, go)
     has_surface = jnp.isfinite(hit.t)
 
     if scene.medium is None:
         in_medium = jnp.zeros_like(alive)
         t_event = hit.t
     else:
-        a, length = medium_mod.medium_segment(scene.medium, o, d, hit.t)
-        ev = medium_mod.sample_event(scene.estimator, scene.medium, a, length, u[0], u[1])
+        a, length, ev = stage(go, lambda *a: _segment_event(scene, *a), o, d, hit.t, u[0], u[1])
         in_medium = ev.in_medium
         t_event = jnp.where(in_medium, ev.t, hit.t)
         beta_segment = beta
@@ -228,14 +251,15 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     mis_off = jnp.broadcast_to(depth + 1 >= scene.max_depth, jnp.shape(alive))  # no continuation traced
     if uses_equiangular(scene):  # medium vertices: free flight against equiangular instead
         mis_off = mis_off | in_medium
-    nee, lp = next_event(scene, x, hit, in_medium, u[2], u[3], mis_off)
+    nee, lp = next_event(scene, x, hit, in_medium, u[2], u[3], mis_off, go)
     if uses_equiangular(scene):
-        a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
-        t_safe = jnp.where(in_medium, t_event, a)
-        w = _freeflight_nee_weight(scene, o, d, a, length, t_safe, lp)
-        nee = where(in_medium, nee * w, nee)
-        eq = equiangular_next_event(scene, o, d, a, length, u[6:9])
-        L = L + where(alive & (length > 0), beta_segment * eq, 0.0)
+        with jax.named_scope("equiangular"):
+            a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
+            t_safe = jnp.where(in_medium, t_event, a)
+            w = stage(go, lambda *a: _freeflight_nee_weight(scene, *a), o, d, a, length, t_safe, lp)
+            nee = where(in_medium, nee * w, nee)
+            eq = equiangular_next_event(scene, o, d, a, length, u[6:9], go)
+            L = L + where(alive & (length > 0), beta_segment * eq, 0.0)
     L = L + where(vertex, beta * nee, 0.0)
 
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
@@ -248,7 +272,8 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         pdf_wo = jnp.where(in_medium, pdf_m, pdf_wo)
     beta = where(vertex, beta * w, 0.0)
     if scene.rr_depth > 0:  # after the rr_depth-th vertex, paths may end
-        beta_rr, keep = russian_roulette(beta, u[-1])
+        with jax.named_scope("roulette"):
+            beta_rr, keep = russian_roulette(beta, u[-1])
         roulette = depth + 1 >= scene.rr_depth
         beta = where(roulette, beta_rr, beta)
         vertex = vertex & (keep | ~roulette)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
+from .fastmath import atan2, sincos_turns, tan
 from .vec import V3
 
 INV_PI = 1.0 / jnp.pi
@@ -19,9 +20,9 @@ INV_4PI = 1.0 / (4.0 * jnp.pi)
 def sample_cosine_hemisphere(u1, u2) -> tuple[Float[Array, "3 *b"], Float[Array, "*b"]]:
     """Direction about +z in the local frame, pdf cos(theta)/pi per steradian."""
     r = jnp.sqrt(u1)
-    phi = 2.0 * jnp.pi * u2
+    cos, sin = sincos_turns(u2)  # of the azimuth 2 pi u2
     z = jnp.sqrt(jnp.maximum(0.0, 1.0 - u1))
-    return V3(r * jnp.cos(phi), r * jnp.sin(phi), z), z * INV_PI
+    return V3(r * cos, r * sin, z), z * INV_PI
 
 
 def pdf_cosine_hemisphere(cos_theta):
@@ -32,8 +33,8 @@ def sample_uniform_sphere(u1, u2) -> tuple[Float[Array, "3 *b"], Float[Array, "*
     """Direction uniform on the unit sphere, pdf 1/(4 pi) per steradian."""
     z = 1.0 - 2.0 * u1
     r = jnp.sqrt(jnp.maximum(0.0, 1.0 - z * z))
-    phi = 2.0 * jnp.pi * u2
-    return V3(r * jnp.cos(phi), r * jnp.sin(phi), z), jnp.full_like(z, INV_4PI)
+    cos, sin = sincos_turns(u2)  # of the azimuth 2 pi u2
+    return V3(r * cos, r * sin, z), jnp.full_like(z, INV_4PI)
 
 
 def sample_parallelogram(corner, edge1, edge2, u1, u2):
@@ -96,7 +97,7 @@ def _equiangular_frame(o: V3, d: V3, y: V3, a, b):
     length = jnp.where(finite, b - a, 0.0)
     D = jnp.maximum(D, 1e-6 * (jnp.abs(alpha) + length) + 1e-30)
     beta = jnp.where(finite, b, a) - delta
-    dtheta = jnp.where(finite, jnp.arctan2(D * length, D * D + alpha * beta), jnp.arctan2(D, alpha))
+    dtheta = jnp.where(finite, atan2(D * length, D * D + alpha * beta), atan2(D, alpha))
     return delta, D, alpha, dtheta
 
 
@@ -110,7 +111,7 @@ def sample_equiangular(o: V3, d: V3, y: V3, a, b, u):
     ``(t, pdf)`` (per unit length); pdf = 0 where the segment is empty.
     """
     delta, D, alpha, dtheta = _equiangular_frame(o, d, y, a, b)
-    tau = jnp.tan(u * dtheta)
+    tau = tan(u * dtheta)
     den = D - alpha * tau
     den = jnp.where(den == 0, 1e-30, den)
     t = jnp.clip(a + tau * (D * D + alpha * alpha) / den, a, b)

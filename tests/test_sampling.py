@@ -250,3 +250,51 @@ def test_front_segment_clips_to_the_lit_side(o, d, expect):
         assert b2 <= a2
     else:
         assert np.allclose((a2, b2), expect, atol=1e-3)
+
+
+def test_fastmath_matches_numpy():
+    """The vectorised trigonometry the samplers use, against float64 NumPy on
+    dense grids that include the reduction boundaries and the octants."""
+    from jaxvpt import fastmath
+
+    u = np.concatenate([np.linspace(-2, 2, 200_001), np.arange(-8, 9) / 8.0])
+    c, s = jax.jit(fastmath.sincos_turns)(jnp.asarray(u, jnp.float32))
+    uf = np.asarray(jnp.asarray(u, jnp.float32), np.float64)  # the float32 inputs it saw
+    assert np.abs(np.asarray(c) - np.cos(2 * np.pi * uf)).max() < 1e-6
+    assert np.abs(np.asarray(s) - np.sin(2 * np.pi * uf)).max() < 1e-6
+
+    x = np.linspace(0, 1.55, 100_001).astype(np.float32)
+    t = np.asarray(jax.jit(fastmath.tan)(jnp.asarray(x)), np.float64)
+    ref = np.tan(x.astype(np.float64))
+    assert np.all(np.abs(t - ref) <= 2e-6 * np.maximum(1.0, np.abs(ref)) ** 2)
+
+    ang = np.linspace(-np.pi, np.pi, 100_001)
+    r = np.concatenate([np.geomspace(1e-30, 1e30, 61), [0.0]])
+    y = (np.sin(ang)[:, None] * r[None]).astype(np.float32).ravel()
+    x = (np.cos(ang)[:, None] * r[None]).astype(np.float32).ravel()
+    # tiny and huge ratios: the precision the equiangular angle of a short segment needs
+    y = np.concatenate([y, np.float32([1e-20, 1e-20, 3e-8, 1.0, 1.0, 0.0, 0.0, 5.0])])
+    x = np.concatenate([x, np.float32([1.0, -1.0, 2.0, 1e-20, -1e-20, 0.0, -2.0, 0.0])])
+    a = np.asarray(jax.jit(fastmath.atan2)(jnp.asarray(y), jnp.asarray(x)), np.float64)
+    ref = np.arctan2(y.astype(np.float64), x.astype(np.float64))
+    tiny = np.finfo(np.float32).tiny  # XLA flushes subnormals to zero
+    normal = ((np.abs(y) >= tiny) | (y == 0)) & ((np.abs(x) >= tiny) | (x == 0))
+    keep = normal & ~((y == 0) & np.signbit(x))  # -0.0 vs +0.0 sign conventions aside
+    assert np.all(np.abs(a - ref)[keep] <= 4e-7 * np.maximum(np.abs(ref[keep]), 1e-30) + 1e-7)
+    small = np.abs(ref) < 1e-3  # relative accuracy for small angles
+    assert np.all(np.abs(a - ref)[small & keep] <= 1e-6 * np.abs(ref[small & keep]) + 1e-37)
+    assert np.all(np.isfinite(a))
+
+
+def test_fastmath_gradients_match_numpy():
+    from jaxvpt import fastmath
+
+    y = jnp.asarray([0.3, -2.0, 1e-5, 4.0], jnp.float32)
+    x = jnp.asarray([1.0, -0.5, 3.0, -4.0], jnp.float32)
+    gy, gx = jax.vmap(jax.grad(fastmath.atan2, argnums=(0, 1)))(y, x)
+    yy, xx = np.asarray(y, np.float64), np.asarray(x, np.float64)
+    r2 = xx * xx + yy * yy
+    assert np.allclose(np.asarray(gy), xx / r2, rtol=1e-4) and np.allclose(np.asarray(gx), -yy / r2, rtol=1e-4)
+    u = jnp.linspace(0.0, 1.0, 17)
+    dc = jax.vmap(jax.grad(lambda v: fastmath.sincos_turns(v)[0]))(u)
+    assert np.allclose(np.asarray(dc), -2 * np.pi * np.sin(2 * np.pi * np.asarray(u, np.float64)), atol=2e-5)

@@ -169,12 +169,17 @@ def test_vanishing_fog_equals_no_fog():
 
 
 def _primitive_counts(scene):
+    """Primitive counts of the render's jaxpr, plus ``scope:NAME`` counts of
+    the equations traced inside ``jax.named_scope(NAME)``."""
     jaxpr = jax.make_jaxpr(lambda s, k: render_mod._render_stats(s, k).mean)(scene, jax.random.key(0))
     counts = {}
 
     def walk(j):
         for eq in j.eqns:
             counts[eq.primitive.name] = counts.get(eq.primitive.name, 0) + 1
+            for scope in str(eq.source_info.name_stack).split("/"):
+                if scope:
+                    counts["scope:" + scope] = counts.get("scope:" + scope, 0) + 1
             for sub in jax.extend.core.jaxprs_in_params(eq.params):
                 walk(sub)
 
@@ -195,18 +200,20 @@ def test_no_fog_compiles_no_medium_code():
 
 
 def test_only_requested_effects_are_compiled():
-    """Equiangular sampling (tan, atan2) and roulette (cond) exist only where asked for."""
+    """Equiangular sampling and roulette exist only where asked for."""
     kw = dict(width=4, height=4, spp=1, max_depth=2)
     ff = _primitive_counts(load("cornell_fog", **kw))
     eq = _primitive_counts(load("cornell_fog", estimator="freeflight+equiangular", **kw))
     rr = _primitive_counts(load("cornell_fog", rr_depth=1, **kw))
     nofog_eq = _primitive_counts(load("nofog", estimator="freeflight+equiangular", **kw))
     nofog = _primitive_counts(load("nofog", **kw))
-    assert eq.get("atan2", 0) > 0 and eq.get("tan", 0) > ff.get("tan", 0)  # (the camera has a tan)
-    for c, base in ((ff, ff), (rr, ff), (nofog_eq, nofog)):
-        assert c.get("atan2", 0) == 0 and c.get("tan", 0) == base.get("tan", 0)
+    assert eq.get("scope:equiangular", 0) > 50 and eq.get("scope:roulette", 0) == 0
+    for c in (ff, rr, nofog_eq, nofog):
+        assert c.get("scope:equiangular", 0) == 0
+    assert sum(eq.values()) > sum(ff.values()) + 50
+    assert rr.get("scope:roulette", 0) > 0 and ff.get("scope:roulette", 0) == 0
     assert nofog_eq == nofog
-    assert rr.get("cond", 0) > 0 and ff.get("cond", 0) == 0 and eq.get("cond", 0) == 0
+    assert rr.get("cond", 0) == ff.get("cond", 0) + 1  # roulette's skip of finished chunks (the rest: stages)
     assert nofog_eq.get("exp", 0) == 0  # a fog-free scene has no medium code, whatever the estimator
 
 

@@ -149,35 +149,39 @@ def slab(box: AABB, o: V3, d: V3):
 
 
 def nearest(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, exclude):
-    """``(t, prim, axis)`` of the nearest primitive along the ray: distance (inf
-    on a miss), primitive id (:data:`MISS` on a miss) and, for boxes, the local
-    slab entered.  ``exclude`` (int, per ray) is the id the ray leaves from."""
+    """``(t, prim)`` of the nearest primitive along the ray: distance (inf on a
+    miss) and primitive id (:data:`MISS` on a miss).  ``exclude`` (int, per
+    ray) is the id the ray leaves from."""
     shape = jnp.shape(d.x)
-    dtype = jnp.result_type(d.x)
-    t_best = jnp.full(shape, jnp.inf, dtype)
+    t_best = jnp.full(shape, jnp.inf, jnp.result_type(d.x))
     prim = jnp.full(shape, MISS, jnp.int32)
-    axis_best = jnp.zeros(shape, jnp.int32)
 
-    def take(t, pid, axis=None):
-        nonlocal t_best, prim, axis_best
+    def take(t, pid):
+        nonlocal t_best, prim
         closer = (t < t_best) & (exclude != pid)
         t_best = jnp.where(closer, t, t_best)
         prim = jnp.where(closer, pid, prim)
-        if axis is not None:
-            axis_best = jnp.where(closer, axis, axis_best)
 
     for i in range(quads.count):
         take(intersect_quad(quads.corner[i], quads.edge1[i], quads.edge2[i], o, d)[0], i)
     for k in range(lights.count):
         take(intersect_quad(lights.corner[k], lights.edge1[k], lights.edge2[k], o, d)[0], quads.count + k)
     for j in range(boxes.count):
-        t, axis = intersect_box(boxes.center[j], boxes.size[j], boxes.yaw[j], o, d)
-        take(t, box_id(quads, lights, j), axis)
-    return t_best, prim, axis_best
+        take(intersect_box(boxes.center[j], boxes.size[j], boxes.yaw[j], o, d)[0], box_id(quads, lights, j))
+    return t_best, prim
 
 
-def surface(quads: Quads, boxes: Boxes, lights, d: V3, t, prim, axis) -> Hit:
-    """The hit record of primitive ``prim`` reached at ``t`` along direction ``d``."""
+def box_face(center, size, yaw, p: V3):
+    """Local slab (0, 1, 2) of the box face nearest to the surface point ``p``:
+    the axis along which ``p`` lies farthest out relative to the half size."""
+    lp = _box_local(center, yaw, p, True)
+    r = [jnp.abs(lp[k]) / (0.5 * size[k]) for k in range(3)]
+    axis = jnp.where(r[1] > r[0], 1, 0)
+    return jnp.where(r[2] > jnp.maximum(r[0], r[1]), 2, axis).astype(jnp.int32)
+
+
+def surface(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, t, prim) -> Hit:
+    """The hit record of primitive ``prim`` reached at ``t`` along the ray."""
     zero = jnp.zeros(jnp.shape(prim), jnp.result_type(d.x))
     nrm = alb = emitted = V3(zero, zero, zero)
 
@@ -195,7 +199,9 @@ def surface(quads: Quads, boxes: Boxes, lights, d: V3, t, prim, axis) -> Hit:
         n = quad_frame(lights.corner[k], lights.edge1[k], lights.edge2[k])[0]
         front = dot(d, n) < 0
         pick(prim == quads.count + k, n, black, where(front, V3.of(lights.radiance[k]), 0.0))
+    p = o + d * jnp.where(jnp.isfinite(t), t, 0.0)
     for j in range(boxes.count):
+        axis = box_face(boxes.center[j], boxes.size[j], boxes.yaw[j], p)
         pick(prim == box_id(quads, lights, j), box_normal(boxes.yaw[j], axis), V3.of(boxes.albedo[j]))
 
     facing = jnp.where(dot(nrm, d) > 0, -1.0, 1.0).astype(zero.dtype)
@@ -213,8 +219,8 @@ def closest_hit(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, exclude, go=Tr
     the compiled program tests each primitive once, not once per field of
     the hit record.
     """
-    t, prim, axis = stage(go, lambda o, d, e: nearest(quads, boxes, lights, o, d, e), o, d, exclude)
-    return surface(quads, boxes, lights, d, t, prim, axis)
+    t, prim = stage(go, lambda o, d, e: nearest(quads, boxes, lights, o, d, e), o, d, exclude)
+    return surface(quads, boxes, lights, o, d, t, prim)
 
 
 def box_id(quads: Quads, lights, j: int) -> int:

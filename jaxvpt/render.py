@@ -1,8 +1,8 @@
 """Pixels from paths: sample generation, chunking and accumulation.
 
 The ``H * W * spp`` paths of an image are numbered ``p = sample * H*W + pixel``
-and processed in chunks of ``scene.chunk`` paths, so memory is bounded by the
-chunk size, not by spp.  Every random number is a hash of (key, bounce,
+and processed in chunks of ``scene.chunk`` paths (or all of them, where there
+are fewer), so memory is bounded by the chunk size, not by spp.  Every random number is a hash of (key, bounce,
 dimension, p), so an image depends only on the key, never on the chunking.
 """
 
@@ -36,10 +36,16 @@ def _seeds(scene, key):
     return make_seeds(key, (steps + 1, n_dims(scene)))
 
 
+def chunk_size(scene) -> int:
+    """Paths per chunk: ``scene.chunk``, or the image's path count if smaller
+    (a chunk traces all its lanes, so a small image must not pay for a big chunk)."""
+    return min(scene.chunk, scene.width * scene.height * scene.spp)
+
+
 def _chunk_paths(scene, seeds, start):
     """Path counters, validity, pixels and camera rays of the chunk starting at path ``start``."""
     hw = scene.width * scene.height
-    p = (start + jnp.arange(scene.chunk, dtype=jnp.uint32)).astype(jnp.uint32)
+    p = (start + jnp.arange(chunk_size(scene), dtype=jnp.uint32)).astype(jnp.uint32)
     valid = p < hw * scene.spp
     pixel = (p % hw).astype(jnp.int32)
     u = uniforms(seeds[0, :2], p).astype(scene.camera.eye.dtype)
@@ -59,7 +65,7 @@ def chunk_sums(scene, seeds, start) -> tuple[Float[Array, "p 3"], Float[Array, "
 
 
 def n_chunks(scene) -> int:
-    return -(-scene.width * scene.height * scene.spp // scene.chunk)
+    return -(-scene.width * scene.height * scene.spp // chunk_size(scene))
 
 
 def _sums(scene, key):
@@ -68,7 +74,7 @@ def _sums(scene, key):
     dtype = scene.camera.eye.dtype
 
     def body(i, acc):
-        s, s2 = chunk_sums(scene, seeds, (i * scene.chunk).astype(jnp.uint32))
+        s, s2 = chunk_sums(scene, seeds, (i * chunk_size(scene)).astype(jnp.uint32))
         return acc[0] + s, acc[1] + s2
 
     if scene.checkpoint:  # reverse mode stores only the running sums between chunks
@@ -122,7 +128,7 @@ def _depth_sums(scene, key):
     dtype = scene.camera.eye.dtype
 
     def body(i, acc):
-        p, valid, pixel, o, d = _chunk_paths(scene, seeds, (i * scene.chunk).astype(jnp.uint32))
+        p, valid, pixel, o, d = _chunk_paths(scene, seeds, (i * chunk_size(scene)).astype(jnp.uint32))
         per = trace(scene, o, d, seeds[1:], p, record=True).stack(axis=-1)  # (steps, chunk, 3)
         per = jnp.where(valid[None, :, None], per, 0.0)
         last = per[-1]
@@ -161,7 +167,7 @@ def group_sums(scene, seeds, first, count: int):
     dtype = scene.camera.eye.dtype
 
     def body(i, acc):
-        a, b = chunk_sums(scene, seeds, ((first + i) * scene.chunk).astype(jnp.uint32))
+        a, b = chunk_sums(scene, seeds, ((first + i) * chunk_size(scene)).astype(jnp.uint32))
         return acc[0] + a, acc[1] + b
 
     zero = jnp.zeros((hw, 3), dtype)

@@ -26,7 +26,7 @@ from .light import QuadLights
 from .medium import ESTIMATORS, HomogeneousMedium
 
 SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth")
-DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 14,
+DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 16,
                 checkpoint=False, mis="balance", rr_depth=0)
 MIS_HEURISTICS = ("balance", "power")
 

@@ -187,17 +187,20 @@ def fit_rows(a, sub):
     return lines, rows
 
 
-def run_progressive(scene_name, estimator, size, spp, depth):
-    """The CLI's path: host-driven chunk groups spread over all cores."""
-    from jaxvpt.cli import use_all_cpu_cores
+def run_progressive(scene_name, estimator, size, spp, depth, all_cores):
+    """``render_progressive`` (the CLI's path) on one CPU device, or with every
+    core exposed as a device (``all_cores``; chunk groups round-robin)."""
+    if all_cores:
+        from jaxvpt.cli import use_all_cpu_cores
 
-    use_all_cpu_cores()
+        use_all_cpu_cores()
     import jax
 
     import jaxvpt
 
     scene = jaxvpt.load_scene(ROOT / "scenes" / f"{scene_name}.toml", width=size, height=size, spp=spp,
                               max_depth=depth, estimator=estimator)
+    jaxvpt.render_progressive(scene, key=jax.random.key(0), progress=False)  # the first call compiles
     r = jaxvpt.render_progressive(scene, key=jax.random.key(1), progress=False)
     return dict(scene=scene_name, estimator=estimator, devices=len(jax.local_devices()),
                 compile_s=r.compile_s, render_s=r.render_s, mpaths_s=size * size * spp / r.render_s / 1e6)
@@ -212,7 +215,7 @@ def main():
     ap.add_argument("--chunk", type=int, default=0, help="paths per chunk (0: the scene default)")
     ap.add_argument("--out", default=str(HERE / "results"))
     ap.add_argument("--one", nargs=2, metavar=("SCENE", "ESTIMATOR"), help=argparse.SUPPRESS)
-    ap.add_argument("--progressive", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--progressive", type=int, default=-1, help=argparse.SUPPRESS)  # 0: one device, 1: all cores
     ap.add_argument("--rr", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--grad", type=int, default=-1, help=argparse.SUPPRESS)
     ap.add_argument("--fit", default=None, help=argparse.SUPPRESS)
@@ -230,8 +233,8 @@ def main():
     if a.fit:
         print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit, a.fit_steps, a.fit_key)))
         return
-    if a.one and a.progressive:
-        print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth)))
+    if a.one and a.progressive >= 0:
+        print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth, bool(a.progressive))))
         return
     if a.one:
         print(json.dumps(run_one(*a.one, a.size, a.spp, a.max_depth, a.repeats, a.chunk, a.rr)))
@@ -270,16 +273,21 @@ def main():
             f"| {r['scene']} | {r['estimator']} | {r['mpaths_s']:.3f} | {r['ms_per_spp']:.1f} | "
             f"{r['compile_s']:.1f} | {r['peak_rss_mb']:.0f} | {rel:.2f}x |"
         )
-    cmd = [sys.executable, __file__, "--one", "cornell_fog", "freeflight", "--progressive", "--size", str(a.size),
-           "--spp", str(a.spp), "--max-depth", str(a.max_depth)]
-    pr = json.loads(subprocess.run(cmd, capture_output=True, text=True, check=True).stdout.strip().splitlines()[-1])
-    rows.append(pr)
+    prog = []
+    for all_cores in (0, 1):
+        cmd = [sys.executable, __file__, "--one", "cornell_fog", "freeflight", "--progressive", str(all_cores),
+               "--size", str(a.size), "--spp", str(a.spp), "--max-depth", str(a.max_depth)]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
+        prog.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    rows += prog
+    one, many = prog
+    base = ff["cornell_fog"]["mpaths_s"]
     lines += [
         "",
-        f"CLI path (`render_progressive`, chunk groups spread over {pr['devices']} CPU devices, one per core): "
-        f"cornell_fog freeflight {pr['mpaths_s']:.3f} M paths/s, "
-        f"{pr['mpaths_s'] / ff['cornell_fog']['mpaths_s']:.2f}x the single-program row above "
-        f"(compile {pr['compile_s']:.1f} s: one executable per device).",
+        f"CLI path (`render_progressive`, one CPU device, groups of 8 chunks): cornell_fog freeflight "
+        f"{one['mpaths_s']:.3f} M paths/s, {one['mpaths_s'] / base:.2f}x the single-program row above. "
+        f"With every core exposed as a device ({many['devices']}, chunk groups round-robin): "
+        f"{many['mpaths_s']:.3f} M paths/s, {many['mpaths_s'] / base:.2f}x.",
     ]
     # Russian roulette at max_depth 64
     rr_rows = [sub("--one", sc, est, "--rr", str(rr), "--size", str(a.size), "--spp", str(a.spp), "--max-depth", "64",

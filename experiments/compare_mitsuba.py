@@ -31,6 +31,7 @@ import argparse
 import glob
 import math
 import os
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -167,6 +168,7 @@ def parse_args(argv=None):
     p.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb (falls back to scalar_rgb) or scalar_rgb")
     p.add_argument("--estimator", default="freeflight+equiangular", help="jaxvpt estimator")
     p.add_argument("--ref-spp", type=int, default=4096)
+    p.add_argument("--j-repeats", type=int, default=5, help="jaxvpt renders timed (median; the first is compared)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     return p.parse_args(argv)
 
@@ -187,12 +189,18 @@ def main(argv=None):
     scene = jaxvpt.load_scene(ROOT / "scenes" / f"{args.scene}.toml", spp=args.spp, estimator=args.estimator, **kw)
     paths = args.size * args.size * args.spp
 
-    # jaxvpt: compile, then time a render with another key
+    # jaxvpt: compile, then time renders with other keys (median); the first gives the image
     _render_stats(scene, jax.random.key(0)).mean.block_until_ready()
-    t = time.perf_counter()
-    jr = _render_stats(scene, jax.random.key(1))
+    j_times = []
+    for i in range(args.j_repeats):
+        t = time.perf_counter()
+        r = _render_stats(scene, jax.random.key(1 + i))
+        jax.block_until_ready(r)
+        j_times.append(time.perf_counter() - t)
+        if i == 0:
+            jr = r
     jm, jse = np.asarray(jr.mean, np.float64), np.asarray(jr.stderr, np.float64)
-    t_j = time.perf_counter() - t
+    t_j = statistics.median(j_times)
 
     # Mitsuba: passes of spp / passes each (first one warms the JIT), per-pixel stderr from the passes
     per = args.spp // args.mi_passes
@@ -231,7 +239,7 @@ def main(argv=None):
     rows = [
         ("renderer", "jaxvpt " + args.estimator, f"Mitsuba 3 {variant} volpath"),
         ("paths/s (M)", f"{paths / t_j / 1e6:.3f}", f"{paths / t_m / 1e6:.3f}"),
-        ("render time (s)", f"{t_j:.2f}", f"{t_m:.2f}"),
+        ("render time (s)", f"{t_j:.2f} (median of {args.j_repeats})", f"{t_m:.2f} (sum of {args.mi_passes} passes)"),
         ("relative RMSE at this spp", f"{e_j:.4f}", f"{e_m:.4f}"),
         ("relative RMSE at equal time (jaxvpt's time)", f"{e_j:.4f}", f"{e_m * math.sqrt(t_m / t_j):.4f}"),
         ("efficiency 1/(MSE t), relative", f"{eff_j / eff_m:.2f}", "1.00"),
@@ -250,9 +258,11 @@ def main(argv=None):
     print(text)
     args.out.mkdir(parents=True, exist_ok=True)
     stem = f"compare_mitsuba_{args.scene}"
+    if args.estimator != "freeflight+equiangular":
+        stem += "_" + args.estimator.replace("+", "_")
     with io.atomic_path(args.out / f"{stem}.md") as f:
         Path(f).write_text(text)
-    io.write_json(args.out / f"{stem}.json", dict(variant=variant, note=note, paths=paths, jaxvpt_s=t_j, mitsuba_s=t_m,
+    io.write_json(args.out / f"{stem}.json", dict(variant=variant, note=note, paths=paths, jaxvpt_s=t_j, jaxvpt_times=j_times, mitsuba_s=t_m,
                                                   rel_rmse_jaxvpt=e_j, rel_rmse_mitsuba=e_m, worst_abs_z=float(np.abs(z).max()),
                                                   min_p=float(p.min()), sidak=sidak, mean_z=float(z.mean()),
                                                   size=args.size, spp=args.spp, max_depth=args.max_depth,

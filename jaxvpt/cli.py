@@ -15,9 +15,11 @@ from .scene import MIS_HEURISTICS
 def use_all_cpu_cores() -> None:
     """Expose each CPU core as a JAX CPU device (before JAX's backends start).
 
-    XLA runs one program on one core; ``render_progressive`` spreads chunk
-    groups over devices, so this is how the CLI uses every core.  It only
-    affects the CPU platform and does nothing once a backend is running.
+    Not used by the CLI any more: one XLA program already runs its large loop
+    fusions on both cores here, and splitting chunk groups over two devices
+    made ``render_progressive`` slower (``python experiments/bench.py``
+    prints both).  Kept for experiments.  It only affects the CPU platform
+    and does nothing once a backend is running.
     """
     import jax
 
@@ -28,7 +30,6 @@ def use_all_cpu_cores() -> None:
 
 
 def _render(args) -> None:
-    use_all_cpu_cores()
     import jax
 
     from . import io

@@ -157,29 +157,33 @@ def fit_target(scene, size):
 
 def fit_rows(a, sub):
     """Time-to-1% fit rows (each fit in its own process); also written to bench_fit.{md,json}."""
-    lines = [f"Fit of cornell_fog at 64x64 from a start 5x too dense (both coefficients), 16 spp per render, "
+    lines = [f"Fit of cornell_fog at 64x64 from a start 5x too dense (both coefficients), "
              f"target {FIT_TARGET_SPP} spp at max_depth {FIT_TARGET_DEPTH} (cached EXR), {a.fit_steps} iterations, "
              "one fit per key; times exclude compilation (a first fit compiles):", "",
-             "| solver | key | sigma_s error | sigma_t error | iterations | s / iteration | wall s | compile s | "
+             "| solver | spp | key | sigma_s error | sigma_t error | iterations | s / iteration | wall s | compile s | "
              "first within 1% | settled within 1% from |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     rows = []
-    for solver in ("gn", "lm"):
-        keys = [str(7 + i) for i in range(a.fit_keys if solver == "gn" else 1)]
-        for f in sub("--fit", solver, "--size", "64", "--spp", "16", "--fit-steps", str(a.fit_steps), "--fit-key", *keys):
+    runs = [("gn", spp, a.fit_keys) for spp in a.fit_spp] + [("lm", 16, 1)]
+    for solver, spp, n_keys in runs:
+        keys = [str(7 + i) for i in range(n_keys)]
+        for f in sub("--fit", solver, "--size", "64", "--spp", str(spp), "--fit-steps", str(a.fit_steps),
+                     "--fit-key", *keys):
             rows.append(f)
             first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
             settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
-            lines.append(f"| {solver} | {f['key']} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
+            lines.append(f"| {solver} | {spp} | {f['key']} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
                          f"{f['per_iteration_s']:.2f} | {f['wall_s']:.1f} | {f['compile_s']:.1f} | {first} | {settled} |")
-    gn = [f for f in rows if f["solver"] == "gn"]
     med = lambda xs: statistics.median(xs) if xs else None  # noqa: E731
-    firsts = [f["first_1pct_s"] if f["first_1pct_s"] is not None else math.inf for f in gn]
-    settles = [f["settled_1pct_s"] if f["settled"] else math.inf for f in gn]
-    lines += ["", f"gn over {len(gn)} keys: median first within 1% {med(firsts):.1f} s, median settled from "
-              f"{med(settles):.1f} s, {sum(f['settled'] for f in gn)} of {len(gn)} settled; RMS final error "
-              f"sigma_s {math.sqrt(statistics.mean(f['err_s'] ** 2 for f in gn)):.2%}, "
-              f"sigma_t {math.sqrt(statistics.mean(f['err_t'] ** 2 for f in gn)):.2%}."]
+    lines.append("")
+    for spp in a.fit_spp:
+        gn = [f for f in rows if f["solver"] == "gn" and f["spp"] == spp]
+        firsts = [f["first_1pct_s"] if f["first_1pct_s"] is not None else math.inf for f in gn]
+        settles = [f["settled_1pct_s"] if f["settled"] else math.inf for f in gn]
+        lines += [f"gn at {spp} spp over {len(gn)} keys: median first within 1% {med(firsts):.1f} s, median settled "
+                  f"from {med(settles):.1f} s, {sum(f['settled'] for f in gn)} of {len(gn)} settled; RMS final error "
+                  f"sigma_s {math.sqrt(statistics.mean(f['err_s'] ** 2 for f in gn)):.2%}, "
+                  f"sigma_t {math.sqrt(statistics.mean(f['err_t'] ** 2 for f in gn)):.2%}.", ""]
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "bench_fit.md").write_text("\n".join(lines) + "\n")
@@ -224,7 +228,9 @@ def main():
     ap.add_argument("--skip-fit", action="store_true", help="skip the time-to-1%% fit rows")
     ap.add_argument("--fit-only", action="store_true", help="only the fit rows (bench_fit.{md,json})")
     ap.add_argument("--fit-steps", type=int, default=96, help="iterations of each timed fit (default 96)")
-    ap.add_argument("--fit-keys", type=int, default=4, help="gn fits (keys) in the fit rows (default 4)")
+    ap.add_argument("--fit-keys", type=int, default=4, help="gn fits (keys) per spp in the fit rows (default 4)")
+    ap.add_argument("--fit-spp", type=lambda v: [int(x) for x in v.split(",")], default=[16, 4],
+                    help="spp per render of the gn fit rows, comma-separated (default 16,4)")
     ap.add_argument("--fit-key", type=int, nargs="+", default=[7], help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.grad >= 0:

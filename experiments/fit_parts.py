@@ -2,6 +2,8 @@
 
     python experiments/fit_parts.py            # cornell_fog, 64x64, 16 spp, max_depth 24 (about 2 minutes)
 
+    python experiments/fit_parts.py --compare  # information per second for each estimator / proposal / roulette
+
 1. Times: one gn iteration with and without derivative images, and gn's
    presearch (two renders of ``presearch_spp`` per grid point) against the
    earlier one (one render at the fit's spp) (medians of 7 calls after
@@ -51,7 +53,11 @@ def main():
     ap.add_argument("--spp", type=int, default=F.FIT_DEFAULTS["spp"])
     ap.add_argument("--max-depth", type=int, default=F.FIT_DEFAULTS["max_depth"])
     ap.add_argument("--renders", type=int, default=64, help="renders for the information measurement (default 64)")
+    ap.add_argument("--compare", action="store_true",
+                    help="only the information per second of rendering, for each estimator, proposal and roulette")
     a = ap.parse_args()
+    if a.compare:
+        return compare(a)
     sc = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=a.size, height=a.size, spp=a.spp,
                            max_depth=a.max_depth)
     ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
@@ -88,6 +94,38 @@ def main():
     for goal in (0.01, 0.01 / 3):
         n = (max(spread) / goal) ** 2
         print(f"- a standard error of {goal:.2%} needs the mean of about {n:.0f} renders: {n * one:.1f} s of rendering")
+
+
+COMPARE = [  # (estimator, proposal, rr_depth)
+    ("freeflight", "mixture", 0), ("freeflight", "plain", 0), ("freeflight", "plain", 8),
+    ("seed", "plain", 0), ("transmittance-branch", "plain", 0), ("equiangular", "plain", 0),
+    ("freeflight+equiangular", "plain", 0), ("freeflight+equiangular", "mixture", 0),
+]
+
+
+def compare(a):
+    """Render-seconds per unit of information for gn's renders under each setting: the
+    one-render Gauss-Newton spread (at the truth) and the time of one render give
+    the rendering time a 1% standard error needs."""
+    print(f"cornell_fog {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {a.renders} renders each, "
+          f"{jax.devices()[0]}\n")
+    print("| estimator | free-flight proposal | rr_depth | one render s | one-render spread sigma_s / sigma_t | "
+          "rendering for a 1% standard error |\n|---|---|---|---|---|---|")
+    for est, prop, rr in COMPARE:
+        sc = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=a.size, height=a.size, spp=a.spp,
+                               max_depth=a.max_depth, estimator=est, rr_depth=rr)
+        ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
+        theta = jnp.asarray(F.to_theta(F.PARAMS, ss, st), jnp.float32)
+        target = jaxvpt.render(sc, key=jax.random.key(5), spp=4 * a.spp)
+        problem = F._Problem(scene=sc, target=target, weight=jnp.ones(target.shape),
+                             fixed=jnp.asarray([ss, st], jnp.float32), params=F.PARAMS)
+        proposal = jnp.asarray(F._proposal(st) if prop == "mixture" else st, jnp.float32)
+        spread = information(sc, problem, theta, proposal, a.renders)
+        scene = F._with_sigma(sc, jnp.float32(ss), jnp.float32(st), proposal)
+        one = median_time(lambda i: jaxvpt.render(scene, key=jax.random.key(i)))
+        need = (max(spread) / 0.01) ** 2 * one
+        print(f"| {est} | {prop} | {rr or 'off'} | {one:.3f} | {spread[0]:.2%} / {spread[1]:.2%} | {need:.1f} s |",
+              flush=True)
 
 
 def information(sc, problem, theta, proposal, n):

@@ -1,9 +1,9 @@
 """Trigonometry that XLA's CPU backend vectorises.
 
 XLA:CPU evaluates ``sin``, ``cos``, ``tan``, ``atan`` and ``atan2`` one element
-at a time through a library call, about 7-10 ns per element on this machine
-against 0.5 ns for ``exp`` or a multiply (``python experiments/bench.py``'s
-``fastmath`` rows measure both).  A bounce samples a direction (a sine and a
+at a time through a library call, 5-11 ns per element on this project's
+machine against 0.3 ns for ``exp`` or a multiply-add, and the functions here
+0.5-0.75 ns (``python experiments/fastmath_cost.py`` measures both).  A bounce samples a direction (a sine and a
 cosine) and the equiangular estimators add a ``tan`` and two ``atan2``, so
 these calls were a large part of a bounce.  The functions here are range
 reduction plus a polynomial in plain elementwise operations, which XLA fuses

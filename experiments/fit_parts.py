@@ -50,6 +50,7 @@ def median_time(f, n=7):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=64)
+    ap.add_argument("--scene", default="cornell_fog", help="scene of --compare (default cornell_fog)")
     ap.add_argument("--spp", type=int, default=F.FIT_DEFAULTS["spp"])
     ap.add_argument("--max-depth", type=int, default=F.FIT_DEFAULTS["max_depth"])
     ap.add_argument("--renders", type=int, default=64, help="renders for the information measurement (default 64)")
@@ -65,7 +66,7 @@ def main():
     target = jaxvpt.render(sc, key=jax.random.key(5), spp=4 * a.spp)
     problem = F._Problem(scene=sc, target=target, weight=jnp.ones(target.shape), fixed=jnp.asarray([ss, st], jnp.float32),
                          params=F.PARAMS)
-    proposal = jnp.asarray(F._proposal(st), jnp.float32)
+    proposal = jnp.asarray(F._gn_proposal(st), jnp.float32)
     full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal))
     images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal))
     rows = [("gn iteration: two renders with derivative images", full, 1.0),
@@ -76,7 +77,7 @@ def main():
                              (f"presearch before: 43 points x 1 render at {a.spp} spp", a.spp,
                               F._loss_jit)):
         coarse = F.eqx.tree_at(lambda p: p.scene, problem, sc.replace(spp=spp))
-        args = (coarse, jax.random.split(jax.random.key(1)), proposal)
+        args = (coarse, jax.random.split(jax.random.key(1)), jnp.asarray(F._proposal(st), jnp.float32))  # as fit()
         F._presearch(F.PARAMS, np.asarray(theta), args, loss)  # compile
         t = time.perf_counter()
         F._presearch(F.PARAMS, np.asarray(theta), args, loss)
@@ -107,12 +108,12 @@ def compare(a):
     """Render-seconds per unit of information for gn's renders under each setting: the
     one-render Gauss-Newton spread (at the truth) and the time of one render give
     the rendering time a 1% standard error needs."""
-    print(f"cornell_fog {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {a.renders} renders each, "
+    print(f"{a.scene} {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {a.renders} renders each, "
           f"{jax.devices()[0]}\n")
     print("| estimator | free-flight proposal | rr_depth | one render s | one-render spread sigma_s / sigma_t | "
           "rendering for a 1% standard error |\n|---|---|---|---|---|---|")
     for est, prop, rr in COMPARE:
-        sc = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=a.size, height=a.size, spp=a.spp,
+        sc = jaxvpt.load_scene(ROOT / "scenes" / f"{a.scene}.toml", width=a.size, height=a.size, spp=a.spp,
                                max_depth=a.max_depth, estimator=est, rr_depth=rr)
         ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
         theta = jnp.asarray(F.to_theta(F.PARAMS, ss, st), jnp.float32)

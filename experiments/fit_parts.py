@@ -66,7 +66,7 @@ def main():
     target = jaxvpt.render(sc, key=jax.random.key(5), spp=4 * a.spp)
     problem = F._Problem(scene=sc, target=target, weight=jnp.ones(target.shape), fixed=jnp.asarray([ss, st], jnp.float32),
                          params=F.PARAMS)
-    proposal = jnp.asarray(F._gn_proposal(st), jnp.float32)
+    proposal = jnp.asarray(F._proposal(st), jnp.float32)
     full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal))
     images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal))
     rows = [("gn iteration: two renders with derivative images", full, 1.0),
@@ -83,7 +83,7 @@ def main():
         F._presearch(F.PARAMS, np.asarray(theta), args, loss)
         dt = time.perf_counter() - t
         rows.append((label, dt, dt / full))
-    print(f"cornell_fog {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {jax.devices()[0]}\n")
+    print(f"cornell_fog {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {sc.estimator}, {jax.devices()[0]}\n")
     print("| part | seconds | vs an iteration with derivatives |\n|---|---|---|")
     for name, t, r in rows:
         print(f"| {name} | {t:.3f} | {r:.2f}x |")

@@ -54,12 +54,11 @@ SOLVERS = ("lm", "gn", "bfgs", "adam")
 ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of experiments/fit_fog.py)
 # Defaults chosen from the depth-truncation measurement in the README.
 FIT_DEFAULTS = dict(spp=16, max_depth=24)
-# Estimator per solver where fit(estimator=None).  gn draws fresh keys every iteration, so any
-# unbiased estimator works; transmittance-branch needed the least rendering per unit of
-# information in all four test scenes (python experiments/fit_parts.py --compare --scene ...).
-# The fixed-key solvers need an image that is smooth in sigma for one key: free flight from
-# a frozen proposal.
-FIT_ESTIMATORS = {"gn": "transmittance-branch", "lm": "freeflight", "bfgs": "freeflight", "adam": "freeflight"}
+# The estimator is the scene's (free flight by default; gn and the fixed-key solvers draw it
+# from the frozen mixture proposal of _proposal).  Other estimators carry more information per
+# second of rendering in some scenes (python experiments/fit_parts.py --compare), but with
+# transmittance-branch gn failed in the recovery study (white fog from 5x too dense stopped at
+# +19%), so none replaces it yet; see the README.
 NO_FOG_DEPTH = 0.2  # below this optical depth across the fog box's diagonal the fit warns "no fog"
 ALBEDO_CLIP = 1e-3  # init albedos are clipped into [ALBEDO_CLIP, 1 - ALBEDO_CLIP]
 
@@ -197,19 +196,6 @@ def _proposal(sigma_t) -> np.ndarray:
     component keeps the variance near that of plain free flight at the start.
     """
     return np.array([sigma_t / PROPOSAL_SPAN, sigma_t])
-
-
-def _gn_proposal(sigma_t) -> np.ndarray:
-    """Free-flight proposal of a ``gn`` iteration: plain free flight at the
-    iterate's own ``sigma_t`` (weights 1, gradients through ``f / detach(pdf)``).
-
-    ``gn`` draws fresh keys every iteration, so it needs no frozen proposal;
-    the mixture of :func:`_proposal` made each render carry less information
-    (one-render Gauss-Newton spread 5.5% / 2.9% against 3.8% / 2.2% at 64x64,
-    16 spp: 2.3x the rendering per unit of information;
-    ``python experiments/fit_parts.py --compare``).
-    """
-    return np.asarray(sigma_t)
 
 
 def _with_sigma(scene, sigma_s, sigma_t, proposal):
@@ -619,10 +605,7 @@ def fit(
     its size must match the scene's camera.  ``init``: starting values in
     scene units (default: the scene's own).  ``spp``/``max_depth`` default to
     ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
-    than its standard error; see the README), ``estimator`` to
-    ``FIT_ESTIMATORS[solver]`` (not the scene file's: ``gn`` uses
-    ``transmittance-branch``, measured the most informative per second of
-    rendering; the fixed-key solvers ``freeflight``).  ``key``: the fit's PRNG key
+    than its standard error; see the README).  ``key``: the fit's PRNG key
     (use a different one than any jaxvpt render that made the target).
     ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
     ``presearch``: first evaluate the loss on a coarse grid around ``init``
@@ -651,7 +634,7 @@ def fit(
     scene = scene.replace(
         spp=spp or FIT_DEFAULTS["spp"],
         max_depth=FIT_DEFAULTS["max_depth"] if max_depth is None else max_depth,
-        estimator=estimator or FIT_ESTIMATORS[solver],
+        estimator=estimator,
     )
     tgt, where = _load_target(target, scene)
     m = _check_mask(mask, scene)
@@ -702,7 +685,7 @@ def fit(
             j_mean = None if start is None else _window_mean(derivs, w0)
             jac = j_mean is None or (i - start) % GN_JACOBIAN_EVERY == 0
             rr = (gn_iter if jac else gn_images)(
-                jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_gn_proposal(st), dtype))
+                jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype))
             d_now = _d_sigma(rr)
             step, loss = _gn_step(rr, tgt, weight, j_mean)
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)

@@ -279,12 +279,8 @@ def main():
             f"| {r['scene']} | {r['estimator']} | {r['mpaths_s']:.3f} | {r['ms_per_spp']:.1f} | "
             f"{r['compile_s']:.1f} | {r['peak_rss_mb']:.0f} | {rel:.2f}x |"
         )
-    prog = []
-    for all_cores in (0, 1):
-        cmd = [sys.executable, __file__, "--one", "cornell_fog", "freeflight", "--progressive", str(all_cores),
-               "--size", str(a.size), "--spp", str(a.spp), "--max-depth", str(a.max_depth)]
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True)
-        prog.append(json.loads(out.stdout.strip().splitlines()[-1]))
+    prog = [sub("--one", "cornell_fog", "freeflight", "--progressive", str(all_cores), "--size", str(a.size),
+                "--spp", str(a.spp), "--max-depth", str(a.max_depth)) for all_cores in (0, 1)]
     rows += prog
     one, many = prog
     base = ff["cornell_fog"]["mpaths_s"]

@@ -59,13 +59,8 @@ def main():
     a = ap.parse_args()
     if a.compare:
         return compare(a)
-    sc = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=a.size, height=a.size, spp=a.spp,
-                           max_depth=a.max_depth)
+    sc, theta, problem = setup(a, "cornell_fog")
     ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
-    theta = jnp.asarray(F.to_theta(F.PARAMS, ss, st), jnp.float32)
-    target = jaxvpt.render(sc, key=jax.random.key(5), spp=4 * a.spp)
-    problem = F._Problem(scene=sc, target=target, weight=jnp.ones(target.shape), fixed=jnp.asarray([ss, st], jnp.float32),
-                         params=F.PARAMS)
     proposal = jnp.asarray(F._proposal(st), jnp.float32)
     full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal))
     images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal))
@@ -104,6 +99,19 @@ COMPARE = [  # (estimator, proposal, rr_depth)
 ]
 
 
+def setup(a, scene_name, **settings):
+    """The scene at the fit's settings, theta at its own coefficients (the truth) and a
+    gn problem with a 4x-spp target."""
+    sc = jaxvpt.load_scene(ROOT / "scenes" / f"{scene_name}.toml", width=a.size, height=a.size, spp=a.spp,
+                           max_depth=a.max_depth, **settings)
+    ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
+    theta = jnp.asarray(F.to_theta(F.PARAMS, ss, st), jnp.float32)
+    target = jaxvpt.render(sc, key=jax.random.key(5), spp=4 * a.spp)
+    problem = F._Problem(scene=sc, target=target, weight=jnp.ones(target.shape),
+                         fixed=jnp.asarray([ss, st], jnp.float32), params=F.PARAMS)
+    return sc, theta, problem
+
+
 def compare(a):
     """Render-seconds per unit of information for gn's renders under each setting: the
     one-render Gauss-Newton spread (at the truth) and the time of one render give
@@ -113,13 +121,8 @@ def compare(a):
     print("| estimator | free-flight proposal | rr_depth | one render s | one-render spread sigma_s / sigma_t | "
           "rendering for a 1% standard error |\n|---|---|---|---|---|---|")
     for est, prop, rr in COMPARE:
-        sc = jaxvpt.load_scene(ROOT / "scenes" / f"{a.scene}.toml", width=a.size, height=a.size, spp=a.spp,
-                               max_depth=a.max_depth, estimator=est, rr_depth=rr)
+        sc, theta, problem = setup(a, a.scene, estimator=est, rr_depth=rr)
         ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
-        theta = jnp.asarray(F.to_theta(F.PARAMS, ss, st), jnp.float32)
-        target = jaxvpt.render(sc, key=jax.random.key(5), spp=4 * a.spp)
-        problem = F._Problem(scene=sc, target=target, weight=jnp.ones(target.shape),
-                             fixed=jnp.asarray([ss, st], jnp.float32), params=F.PARAMS)
         proposal = jnp.asarray(F._proposal(st) if prop == "mixture" else st, jnp.float32)
         spread = information(sc, problem, theta, proposal, a.renders)
         scene = F._with_sigma(sc, jnp.float32(ss), jnp.float32(st), proposal)

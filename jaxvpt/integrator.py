@@ -37,7 +37,7 @@ from jaxtyping import Array, Bool, Float, Int
 
 from . import bsdf, geometry, light as light_mod, medium as medium_mod, phase, sampling
 from .rng import uniforms
-from .sampling import INV_4PI, INV_PI
+from .sampling import INV_4PI
 from .stage import stage
 from .vec import V3, dot, where
 
@@ -97,7 +97,7 @@ def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off, go=T
     the radiance and the light point.
     """
     lp = light_mod.sample_light_point(scene.lights, u1, u2)
-    grey = stage(go, lambda *a: _next_event_factor(scene, *a), x, hit.normal, hit.prim, in_medium, mis_off, lp)
+    grey = stage(go, lambda *args: _next_event_factor(scene, *args), x, hit.normal, hit.prim, in_medium, mis_off, lp)
     albedo = hit.albedo
     if scene.medium is not None:
         albedo = where(in_medium, 1.0, albedo)  # the phase function is grey
@@ -117,7 +117,7 @@ def _next_event_factor(scene, x, normal, prim, in_medium, mis_off, lp):
     if scene.medium is not None:
         g = g * medium_mod.shadow_transmittance(scene.medium, x, wi, dist)
     # MIS against sampling the BSDF / phase function toward the light (off where mis_off)
-    p_scatter = INV_PI * jnp.maximum(dot(normal, wi), 0.0)
+    p_scatter = sampling.pdf_cosine_hemisphere(dot(normal, wi))
     if scene.medium is not None:
         p_scatter = jnp.where(in_medium, INV_4PI, p_scatter)
     p_scatter = jnp.where(mis_off, 0.0, p_scatter)
@@ -167,7 +167,7 @@ def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True) -> V3:
     detached sample.  The grey factor is one stage (:mod:`jaxvpt.stage`).
     """
     lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
-    return lp.radiance * stage(go, lambda *a: _equiangular_factor(scene, *a), o, d, a, length, u[2], lp)
+    return lp.radiance * stage(go, lambda *args: _equiangular_factor(scene, *args), o, d, a, length, u[2], lp)
 
 
 def _equiangular_factor(scene, o, d, a, length, u, lp):
@@ -231,7 +231,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         in_medium = jnp.zeros_like(alive)
         t_event = hit.t
     else:
-        a, length, ev = stage(go, lambda *a: _segment_event(scene, *a), o, d, hit.t, u[0], u[1])
+        a, length, ev = stage(go, lambda *args: _segment_event(scene, *args), o, d, hit.t, u[0], u[1])
         in_medium = ev.in_medium
         t_event = jnp.where(in_medium, ev.t, hit.t)
         beta_segment = beta
@@ -256,14 +256,14 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         with jax.named_scope("equiangular"):
             a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
             t_safe = jnp.where(in_medium, t_event, a)
-            w = stage(go, lambda *a: _freeflight_nee_weight(scene, *a), o, d, a, length, t_safe, lp)
+            w = stage(go, lambda *args: _freeflight_nee_weight(scene, *args), o, d, a, length, t_safe, lp)
             nee = where(in_medium, nee * w, nee)
             eq = equiangular_next_event(scene, o, d, a, length, u[6:9], go)
             L = L + where(alive & (length > 0), beta_segment * eq, 0.0)
     L = L + where(vertex, beta * nee, 0.0)
 
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
-    pdf_wo = INV_PI * jnp.maximum(dot(hit.normal, wo), 0.0)
+    pdf_wo = sampling.pdf_cosine_hemisphere(dot(hit.normal, wo))
     if scene.medium is not None:
         wo_m, w_m = phase.sample_phase(u[4], u[5])
         wo, w = where(in_medium, wo_m, wo), where(in_medium, w_m, w)

@@ -94,16 +94,6 @@ def area_pdf(lights: QuadLights, pick):
     return pdf[jnp.clip(pick, 0, K - 1)]
 
 
-def sample_light(lights: QuadLights, x: V3, u1, u2):
-    """Sample a light point seen from ``x`` (:func:`sample_light_point` + :func:`connect`).
-
-    Returns ``(wi, dist, geom, radiance, light_point)``.
-    """
-    lp = sample_light_point(lights, u1, u2)
-    wi, dist, geom = connect(x, lp)
-    return wi, dist, geom, lp.radiance, lp
-
-
 def front_segment(lp: LightPoint, o: V3, d: V3, a, b):
     """Clip the ray segment ``[a, b]`` to the side of the light's plane it emits to.
 

@@ -2,8 +2,9 @@
 
 The ``H * W * spp`` paths of an image are numbered ``p = sample * H*W + pixel``
 and processed in chunks of ``scene.chunk`` paths (or all of them, where there
-are fewer), so memory is bounded by the chunk size, not by spp.  Every random number is a hash of (key, bounce,
-dimension, p), so an image depends only on the key, never on the chunking.
+are fewer), so memory is bounded by the chunk size, not by spp. Every random
+number is a hash of (key, bounce, dimension, p), so an image depends only on
+the key, never on the chunking.
 """
 
 from __future__ import annotations

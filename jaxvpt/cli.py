@@ -39,6 +39,7 @@ def _render(args) -> None:
     scene = load_scene(
         args.scene, width=args.width, height=args.height, spp=args.spp, max_depth=args.max_depth,
         estimator=args.estimator, chunk=args.chunk, mis=args.mis, rr_depth=args.rr_depth,
+        thin_depth=args.thin_depth,
     )
     out = Path(args.output)
     if out.suffix.lower() != ".exr":
@@ -93,7 +94,7 @@ def _fit(args) -> None:
 
     result = fit(
         scene, args.target, params=params, init=_parse_init(args.init), solver=args.solver, spp=args.spp,
-        max_depth=args.max_depth, key=jax.random.key(args.seed), restarts=args.restarts,
+        max_depth=args.max_depth, thin_depth=args.thin_depth, key=jax.random.key(args.seed), restarts=args.restarts,
         max_steps=args.max_steps, tol=args.tol, callback=progress,
     )
     print(result.table())
@@ -133,6 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--estimator", choices=ESTIMATORS)
     r.add_argument("--mis", choices=MIS_HEURISTICS, help="MIS heuristic of freeflight+equiangular")
     r.add_argument("--rr-depth", type=int, help="Russian roulette after this many scattering events (0: off)")
+    r.add_argument("--thin-depth", type=int,
+                   help="path thinning: every this many bounces a random quarter of the paths goes on (0: off)")
     r.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     r.add_argument("--width", type=int)
     r.add_argument("--height", type=int)
@@ -147,6 +150,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
     f.add_argument("--spp", type=int, help="samples per pixel per render (default 16)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
+    f.add_argument("--thin-depth", type=int, help="path thinning depth of the fit's renders (default 8; 0: off)")
     f.add_argument("--solver", choices=SOLVERS, default="gn",
                    help="gn: stochastic Gauss-Newton with averaging (default, unbiased); lm, bfgs, adam: "
                         "optimistix on one fixed-key objective")

@@ -53,7 +53,9 @@ PARAMS = ("sigma_s", "sigma_t")
 SOLVERS = ("lm", "gn", "bfgs", "adam")
 ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of experiments/fit_fog.py)
 # Defaults chosen from the depth-truncation measurement in the README.
-FIT_DEFAULTS = dict(spp=16, max_depth=24)
+# thin_depth 8 (bounces 8-15 on a quarter of the paths, 16-23 on a sixteenth) halves a render's time
+# and keeps its information: python experiments/fit_parts.py --compare.
+FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=8)
 # The estimator is the scene's (free flight by default; gn and the fixed-key solvers draw it
 # from the frozen mixture proposal of _proposal).  Other estimators carry more information per
 # second of rendering in some scenes (python experiments/fit_parts.py --compare), but with
@@ -186,16 +188,49 @@ def _sigma_host(params, theta, fixed) -> tuple:
 
 
 PROPOSAL_SPAN = 8.0  # the thin component of the distance proposal is sigma_t / PROPOSAL_SPAN
+# Weight of the thin component against the optical depth tau of the camera rays' fog (their mean
+# medium length to the first surface, times sigma_t): PROPOSAL_EPS[0] up to tau = PROPOSAL_TAU[0],
+# PROPOSAL_EPS[1] from PROPOSAL_TAU[1] on, linear between.  Measured at 64x64, 16 spp, max_depth 24
+# (rendering seconds for a 1% standard error, python experiments/fit_parts.py --compare --scene S):
+# in cornell_fog (tau 1.4) weights 0.5 / 0.25 / 0.1 / 0 (plain free flight) need 2.3 / 1.6 / 1.2 /
+# 1.0 s; in dense fog (tau 7) 5.7 / 5.5 / 9.4 / 14.3 s: the thin component pays where camera rays
+# rarely reach the walls and costs information elsewhere.
+PROPOSAL_EPS = (0.1, 0.5)
+PROPOSAL_TAU = (2.0, 6.0)
 
 
-def _proposal(sigma_t) -> np.ndarray:
-    """Frozen free-flight proposal for a solve that starts at ``sigma_t``.
+def _proposal(sigma_t, fog_length: Optional[float] = None) -> np.ndarray:
+    """Frozen free-flight proposal for a solve at ``sigma_t``: ``(sigma_t / 8, sigma_t, eps)``.
 
-    An equal mixture of exponentials with ``sigma_t / 8`` and ``sigma_t``:
-    weights stay bounded for any true sigma_t >= sigma_t / 8, and the dense
-    component keeps the variance near that of plain free flight at the start.
+    A mixture of exponentials with ``sigma_t / 8`` (weight ``eps``) and
+    ``sigma_t``: weights stay bounded for any true sigma_t >= sigma_t / 8,
+    and the dense component keeps the variance near that of plain free
+    flight.  ``eps`` grows with the optical depth of the camera rays
+    (``sigma_t * fog_length``, see ``PROPOSAL_EPS``); without ``fog_length``
+    it is 1/2 (the fixed-key solvers': with 0.1, ``lm`` did not move from its
+    start in tests/test_fit.py, its Jacobian being from an independent key).
     """
-    return np.array([sigma_t / PROPOSAL_SPAN, sigma_t])
+    if fog_length is None:
+        return np.array([sigma_t / PROPOSAL_SPAN, sigma_t, 0.5])
+    tau = float(sigma_t) * fog_length
+    f = min(max((tau - PROPOSAL_TAU[0]) / (PROPOSAL_TAU[1] - PROPOSAL_TAU[0]), 0.0), 1.0)
+    eps = PROPOSAL_EPS[0] + f * (PROPOSAL_EPS[1] - PROPOSAL_EPS[0])
+    return np.array([sigma_t / PROPOSAL_SPAN, sigma_t, eps])
+
+
+def camera_fog_length(scene, n: int = 16) -> float:
+    """Mean length of fog along camera rays through an n x n grid of pixel centres, up to
+    their first surface (rays that leave the scene count their whole medium part)."""
+    from . import camera as camera_mod, geometry, medium as medium_mod
+
+    cam = dataclasses.replace(scene.camera, width=n, height=n)
+    pix = jnp.arange(n * n)
+    half = jnp.full((n * n,), 0.5, scene.medium.sigma_t.dtype)
+    o, d = camera_mod.generate_rays(cam, pix, half, half)
+    hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, jnp.full((n * n,), geometry.MISS))
+    _, length = medium_mod.medium_segment(scene.medium, o, d, hit.t)
+    length = jnp.where(jnp.isfinite(length), length, 0.0)
+    return float(jnp.mean(length))
 
 
 def _with_sigma(scene, sigma_s, sigma_t, proposal):
@@ -283,7 +318,7 @@ NOISE_STREAM = 0x7FFFFFFF  # fold_in index of the key used for the noise estimat
 NOISE_FLOOR = 0.01  # standard deviations are floored at this fraction of the mean target
 
 
-def _pixel_noise(scene, ss, st, key):
+def _pixel_noise(scene, ss, st, key, fog_length):
     """Mean and per-pixel standard deviation of one fit render at (ss, st).
 
     Estimated from an independent render (its own key) with ``scene.spp``
@@ -292,7 +327,7 @@ def _pixel_noise(scene, ss, st, key):
     from .render import render_stats
 
     dtype = scene.medium.sigma_t.dtype
-    s = _with_sigma(scene, jnp.asarray(ss, dtype), jnp.asarray(st, dtype), jnp.asarray(_proposal(st), dtype))
+    s = _with_sigma(scene, jnp.asarray(ss, dtype), jnp.asarray(st, dtype), jnp.asarray(_proposal(st, fog_length), dtype))
     stats = render_stats(s, key=key)
     return np.asarray(stats.mean, np.float64), np.asarray(stats.stderr, np.float64)
 
@@ -589,6 +624,7 @@ def fit(
     spp: Optional[int] = None,
     max_depth: Optional[int] = None,
     estimator: Optional[str] = None,
+    thin_depth: Optional[int] = None,
     key: Optional[jax.Array] = None,
     mask=None,
     restarts: int = 0,
@@ -605,7 +641,8 @@ def fit(
     its size must match the scene's camera.  ``init``: starting values in
     scene units (default: the scene's own).  ``spp``/``max_depth`` default to
     ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
-    than its standard error; see the README).  ``key``: the fit's PRNG key
+    than its standard error; see the README); ``thin_depth`` (default 8) thins
+    the fit's paths after every 8 bounces (:func:`jaxvpt.integrator.thin`).  ``key``: the fit's PRNG key
     (use a different one than any jaxvpt render that made the target).
     ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
     ``presearch``: first evaluate the loss on a coarse grid around ``init``
@@ -635,6 +672,7 @@ def fit(
         spp=spp or FIT_DEFAULTS["spp"],
         max_depth=FIT_DEFAULTS["max_depth"] if max_depth is None else max_depth,
         estimator=estimator,
+        thin_depth=FIT_DEFAULTS["thin_depth"] if thin_depth is None else thin_depth,
     )
     tgt, where = _load_target(target, scene)
     m = _check_mask(mask, scene)
@@ -645,7 +683,8 @@ def fit(
     # weights: 1 / (per-pixel Monte Carlo standard deviation of the fit's render), estimated
     # from an independent render at the start values (guarded: black targets fail clearly)
     t_init = time.perf_counter()
-    init_mean, sd = _pixel_noise(scene, ss0, st0, jax.random.fold_in(key, NOISE_STREAM))
+    fog_len = camera_fog_length(scene) if solver == "gn" else None
+    init_mean, sd = _pixel_noise(scene, ss0, st0, jax.random.fold_in(key, NOISE_STREAM), fog_len)
     t_init = time.perf_counter() - t_init  # mostly compilation on a first fit
     t_mean = float((tgt * m).sum() / m.sum())
     r_mean = float((init_mean * m).sum() / m.sum())
@@ -685,7 +724,7 @@ def fit(
             j_mean = None if start is None else _window_mean(derivs, w0)
             jac = j_mean is None or (i - start) % GN_JACOBIAN_EVERY == 0
             rr = (gn_iter if jac else gn_images)(
-                jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st), dtype))
+                jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st, fog_len), dtype))
             d_now = _d_sigma(rr)
             step, loss = _gn_step(rr, tgt, weight, j_mean)
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
@@ -787,9 +826,9 @@ def fit(
     solves, total_steps, message, interrupted = [], 0, "successful", False
     try:
         theta = to_theta(params, ss0, st0)
-        proposal = _proposal(st0)
+        proposal = _proposal(st0, fog_len)
         if (presearch is None or presearch) and solver == "gn":  # the mean image's mismatch, cheaper renders
-            coarse = eqx.tree_at(lambda p: p.scene, problem, scene.replace(spp=presearch_spp(scene, scene.spp)))
+            coarse = _coarse_problem(problem, tgt, m, scene.spp)
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
         elif presearch is None or presearch:  # fixed-key solvers: the best start for their own objective
             theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)), fixed_loss)
@@ -801,8 +840,8 @@ def fit(
             solves.append((theta_j, {"sigma_s": ss, "sigma_t": st}, k, proposal))
             message = msg if msg != "successful" else message
             if j == 0 and restarts and solver != "gn":  # (gn measures its weights as it goes)
-                proposal = _proposal(st)  # restarts sample distances near the estimate
-                _, sd = _pixel_noise(scene, ss, st, jax.random.fold_in(key, NOISE_STREAM))
+                proposal = _proposal(st, fog_len)  # restarts sample distances near the estimate
+                _, sd = _pixel_noise(scene, ss, st, jax.random.fold_in(key, NOISE_STREAM), fog_len)
                 problem = eqx.tree_at(lambda p: p.weight, problem, jnp.asarray(_weights(sd, m, t_mean), np.float32))
     except KeyboardInterrupt:
         interrupted = True
@@ -812,7 +851,7 @@ def fit(
         vals_list = [s[1] for s in solves]
     else:  # interrupted during the first solve: report the best iterate
         last_vals = best["values"]
-        last_key, last_prop = key, _proposal(st0)
+        last_key, last_prop = key, _proposal(st0, fog_len)
         vals_list = [last_vals]
     values = {p: float(np.mean([v[p] for v in vals_list])) for p in ("sigma_s", "sigma_t")}
     spread = None
@@ -896,14 +935,44 @@ PRESEARCH_SCALES = (1 / 8, 1 / 4, 1 / 2, 1.0, 2.0, 4.0, 8.0)
 PRESEARCH_ALBEDOS = (0.1, 0.3, 0.5, 0.7, 0.9, 0.99)
 # spp of each of the presearch's two renders per grid point: the signal-to-noise ratio of
 # :func:`_grid_loss` grows like spp * sqrt(pixels), so spp = PRESEARCH_SPP_PIXELS / sqrt(h * w)
-# (4 at 64x64, 8 at 32x32, 16 at 16x16), at most the fit's spp.  At 64x64 the grid's 43 points
-# take 5.2 s, against 9.5 s with one 16-spp render (python experiments/fit_parts.py).
+# (16 at 16x16), at most the fit's spp.  For the same signal-to-noise ratio, fewer and larger
+# pixels need fewer paths (spp * pixels falls like sqrt(pixels)), so the presearch compares
+# block means of PRESEARCH_SIZE x PRESEARCH_SIZE pixels with a render of that size: with the box
+# pixel filter, a coarse pixel's expected value is exactly the mean of its block's.
 PRESEARCH_SPP_PIXELS = 256
+PRESEARCH_SIZE = 16  # the presearch renders at most about this many pixels across (whole blocks)
+PRESEARCH_DEPTH = 8  # max_depth of the presearch renders (its bias, ~1.5% in sigma_t, is far below the grid's step)
 
 
 def presearch_spp(scene, spp: int) -> int:
     """spp of each presearch render for this image size, at most ``spp``."""
     return int(min(spp, max(1, round(PRESEARCH_SPP_PIXELS / math.sqrt(scene.width * scene.height)))))
+
+
+def _block_factor(n: int) -> int:
+    """The largest divisor f of ``n`` with ``n / f >= PRESEARCH_SIZE`` (1 for small images)."""
+    return max([f for f in range(1, n + 1) if n % f == 0 and n // f >= min(PRESEARCH_SIZE, n)])
+
+
+def _block_mean(img, fy: int, fx: int):
+    h, w = img.shape[:2]
+    return img.reshape(h // fy, fy, w // fx, fx, *img.shape[2:]).mean((1, 3))
+
+
+def _coarse_problem(problem: "_Problem", tgt, m, spp: int) -> "_Problem":
+    """The presearch's problem: block means of the (masked) target against a render of the
+    block grid's size (a mask is applied per block: blocks keep their unmasked pixels' mean
+    and are weighted by their unmasked fraction, which only approximates the masked loss)."""
+    scene = problem.scene
+    fy, fx = _block_factor(scene.height), _block_factor(scene.width)
+    cover = _block_mean(m, fy, fx)
+    t = _block_mean(tgt * m, fy, fx) / np.maximum(cover, 1e-12)
+    t_mean = float((t * cover).sum() / max(cover.sum(), 1e-12))
+    coarse = scene.replace(width=scene.width // fx, height=scene.height // fy,
+                           max_depth=min(scene.max_depth, PRESEARCH_DEPTH))
+    coarse = coarse.replace(spp=presearch_spp(coarse, spp))
+    return _Problem(scene=coarse, target=jnp.asarray(t, problem.target.dtype),
+                    weight=jnp.asarray(_relative_weights(t, cover, t_mean)), fixed=problem.fixed, params=problem.params)
 
 
 @eqx.filter_jit
@@ -930,8 +999,14 @@ def _grid_loss(theta, args):
     return 0.5 * jnp.sum(ra * rb)
 
 
+# (log sigma_t, logit) steps of the 3 x 3 refinements after the grid: none; with the grid loss's noise at
+# 16x16 and 16 spp they moved the start further from the truth as often as closer (8 keys, cornell_fog)
+PRESEARCH_REFINE: tuple = ()
+
+
 def _presearch(params, theta0, args, loss=_grid_loss):
-    """Best grid point (by ``loss``) around theta0: log sigma_t shifts x logit albedo values."""
+    """Best grid point (by ``loss``) around theta0: log sigma_t shifts x logit albedo values,
+    then a 3 x 3 pattern around the best point for each step pair of ``PRESEARCH_REFINE``."""
     shifts = [math.log(c) for c in PRESEARCH_SCALES]
     logits = [math.log(a / (1 - a)) for a in PRESEARCH_ALBEDOS]
     if params == PARAMS:
@@ -940,11 +1015,24 @@ def _presearch(params, theta0, args, loss=_grid_loss):
         grid = [np.array([theta0[0] + d]) for d in shifts]
     else:
         grid = [np.array([lg]) for lg in logits]
-    grid.append(np.asarray(theta0))
+    grid.append(np.asarray(theta0, np.float64))
     dtype = args[0].fixed.dtype
-    losses = [float(loss(jnp.asarray(g, dtype), args)) for g in grid]
-    losses = [v if math.isfinite(v) else math.inf for v in losses]
-    return grid[int(np.argmin(losses))]
+
+    def losses(points):
+        v = [float(loss(jnp.asarray(g, dtype), args)) for g in points]
+        return [x if math.isfinite(x) else math.inf for x in v]
+
+    values = losses(grid)
+    best, best_loss = grid[int(np.argmin(values))], min(values)
+    for steps in PRESEARCH_REFINE:
+        # theta's coordinates are (log sigma_t, logit albedo), (log sigma_a) or (logit albedo)
+        h = steps if params == PARAMS else (steps[0],) if params == ("sigma_t",) else (steps[1],)
+        offsets = np.stack(np.meshgrid(*[[-s, 0.0, s] for s in h], indexing="ij"), -1).reshape(-1, len(h))
+        points = [best + o for o in offsets if np.any(o != 0)]
+        values = losses(points)
+        if min(values) < best_loss:
+            best, best_loss = points[int(np.argmin(values))], min(values)
+    return best
 
 
 class _Timed:

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from . import bsdf, geometry, light as light_mod, medium as medium_mod, phase, sampling
-from .rng import uniforms
+from .rng import hash_uniform, uniforms
 from .sampling import INV_4PI
 from .stage import stage
 from .vec import V3, dot, where
@@ -281,36 +281,110 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     return PathState(x, wo, beta, L, vertex, new_prim, pdf_wo)
 
 
+THIN_FACTOR = 4  # path thinning: one path in THIN_FACTOR goes on at each thinning depth
+THIN_STREAM = 0x7A3C91E5  # mixed into a bounce's seed for the thinning choice
+
+
+def thinning_depths(scene, n: int) -> tuple:
+    """Static: the bounce indices at which ``trace`` thins ``n`` lanes (``scene.thin_depth``,
+    ``2 * thin_depth``, ... below max_depth, while the lane count divides by THIN_FACTOR)."""
+    d = scene.thin_depth
+    if d <= 0 or scene.max_depth <= d:
+        return ()
+    out, lanes = [], n
+    for k in range(d, scene.max_depth, d):
+        if lanes % THIN_FACTOR:
+            break
+        out.append(k)
+        lanes //= THIN_FACTOR
+    return tuple(out)
+
+
+def thin(state: PathState, index, seed, f: int = THIN_FACTOR):
+    """One path of each group of ``f`` consecutive lanes, chosen uniformly at random
+    (hash of ``seed`` and the group), goes on with throughput ``f``; its radiance
+    restarts at 0.  Returns the thinned state, its path counters and the choice.
+
+    Each path goes on with probability ``1/f`` independently of its own random
+    numbers, so adding ``f`` times what the chosen paths gather later to the
+    radiance gathered so far is unbiased for every pixel (the lanes of a group
+    are consecutive pixels, so no pixel loses its samples' continuations
+    systematically).
+    """
+    n = jnp.shape(index)[0]
+    groups = jnp.arange(n // f, dtype=jnp.uint32)
+    pick = jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), groups) * f).astype(jnp.int32), f - 1)
+    take = lambda x: jnp.take_along_axis(x.reshape(n // f, f), pick[:, None], axis=1)[:, 0]  # noqa: E731
+    sub = jax.tree.map(take, state)
+    zero = jnp.zeros_like(sub.alive, dtype=sub.radiance.x.dtype)
+    sub = sub._replace(throughput=sub.throughput * float(f), radiance=V3(zero, zero, zero))
+    return sub, take(index), pick
+
+
+def _scatter_back(radiance: V3, sub: V3, pick, f: int = THIN_FACTOR) -> V3:
+    """``radiance`` plus ``sub`` at the lanes ``thin`` chose."""
+    n = jnp.shape(radiance.x)[0]
+    hot = jnp.arange(f)[None, :] == pick[:, None]
+
+    def add(full, part):
+        return (full.reshape(n // f, f) + jnp.where(hot, part[:, None], 0.0)).reshape(n)
+
+    return V3(add(radiance.x, sub.x), add(radiance.y, sub.y), add(radiance.z, sub.z))
+
+
 def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False) -> V3:
     """Radiance estimates for the rays ``(origin, direction)``.
 
     ``record=True`` returns the radiance gathered after each bounce instead
     (leading axis: bounce), i.e. the estimate truncated at every max_depth up
-    to the scene's, from the same paths.
+    to the scene's, from the same paths (without thinning).
 
     ``seeds``: uint32 ``(steps, n_dims(scene))``, one row per bounce (from
     the key); ``index``: uint32 per path, the counter the uniforms are hashed
     from.  With Russian roulette on, a bounce is skipped (``lax.cond``) once
     every path of the batch has ended, which is where roulette saves time.
+    With ``scene.thin_depth`` set, the bounces after each thinning depth run on
+    a quarter of the lanes (:func:`thin`): deep bounces, which carry little of
+    the image, cost a quarter, a sixteenth, ... of the first ones.
     """
     scatter = scene.max_depth > 0
     steps = max(scene.max_depth, 1)
     dtype = jnp.result_type(direction.x)
 
-    def advance(state, k, seed_row):
-        u = uniforms(seed_row, index).astype(dtype)
-        return bounce(scene, state, u, k, scatter)
+    def walk(state, lanes, k0, k1):
+        def advance(state, k, seed_row):
+            u = uniforms(seed_row, lanes).astype(dtype)
+            return bounce(scene, state, u, k, scatter)
 
-    def step(state, xs):
-        k, seed_row = xs
-        if scene.rr_depth > 0:
-            state = jax.lax.cond(jnp.any(state.alive), advance, lambda s, *_: s, state, k, seed_row)
-        else:
-            state = advance(state, k, seed_row)
-        return state, (state.radiance if record else None)
+        def step(state, xs):
+            k, seed_row = xs
+            if scene.rr_depth > 0:
+                state = jax.lax.cond(jnp.any(state.alive), advance, lambda s, *_: s, state, k, seed_row)
+            else:
+                state = advance(state, k, seed_row)
+            return state, (state.radiance if record else None)
 
-    if scene.checkpoint:  # reverse mode stores only the carry between bounces
-        step = jax.checkpoint(step)
+        if scene.checkpoint:  # reverse mode stores only the carry between bounces
+            step = jax.checkpoint(step)
+        return jax.lax.scan(step, state, (jnp.arange(k0, k1), seeds[k0:k1]))
 
-    state, per_bounce = jax.lax.scan(step, initial_state(origin, direction), (jnp.arange(steps), seeds[:steps]))
-    return per_bounce if record else state.radiance
+    state = initial_state(origin, direction)
+    cuts = () if record else thinning_depths(scene, jnp.shape(index)[0])
+    if not cuts:
+        state, per_bounce = walk(state, index, 0, steps)
+        return per_bounce if record else state.radiance
+
+    def deeper(state, lanes, level):
+        """Radiance of ``state``'s paths from bounce ``cuts[level - 1]`` (0 for level 0) on."""
+        k0 = cuts[level - 1] if level else 0
+        k1 = cuts[level] if level < len(cuts) else steps
+        state, _ = walk(state, lanes, k0, k1)
+        if level == len(cuts):
+            return state.radiance
+        with jax.named_scope("thinning"):
+            sub, sub_lanes, pick = thin(state, lanes, seeds[k1, 0])
+        rest = deeper(sub, sub_lanes, level + 1)
+        with jax.named_scope("thinning"):
+            return _scatter_back(state.radiance, rest, pick)
+
+    return deeper(state, index, 0)

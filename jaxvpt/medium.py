@@ -59,9 +59,10 @@ class HomogeneousMedium(eqx.Module):
 
     ``sigma_sample`` (optional) freezes the extinction that ``freeflight``
     samples distances from (an importance-sampling proposal): a scalar
-    ``sigma_0`` (exponential) or a pair ``(sigma_a, sigma_b)``, an equal
-    mixture of two exponentials (defensive: weights stay below 2 sigma_s /
-    sigma_a and 2 wherever sigma_t >= sigma_a).  With it set, the image for a
+    ``sigma_0`` (exponential), or ``(sigma_a, sigma_b, eps)``, a mixture of
+    two exponentials with weight ``eps`` on ``sigma_a`` (defensive: weights
+    stay below ``sigma_s / (eps sigma_a)`` and ``1 / eps`` wherever
+    ``sigma_t >= sigma_a``).  With it set, the image for a
     fixed key is a smooth function of ``sigma_s`` and ``sigma_t`` (what
     :func:`jaxvpt.fit` needs for common random numbers); without it (None)
     distances follow the current ``sigma_t``.  Either way the estimate is
@@ -71,7 +72,7 @@ class HomogeneousMedium(eqx.Module):
     sigma_s: Float[Array, ""]
     sigma_t: Float[Array, ""]
     bounds: AABB
-    sigma_sample: Optional[Float[Array, "*2"]] = None
+    sigma_sample: Optional[Float[Array, "*3"]] = None
 
 
 class Event(NamedTuple):
@@ -123,16 +124,26 @@ def freeflight_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> 
     return Event(in_medium, a + s_safe, jnp.where(in_medium, w_medium, w_surface))
 
 
+def _mixture(medium: HomogeneousMedium):
+    """``(sigma_a, sigma_b, eps)`` of a mixture proposal, detached."""
+    return tuple(jax.lax.stop_gradient(medium.sigma_sample[i]) for i in (0, 1, 2))
+
+
+def is_mixture(medium: HomogeneousMedium) -> bool:
+    """Static: whether ``sigma_sample`` is a mixture ``(sigma_a, sigma_b, eps)``."""
+    return medium.sigma_sample is not None and jnp.shape(medium.sigma_sample) == (3,)
+
+
 def mixture_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
-    """Free flight from a frozen equal mixture of two exponentials (log-space weights)."""
-    sa, sb = (jax.lax.stop_gradient(medium.sigma_sample[i]) for i in (0, 1))
-    sig = jnp.where(u_branch < 0.5, sa, sb)
+    """Free flight from a frozen mixture of two exponentials (log-space weights)."""
+    sa, sb, eps = _mixture(medium)
+    sig = jnp.where(u_branch < eps, sa, sb)
     s = jax.lax.stop_gradient(sample_exponential(sig, u_dist))
     in_medium = s < length
     s_safe = jnp.where(in_medium, s, 0.0)
-    log_half = jnp.log(jnp.asarray(0.5, length.dtype))
-    log_pdf = log_half + jnp.logaddexp(jnp.log(sa) - sa * s_safe, jnp.log(sb) - sb * s_safe)
-    log_surface = log_half + jnp.logaddexp(-sa * length, -sb * length)
+    la, lb = jnp.log(eps), jnp.log1p(-eps)
+    log_pdf = jnp.logaddexp(la + jnp.log(sa) - sa * s_safe, lb + jnp.log(sb) - sb * s_safe)
+    log_surface = jnp.logaddexp(la - sa * length, lb - sb * length)
     w_medium = medium.sigma_s * jnp.exp(-medium.sigma_t * s_safe - log_pdf)
     w_surface = jnp.exp(-medium.sigma_t * length - log_surface)
     return Event(in_medium, a + s_safe, jnp.where(in_medium, w_medium, w_surface))
@@ -153,9 +164,9 @@ def freeflight_pdf(medium: HomogeneousMedium, s):
     """Density (per unit length, detached) of free flight's medium event at
     distance ``s`` past the medium entry, for the proposal ``freeflight`` uses."""
     ss = medium.sigma_sample
-    if ss is not None and jnp.shape(ss) == (2,):
-        sa, sb = (jax.lax.stop_gradient(ss[i]) for i in (0, 1))
-        return 0.5 * (sa * jnp.exp(-sa * s) + sb * jnp.exp(-sb * s))
+    if is_mixture(medium):
+        sa, sb, eps = _mixture(medium)
+        return eps * sa * jnp.exp(-sa * s) + (1 - eps) * sb * jnp.exp(-sb * s)
     st0 = jax.lax.stop_gradient(medium.sigma_t if ss is None else ss)
     return st0 * jnp.exp(-st0 * s)
 
@@ -167,7 +178,7 @@ def sample_event(estimator: str, medium, a, length, u_branch, u_dist) -> Event:
     if estimator == "transmittance-branch":
         return transmittance_branch_event(medium, a, length, u_branch, u_dist)
     if estimator in ("freeflight",) + EQUIANGULAR:
-        if medium.sigma_sample is not None and jnp.shape(medium.sigma_sample) == (2,):
+        if is_mixture(medium):
             return mixture_event(medium, a, length, u_branch, u_dist)
         return freeflight_event(medium, a, length, u_branch, u_dist)
     raise ValueError(f"unknown estimator {estimator!r}; expected one of {ESTIMATORS}")

@@ -25,9 +25,10 @@ from .geometry import AABB, Boxes, Quads
 from .light import QuadLights
 from .medium import ESTIMATORS, HomogeneousMedium
 
-SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth")
+SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth",
+            "thin_depth")
 DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 16,
-                checkpoint=False, mis="balance", rr_depth=0)
+                checkpoint=False, mis="balance", rr_depth=0, thin_depth=0)
 MIS_HEURISTICS = ("balance", "power")
 
 
@@ -51,6 +52,8 @@ class Scene(eqx.Module):
     mis: str = eqx.field(static=True, default="balance")
     # Russian roulette after this many vertices (0: off)
     rr_depth: int = eqx.field(static=True, default=0)
+    # path thinning: every thin_depth bounces, a random quarter of the paths goes on (weight 4); 0: off
+    thin_depth: int = eqx.field(static=True, default=0)
 
     @property
     def width(self) -> int:
@@ -71,7 +74,8 @@ class Scene(eqx.Module):
         cam = dataclasses.replace(self.camera, width=merged["width"], height=merged["height"])
         s = dataclasses.replace(self, camera=cam)
         return dataclasses.replace(
-            s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth")}
+            s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth",
+                                            "thin_depth")}
         )
 
 
@@ -137,6 +141,7 @@ def _check_settings(where, s):
         _fail(where, f"mis = {s['mis']!r} must be one of {', '.join(MIS_HEURISTICS)}")
     out["mis"] = s["mis"]
     out["rr_depth"] = _int(where, "rr_depth", s["rr_depth"], 0)
+    out["thin_depth"] = _int(where, "thin_depth", s["thin_depth"], 0)
     if out["width"] * out["height"] * out["spp"] >= 2**32:
         _fail(where, "width * height * spp must be below 2**32 (path counter range)")
     return out
@@ -257,6 +262,7 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         checkpoint=settings["checkpoint"],
         mis=settings["mis"],
         rr_depth=settings["rr_depth"],
+        thin_depth=settings["thin_depth"],
     )
 
 

@@ -132,6 +132,9 @@ AGREE = {  # estimator, static settings
     "freeflight+equiangular/power": ("freeflight+equiangular", dict(mis="power")),
     "freeflight/roulette": ("freeflight", dict(rr_depth=2)),
     "freeflight+equiangular/roulette": ("freeflight+equiangular", dict(rr_depth=3)),
+    # two thinnings (bounces 3-5 on a quarter of the lanes, 6-7 on a sixteenth)
+    "freeflight/thinning": ("freeflight", dict(thin_depth=3)),
+    "freeflight+equiangular/thinning+roulette": ("freeflight+equiangular", dict(thin_depth=2, rr_depth=2)),
 }
 
 
@@ -143,6 +146,27 @@ def test_estimators_agree_with_freeflight(small_fog, freeflight_reference, case)
     m2, s2 = freeflight_reference
     assert_agree(m1, s1, m2, s2, alpha=1e-3, what=f"{case} vs freeflight")
     assert m1.mean() > 0.01  # not trivially black
+
+
+def test_thinning_depths_are_static():
+    """Thinning happens at multiples of thin_depth below max_depth, while the lanes divide by 4."""
+    s = load("cornell_fog", width=4, height=4, spp=1, max_depth=8)
+    assert integrator.thinning_depths(s.replace(thin_depth=3), 4096) == (3, 6)
+    assert integrator.thinning_depths(s.replace(thin_depth=3), 8) == (3,)  # 8 -> 2 lanes, 2 % 4 != 0
+    assert integrator.thinning_depths(s.replace(thin_depth=3), 6) == ()
+    assert integrator.thinning_depths(s.replace(thin_depth=8), 4096) == ()  # nothing below max_depth
+    assert integrator.thinning_depths(s, 4096) == ()  # off
+
+
+def test_mixture_proposal_agrees_with_freeflight(small_fog, freeflight_reference):
+    """Free flight from the fit's frozen mixture proposal (sigma_t / 8 with weight 0.3, and
+    2 sigma_t) renders the same image as free flight from sigma_t."""
+    st = float(small_fog.medium.sigma_t)
+    prop = jnp.asarray([st / 8, 2 * st, 0.3], jnp.float32)
+    scene = eqx.tree_at(lambda s: s.medium.sigma_sample, small_fog, prop, is_leaf=lambda x: x is None)
+    m1, s1 = stats(scene, seed=4)
+    m2, s2 = freeflight_reference
+    assert_agree(m1, s1, m2, s2, alpha=1e-3, what="mixture proposal vs freeflight")
 
 
 def test_vanishing_fog_equals_no_fog():
@@ -215,6 +239,10 @@ def test_only_requested_effects_are_compiled():
     assert nofog_eq == nofog
     assert rr.get("cond", 0) == ff.get("cond", 0) + 1  # roulette's skip of finished chunks (the rest: stages)
     assert nofog_eq.get("exp", 0) == 0  # a fog-free scene has no medium code, whatever the estimator
+    thin = _primitive_counts(load("cornell_fog", thin_depth=1, **kw))
+    assert thin.get("scope:thinning", 0) > 0
+    for c in (ff, eq, rr, nofog):
+        assert c.get("scope:thinning", 0) == 0
 
 
 # ----------------------------------------------------------------------------- determinism and compilation

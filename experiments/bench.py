@@ -27,17 +27,19 @@ ROOT = HERE.parent
 CONFIGS = [("cornell_fog", "freeflight"), ("cornell_fog", "seed"), ("cornell_fog", "transmittance-branch"),
            ("cornell_fog", "equiangular"), ("cornell_fog", "freeflight+equiangular"),
            ("nofog", "freeflight"), ("nofog", "seed")]
-# Russian roulette: deep paths with and without it (max_depth 64)
-RR_CONFIGS = [("cornell_fog", "freeflight", 0), ("cornell_fog", "freeflight", 4)]
+# deep paths (max_depth 64): Russian roulette and path thinning, (rr_depth, thin_depth)
+RR_CONFIGS = [("cornell_fog", "freeflight", 0, 0), ("cornell_fog", "freeflight", 4, 0),
+              ("cornell_fog", "freeflight", 0, 8), ("cornell_fog", "freeflight", 4, 8)]
 
 
-def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0):
+def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0, thin_depth=0):
     import jax
 
     import jaxvpt
     from jaxvpt.render import _render_stats
 
-    kw = dict(width=size, height=size, spp=spp, max_depth=depth, estimator=estimator, rr_depth=rr_depth)
+    kw = dict(width=size, height=size, spp=spp, max_depth=depth, estimator=estimator, rr_depth=rr_depth,
+              thin_depth=thin_depth)
     if chunk:
         kw["chunk"] = chunk
     scene = jaxvpt.load_scene(ROOT / "scenes" / f"{scene_name}.toml", **kw)
@@ -56,6 +58,7 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0)
     paths = size * size * spp
     return dict(
         scene=scene_name, estimator=estimator, size=size, spp=spp, max_depth=depth, chunk=scene.chunk, rr_depth=rr_depth,
+        thin_depth=thin_depth,
         compile_s=compile_s, render_s=dt, mpaths_s=paths / dt / 1e6, ms_per_spp=dt / spp * 1e3,
         peak_rss_mb=rss1 / 1024, rss_growth_mb=(rss1 - rss0) / 1024, device=str(jax.devices()[0]),
     )
@@ -221,6 +224,7 @@ def main():
     ap.add_argument("--one", nargs=2, metavar=("SCENE", "ESTIMATOR"), help=argparse.SUPPRESS)
     ap.add_argument("--progressive", type=int, default=-1, help=argparse.SUPPRESS)  # 0: one device, 1: all cores
     ap.add_argument("--rr", type=int, default=0, help=argparse.SUPPRESS)
+    ap.add_argument("--thin", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--grad", type=int, default=-1, help=argparse.SUPPRESS)
     ap.add_argument("--fit", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--grad-size", type=int, default=64, help="image size of the gradient rows (default 64)")
@@ -243,7 +247,7 @@ def main():
         print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth, bool(a.progressive))))
         return
     if a.one:
-        print(json.dumps(run_one(*a.one, a.size, a.spp, a.max_depth, a.repeats, a.chunk, a.rr)))
+        print(json.dumps(run_one(*a.one, a.size, a.spp, a.max_depth, a.repeats, a.chunk, a.rr, a.thin)))
         return
 
     def sub(*extra):
@@ -291,14 +295,16 @@ def main():
         f"With every core exposed as a device ({many['devices']}, chunk groups round-robin): "
         f"{many['mpaths_s']:.3f} M paths/s, {many['mpaths_s'] / base:.2f}x.",
     ]
-    # Russian roulette at max_depth 64
-    rr_rows = [sub("--one", sc, est, "--rr", str(rr), "--size", str(a.size), "--spp", str(a.spp), "--max-depth", "64",
-                   "--repeats", str(a.repeats), "--chunk", str(a.chunk)) for sc, est, rr in RR_CONFIGS]
-    lines += ["", "Russian roulette, cornell_fog freeflight, max_depth 64 (same image size and spp):", "",
-              "| rr_depth | M paths/s | ms per spp | speed vs no roulette |", "|---|---|---|---|"]
+    # Russian roulette and path thinning at max_depth 64
+    rr_rows = [sub("--one", sc, est, "--rr", str(rr), "--thin", str(th), "--size", str(a.size), "--spp", str(a.spp),
+                   "--max-depth", "64", "--repeats", str(a.repeats), "--chunk", str(a.chunk))
+               for sc, est, rr, th in RR_CONFIGS]
+    lines += ["", "Deep paths: Russian roulette and path thinning, cornell_fog freeflight, max_depth 64 (same image "
+              "size and spp):", "",
+              "| rr_depth | thin_depth | M paths/s | ms per spp | speed vs neither |", "|---|---|---|---|---|"]
     for r in rr_rows:
-        lines.append(f"| {r['rr_depth'] or 'off'} | {r['mpaths_s']:.3f} | {r['ms_per_spp']:.1f} | "
-                     f"{r['mpaths_s'] / rr_rows[0]['mpaths_s']:.2f}x |")
+        lines.append(f"| {r['rr_depth'] or 'off'} | {r['thin_depth'] or 'off'} | {r['mpaths_s']:.3f} | "
+                     f"{r['ms_per_spp']:.1f} | {r['mpaths_s'] / rr_rows[0]['mpaths_s']:.2f}x |")
     rows += rr_rows
     # gradients: forward-mode Jacobian and reverse mode (with and without checkpointing), own processes
     g = [sub("--grad", str(c), "--size", str(a.grad_size), "--spp", str(a.grad_spp), "--max-depth", str(a.max_depth),

@@ -2,12 +2,12 @@
 
     python experiments/fit_parts.py            # cornell_fog, 64x64, 16 spp, max_depth 24 (about 2 minutes)
 
-    python experiments/fit_parts.py --compare  # information per second for each estimator / proposal / roulette
+    python experiments/fit_parts.py --compare  # information per second for each estimator / proposal / roulette / thinning
 
 1. Times: one gn iteration with and without derivative images, and gn's
-   presearch (two renders of ``presearch_spp`` per grid point) against the
-   earlier one (one render at the fit's spp) (medians of 7 calls after
-   compilation; the presearch: one call after a compiling one).
+   presearch (two renders per grid point of the 16x16 block-mean problem)
+   (medians of 7 calls after compilation; the presearch: one call after a
+   compiling one), at the fit's settings (thin_depth 8).
 2. Information per render: at the truth, the Gauss-Newton step from each of
    ``--renders`` independent renders, with gn's weights (per-pixel variance
    from 8 other render pairs, box-blurred) and a mean Jacobian from 16
@@ -59,25 +59,23 @@ def main():
     a = ap.parse_args()
     if a.compare:
         return compare(a)
-    sc, theta, problem = setup(a, "cornell_fog")
+    sc, theta, problem = setup(a, "cornell_fog", thin_depth=F.FIT_DEFAULTS["thin_depth"])
     ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
-    proposal = jnp.asarray(F._proposal(st), jnp.float32)
+    proposal = jnp.asarray(F._proposal(st, F.camera_fog_length(sc)), jnp.float32)
     full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal))
     images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal))
     rows = [("gn iteration: two renders with derivative images", full, 1.0),
             ("gn iteration: two renders, images only", images, images / full)]
-    # the presearch now (two renders of presearch_spp per grid point) and before (one at the fit's spp)
-    for label, spp, loss in ((f"presearch: 43 points x 2 renders at {F.presearch_spp(sc, a.spp)} spp",
-                              F.presearch_spp(sc, a.spp), F._grid_loss),
-                             (f"presearch before: 43 points x 1 render at {a.spp} spp", a.spp,
-                              F._loss_jit)):
-        coarse = F.eqx.tree_at(lambda p: p.scene, problem, sc.replace(spp=spp))
-        args = (coarse, jax.random.split(jax.random.key(1)), jnp.asarray(F._proposal(st), jnp.float32))  # as fit()
-        F._presearch(F.PARAMS, np.asarray(theta), args, loss)  # compile
-        t = time.perf_counter()
-        F._presearch(F.PARAMS, np.asarray(theta), args, loss)
-        dt = time.perf_counter() - t
-        rows.append((label, dt, dt / full))
+    # the presearch: two renders of the 16x16 block-mean problem per grid point (as fit() does)
+    tgt, m = np.asarray(problem.target), np.ones(problem.target.shape, np.float32)
+    coarse = F._coarse_problem(problem, tgt, m, a.spp)
+    args = (coarse, jax.random.split(jax.random.key(1)), jnp.asarray(F._proposal(5 * st), jnp.float32))
+    F._presearch(F.PARAMS, np.asarray(theta), args, F._grid_loss)  # compile
+    t = time.perf_counter()
+    F._presearch(F.PARAMS, np.asarray(theta), args, F._grid_loss)
+    dt = time.perf_counter() - t
+    rows.append((f"presearch: 43 points x 2 renders, {coarse.scene.width}x{coarse.scene.height} at "
+                 f"{coarse.scene.spp} spp, max_depth {coarse.scene.max_depth}", dt, dt / full))
     print(f"cornell_fog {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {sc.estimator}, {jax.devices()[0]}\n")
     print("| part | seconds | vs an iteration with derivatives |\n|---|---|---|")
     for name, t, r in rows:
@@ -92,10 +90,11 @@ def main():
         print(f"- a standard error of {goal:.2%} needs the mean of about {n:.0f} renders: {n * one:.1f} s of rendering")
 
 
-COMPARE = [  # (estimator, proposal, rr_depth)
-    ("freeflight", "mixture", 0), ("freeflight", "plain", 0), ("freeflight", "plain", 8),
-    ("seed", "plain", 0), ("transmittance-branch", "plain", 0), ("equiangular", "plain", 0),
-    ("freeflight+equiangular", "plain", 0), ("freeflight+equiangular", "mixture", 0),
+COMPARE = [  # (estimator, proposal, rr_depth, thin_depth)
+    ("freeflight", "mixture", 0, 8), ("freeflight", "mixture", 0, 0), ("freeflight", "equal mixture", 0, 0),
+    ("freeflight", "plain", 0, 0), ("freeflight", "plain", 8, 0),
+    ("seed", "plain", 0, 0), ("transmittance-branch", "plain", 0, 0), ("equiangular", "plain", 0, 0),
+    ("freeflight+equiangular", "plain", 0, 0), ("freeflight+equiangular", "mixture", 0, 0),
 ]
 
 
@@ -118,17 +117,20 @@ def compare(a):
     the rendering time a 1% standard error needs."""
     print(f"{a.scene} {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {a.renders} renders each, "
           f"{jax.devices()[0]}\n")
-    print("| estimator | free-flight proposal | rr_depth | one render s | one-render spread sigma_s / sigma_t | "
-          "rendering for a 1% standard error |\n|---|---|---|---|---|---|")
-    for est, prop, rr in COMPARE:
-        sc, theta, problem = setup(a, a.scene, estimator=est, rr_depth=rr)
+    print("| estimator | free-flight proposal | rr_depth | thin_depth | one render s | one-render spread sigma_s / "
+          "sigma_t | rendering for a 1% standard error |\n|---|---|---|---|---|---|---|")
+    for est, prop, rr, thin in COMPARE:
+        sc, theta, problem = setup(a, a.scene, estimator=est, rr_depth=rr, thin_depth=thin)
         ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
-        proposal = jnp.asarray(F._proposal(st) if prop == "mixture" else st, jnp.float32)
+        # "mixture": gn's (thin weight from the camera rays' optical depth); "equal mixture": weight 1/2
+        proposal = {"mixture": F._proposal(st, F.camera_fog_length(sc)), "equal mixture": F._proposal(st),
+                    "plain": st}[prop]
+        proposal = jnp.asarray(proposal, jnp.float32)
         spread = information(sc, problem, theta, proposal, a.renders)
         scene = F._with_sigma(sc, jnp.float32(ss), jnp.float32(st), proposal)
         one = median_time(lambda i: jaxvpt.render(scene, key=jax.random.key(i)))
         need = (max(spread) / 0.01) ** 2 * one
-        print(f"| {est} | {prop} | {rr or 'off'} | {one:.3f} | {spread[0]:.2%} / {spread[1]:.2%} | {need:.1f} s |",
+        print(f"| {est} | {prop} | {rr or 'off'} | {thin or 'off'} | {one:.3f} | {spread[0]:.2%} / {spread[1]:.2%} | {need:.1f} s |",
               flush=True)
 
 

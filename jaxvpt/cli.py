@@ -9,7 +9,7 @@ from pathlib import Path
 
 from .fit import SOLVERS
 from .medium import ESTIMATORS
-from .scene import MIS_HEURISTICS
+from .scene import MIS_HEURISTICS, SAMPLERS
 
 
 def use_all_cpu_cores() -> None:
@@ -39,7 +39,7 @@ def _render(args) -> None:
     scene = load_scene(
         args.scene, width=args.width, height=args.height, spp=args.spp, max_depth=args.max_depth,
         estimator=args.estimator, chunk=args.chunk, mis=args.mis, rr_depth=args.rr_depth,
-        thin_depth=args.thin_depth,
+        thin_depth=args.thin_depth, sampler=args.sampler,
     )
     out = Path(args.output)
     if out.suffix.lower() != ".exr":
@@ -136,6 +136,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rr-depth", type=int, help="Russian roulette after this many scattering events (0: off)")
     r.add_argument("--thin-depth", type=int,
                    help="path thinning: every this many bounces a random quarter of the paths goes on (0: off)")
+    r.add_argument("--sampler", choices=SAMPLERS,
+                   help="stratified: each pixel's camera jitter and first bounce are a Latin hypercube")
     r.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     r.add_argument("--width", type=int)
     r.add_argument("--height", type=int)

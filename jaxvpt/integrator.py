@@ -36,7 +36,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
 from . import bsdf, geometry, light as light_mod, medium as medium_mod, phase, sampling
-from .rng import hash_uniform, uniforms
+from .rng import can_stratify, hash_uniform, stratified_uniforms, uniforms
 from .sampling import INV_4PI
 from .stage import stage
 from .vec import V3, dot, where
@@ -48,6 +48,12 @@ EQUIANGULAR_DIMS = 3  # equiangular estimators: light point (2), distance (1)
 def uses_equiangular(scene) -> bool:
     """Static: whether this scene's program adds the equiangular in-scattering estimate."""
     return scene.medium is not None and scene.estimator in medium_mod.EQUIANGULAR
+
+
+def stratified(scene) -> bool:
+    """Static: whether the camera jitter and the first bounce use :func:`jaxvpt.rng.stratified_uniforms`
+    (``sampler = "stratified"`` and spp a power of two up to 2^16; otherwise independent numbers)."""
+    return scene.sampler == "stratified" and can_stratify(scene.spp)
 
 
 def n_dims(scene) -> int:
@@ -353,8 +359,14 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False) 
 
     def walk(state, lanes, k0, k1):
         def advance(state, k, seed_row):
-            u = uniforms(seed_row, lanes).astype(dtype)
-            return bounce(scene, state, u, k, scatter)
+            if stratified(scene) and k0 == 0:  # the first bounce's numbers: a Latin hypercube per pixel
+                pixels = scene.width * scene.height
+                with jax.named_scope("stratified"):
+                    u = jax.lax.cond(k == 0, lambda: stratified_uniforms(seed_row, lanes, pixels, scene.spp),
+                                     lambda: uniforms(seed_row, lanes))
+            else:
+                u = uniforms(seed_row, lanes)
+            return bounce(scene, state, u.astype(dtype), k, scatter)
 
         def step(state, xs):
             k, seed_row = xs

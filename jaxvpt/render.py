@@ -18,8 +18,8 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .camera import generate_rays
-from .integrator import n_dims, trace
-from .rng import seeds as make_seeds, uniforms
+from .integrator import n_dims, stratified, trace
+from .rng import seeds as make_seeds, stratified_uniforms, uniforms
 
 
 class RenderStats(NamedTuple):
@@ -49,7 +49,10 @@ def _chunk_paths(scene, seeds, start):
     p = (start + jnp.arange(chunk_size(scene), dtype=jnp.uint32)).astype(jnp.uint32)
     valid = p < hw * scene.spp
     pixel = (p % hw).astype(jnp.int32)
-    u = uniforms(seeds[0, :2], p).astype(scene.camera.eye.dtype)
+    if stratified(scene):
+        u = stratified_uniforms(seeds[0, :2], p, hw, scene.spp).astype(scene.camera.eye.dtype)
+    else:
+        u = uniforms(seeds[0, :2], p).astype(scene.camera.eye.dtype)
     o, d = generate_rays(scene.camera, pixel, u[0], u[1])
     return p, valid, pixel, o, d
 

@@ -26,10 +26,11 @@ from .light import QuadLights
 from .medium import ESTIMATORS, HomogeneousMedium
 
 SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth",
-            "thin_depth")
+            "thin_depth", "sampler")
 DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 16,
-                checkpoint=False, mis="balance", rr_depth=0, thin_depth=0)
+                checkpoint=False, mis="balance", rr_depth=0, thin_depth=0, sampler="independent")
 MIS_HEURISTICS = ("balance", "power")
+SAMPLERS = ("independent", "stratified")
 
 
 class SceneError(ValueError):
@@ -54,6 +55,8 @@ class Scene(eqx.Module):
     rr_depth: int = eqx.field(static=True, default=0)
     # path thinning: every thin_depth bounces, a random quarter of the paths goes on (weight 4); 0: off
     thin_depth: int = eqx.field(static=True, default=0)
+    # "stratified": the camera jitter and the first bounce's numbers are a Latin hypercube per pixel
+    sampler: str = eqx.field(static=True, default="independent")
 
     @property
     def width(self) -> int:
@@ -75,7 +78,7 @@ class Scene(eqx.Module):
         s = dataclasses.replace(self, camera=cam)
         return dataclasses.replace(
             s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth",
-                                            "thin_depth")}
+                                            "thin_depth", "sampler")}
         )
 
 
@@ -142,6 +145,9 @@ def _check_settings(where, s):
     out["mis"] = s["mis"]
     out["rr_depth"] = _int(where, "rr_depth", s["rr_depth"], 0)
     out["thin_depth"] = _int(where, "thin_depth", s["thin_depth"], 0)
+    if s["sampler"] not in SAMPLERS:
+        _fail(where, f"sampler = {s['sampler']!r} must be one of {', '.join(SAMPLERS)}")
+    out["sampler"] = s["sampler"]
     if out["width"] * out["height"] * out["spp"] >= 2**32:
         _fail(where, "width * height * spp must be below 2**32 (path counter range)")
     return out
@@ -263,6 +269,7 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         mis=settings["mis"],
         rr_depth=settings["rr_depth"],
         thin_depth=settings["thin_depth"],
+        sampler=settings["sampler"],
     )
 
 

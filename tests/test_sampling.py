@@ -42,6 +42,30 @@ def test_hash_uniform_is_uniform_and_independent():
     assert abs(np.corrcoef(u1[:-1], u1[1:])[0, 1]) < 5 / np.sqrt(N)
 
 
+@pytest.mark.parametrize("spp", [1, 2, 16, 64])
+def test_stratified_uniforms_are_latin_hypercubes(spp):
+    """Each pixel's spp paths hit each of spp strata exactly once in every dimension."""
+    pixels = 97
+    idx = jnp.arange(pixels * spp, dtype=jnp.uint32)
+    u = np.asarray(rng.stratified_uniforms(rng.seeds(jax.random.key(3), (5,)), idx, pixels, spp))
+    assert u.min() >= 0 and u.max() < 1
+    strata = np.floor(u * spp).astype(int).reshape(5, spp, pixels)  # (dim, sample, pixel)
+    assert np.all(np.sort(strata, axis=1) == np.arange(spp)[None, :, None])
+
+
+def test_stratified_uniforms_are_uniform_per_path():
+    """A single path's numbers are uniform on the cube: for a fixed sample index the
+    (dimension 0, dimension 1) pairs over many pixels fill a grid evenly, and each
+    number is uniform inside its stratum (unbiased estimators need exactly this)."""
+    spp, pixels = 16, 20000
+    for s in (0, 5):
+        idx = (s * pixels + jnp.arange(pixels)).astype(jnp.uint32)
+        u = np.asarray(rng.stratified_uniforms(rng.seeds(jax.random.key(4 + s), (2,)), idx, pixels, spp))
+        h, _, _ = np.histogram2d(u[0], u[1], bins=16, range=[[0, 1], [0, 1]])
+        _chi2(h, np.ones_like(h))
+        _chi2(np.histogram(np.mod(u[0] * spp, 1.0), bins=20, range=(0, 1))[0], np.ones(20))
+
+
 def test_cosine_hemisphere_pdf_integrates_to_one():
     val, _ = integrate.dblquad(
         lambda th, ph: float(sampling.pdf_cosine_hemisphere(np.cos(th))) * np.sin(th), 0, 2 * np.pi, 0, np.pi / 2

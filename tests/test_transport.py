@@ -134,6 +134,8 @@ AGREE = {  # estimator, static settings
     "freeflight+equiangular/roulette": ("freeflight+equiangular", dict(rr_depth=3)),
     # two thinnings (bounces 3-5 on a quarter of the lanes, 6-7 on a sixteenth)
     "freeflight/thinning": ("freeflight", dict(thin_depth=3)),
+    "freeflight/stratified": ("freeflight", dict(sampler="stratified")),
+    "seed/stratified+thinning": ("seed", dict(sampler="stratified", thin_depth=3)),
     "freeflight+equiangular/thinning+roulette": ("freeflight+equiangular", dict(thin_depth=2, rr_depth=2)),
 }
 
@@ -239,10 +241,12 @@ def test_only_requested_effects_are_compiled():
     assert nofog_eq == nofog
     assert rr.get("cond", 0) == ff.get("cond", 0) + 1  # roulette's skip of finished chunks (the rest: stages)
     assert nofog_eq.get("exp", 0) == 0  # a fog-free scene has no medium code, whatever the estimator
+    strat = _primitive_counts(load("cornell_fog", sampler="stratified", **kw))
+    assert strat.get("scope:stratified", 0) > 0 and strat.get("cond", 0) == ff.get("cond", 0) + 1
     thin = _primitive_counts(load("cornell_fog", thin_depth=1, **kw))
     assert thin.get("scope:thinning", 0) > 0
     for c in (ff, eq, rr, nofog):
-        assert c.get("scope:thinning", 0) == 0
+        assert c.get("scope:thinning", 0) == 0 and c.get("scope:stratified", 0) == 0
 
 
 # ----------------------------------------------------------------------------- determinism and compilation

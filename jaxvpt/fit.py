@@ -398,20 +398,19 @@ def _sigma_of(problem: _Problem):
 def _gn_renders(theta, problem: _Problem, key, proposal) -> GNRenders:
     """Two renders with independent keys and their forward-mode Jacobians (one tangent
     per fitted coordinate of theta), the Jacobian images box-blurred: sigma is
-    global, so dI/dsigma is smooth and the blur removes most of its noise."""
+    global, so dI/dsigma is smooth and the blur removes most of its noise.  The two
+    renders are one program ``vmap``-ed over their keys (half the compile time of two)."""
     sigma_of = _sigma_of(problem)
     sigma = sigma_of(theta)
     dsig = jax.jacfwd(sigma_of)(theta)  # (2, p)
-    ka, kb = jax.random.split(key)
 
     def linearise(k):
         f = lambda s: _render_at(s, problem.scene, k, proposal)  # noqa: E731
         img, d = jax.vmap(lambda t: jax.jvp(f, (sigma,), (t,)), in_axes=1, out_axes=(None, 0))(dsig)
         return img, jax.vmap(lambda x: _box_blur(x, JACOBIAN_BLUR))(d)
 
-    ia, da = linearise(ka)
-    ib, db = linearise(kb)
-    return GNRenders(ia, ib, da, db, dsig)
+    img, d = jax.vmap(linearise)(jax.random.split(key))
+    return GNRenders(img[0], img[1], d[0], d[1], dsig)
 
 
 @eqx.filter_jit
@@ -421,10 +420,8 @@ def _gn_images(theta, problem: _Problem, key, proposal) -> GNRenders:
     so the images equal those of :func:`_gn_renders`."""
     sigma_of = _sigma_of(problem)
     sigma = sigma_of(theta)
-    ka, kb = jax.random.split(key)
-    ia = _render_at(sigma, problem.scene, ka, proposal)
-    ib = _render_at(sigma, problem.scene, kb, proposal)
-    return GNRenders(ia, ib, None, None, jax.jacfwd(sigma_of)(theta))
+    img = jax.vmap(lambda k: _render_at(sigma, problem.scene, k, proposal))(jax.random.split(key))
+    return GNRenders(img[0], img[1], None, None, jax.jacfwd(sigma_of)(theta))
 
 
 def _gn_step(r: GNRenders, target, weight, d_mean_sigma=None):
@@ -994,9 +991,9 @@ def _grid_loss(theta, args):
     problem, keys, proposal = args
     ss, st = from_theta(problem.params, theta, problem.fixed[0], problem.fixed[1])
     sigma = jnp.stack([ss, st])
-    ra = (_render_at(sigma, problem.scene, keys[0], proposal) - problem.target) * problem.weight
-    rb = (_render_at(sigma, problem.scene, keys[1], proposal) - problem.target) * problem.weight
-    return 0.5 * jnp.sum(ra * rb)
+    img = jax.vmap(lambda k: _render_at(sigma, problem.scene, k, proposal))(keys)
+    r = (img - problem.target[None]) * problem.weight[None]
+    return 0.5 * jnp.sum(r[0] * r[1])
 
 
 # (log sigma_t, logit) steps of the 3 x 3 refinements after the grid: none; with the grid loss's noise at

@@ -370,7 +370,26 @@ class GNRenders(NamedTuple):
     dsigma: jax.Array  # d (sigma_s, sigma_t) / d theta: (2, p)
 
 
-GN_MAX_STEP = 0.5  # largest step per coordinate of theta (log sigma_t, logit albedo)
+GN_MAX_STEP = 0.5  # largest step per coordinate of theta (log sigma_t, logit albedo) ...
+# ... except logit albedo, whose step may reach GN_LOGIT_STEP * |logit|: near albedo 0 or 1 the image hardly
+# changes with the logit, and 0.5 per step took 8 iterations from a presearch start at albedo 0.995 to 0.8
+# (at most GN_LOGIT_MAX_STEP), and gn keeps the logit within +-GN_LOGIT_BOUND (albedo 6e-6 from 0 or 1), where
+# float32 still resolves d albedo / d logit (a fog-free target drives it outward without limit)
+GN_LOGIT_STEP, GN_LOGIT_MAX_STEP, GN_LOGIT_BOUND = 0.5, 2.0, 12.0
+
+
+def _logit_index(params):
+    """Index of logit albedo in theta, or None."""
+    return {PARAMS: 1, ("sigma_s",): 0}.get(tuple(params))
+
+
+def _step_limits(params, theta) -> np.ndarray:
+    """Largest step per coordinate of theta (``GN_MAX_STEP``, or more for a far-out logit)."""
+    logit = _logit_index(params)
+    lim = np.full(len(theta), GN_MAX_STEP)
+    if logit is not None:
+        lim[logit] = min(max(GN_MAX_STEP, GN_LOGIT_STEP * abs(float(theta[logit]))), GN_LOGIT_MAX_STEP)
+    return lim
 GN_VARIANCE_BLUR = 2  # box radius (pixels) over which the per-pixel variance is averaged
 GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
 # after burn-in, derivative images are rendered every GN_JACOBIAN_EVERY-th iteration only (the step uses
@@ -424,8 +443,9 @@ def _gn_images(theta, problem: _Problem, key, proposal) -> GNRenders:
     return GNRenders(img[0], img[1], None, None, jax.jacfwd(sigma_of)(theta))
 
 
-def _gn_step(r: GNRenders, target, weight, d_mean_sigma=None):
-    """The Gauss-Newton step in theta (numpy, float64), clipped to ``GN_MAX_STEP``.
+def _gn_step(r: GNRenders, target, weight, d_mean_sigma=None, limits=None):
+    """The Gauss-Newton step in theta (numpy, float64), scaled down (direction kept) to
+    within ``limits`` per coordinate (default ``GN_MAX_STEP``; see :func:`_step_limits`).
 
     Without ``d_mean_sigma``: ``g = (J_a^T r_b + J_b^T r_a) / 2`` pairs each
     residual with the other render's Jacobian (so ``E[g] = 0`` where the mean
@@ -454,7 +474,8 @@ def _gn_step(r: GNRenders, target, weight, d_mean_sigma=None):
     step = -np.linalg.pinv(H) @ g
     if not np.all(np.isfinite(step)):
         step = np.zeros(p)
-    step = step * min(1.0, GN_MAX_STEP / max(float(np.max(np.abs(step))), 1e-30))
+    limits = np.full(p, GN_MAX_STEP) if limits is None else np.asarray(limits)
+    step = step * min(1.0, float(np.min(limits / np.maximum(np.abs(step), 1e-30))))
     return step, 0.25 * float(ra @ ra + rb @ rb)
 
 
@@ -723,7 +744,7 @@ def fit(
             rr = (gn_iter if jac else gn_images)(
                 jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st, fog_len), dtype))
             d_now = _d_sigma(rr)
-            step, loss = _gn_step(rr, tgt, weight, j_mean)
+            step, loss = _gn_step(rr, tgt, weight, j_mean, _step_limits(params, y))
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
             var_sum += 0.5 * (ia - ib) ** 2  # unbiased per-pixel variance of one render
             n_var += 1
@@ -734,6 +755,8 @@ def fit(
                 images.append(0.5 * (ia + ib))
                 derivs.append(d_now)
             y = np.asarray(y, np.float64) + step
+            if _logit_index(params) is not None:
+                y[_logit_index(params)] = np.clip(y[_logit_index(params)], -GN_LOGIT_BOUND, GN_LOGIT_BOUND)
             ss, st = _sigma_host(params, y, fixed)
             vals = {"sigma_s": ss, "sigma_t": st}
             steps_seen.append(step)

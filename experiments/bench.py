@@ -183,8 +183,9 @@ def fit_rows(a, sub):
         gn = [f for f in rows if f["solver"] == "gn" and f["spp"] == spp]
         firsts = [f["first_1pct_s"] if f["first_1pct_s"] is not None else math.inf for f in gn]
         settles = [f["settled_1pct_s"] if f["settled"] else math.inf for f in gn]
-        lines += [f"gn at {spp} spp over {len(gn)} keys: median first within 1% {med(firsts):.1f} s, median settled "
-                  f"from {med(settles):.1f} s, {sum(f['settled'] for f in gn)} of {len(gn)} settled; RMS final error "
+        sec = lambda x: "never" if not math.isfinite(x) else f"{x:.1f} s"  # noqa: E731
+        lines += [f"gn at {spp} spp over {len(gn)} keys: median first within 1% {sec(med(firsts))}, median settled "
+                  f"from {sec(med(settles))}, {sum(f['settled'] for f in gn)} of {len(gn)} settled; RMS final error "
                   f"sigma_s {math.sqrt(statistics.mean(f['err_s'] ** 2 for f in gn)):.2%}, "
                   f"sigma_t {math.sqrt(statistics.mean(f['err_t'] ** 2 for f in gn)):.2%}.", ""]
     out = Path(a.out)

@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
+from . import camera as camera_mod, geometry, medium as medium_mod
 from .render import render
 
 PARAMS = ("sigma_s", "sigma_t")
@@ -221,8 +222,6 @@ def _proposal(sigma_t, fog_length: Optional[float] = None) -> np.ndarray:
 def camera_fog_length(scene, n: int = 16) -> float:
     """Mean length of fog along camera rays through an n x n grid of pixel centres, up to
     their first surface (rays that leave the scene count their whole medium part)."""
-    from . import camera as camera_mod, geometry, medium as medium_mod
-
     cam = dataclasses.replace(scene.camera, width=n, height=n)
     pix = jnp.arange(n * n)
     half = jnp.full((n * n,), 0.5, scene.medium.sigma_t.dtype)
@@ -378,6 +377,14 @@ GN_MAX_STEP = 0.5  # largest step per coordinate of theta (log sigma_t, logit al
 GN_LOGIT_STEP, GN_LOGIT_MAX_STEP, GN_LOGIT_BOUND = 0.5, 2.0, 12.0
 
 
+GN_VARIANCE_BLUR = 2  # box radius (pixels) over which the per-pixel variance is averaged
+GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
+# after burn-in, derivative images are rendered every GN_JACOBIAN_EVERY-th iteration only (the step uses
+# the window's mean Jacobian); the others render the two images alone, at 0.66-0.71x the cost
+# (64x64, 16 spp, max_depth 24: python experiments/fit_parts.py)
+GN_JACOBIAN_EVERY = 4
+
+
 def _logit_index(params):
     """Index of logit albedo in theta, or None."""
     return {PARAMS: 1, ("sigma_s",): 0}.get(tuple(params))
@@ -390,12 +397,6 @@ def _step_limits(params, theta) -> np.ndarray:
     if logit is not None:
         lim[logit] = min(max(GN_MAX_STEP, GN_LOGIT_STEP * abs(float(theta[logit]))), GN_LOGIT_MAX_STEP)
     return lim
-GN_VARIANCE_BLUR = 2  # box radius (pixels) over which the per-pixel variance is averaged
-GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
-# after burn-in, derivative images are rendered every GN_JACOBIAN_EVERY-th iteration only (the step uses
-# the window's mean Jacobian); the others render the two images alone, at 0.66-0.71x the cost
-# (64x64, 16 spp, max_depth 24: python experiments/fit_parts.py)
-GN_JACOBIAN_EVERY = 4
 
 
 def _window_mean(derivs: list, w0: int):
@@ -735,6 +736,7 @@ def fit(
         steps_seen, after, images, derivs, se, start, w0 = [], [], [], [], None, None, 0
         est = {"sigma_s": ss0, "sigma_t": st0}
         fixed = (ss0, st0)
+        logit = _logit_index(params)
         for i in range(max_steps):
             ss, st = _sigma_host(params, y, fixed)
             # burn-in pairs each render's residual with the other's Jacobian; afterwards the step uses
@@ -755,8 +757,8 @@ def fit(
                 images.append(0.5 * (ia + ib))
                 derivs.append(d_now)
             y = np.asarray(y, np.float64) + step
-            if _logit_index(params) is not None:
-                y[_logit_index(params)] = np.clip(y[_logit_index(params)], -GN_LOGIT_BOUND, GN_LOGIT_BOUND)
+            if logit is not None:
+                y[logit] = np.clip(y[logit], -GN_LOGIT_BOUND, GN_LOGIT_BOUND)
             ss, st = _sigma_host(params, y, fixed)
             vals = {"sigma_s": ss, "sigma_t": st}
             steps_seen.append(step)
@@ -1019,14 +1021,11 @@ def _grid_loss(theta, args):
     return 0.5 * jnp.sum(r[0] * r[1])
 
 
-# (log sigma_t, logit) steps of the 3 x 3 refinements after the grid: none; with the grid loss's noise at
-# 16x16 and 16 spp they moved the start further from the truth as often as closer (8 keys, cornell_fog)
-PRESEARCH_REFINE: tuple = ()
-
-
 def _presearch(params, theta0, args, loss=_grid_loss):
-    """Best grid point (by ``loss``) around theta0: log sigma_t shifts x logit albedo values,
-    then a 3 x 3 pattern around the best point for each step pair of ``PRESEARCH_REFINE``."""
+    """Best grid point (by ``loss``) around theta0: log sigma_t shifts x logit albedo values.
+
+    (A 3 x 3 refinement around the best point was tried: with the grid loss's noise at 16x16
+    and 16 spp it moved the start further from the truth as often as closer, 8 keys.)"""
     shifts = [math.log(c) for c in PRESEARCH_SCALES]
     logits = [math.log(a / (1 - a)) for a in PRESEARCH_ALBEDOS]
     if params == PARAMS:
@@ -1037,22 +1036,9 @@ def _presearch(params, theta0, args, loss=_grid_loss):
         grid = [np.array([lg]) for lg in logits]
     grid.append(np.asarray(theta0, np.float64))
     dtype = args[0].fixed.dtype
-
-    def losses(points):
-        v = [float(loss(jnp.asarray(g, dtype), args)) for g in points]
-        return [x if math.isfinite(x) else math.inf for x in v]
-
-    values = losses(grid)
-    best, best_loss = grid[int(np.argmin(values))], min(values)
-    for steps in PRESEARCH_REFINE:
-        # theta's coordinates are (log sigma_t, logit albedo), (log sigma_a) or (logit albedo)
-        h = steps if params == PARAMS else (steps[0],) if params == ("sigma_t",) else (steps[1],)
-        offsets = np.stack(np.meshgrid(*[[-s, 0.0, s] for s in h], indexing="ij"), -1).reshape(-1, len(h))
-        points = [best + o for o in offsets if np.any(o != 0)]
-        values = losses(points)
-        if min(values) < best_loss:
-            best, best_loss = points[int(np.argmin(values))], min(values)
-    return best
+    losses = [float(loss(jnp.asarray(g, dtype), args)) for g in grid]
+    losses = [v if math.isfinite(v) else math.inf for v in losses]
+    return grid[int(np.argmin(losses))]
 
 
 class _Timed:

@@ -9,8 +9,8 @@
    (medians of 7 calls after compilation; the presearch: one call after a
    compiling one), at the fit's settings (thin_depth 8).
 2. Information per render: at the truth, the Gauss-Newton step from each of
-   ``--renders`` independent renders, with gn's weights (per-pixel variance
-   from 8 other render pairs, box-blurred) and a mean Jacobian from 16
+   ``--renders`` independent renders, with gn's whitening (per-pixel channel
+   covariance from 8 other render pairs, box-blurred) and a mean Jacobian from 16
    derivative renders.  The spread of those steps is the error of a fit
    that uses one render; a fit that averages N renders has about
    spread / sqrt(N).  Prints markdown tables.
@@ -62,8 +62,9 @@ def main():
     sc, theta, problem = setup(a, "cornell_fog", thin_depth=F.FIT_DEFAULTS["thin_depth"])
     ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
     proposal = jnp.asarray(F._proposal(st, F.camera_fog_length(sc)), jnp.float32)
-    full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal))
-    images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal))
+    pix = jnp.asarray(F.uniform_pixels(a.size * a.size, a.spp))
+    full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal, pix))
+    images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal, pix))
     rows = [("gn iteration: two renders with derivative images", full, 1.0),
             ("gn iteration: two renders, images only", images, images / full)]
     # the presearch: two renders of the 16x16 block-mean problem per grid point (as fit() does)
@@ -137,15 +138,19 @@ def compare(a):
 def information(sc, problem, theta, proposal, n):
     """Relative spread (sigma_s, sigma_t) of the one-render Gauss-Newton estimate at the truth."""
     ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
-    d = np.mean([F._d_sigma(F._gn_renders(theta, problem, jax.random.key(900 + i), proposal)) for i in range(8)], 0)
+    pix = jnp.asarray(F.uniform_pixels(sc.width * sc.height, sc.spp))
+    d = np.mean([F._d_sigma(F._gn_renders(theta, problem, jax.random.key(900 + i), proposal, pix)) for i in range(8)], 0)
     scene = F._with_sigma(sc, jnp.float32(ss), jnp.float32(st), proposal)
     img = lambda k: np.asarray(jaxvpt.render(scene, key=jax.random.key(k)), np.float64)  # noqa: E731
-    var = np.mean([(img(2000 + 2 * i) - img(2001 + 2 * i)) ** 2 / 2 for i in range(8)], 0)
+    # gn's whitening: each pixel's 3x3 channel covariance from 8 other render pairs (per path, blurred)
+    pairs = [img(2000 + 2 * i) - img(2001 + 2 * i) for i in range(8)]
+    cs = sum(0.5 * x[..., :, None] * x[..., None, :] for x in pairs) * sc.spp
+    counts = np.full(d.shape[1:3] + (1,), float(sc.spp))
     renders = np.array([img(3000 + i) for i in range(n)])
     mean = renders.mean(0)
-    w = F._weights(np.sqrt(F._blur(var, F.GN_VARIANCE_BLUR)), np.ones_like(mean), float(mean.mean()))
-    J = (d * w).reshape(2, -1).T
-    R = ((renders - mean) * w).reshape(n, -1)
+    L = F._whitening(cs, np.full(counts.shape, 8.0), counts, np.ones_like(mean), float(mean.mean()), sc.spp)
+    J = F.whiten(L, d).reshape(2, -1).T
+    R = F.whiten(L, renders - mean).reshape(n, -1)
     steps = -(np.linalg.inv(J.T @ J) @ J.T @ R.T).T / np.array([ss, st])
     return steps.std(0, ddof=1)
 

@@ -48,7 +48,7 @@ import numpy as np
 import optimistix as optx
 
 from . import camera as camera_mod, geometry, medium as medium_mod
-from .render import render
+from .render import render, render_allocated, sample_counts
 
 PARAMS = ("sigma_s", "sigma_t")
 SOLVERS = ("lm", "gn", "bfgs", "adam")
@@ -87,6 +87,8 @@ class FitResult:
     ``value_history``: the iterates; ``estimate_history``: the estimate
     after each iteration (gn: the running average after burn-in);
     ``time_history``: seconds since the fit started (compilation included).
+    ``pixels_sampled`` (gn): the fraction of the unmasked pixels that the
+    last solve's renders sent paths through (1 without ``allocate``).
     """
 
     params: tuple
@@ -111,6 +113,7 @@ class FitResult:
     time_history: list = dataclasses.field(default_factory=list)
     interrupted: bool = False
     warnings: list = dataclasses.field(default_factory=list)
+    pixels_sampled: Optional[float] = None  # gn: fraction of the (unmasked) pixels with paths after burn-in
 
     @property
     def success(self) -> bool:
@@ -254,8 +257,9 @@ class _Problem(eqx.Module):
     params: tuple = eqx.field(static=True)
 
 
-def _render_at(sigma, scene, key, proposal):
-    return render(_with_sigma(scene, sigma[0], sigma[1], proposal), key=key)
+def _render_at(sigma, scene, key, proposal, pixels=None):
+    s = _with_sigma(scene, sigma[0], sigma[1], proposal)
+    return render(s, key=key) if pixels is None else render_allocated(s, key=key, pixels=pixels)
 
 
 @jax.custom_jvp
@@ -285,6 +289,20 @@ def _box_blur(img, r: int):
         return jax.lax.reduce_window(x, 0.0, jax.lax.add, win, (1, 1, 1), "SAME")
 
     return box(img) / box(ones)
+
+
+def _box_blur_where(img, has, r: int):
+    """Box filter of radius r over the pixels where ``has`` (``(h, w, 1)``, 0/1) only
+    (0 where a window holds none): derivative images of an allocated render."""
+    if r <= 0:
+        return img * has
+    win = (2 * r + 1, 2 * r + 1, 1)
+
+    def box(x):
+        return jax.lax.reduce_window(x, 0.0, jax.lax.add, win, (1, 1, 1), "SAME")
+
+    n = box(has)
+    return box(img * has) / jnp.where(n > 0, n, 1.0)
 
 
 @_image.defjvp
@@ -378,6 +396,7 @@ GN_LOGIT_STEP, GN_LOGIT_MAX_STEP, GN_LOGIT_BOUND = 0.5, 2.0, 12.0
 
 
 GN_VARIANCE_BLUR = 2  # box radius (pixels) over which the per-pixel variance is averaged
+GN_SHRINK = 2.0  # channel correlations are shrunk by GN_SHRINK / (GN_SHRINK + pairs measured)
 GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
 # after burn-in, derivative images are rendered every GN_JACOBIAN_EVERY-th iteration only (the step uses
 # the window's mean Jacobian); the others render the two images alone, at 0.66-0.71x the cost
@@ -409,75 +428,187 @@ def _window_mean(derivs: list, w0: int):
     return np.mean(have, 0) if have else None
 
 
+def _window_noise(derivs: list, dnoise: list, w0: int):
+    """The half-differences matching :func:`_window_mean`'s derivative images."""
+    have = [n for d, n in zip(derivs[w0:], dnoise[w0:]) if d is not None]
+    if not have:
+        have = [n for d, n in zip(derivs, dnoise) if d is not None][-1:]
+    return have
+
+
 def _sigma_of(problem: _Problem):
     """theta -> (sigma_s, sigma_t) as one array, for the fitted ``problem.params``."""
     return lambda th: jnp.stack(from_theta(problem.params, th, problem.fixed[0], problem.fixed[1]))
 
 
 @eqx.filter_jit
-def _gn_renders(theta, problem: _Problem, key, proposal) -> GNRenders:
+def _gn_renders(theta, problem: _Problem, key, proposal, pixels, sharp=0.0) -> GNRenders:
     """Two renders with independent keys and their forward-mode Jacobians (one tangent
     per fitted coordinate of theta), the Jacobian images box-blurred: sigma is
-    global, so dI/dsigma is smooth and the blur removes most of its noise.  The two
-    renders are one program ``vmap``-ed over their keys (half the compile time of two)."""
+    global, so dI/dsigma is smooth and the blur removes most of its noise (over the
+    pixels that have paths).  ``pixels``: each path's pixel (:func:`render_allocated`);
+    ``sharp`` (traced, 0..1): the weight of the unblurred derivative (1 after
+    allocation: the paths then sit on the light and other edges, where the blur
+    would mix derivatives of very different pixels).
+    The two renders are one program ``vmap``-ed over their keys (half the compile
+    time of two)."""
     sigma_of = _sigma_of(problem)
     sigma = sigma_of(theta)
     dsig = jax.jacfwd(sigma_of)(theta)  # (2, p)
+    sc = problem.scene
+    has = (sample_counts(pixels, sc.width * sc.height) > 0).astype(sigma.dtype).reshape(sc.height, sc.width, 1)
 
     def linearise(k):
-        f = lambda s: _render_at(s, problem.scene, k, proposal)  # noqa: E731
+        f = lambda s: _render_at(s, sc, k, proposal, pixels)  # noqa: E731
         img, d = jax.vmap(lambda t: jax.jvp(f, (sigma,), (t,)), in_axes=1, out_axes=(None, 0))(dsig)
-        return img, jax.vmap(lambda x: _box_blur(x, JACOBIAN_BLUR))(d)
+        return img, jax.vmap(lambda x: sharp * x * has + (1 - sharp) * _box_blur_where(x, has, JACOBIAN_BLUR))(d)
 
     img, d = jax.vmap(linearise)(jax.random.split(key))
     return GNRenders(img[0], img[1], d[0], d[1], dsig)
 
 
 @eqx.filter_jit
-def _gn_images(theta, problem: _Problem, key, proposal) -> GNRenders:
+def _gn_images(theta, problem: _Problem, key, proposal, pixels) -> GNRenders:
     """:func:`_gn_renders` without the derivative images (``d_a = d_b = None``): the
     iterations after burn-in that reuse the window's mean Jacobian.  Same keys,
     so the images equal those of :func:`_gn_renders`."""
     sigma_of = _sigma_of(problem)
     sigma = sigma_of(theta)
-    img = jax.vmap(lambda k: _render_at(sigma, problem.scene, k, proposal))(jax.random.split(key))
+    img = jax.vmap(lambda k: _render_at(sigma, problem.scene, k, proposal, pixels))(jax.random.split(key))
     return GNRenders(img[0], img[1], None, None, jax.jacfwd(sigma_of)(theta))
 
 
-def _gn_step(r: GNRenders, target, weight, d_mean_sigma=None, limits=None):
+def uniform_pixels(n_pixels: int, spp: int) -> np.ndarray:
+    """The pixel table of an ordinary render: path ``p`` through pixel ``p mod n_pixels``."""
+    return (np.arange(n_pixels * spp) % n_pixels).astype(np.int32)
+
+
+ALLOCATION_CAP = 4  # a pixel gets at most this many times the uniform spp (see allocate_samples)
+ALLOCATION_ITERATIONS = 300
+ALLOCATION_SHARP = 1.0  # weight of the unblurred derivative images after allocation (see _gn_renders)
+
+
+def allocate_samples(info, n_paths: int, cap: float = ALLOCATION_CAP, mean_spp: Optional[float] = None):
+    """Paths per pixel that minimise the summed relative variance of the fitted coefficients.
+
+    ``info``: ``(n_pixels, p, p)``, the Fisher information one path through
+    each pixel gives about the (relative) coefficients, ``sum_c d_c d_c^T / v_c``
+    over the channels (``d``: derivative of the pixel's mean with respect to
+    the log coefficients, ``v``: one path's variance).  A weighted
+    least-squares fit with ``n_i`` paths in pixel ``i`` has information
+    ``M = sum_i n_i info_i``; this returns integer ``n_i`` summing to
+    ``n_paths`` that minimise ``trace(M^-1)`` (A-optimal design, by the
+    multiplicative algorithm), with at most ``cap * mean_spp`` per pixel
+    (default mean: ``n_paths / n_pixels``).  The cap keeps the fit from
+    resting on a few pixels whose information was estimated from noisy renders.
+    Pixels without information (masked) get none.  Uniform counts where
+    ``M`` is singular.
+    """
+    info = np.asarray(info, np.float64)
+    n = info.shape[0]
+    mean_spp = n_paths / n if mean_spp is None else mean_spp
+    useful = int(np.count_nonzero(np.einsum("iaa->i", info) > 0))
+    hi = max(cap * mean_spp / n_paths, 1.0 / max(useful, 1))  # cap as a fraction of all paths
+    w = np.full(n, 1.0 / n)
+    uniform = np.full(n, n_paths // n) + (np.arange(n) < n_paths % n)
+    if not np.all(np.isfinite(info)):
+        return uniform
+    for _ in range(ALLOCATION_ITERATIONS):
+        M = np.einsum("i,iab->ab", w, info)
+        try:
+            C = np.linalg.inv(M)
+        except np.linalg.LinAlgError:
+            return uniform
+        if not np.all(np.isfinite(C)):
+            return uniform
+        g = np.einsum("ab,ibc,ca->i", C, info, C)  # -d trace(M^-1) / d w_i
+        w = w * np.sqrt(np.maximum(g, 0.0))
+        if w.sum() <= 0:
+            return uniform
+        for _ in range(8):  # renormalise within the cap
+            w = np.minimum(w / w.sum(), hi)
+        w = w / w.sum()
+    x = w * n_paths
+    counts = np.floor(x).astype(np.int64)
+    rest = int(n_paths - counts.sum())
+    counts[np.argsort(counts - x)[:rest]] += 1  # largest remainders
+    return counts
+
+
+def _pixel_table(counts) -> np.ndarray:
+    """Paths per pixel -> each path's pixel (sorted)."""
+    return np.repeat(np.arange(len(counts)), counts).astype(np.int32)
+
+
+def whiten(L, x):
+    """``L @ x`` per pixel: ``L`` ``(h, w, 3, 3)``, ``x`` ``(..., h, w, 3)``."""
+    return np.einsum("hwab,...hwb->...hwa", L, x)
+
+
+GN_MIN_SHRINK = 0.25  # the noise correction of H removes at most this fraction ... (see _denoised)
+
+
+def _denoised(H, Hc):
+    """``Hc`` (an unbiased but noisy estimate of the noise-free ``J^T J``) kept within
+    ``[GN_MIN_SHRINK, 1] * H`` in every direction (``H``: the noise-inflated one),
+    by clipping the eigenvalues of ``H^-1/2 Hc H^-1/2``."""
+    e, V = np.linalg.eigh(H)
+    if not np.all(e > 0) or not np.all(np.isfinite(Hc)):
+        return H
+    S, Si = (V * np.sqrt(e)) @ V.T, (V / np.sqrt(e)) @ V.T
+    mu, Q = np.linalg.eigh(Si @ Hc @ Si)
+    return S @ (Q * np.clip(mu, GN_MIN_SHRINK, 1.0)) @ Q.T @ S
+
+
+def _gn_step(r: GNRenders, target, L, d_mean_sigma=None, limits=None, d_noise=None):
     """The Gauss-Newton step in theta (numpy, float64), scaled down (direction kept) to
     within ``limits`` per coordinate (default ``GN_MAX_STEP``; see :func:`_step_limits`).
 
+    ``L``: ``(h, w, 3, 3)`` per-pixel whitening (``L^T L`` = the inverse of the
+    covariance of a pixel's three channels: they share paths, so their noise
+    is correlated; see :func:`_whitening`).  Residuals and derivative images
+    are whitened per pixel (generalised least squares).
     Without ``d_mean_sigma``: ``g = (J_a^T r_b + J_b^T r_a) / 2`` pairs each
     residual with the other render's Jacobian (so ``E[g] = 0`` where the mean
     image equals the target) and ``H = (J_a^T J_a + J_b^T J_b) / 2``, which
-    the Jacobians' noise inflates (shorter steps).  With ``d_mean_sigma`` (the
-    mean derivative images in scene units over earlier iterations, independent
-    of these renders): ``J`` from it, ``g = J^T (r_a + r_b) / 2``,
-    ``H = J^T J``: nearly noise-free, so the step is a full Gauss-Newton step
-    and successive iterates are nearly independent.
-    Returns ``(step, loss)``.
+    the Jacobians' noise inflates (shorter steps), so ``H`` is replaced by
+    ``(J_a^T J_b + J_b^T J_a) / 2``, whose mean is the noise-free ``J^T J``
+    (kept within ``[GN_MIN_SHRINK, 1]`` of ``H``, :func:`_denoised`).  With
+    ``d_mean_sigma`` (the mean derivative images in scene units over earlier
+    iterations, independent of these renders): ``J`` from it,
+    ``g = J^T (r_a + r_b) / 2``, ``H = J^T J`` less the noise estimate from
+    ``d_noise`` (the half-differences of each pair of derivative images behind the mean,
+    scene units): a full Gauss-Newton step, and successive iterates are nearly
+    independent.
+    Returns ``(step, loss, half_diff)``: ``half_diff`` is half the difference
+    of the (unclipped) steps that render a and render b alone give; its square
+    is an unbiased estimate of the step's variance from the renders' noise.
     """
     f64 = lambda x: np.asarray(x, np.float64)  # noqa: E731
-    t, w = f64(target), f64(weight)
-    ra, rb = ((f64(r.image_a) - t) * w).ravel(), ((f64(r.image_b) - t) * w).ravel()
+    t, L = f64(target), f64(L)
+    ra, rb = whiten(L, f64(r.image_a) - t).ravel(), whiten(L, f64(r.image_b) - t).ravel()
     p = r.dsigma.shape[1]
     if d_mean_sigma is None:
-        Ja = (f64(r.d_a) * w).reshape(p, -1).T
-        Jb = (f64(r.d_b) * w).reshape(p, -1).T
-        g = 0.5 * (Ja.T @ rb + Jb.T @ ra)
-        H = 0.5 * (Ja.T @ Ja + Jb.T @ Jb)
+        Ja = whiten(L, f64(r.d_a)).reshape(p, -1).T
+        Jb = whiten(L, f64(r.d_b)).reshape(p, -1).T
+        ga, gb = Jb.T @ ra, Ja.T @ rb
+        H = _denoised(0.5 * (Ja.T @ Ja + Jb.T @ Jb), 0.5 * (Ja.T @ Jb + Jb.T @ Ja))
     else:
         cols = _fitted_rows(p, r)
-        J = (d_mean_sigma * w).reshape(p, -1).T @ f64(r.dsigma)[cols]  # scene units -> theta
-        g = J.T @ (0.5 * (ra + rb))
+        J = whiten(L, d_mean_sigma).reshape(p, -1).T @ f64(r.dsigma)[cols]  # scene units -> theta
+        ga, gb = J.T @ ra, J.T @ rb
         H = J.T @ J
-    step = -np.linalg.pinv(H) @ g
+        if d_noise:  # the mean's noise: sum_k delta_k delta_k^T / n^2
+            D = [whiten(L, dk).reshape(p, -1).T @ f64(r.dsigma)[cols] for dk in d_noise]
+            H = _denoised(H, H - sum(x.T @ x for x in D) / len(D) ** 2)
+    Hinv = np.linalg.pinv(H)
+    step = -Hinv @ (0.5 * (ga + gb))
+    half_diff = 0.5 * (Hinv @ (ga - gb))
     if not np.all(np.isfinite(step)):
         step = np.zeros(p)
     limits = np.full(p, GN_MAX_STEP) if limits is None else np.asarray(limits)
     step = step * min(1.0, float(np.min(limits / np.maximum(np.abs(step), 1e-30))))
-    return step, 0.25 * float(ra @ ra + rb @ rb)
+    return step, 0.25 * float(ra @ ra + rb @ rb), half_diff
 
 
 def _fitted_rows(p: int, r: GNRenders):
@@ -488,15 +619,64 @@ def _fitted_rows(p: int, r: GNRenders):
     return [int(np.argmax(ds))]
 
 
-def _d_sigma(r: GNRenders):
+def _d_sigma(r: GNRenders, half_difference: bool = False):
     """Mean derivative images of the two renders in scene units of the fitted coefficients
-    (None for renders without them)."""
+    (None for renders without them); with ``half_difference``, half their difference
+    (whose square estimates the mean's noise variance)."""
     if r.d_a is None:
         return None
     p = r.d_a.shape[0]
     ds = np.asarray(r.dsigma, np.float64)[_fitted_rows(p, r)]  # (p, p): d sigma_fitted / d theta
-    d = 0.5 * (np.asarray(r.d_a, np.float64) + np.asarray(r.d_b, np.float64))
+    da, db = np.asarray(r.d_a, np.float64), np.asarray(r.d_b, np.float64)
+    d = 0.5 * (da - db) if half_difference else 0.5 * (da + db)
     return np.einsum("jhwc,jk->khwc", d, np.linalg.inv(ds))
+
+
+def _covariance_per_path(cs_sum, cs_n, spp: int, floor: float):
+    """One path's 3x3 channel covariance per pixel, ``(h, w, 3, 3)``: the measured one
+    box-blurred over the pixels measured, plus ``spp * floor^2`` on the diagonal (as
+    if each pixel had ``spp`` paths and the sd floor of :func:`_weights`)."""
+    h, w = cs_sum.shape[:2]
+    n = _blur(cs_n.reshape(h, w, 1).astype(np.float64), GN_VARIANCE_BLUR)
+    c = (_blur(cs_sum.reshape(h, w, 9), GN_VARIANCE_BLUR) / np.where(n > 0, n, 1.0)).reshape(h, w, 3, 3)
+    # shrink the correlations toward 0 while few pairs are measured (a noisy 3x3 estimate
+    # has near-singular directions, which whitening would amplify)
+    lam = (GN_SHRINK / (GN_SHRINK + cs_n.reshape(h, w).astype(np.float64)))[..., None, None]
+    diag = np.eye(3) * np.einsum("hwcc->hwc", c)[..., None, :]
+    return (1 - lam) * c + lam * diag + spp * floor**2 * np.eye(3)
+
+
+def _whitening(cs_sum, cs_n, counts, mask, t_mean, spp: int):
+    """Per-pixel ``L`` with ``L^T L`` the inverse covariance of the pixel's mean over its
+    ``counts`` paths (sd floored at ``NOISE_FLOOR * t_mean`` per channel), times the
+    mask per channel; 0 without paths.  Before any measurement: the relative weights'
+    scale on the diagonal."""
+    h, w = counts.shape[:2]
+    if not cs_n.any():
+        return np.eye(3) * (mask / (t_mean * (1.0 + RELATIVE_FLOOR)))[..., None, :]
+    floor = NOISE_FLOOR * t_mean
+    c = _covariance_per_path(cs_sum, cs_n, spp, 0.0) / np.maximum(counts, 1.0)[..., None] + floor**2 * np.eye(3)
+    L = np.swapaxes(np.linalg.cholesky(np.linalg.inv(c)), -1, -2)  # L^T L = c^-1
+    return np.where(counts[..., None] > 0, L * mask[..., None, :], 0.0)
+
+
+def _diagonal_whitening(weight):
+    """Diagonal ``L`` from per-channel weights ``(h, w, 3)``."""
+    return np.eye(3) * np.asarray(weight, np.float64)[..., None, :]
+
+
+def _information(d_sigma, vals, params, cs_sum, cs_n, mask, t_mean, spp: int):
+    """Per-pixel information of one path about the relative coefficients (see
+    :func:`allocate_samples`), ``d^T C^-1 d`` with ``C`` one path's channel
+    covariance: ``(h * w, p, p)``."""
+    d = np.asarray(d_sigma, np.float64) * np.array([vals[p] for p in params])[:, None, None, None]
+    d = d * mask[None]
+    ci = np.linalg.inv(_covariance_per_path(cs_sum, cs_n, spp, NOISE_FLOOR * t_mean))
+    return np.einsum("ahwc,hwcd,bhwd->hwab", d, ci, d).reshape(-1, len(params), len(params))
+
+
+GN_BURN_Z = 2.0  # burn-in also ends once every coordinate's step is within this many of its noise sds
+# (measured from the two renders' separate steps, from the second iteration on)
 
 
 def _burned_in(steps: list) -> bool:
@@ -652,6 +832,7 @@ def fit(
     tol: float = 0.005,
     rtol: float = 1e-4,
     atol: float = 1e-8,
+    allocate: bool = False,
     callback: Optional[Callable[[dict], None]] = None,
 ) -> FitResult:
     """Fit the fog coefficients of ``scene`` so that its render matches ``target``.
@@ -671,6 +852,11 @@ def fit(
     fixed-key loss).  ``tol`` (``gn``): stop once the
     Monte Carlo error of the estimate is below ``tol`` relative for every
     coefficient (``max_steps`` bounds the iterations of every solver).
+    ``allocate`` (``gn``): after burn-in, spread each render's paths over the
+    pixels by how much they tell about the coefficients
+    (:func:`allocate_samples`, at most ``ALLOCATION_CAP`` times the spp in a
+    pixel; the same number of paths per render); every pixel stays unbiased,
+    pixels without paths drop out of the residual.
     ``callback(info)`` is called after every iteration with a dict of
     ``iteration``, ``solve``, ``loss``, ``values``, ``best_values``,
     ``best_loss`` (for ``gn``, ``best_values`` is the current estimate).
@@ -730,10 +916,14 @@ def fit(
         """Stochastic Gauss-Newton: fresh keys every iteration, weights from the measured
         per-pixel variance, and the estimate averaged over the iterates after burn-in."""
         y = np.asarray(theta0, np.float64)
-        weight = np.asarray(problem.weight, np.float64)
-        var_sum, n_var = np.zeros(tgt.shape), 0
+        L = _diagonal_whitening(problem.weight)
+        hw = scene.width * scene.height
+        counts = np.full((scene.height, scene.width, 1), float(scene.spp))  # paths per pixel
+        pixels = jnp.asarray(uniform_pixels(hw, scene.spp))
+        sharp = jnp.asarray(0.0, dtype)
+        cs_sum, cs_n = np.zeros(tgt.shape + (3,)), np.zeros(counts.shape)  # one path's channel covariance
         message = _result_message(optx.RESULTS.nonlinear_max_steps_reached)
-        steps_seen, after, images, derivs, se, start, w0 = [], [], [], [], None, None, 0
+        steps_seen, after, images, derivs, se, start, w0, noise, dnoise = [], [], [], [], None, None, 0, [], []
         est = {"sigma_s": ss0, "sigma_t": st0}
         fixed = (ss0, st0)
         logit = _logit_index(params)
@@ -742,28 +932,41 @@ def fit(
             # burn-in pairs each render's residual with the other's Jacobian; afterwards the step uses
             # the window's mean Jacobian, refreshed every GN_JACOBIAN_EVERY-th iteration
             j_mean = None if start is None else _window_mean(derivs, w0)
+            j_noise = None if j_mean is None else _window_noise(derivs, dnoise, w0)
             jac = j_mean is None or (i - start) % GN_JACOBIAN_EVERY == 0
-            rr = (gn_iter if jac else gn_images)(
-                jnp.asarray(y, dtype), problem, jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st, fog_len), dtype))
+            y_, key_, prop_ = jnp.asarray(y, dtype), jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st, fog_len), dtype)
+            rr = gn_iter(y_, problem, key_, prop_, pixels, sharp) if jac else gn_images(y_, problem, key_, prop_, pixels)
             d_now = _d_sigma(rr)
-            step, loss = _gn_step(rr, tgt, weight, j_mean, _step_limits(params, y))
+            step, loss, half_diff = _gn_step(rr, tgt, L, j_mean, _step_limits(params, y), j_noise)
+            if i >= 1:  # (the whitening is measured from iteration 1 on)
+                noise.append(half_diff**2)
+            # the step is within its noise: the iterate has reached the fixed point
+            quiet = len(noise) >= 2 and bool(np.all(np.abs(step) < GN_BURN_Z * np.sqrt(np.mean(noise, 0))))
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
-            var_sum += 0.5 * (ia - ib) ** 2  # unbiased per-pixel variance of one render
-            n_var += 1
-            # the next iteration's weights: 1 / (one render's sd), measured so far (independent of its keys)
-            var = _blur(var_sum / n_var, GN_VARIANCE_BLUR)
-            weight = _weights(np.sqrt(var), m, t_mean)
+            dab = ia - ib
+            cs_sum += 0.5 * dab[..., :, None] * dab[..., None, :] * counts[..., None]  # one path's covariance
+            cs_n += counts > 0
+            # the next iteration's whitening, from the noise measured so far (independent of its keys)
+            L = _whitening(cs_sum, cs_n, counts, m, t_mean, scene.spp)
             if start is not None:  # renders made at the previous (averaged-over) iterate
                 images.append(0.5 * (ia + ib))
                 derivs.append(d_now)
+                dnoise.append(_d_sigma(rr, half_difference=True))
             y = np.asarray(y, np.float64) + step
             if logit is not None:
                 y[logit] = np.clip(y[logit], -GN_LOGIT_BOUND, GN_LOGIT_BOUND)
             ss, st = _sigma_host(params, y, fixed)
             vals = {"sigma_s": ss, "sigma_t": st}
             steps_seen.append(step)
-            if start is None and (_burned_in(steps_seen) or i + 1 >= max_steps // 2):
+            if start is None and (quiet or _burned_in(steps_seen) or i + 1 >= max_steps // 2):
                 start = i + 1  # iterates from here on are averaged
+                if allocate and d_now is not None:  # ... and rendered with paths where they inform most
+                    info = _information(d_now, vals, params, cs_sum, cs_n, m, t_mean, scene.spp)
+                    c = allocate_samples(info, hw * scene.spp)
+                    counts = c.reshape(counts.shape).astype(np.float64)
+                    pixels = jnp.asarray(_pixel_table(c))
+                    sharp = jnp.asarray(ALLOCATION_SHARP, dtype)
+                    L = _whitening(cs_sum, cs_n, counts, m, t_mean, scene.spp)
             elif start is not None:
                 after.append([vals[p] for p in params])
             est = dict(vals)
@@ -791,7 +994,8 @@ def fit(
             mc_stderr=None if se is None else {p: float(e) for p, e in zip(params, se)},
             image=np.mean(images[w0:], 0) if len(images) - w0 >= 2 else None,
             d_sigma=_window_mean(derivs, w0) if len(images) - w0 >= 2 else None,
-            weight=np.asarray(weight, np.float64), averaged=len(after) - w0,
+            whitening=L, averaged=len(after) - w0,
+            pixels_sampled=float(((counts[..., 0] > 0) & (m.max(-1) > 0)).sum() / max((m.max(-1) > 0).sum(), 1)),
             # still trending at the end: the sign of the last step in log sigma_t (params' first
             # theta coordinate is log sigma_t or logit albedo; steps_seen holds theta steps)
             drifting=bool(_drifting(np.asarray(after[-2 * GN_MIN_AVERAGE:])) if len(after) >= GN_MIN_AVERAGE
@@ -882,14 +1086,14 @@ def fit(
 
     cols = [PARAMS.index(p) for p in params]
     if gn_out.get("image") is not None:  # the averaged image and derivative of the last solve
-        w = gn_out["weight"]
-        r = ((gn_out["image"] - tgt) * w).ravel()
-        J = (gn_out["d_sigma"] * w).reshape(len(params), -1).T
+        L = gn_out["whitening"]
+        r = whiten(L, gn_out["image"] - tgt).ravel()
+        J = whiten(L, gn_out["d_sigma"]).reshape(len(params), -1).T
     else:
         sigma = jnp.asarray([last_vals["sigma_s"], last_vals["sigma_t"]], dtype)
         r, J = covariance(sigma, problem, jax.random.split(last_key), jnp.asarray(last_prop, dtype))
         r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)[:, cols]
-    n = int(m.sum())
+    n = int(m.sum()) if gn_out.get("image") is None else int(np.count_nonzero(np.abs(gn_out["whitening"]).sum(-1)))
     dof = max(n - len(params), 1)
     s2 = float(r @ r) / dof
     JtJ = J.T @ J
@@ -950,6 +1154,7 @@ def fit(
         time_history=history["time"],
         interrupted=interrupted,
         warnings=warnings,
+        pixels_sampled=gn_out.get("pixels_sampled"),
     )
 
 

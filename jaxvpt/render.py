@@ -37,18 +37,27 @@ def _seeds(scene, key):
     return make_seeds(key, (steps + 1, n_dims(scene)))
 
 
-def chunk_size(scene) -> int:
+def n_paths(scene, pixels=None) -> int:
+    """Static: paths of one render (``H * W * spp``, or one per entry of ``pixels``)."""
+    return scene.width * scene.height * scene.spp if pixels is None else pixels.shape[0]
+
+
+def chunk_size(scene, pixels=None) -> int:
     """Paths per chunk: ``scene.chunk``, or the image's path count if smaller
     (a chunk traces all its lanes, so a small image must not pay for a big chunk)."""
-    return min(scene.chunk, scene.width * scene.height * scene.spp)
+    return min(scene.chunk, n_paths(scene, pixels))
 
 
-def _chunk_paths(scene, seeds, start):
-    """Path counters, validity, pixels and camera rays of the chunk starting at path ``start``."""
+def _chunk_paths(scene, seeds, start, pixels=None):
+    """Path counters, validity, pixels and camera rays of the chunk starting at path ``start``
+    (path ``p`` goes through pixel ``p mod H*W``, or ``pixels[p]``)."""
     hw = scene.width * scene.height
-    p = (start + jnp.arange(chunk_size(scene), dtype=jnp.uint32)).astype(jnp.uint32)
-    valid = p < hw * scene.spp
-    pixel = (p % hw).astype(jnp.int32)
+    p = (start + jnp.arange(chunk_size(scene, pixels), dtype=jnp.uint32)).astype(jnp.uint32)
+    valid = p < n_paths(scene, pixels)
+    if pixels is None:
+        pixel = (p % hw).astype(jnp.int32)
+    else:
+        pixel = pixels[jnp.minimum(p, n_paths(scene, pixels) - 1).astype(jnp.int32)].astype(jnp.int32)
     if stratified(scene):
         u = stratified_uniforms(seeds[0, :2], p, hw, scene.spp).astype(scene.camera.eye.dtype)
     else:
@@ -57,10 +66,10 @@ def _chunk_paths(scene, seeds, start):
     return p, valid, pixel, o, d
 
 
-def chunk_sums(scene, seeds, start) -> tuple[Float[Array, "p 3"], Float[Array, "p 3"]]:
+def chunk_sums(scene, seeds, start, pixels=None) -> tuple[Float[Array, "p 3"], Float[Array, "p 3"]]:
     """Sum and sum of squares per pixel of the paths ``start .. start+chunk-1``."""
     hw = scene.width * scene.height
-    p, valid, pixel, o, d = _chunk_paths(scene, seeds, start)
+    p, valid, pixel, o, d = _chunk_paths(scene, seeds, start, pixels)
     radiance = trace(scene, o, d, seeds[1:], p)
     radiance = jnp.where(valid[:, None], radiance.stack(axis=-1), 0.0)
     s = jax.ops.segment_sum(radiance, pixel, num_segments=hw)
@@ -68,24 +77,24 @@ def chunk_sums(scene, seeds, start) -> tuple[Float[Array, "p 3"], Float[Array, "
     return s, s2
 
 
-def n_chunks(scene) -> int:
-    return -(-scene.width * scene.height * scene.spp // chunk_size(scene))
+def n_chunks(scene, pixels=None) -> int:
+    return -(-n_paths(scene, pixels) // chunk_size(scene, pixels))
 
 
-def _sums(scene, key):
+def _sums(scene, key, pixels=None):
     seeds = _seeds(scene, key)
     hw = scene.width * scene.height
     dtype = scene.camera.eye.dtype
 
     def body(i, acc):
-        s, s2 = chunk_sums(scene, seeds, (i * chunk_size(scene)).astype(jnp.uint32))
+        s, s2 = chunk_sums(scene, seeds, (i * chunk_size(scene, pixels)).astype(jnp.uint32), pixels)
         return acc[0] + s, acc[1] + s2
 
     if scene.checkpoint:  # reverse mode stores only the running sums between chunks
         body = jax.checkpoint(body)
 
     zero = jnp.zeros((hw, 3), dtype)
-    return jax.lax.fori_loop(0, n_chunks(scene), body, (zero, zero))
+    return jax.lax.fori_loop(0, n_chunks(scene, pixels), body, (zero, zero))
 
 
 def _finish(scene, s, s2) -> RenderStats:
@@ -117,6 +126,36 @@ def render(scene, *, key: jax.Array, spp: Optional[int] = None, max_depth: Optio
     chunk instead of storing them (memory independent of spp and depth).
     """
     return _render_stats(_configure(scene, spp, max_depth, estimator, checkpoint), key).mean
+
+
+def sample_counts(pixels, n_pixels: int):
+    """Paths per pixel of a ``pixels`` table (see :func:`render_allocated`), ``(n_pixels,)``."""
+    return jax.ops.segment_sum(jnp.ones(pixels.shape, jnp.int32), pixels, num_segments=n_pixels)
+
+
+def render_allocated(scene, *, key: jax.Array, pixels) -> Float[Array, "h w 3"]:
+    """Render with a chosen number of paths per pixel: path ``p`` goes through
+    pixel ``pixels[p]`` (flat index ``row * width + col``; int32, any length).
+
+    Each pixel is the mean of its own paths, so it is unbiased whatever the
+    counts; pixels without paths are 0.  ``scene.spp`` is ignored and the
+    sampler is always independent (stratification needs equal counts).  The
+    table is a traced value: changing it does not recompile.  The table
+    ``arange(H*W*spp) % (H*W)`` gives exactly :func:`render`'s image.  The
+    gn fit uses this to spend its paths where the image says most about the
+    coefficients (:func:`jaxvpt.fit.allocate_samples`).
+    """
+    if scene.sampler != "independent":
+        scene = scene.replace(sampler="independent")
+    return _render_allocated(scene, key, jnp.asarray(pixels, jnp.int32))
+
+
+@eqx.filter_jit
+def _render_allocated(scene, key, pixels):
+    hw = scene.width * scene.height
+    s, _ = _sums(scene, key, pixels)
+    n = sample_counts(pixels, hw).astype(s.dtype)
+    return (s / jnp.maximum(n, 1.0)[:, None]).reshape(scene.height, scene.width, 3)
 
 
 def render_stats(scene, *, key, spp=None, max_depth=None, estimator=None, checkpoint=None) -> RenderStats:

@@ -1,0 +1,122 @@
+"""Chosen paths per pixel (render_allocated) and gn's design and whitening helpers."""
+
+import importlib
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvpt
+from helpers import load
+from jaxvpt.render import render_allocated
+
+F = importlib.import_module("jaxvpt.fit")
+SIZE, SPP = 16, 8
+
+
+@pytest.fixture(scope="module")
+def scene():
+    return load("cornell_fog", width=SIZE, height=SIZE, spp=SPP, max_depth=6, thin_depth=2)
+
+
+def _counts(seed, n_pixels, n_paths):
+    """Uneven paths per pixel: half the pixels get none, the others 4 or more, summing to n_paths."""
+    rng = np.random.default_rng(seed)
+    on = rng.permutation(n_pixels)[: n_pixels // 2]
+    c = np.zeros(n_pixels, np.int64)
+    c[on] = 4
+    extra = rng.multinomial(n_paths - c.sum(), rng.dirichlet(np.ones(on.size)))
+    c[on] += extra
+    return c
+
+
+def test_uniform_table_reproduces_render(scene):
+    """The ordinary render's table gives exactly render()'s image (same paths, same numbers)."""
+    table = F.uniform_pixels(SIZE * SIZE, SPP)
+    a = np.asarray(render_allocated(scene, key=jax.random.key(3), pixels=table))
+    b = np.asarray(jaxvpt.render(scene, key=jax.random.key(3)))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_allocated_render_is_unbiased_per_pixel(scene):
+    """Uneven counts (thinning on, so groups of four lanes share a pixel): every pixel with
+    paths agrees with the ordinary render's mean (z-scores over independent renders), and
+    pixels without paths are 0."""
+    n = SIZE * SIZE
+    c = _counts(0, n, n * SPP)
+    table = jnp.asarray(F._pixel_table(c))
+    k = 48
+    a = np.array([np.asarray(render_allocated(scene, key=jax.random.key(100 + i), pixels=table)) for i in range(k)])
+    b = np.array([np.asarray(jaxvpt.render(scene, key=jax.random.key(900 + i), spp=4 * SPP)) for i in range(k)])
+    has = c.reshape(SIZE, SIZE) > 0
+    assert np.all(a[:, ~has] == 0)
+    a, b = a[:, has].sum(-1), b[:, has].sum(-1)  # per pixel (its channels share paths)
+    se = np.sqrt(a.var(0, ddof=1) / k + b.var(0, ddof=1) / k)
+    ok = se > 0
+    z = (a.mean(0) - b.mean(0))[ok] / se[ok]
+    # (the mean of per-pixel z is not tested: with skewed radiance, a pixel's mean and its
+    # variance estimate correlate, which biases z at this k)
+    assert np.mean(z**2) < 1.5 and np.mean(np.abs(z) > 3.5) < 0.03, (np.mean(z**2), np.abs(z).max())
+    # the image's total over the sampled pixels, whose z-score is not dominated by any pixel
+    ta, tb = a.sum(1), b.sum(1)
+    zt = (ta.mean() - tb.mean()) / np.sqrt(ta.var(ddof=1) / k + tb.var(ddof=1) / k)
+    assert abs(zt) < 4, zt
+
+
+def test_allocate_samples_meets_budget_and_cap():
+    rng = np.random.default_rng(1)
+    n, spp = 400, 16
+    d = rng.normal(size=(n, 3, 2)) * rng.gamma(0.5, size=(n, 1, 1))
+    info = np.einsum("ica,icb->iab", d, d)
+    info[:50] = 0  # masked pixels
+    c = F.allocate_samples(info, n * spp, cap=4)
+    assert c.sum() == n * spp and c.min() >= 0
+    assert np.all(c[:50] == 0)
+    assert c.max() <= 4 * spp + 1
+    trace = lambda w: np.trace(np.linalg.inv(np.einsum("i,iab->ab", w, info)))  # noqa: E731
+    assert trace(c) < trace(np.full(n, spp))  # the design beats uniform on its own criterion
+
+
+def test_allocate_samples_one_parameter_fills_the_best_pixels():
+    """One coefficient: the most informative pixels get the cap, the rest what is left."""
+    info = np.ones((10, 1, 1))
+    info[[2, 7], 0, 0] = 4.0
+    c = F.allocate_samples(info, 100, cap=2)
+    assert c[2] == c[7] == 20 and c.sum() == 100
+
+
+def test_allocate_samples_falls_back_to_uniform_without_information():
+    c = F.allocate_samples(np.zeros((8, 2, 2)), 64)
+    np.testing.assert_array_equal(c, np.full(8, 8))
+
+
+def test_denoised_stays_between_a_quarter_and_all_of_h():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        a = rng.normal(size=(2, 2))
+        H = a @ a.T + 0.1 * np.eye(2)
+        Hc = H - rng.normal(size=(2, 2)) @ rng.normal(size=(2, 2)).T * rng.uniform(0, 3)
+        D = F._denoised(H, 0.5 * (Hc + Hc.T))
+        mu = np.linalg.eigvalsh(np.linalg.solve(np.linalg.cholesky(H), np.linalg.solve(np.linalg.cholesky(H), D).T))
+        assert np.all(mu >= F.GN_MIN_SHRINK - 1e-9) and np.all(mu <= 1 + 1e-9)
+    np.testing.assert_allclose(F._denoised(H, H), H)
+
+
+def test_whitening_inverts_the_channel_covariance():
+    """With many measured pairs, L^T L is the inverse covariance of a pixel's mean (the
+    measured per-path covariance over its paths, plus the floor), and masked channels drop."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(4, 4, 3, 3))
+    C = np.einsum("hwab,hwcb->hwac", a, a) + 0.1 * np.eye(3)  # one path's covariance, per pixel
+    C[:] = C[0, 0]  # constant, so the box blur leaves it alone
+    n_pairs = 1e6
+    counts = np.full((4, 4, 1), 8.0)
+    mask = np.ones((4, 4, 3))
+    mask[0, 0, 1] = 0
+    L = F._whitening(C * n_pairs, np.full((4, 4, 1), n_pairs), counts, mask, t_mean=1.0, spp=8)
+    want = np.linalg.inv(C[1, 1] / 8 + (F.NOISE_FLOOR**2) * np.eye(3))
+    np.testing.assert_allclose(L[1, 1].T @ L[1, 1], want, rtol=1e-4)
+    assert np.all(L[0, 0][:, 1] == 0)
+    counts[2, 2] = 0
+    assert np.all(F._whitening(C * n_pairs, np.full((4, 4, 1), n_pairs), counts, mask, 1.0, 8)[2, 2] == 0)

@@ -525,14 +525,26 @@ def allocate_samples(info, n_paths: int, cap: float = ALLOCATION_CAP, mean_spp: 
         w = w * np.sqrt(np.maximum(g, 0.0))
         if w.sum() <= 0:
             return uniform
-        for _ in range(8):  # renormalise within the cap
-            w = np.minimum(w / w.sum(), hi)
-        w = w / w.sum()
+        w = _capped_normalise(w, hi)
     x = w * n_paths
     counts = np.floor(x).astype(np.int64)
     rest = int(n_paths - counts.sum())
     counts[np.argsort(counts - x)[:rest]] += 1  # largest remainders
     return counts
+
+
+def _capped_normalise(w, hi: float):
+    """``min(scale * w, hi)`` with ``scale`` chosen so that it sums to 1 (needs
+    ``hi * count(w > 0) >= 1``)."""
+    capped = np.zeros(w.shape, bool)
+    for _ in range(w.size):
+        rest = w[~capped].sum()
+        scale = (1.0 - hi * capped.sum()) / rest if rest > 0 else 0.0
+        new = capped | (w * scale > hi)
+        if (new == capped).all():
+            break
+        capped = new
+    return np.where(capped, hi, w * scale)
 
 
 def _pixel_table(counts) -> np.ndarray:

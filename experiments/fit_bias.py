@@ -37,7 +37,6 @@ def main(argv=None):
     p.add_argument("--target-spp", type=int, default=16384)
     p.add_argument("--keys", type=int, default=8)
     p.add_argument("--max-steps", type=int, default=64)
-    p.add_argument("--allocate", action="store_true", help="gn's allocate=True (paths by information)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     scene = jaxvpt.load_scene(HERE.parent / "scenes" / f"{a.scene}.toml", width=a.size, height=a.size,
@@ -47,7 +46,7 @@ def main(argv=None):
     rows = []
     for k in range(a.keys):
         r = jaxvpt.fit(scene, target, init=truth, spp=a.spp, max_depth=a.max_depth, max_steps=a.max_steps,
-                       tol=0.0, key=jax.random.key(100 + k), allocate=a.allocate)
+                       tol=0.0, key=jax.random.key(100 + k))
         row = {q: dict(err=r.values[q] / truth[q] - 1, mc=r.mc_stderr[q] / truth[q], gn=r.stderr[q] / truth[q])
                for q in r.params}
         rows.append(row)

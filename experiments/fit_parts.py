@@ -62,9 +62,8 @@ def main():
     sc, theta, problem = setup(a, "cornell_fog", thin_depth=F.FIT_DEFAULTS["thin_depth"])
     ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
     proposal = jnp.asarray(F._proposal(st, F.camera_fog_length(sc)), jnp.float32)
-    pix = jnp.asarray(F.uniform_pixels(a.size * a.size, a.spp))
-    full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal, pix))
-    images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal, pix))
+    full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal))
+    images = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal))
     rows = [("gn iteration: two renders with derivative images", full, 1.0),
             ("gn iteration: two renders, images only", images, images / full)]
     # the presearch: two renders of the 16x16 block-mean problem per grid point (as fit() does)
@@ -138,8 +137,7 @@ def compare(a):
 def information(sc, problem, theta, proposal, n):
     """Relative spread (sigma_s, sigma_t) of the one-render Gauss-Newton estimate at the truth."""
     ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
-    pix = jnp.asarray(F.uniform_pixels(sc.width * sc.height, sc.spp))
-    d = np.mean([F._d_sigma(F._gn_renders(theta, problem, jax.random.key(900 + i), proposal, pix)) for i in range(8)], 0)
+    d = np.mean([F._d_sigma(F._gn_renders(theta, problem, jax.random.key(900 + i), proposal)) for i in range(8)], 0)
     scene = F._with_sigma(sc, jnp.float32(ss), jnp.float32(st), proposal)
     img = lambda k: np.asarray(jaxvpt.render(scene, key=jax.random.key(k)), np.float64)  # noqa: E731
     # gn's whitening: each pixel's 3x3 channel covariance from 8 other render pairs (per path, blurred)

@@ -5,7 +5,7 @@ modules are ``importlib.import_module("jaxvpt.render")`` / ``("jaxvpt.fit")``.
 """
 
 from .fit import FitError, FitResult, fit
-from .render import RenderStats, render, render_progressive, render_stats
+from .render import RenderStats, render, render_allocated, render_progressive, render_stats
 from .scene import Scene, SceneError, load_scene, scene_from_dict
 
 __all__ = [
@@ -17,6 +17,7 @@ __all__ = [
     "SceneError",
     "load_scene",
     "render",
+    "render_allocated",
     "render_progressive",
     "render_stats",
     "scene_from_dict",

@@ -48,7 +48,7 @@ import numpy as np
 import optimistix as optx
 
 from . import camera as camera_mod, geometry, medium as medium_mod
-from .render import render, render_allocated, sample_counts
+from .render import render
 
 PARAMS = ("sigma_s", "sigma_t")
 SOLVERS = ("lm", "gn", "bfgs", "adam")
@@ -87,8 +87,6 @@ class FitResult:
     ``value_history``: the iterates; ``estimate_history``: the estimate
     after each iteration (gn: the running average after burn-in);
     ``time_history``: seconds since the fit started (compilation included).
-    ``pixels_sampled`` (gn): the fraction of the unmasked pixels that the
-    last solve's renders sent paths through (1 without ``allocate``).
     """
 
     params: tuple
@@ -113,7 +111,6 @@ class FitResult:
     time_history: list = dataclasses.field(default_factory=list)
     interrupted: bool = False
     warnings: list = dataclasses.field(default_factory=list)
-    pixels_sampled: Optional[float] = None  # gn: fraction of the (unmasked) pixels with paths after burn-in
 
     @property
     def success(self) -> bool:
@@ -257,9 +254,8 @@ class _Problem(eqx.Module):
     params: tuple = eqx.field(static=True)
 
 
-def _render_at(sigma, scene, key, proposal, pixels=None):
-    s = _with_sigma(scene, sigma[0], sigma[1], proposal)
-    return render(s, key=key) if pixels is None else render_allocated(s, key=key, pixels=pixels)
+def _render_at(sigma, scene, key, proposal):
+    return render(_with_sigma(scene, sigma[0], sigma[1], proposal), key=key)
 
 
 @jax.custom_jvp
@@ -289,20 +285,6 @@ def _box_blur(img, r: int):
         return jax.lax.reduce_window(x, 0.0, jax.lax.add, win, (1, 1, 1), "SAME")
 
     return box(img) / box(ones)
-
-
-def _box_blur_where(img, has, r: int):
-    """Box filter of radius r over the pixels where ``has`` (``(h, w, 1)``, 0/1) only
-    (0 where a window holds none): derivative images of an allocated render."""
-    if r <= 0:
-        return img * has
-    win = (2 * r + 1, 2 * r + 1, 1)
-
-    def box(x):
-        return jax.lax.reduce_window(x, 0.0, jax.lax.add, win, (1, 1, 1), "SAME")
-
-    n = box(has)
-    return box(img * has) / jnp.where(n > 0, n, 1.0)
 
 
 @_image.defjvp
@@ -442,114 +424,33 @@ def _sigma_of(problem: _Problem):
 
 
 @eqx.filter_jit
-def _gn_renders(theta, problem: _Problem, key, proposal, pixels, sharp=0.0) -> GNRenders:
+def _gn_renders(theta, problem: _Problem, key, proposal) -> GNRenders:
     """Two renders with independent keys and their forward-mode Jacobians (one tangent
     per fitted coordinate of theta), the Jacobian images box-blurred: sigma is
-    global, so dI/dsigma is smooth and the blur removes most of its noise (over the
-    pixels that have paths).  ``pixels``: each path's pixel (:func:`render_allocated`);
-    ``sharp`` (traced, 0..1): the weight of the unblurred derivative (1 after
-    allocation: the paths then sit on the light and other edges, where the blur
-    would mix derivatives of very different pixels).
-    The two renders are one program ``vmap``-ed over their keys (half the compile
-    time of two)."""
+    global, so dI/dsigma is smooth and the blur removes most of its noise.  The two
+    renders are one program ``vmap``-ed over their keys (half the compile time of two)."""
     sigma_of = _sigma_of(problem)
     sigma = sigma_of(theta)
     dsig = jax.jacfwd(sigma_of)(theta)  # (2, p)
-    sc = problem.scene
-    has = (sample_counts(pixels, sc.width * sc.height) > 0).astype(sigma.dtype).reshape(sc.height, sc.width, 1)
 
     def linearise(k):
-        f = lambda s: _render_at(s, sc, k, proposal, pixels)  # noqa: E731
+        f = lambda s: _render_at(s, problem.scene, k, proposal)  # noqa: E731
         img, d = jax.vmap(lambda t: jax.jvp(f, (sigma,), (t,)), in_axes=1, out_axes=(None, 0))(dsig)
-        return img, jax.vmap(lambda x: sharp * x * has + (1 - sharp) * _box_blur_where(x, has, JACOBIAN_BLUR))(d)
+        return img, jax.vmap(lambda x: _box_blur(x, JACOBIAN_BLUR))(d)
 
     img, d = jax.vmap(linearise)(jax.random.split(key))
     return GNRenders(img[0], img[1], d[0], d[1], dsig)
 
 
 @eqx.filter_jit
-def _gn_images(theta, problem: _Problem, key, proposal, pixels) -> GNRenders:
+def _gn_images(theta, problem: _Problem, key, proposal) -> GNRenders:
     """:func:`_gn_renders` without the derivative images (``d_a = d_b = None``): the
     iterations after burn-in that reuse the window's mean Jacobian.  Same keys,
     so the images equal those of :func:`_gn_renders`."""
     sigma_of = _sigma_of(problem)
     sigma = sigma_of(theta)
-    img = jax.vmap(lambda k: _render_at(sigma, problem.scene, k, proposal, pixels))(jax.random.split(key))
+    img = jax.vmap(lambda k: _render_at(sigma, problem.scene, k, proposal))(jax.random.split(key))
     return GNRenders(img[0], img[1], None, None, jax.jacfwd(sigma_of)(theta))
-
-
-def uniform_pixels(n_pixels: int, spp: int) -> np.ndarray:
-    """The pixel table of an ordinary render: path ``p`` through pixel ``p mod n_pixels``."""
-    return (np.arange(n_pixels * spp) % n_pixels).astype(np.int32)
-
-
-ALLOCATION_CAP = 4  # a pixel gets at most this many times the uniform spp (see allocate_samples)
-ALLOCATION_ITERATIONS = 300
-ALLOCATION_SHARP = 1.0  # weight of the unblurred derivative images after allocation (see _gn_renders)
-
-
-def allocate_samples(info, n_paths: int, cap: float = ALLOCATION_CAP, mean_spp: Optional[float] = None):
-    """Paths per pixel that minimise the summed relative variance of the fitted coefficients.
-
-    ``info``: ``(n_pixels, p, p)``, the Fisher information one path through
-    each pixel gives about the (relative) coefficients, ``sum_c d_c d_c^T / v_c``
-    over the channels (``d``: derivative of the pixel's mean with respect to
-    the log coefficients, ``v``: one path's variance).  A weighted
-    least-squares fit with ``n_i`` paths in pixel ``i`` has information
-    ``M = sum_i n_i info_i``; this returns integer ``n_i`` summing to
-    ``n_paths`` that minimise ``trace(M^-1)`` (A-optimal design, by the
-    multiplicative algorithm), with at most ``cap * mean_spp`` per pixel
-    (default mean: ``n_paths / n_pixels``).  The cap keeps the fit from
-    resting on a few pixels whose information was estimated from noisy renders.
-    Pixels without information (masked) get none.  Uniform counts where
-    ``M`` is singular.
-    """
-    info = np.asarray(info, np.float64)
-    n = info.shape[0]
-    mean_spp = n_paths / n if mean_spp is None else mean_spp
-    useful = int(np.count_nonzero(np.einsum("iaa->i", info) > 0))
-    hi = max(cap * mean_spp / n_paths, 1.0 / max(useful, 1))  # cap as a fraction of all paths
-    w = np.full(n, 1.0 / n)
-    uniform = np.full(n, n_paths // n) + (np.arange(n) < n_paths % n)
-    if not np.all(np.isfinite(info)):
-        return uniform
-    for _ in range(ALLOCATION_ITERATIONS):
-        M = np.einsum("i,iab->ab", w, info)
-        try:
-            C = np.linalg.inv(M)
-        except np.linalg.LinAlgError:
-            return uniform
-        if not np.all(np.isfinite(C)):
-            return uniform
-        g = np.einsum("ab,ibc,ca->i", C, info, C)  # -d trace(M^-1) / d w_i
-        w = w * np.sqrt(np.maximum(g, 0.0))
-        if w.sum() <= 0:
-            return uniform
-        w = _capped_normalise(w, hi)
-    x = w * n_paths
-    counts = np.floor(x).astype(np.int64)
-    rest = int(n_paths - counts.sum())
-    counts[np.argsort(counts - x)[:rest]] += 1  # largest remainders
-    return counts
-
-
-def _capped_normalise(w, hi: float):
-    """``min(scale * w, hi)`` with ``scale`` chosen so that it sums to 1 (needs
-    ``hi * count(w > 0) >= 1``)."""
-    capped = np.zeros(w.shape, bool)
-    for _ in range(w.size):
-        rest = w[~capped].sum()
-        scale = (1.0 - hi * capped.sum()) / rest if rest > 0 else 0.0
-        new = capped | (w * scale > hi)
-        if (new == capped).all():
-            break
-        capped = new
-    return np.where(capped, hi, w * scale)
-
-
-def _pixel_table(counts) -> np.ndarray:
-    """Paths per pixel -> each path's pixel (sorted)."""
-    return np.repeat(np.arange(len(counts)), counts).astype(np.int32)
 
 
 def whiten(L, x):
@@ -675,16 +576,6 @@ def _whitening(cs_sum, cs_n, counts, mask, t_mean, spp: int):
 def _diagonal_whitening(weight):
     """Diagonal ``L`` from per-channel weights ``(h, w, 3)``."""
     return np.eye(3) * np.asarray(weight, np.float64)[..., None, :]
-
-
-def _information(d_sigma, vals, params, cs_sum, cs_n, mask, t_mean, spp: int):
-    """Per-pixel information of one path about the relative coefficients (see
-    :func:`allocate_samples`), ``d^T C^-1 d`` with ``C`` one path's channel
-    covariance: ``(h * w, p, p)``."""
-    d = np.asarray(d_sigma, np.float64) * np.array([vals[p] for p in params])[:, None, None, None]
-    d = d * mask[None]
-    ci = np.linalg.inv(_covariance_per_path(cs_sum, cs_n, spp, NOISE_FLOOR * t_mean))
-    return np.einsum("ahwc,hwcd,bhwd->hwab", d, ci, d).reshape(-1, len(params), len(params))
 
 
 GN_BURN_Z = 2.0  # burn-in also ends once every coordinate's step is within this many of its noise sds
@@ -844,7 +735,6 @@ def fit(
     tol: float = 0.005,
     rtol: float = 1e-4,
     atol: float = 1e-8,
-    allocate: bool = False,
     callback: Optional[Callable[[dict], None]] = None,
 ) -> FitResult:
     """Fit the fog coefficients of ``scene`` so that its render matches ``target``.
@@ -864,11 +754,6 @@ def fit(
     fixed-key loss).  ``tol`` (``gn``): stop once the
     Monte Carlo error of the estimate is below ``tol`` relative for every
     coefficient (``max_steps`` bounds the iterations of every solver).
-    ``allocate`` (``gn``): after burn-in, spread each render's paths over the
-    pixels by how much they tell about the coefficients
-    (:func:`allocate_samples`, at most ``ALLOCATION_CAP`` times the spp in a
-    pixel; the same number of paths per render); every pixel stays unbiased,
-    pixels without paths drop out of the residual.
     ``callback(info)`` is called after every iteration with a dict of
     ``iteration``, ``solve``, ``loss``, ``values``, ``best_values``,
     ``best_loss`` (for ``gn``, ``best_values`` is the current estimate).
@@ -929,10 +814,7 @@ def fit(
         per-pixel variance, and the estimate averaged over the iterates after burn-in."""
         y = np.asarray(theta0, np.float64)
         L = _diagonal_whitening(problem.weight)
-        hw = scene.width * scene.height
         counts = np.full((scene.height, scene.width, 1), float(scene.spp))  # paths per pixel
-        pixels = jnp.asarray(uniform_pixels(hw, scene.spp))
-        sharp = jnp.asarray(0.0, dtype)
         cs_sum, cs_n = np.zeros(tgt.shape + (3,)), np.zeros(counts.shape)  # one path's channel covariance
         message = _result_message(optx.RESULTS.nonlinear_max_steps_reached)
         steps_seen, after, images, derivs, se, start, w0, noise, dnoise = [], [], [], [], None, None, 0, [], []
@@ -947,7 +829,7 @@ def fit(
             j_noise = None if j_mean is None else _window_noise(derivs, dnoise, w0)
             jac = j_mean is None or (i - start) % GN_JACOBIAN_EVERY == 0
             y_, key_, prop_ = jnp.asarray(y, dtype), jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st, fog_len), dtype)
-            rr = gn_iter(y_, problem, key_, prop_, pixels, sharp) if jac else gn_images(y_, problem, key_, prop_, pixels)
+            rr = (gn_iter if jac else gn_images)(y_, problem, key_, prop_)
             d_now = _d_sigma(rr)
             step, loss, half_diff = _gn_step(rr, tgt, L, j_mean, _step_limits(params, y), j_noise)
             if i >= 1:  # (the whitening is measured from iteration 1 on)
@@ -972,13 +854,6 @@ def fit(
             steps_seen.append(step)
             if start is None and (quiet or _burned_in(steps_seen) or i + 1 >= max_steps // 2):
                 start = i + 1  # iterates from here on are averaged
-                if allocate and d_now is not None:  # ... and rendered with paths where they inform most
-                    info = _information(d_now, vals, params, cs_sum, cs_n, m, t_mean, scene.spp)
-                    c = allocate_samples(info, hw * scene.spp)
-                    counts = c.reshape(counts.shape).astype(np.float64)
-                    pixels = jnp.asarray(_pixel_table(c))
-                    sharp = jnp.asarray(ALLOCATION_SHARP, dtype)
-                    L = _whitening(cs_sum, cs_n, counts, m, t_mean, scene.spp)
             elif start is not None:
                 after.append([vals[p] for p in params])
             est = dict(vals)
@@ -1007,7 +882,6 @@ def fit(
             image=np.mean(images[w0:], 0) if len(images) - w0 >= 2 else None,
             d_sigma=_window_mean(derivs, w0) if len(images) - w0 >= 2 else None,
             whitening=L, averaged=len(after) - w0,
-            pixels_sampled=float(((counts[..., 0] > 0) & (m.max(-1) > 0)).sum() / max((m.max(-1) > 0).sum(), 1)),
             # still trending at the end: the sign of the last step in log sigma_t (params' first
             # theta coordinate is log sigma_t or logit albedo; steps_seen holds theta steps)
             drifting=bool(_drifting(np.asarray(after[-2 * GN_MIN_AVERAGE:])) if len(after) >= GN_MIN_AVERAGE
@@ -1166,7 +1040,6 @@ def fit(
         time_history=history["time"],
         interrupted=interrupted,
         warnings=warnings,
-        pixels_sampled=gn_out.get("pixels_sampled"),
     )
 
 

@@ -141,9 +141,9 @@ def render_allocated(scene, *, key: jax.Array, pixels) -> Float[Array, "h w 3"]:
     counts; pixels without paths are 0.  ``scene.spp`` is ignored and the
     sampler is always independent (stratification needs equal counts).  The
     table is a traced value: changing it does not recompile.  The table
-    ``arange(H*W*spp) % (H*W)`` gives exactly :func:`render`'s image.  The
-    gn fit uses this to spend its paths where the image says most about the
-    coefficients (:func:`jaxvpt.fit.allocate_samples`).
+    ``arange(H*W*spp) % (H*W)`` gives exactly :func:`render`'s image.  For
+    adaptive-sampling experiments (e.g. spending a fit's paths where the image
+    says most about the coefficients); the fit itself does not use it yet.
     """
     if scene.sampler != "independent":
         scene = scene.replace(sampler="independent")

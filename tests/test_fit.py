@@ -235,13 +235,3 @@ def test_window_mean_skips_iterations_without_derivatives():
     assert np.allclose(F._window_mean([a, None, b, None, c], 2), 3.0)
     assert np.allclose(F._window_mean([a, None, b, None, None], 3), 2.0)  # none in the window: the latest
 
-
-def test_allocated_fit_uses_fewer_pixels_and_recovers(scene, target):
-    """``allocate=True``: after burn-in the paths go to part of the image only, and the
-    truth stays within 4 combined errors."""
-    r = F.fit(scene, target, init={"sigma_s": 4e-3, "sigma_t": 5e-3}, spp=16, max_depth=DEPTH,
-              key=jax.random.key(5), max_steps=32, allocate=True)
-    assert 0 < r.pixels_sampled < 1
-    for p in F.PARAMS:
-        err = math.hypot(r.stderr[p], r.mc_stderr[p])
-        assert abs(r.values[p] - TRUTH[p]) < 4 * err, (p, r.values[p], err)

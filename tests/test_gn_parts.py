@@ -1,4 +1,4 @@
-"""Chosen paths per pixel (render_allocated) and gn's design and whitening helpers."""
+"""Chosen paths per pixel (render_allocated); gn's whitening and noise-corrected normal matrix."""
 
 import importlib
 
@@ -33,7 +33,7 @@ def _counts(seed, n_pixels, n_paths):
 
 def test_uniform_table_reproduces_render(scene):
     """The ordinary render's table gives exactly render()'s image (same paths, same numbers)."""
-    table = F.uniform_pixels(SIZE * SIZE, SPP)
+    table = np.arange(SIZE * SIZE * SPP) % (SIZE * SIZE)
     a = np.asarray(render_allocated(scene, key=jax.random.key(3), pixels=table))
     b = np.asarray(jaxvpt.render(scene, key=jax.random.key(3)))
     np.testing.assert_array_equal(a, b)
@@ -45,7 +45,7 @@ def test_allocated_render_is_unbiased_per_pixel(scene):
     pixels without paths are 0."""
     n = SIZE * SIZE
     c = _counts(0, n, n * SPP)
-    table = jnp.asarray(F._pixel_table(c))
+    table = jnp.asarray(np.repeat(np.arange(n), c))
     k = 48
     a = np.array([np.asarray(render_allocated(scene, key=jax.random.key(100 + i), pixels=table)) for i in range(k)])
     b = np.array([np.asarray(jaxvpt.render(scene, key=jax.random.key(900 + i), spp=4 * SPP)) for i in range(k)])
@@ -62,33 +62,6 @@ def test_allocated_render_is_unbiased_per_pixel(scene):
     ta, tb = a.sum(1), b.sum(1)
     zt = (ta.mean() - tb.mean()) / np.sqrt(ta.var(ddof=1) / k + tb.var(ddof=1) / k)
     assert abs(zt) < 4, zt
-
-
-def test_allocate_samples_meets_budget_and_cap():
-    rng = np.random.default_rng(1)
-    n, spp = 400, 16
-    d = rng.normal(size=(n, 3, 2)) * rng.gamma(0.5, size=(n, 1, 1))
-    info = np.einsum("ica,icb->iab", d, d)
-    info[:50] = 0  # masked pixels
-    c = F.allocate_samples(info, n * spp, cap=4)
-    assert c.sum() == n * spp and c.min() >= 0
-    assert np.all(c[:50] == 0)
-    assert c.max() <= 4 * spp + 1
-    trace = lambda w: np.trace(np.linalg.inv(np.einsum("i,iab->ab", w, info)))  # noqa: E731
-    assert trace(c) < trace(np.full(n, spp))  # the design beats uniform on its own criterion
-
-
-def test_allocate_samples_one_parameter_fills_the_best_pixels():
-    """One coefficient: the most informative pixels get the cap, the rest what is left."""
-    info = np.ones((10, 1, 1))
-    info[[2, 7], 0, 0] = 4.0
-    c = F.allocate_samples(info, 100, cap=2)
-    assert c[2] == c[7] == 20 and c.sum() == 100
-
-
-def test_allocate_samples_falls_back_to_uniform_without_information():
-    c = F.allocate_samples(np.zeros((8, 2, 2)), 64)
-    np.testing.assert_array_equal(c, np.full(8, 8))
 
 
 def test_denoised_stays_between_a_quarter_and_all_of_h():

@@ -810,8 +810,9 @@ def fit(
     gn_out: dict = {}
 
     def solve_gn(theta0, solve_key, solve_index, history, best):
-        """Stochastic Gauss-Newton: fresh keys every iteration, weights from the measured
-        per-pixel variance, and the estimate averaged over the iterates after burn-in."""
+        """Stochastic Gauss-Newton: fresh keys every iteration, residuals whitened per pixel
+        with the measured channel covariance, and the estimate averaged over the iterates
+        after burn-in."""
         y = np.asarray(theta0, np.float64)
         L = _diagonal_whitening(problem.weight)
         counts = np.full((scene.height, scene.width, 1), float(scene.spp))  # paths per pixel

@@ -95,6 +95,7 @@ COMPARE = [  # (estimator, proposal, rr_depth, thin_depth)
     ("freeflight", "plain", 0, 0), ("freeflight", "plain", 8, 0),
     ("seed", "plain", 0, 0), ("transmittance-branch", "plain", 0, 0), ("equiangular", "plain", 0, 0),
     ("freeflight+equiangular", "plain", 0, 0), ("freeflight+equiangular", "mixture", 0, 0),
+    ("equiangular", "plain", 0, 8), ("freeflight+equiangular", "mixture", 0, 8),
 ]
 
 

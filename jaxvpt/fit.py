@@ -562,11 +562,7 @@ def _covariance_per_path(cs_sum, cs_n, spp: int, floor: float):
 def _whitening(cs_sum, cs_n, counts, mask, t_mean, spp: int):
     """Per-pixel ``L`` with ``L^T L`` the inverse covariance of the pixel's mean over its
     ``counts`` paths (sd floored at ``NOISE_FLOOR * t_mean`` per channel), times the
-    mask per channel; 0 without paths.  Before any measurement: the relative weights'
-    scale on the diagonal."""
-    h, w = counts.shape[:2]
-    if not cs_n.any():
-        return np.eye(3) * (mask / (t_mean * (1.0 + RELATIVE_FLOOR)))[..., None, :]
+    mask per channel; 0 without paths."""
     floor = NOISE_FLOOR * t_mean
     c = _covariance_per_path(cs_sum, cs_n, spp, 0.0) / np.maximum(counts, 1.0)[..., None] + floor**2 * np.eye(3)
     L = np.swapaxes(np.linalg.cholesky(np.linalg.inv(c)), -1, -2)  # L^T L = c^-1
@@ -980,7 +976,7 @@ def fit(
         sigma = jnp.asarray([last_vals["sigma_s"], last_vals["sigma_t"]], dtype)
         r, J = covariance(sigma, problem, jax.random.split(last_key), jnp.asarray(last_prop, dtype))
         r, J = np.asarray(r, np.float64), np.asarray(J, np.float64)[:, cols]
-    n = int(m.sum()) if gn_out.get("image") is None else int(np.count_nonzero(np.abs(gn_out["whitening"]).sum(-1)))
+    n = int(m.sum())
     dof = max(n - len(params), 1)
     s2 = float(r @ r) / dof
     JtJ = J.T @ J

@@ -103,7 +103,7 @@ def run_gradients(size, spp, depth, repeats, checkpoint):
     return out
 
 
-def run_fit_to_1pct(size, spp, solver, max_steps=64, keys=(7,)):
+def run_fit_to_1pct(size, spp, solver, max_steps=64, keys=(7,), estimator=None):
     """Wall time until both estimates are within 1% of the truth (and whether they stay
     there), from a start 5x too dense, one fit per key; a first fit compiles, the timed
     ones reuse it."""
@@ -116,19 +116,20 @@ def run_fit_to_1pct(size, spp, solver, max_steps=64, keys=(7,)):
     target = fit_target(scene, size)
     t0 = time.perf_counter()
     # warm-up from the truth: compiles the presearch and every program of the solver (gn: past burn-in)
-    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=12 if solver == "gn" else 2, solver=solver)
+    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=12 if solver == "gn" else 2, solver=solver,
+               estimator=estimator)
     compile_s = time.perf_counter() - t0  # (the warm-up's iterations included)
     rows = []
     for k in keys:
         r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp, solver=solver,
-                       key=jax.random.key(k), max_steps=max_steps, tol=0.0)
+                       key=jax.random.key(k), max_steps=max_steps, tol=0.0, estimator=estimator)
         ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01
               for v in r.estimate_history]
         # first iteration from which every later estimate stays within 1%
         settle = next((i for i in range(len(ok)) if all(ok[i:])), None)
         first = ok.index(True) if True in ok else None
         t = [x - r.compile_s for x in r.time_history]
-        rows.append(dict(size=size, spp=spp, solver=solver, key=k, max_depth=r.max_depth, wall_s=r.wall_s,
+        rows.append(dict(size=size, spp=spp, solver=solver, key=k, estimator=r.estimator, max_depth=r.max_depth, wall_s=r.wall_s,
                          compile_s=compile_s, iterations=r.iterations, err_s=r.values["sigma_s"] / truth[0] - 1,
                          err_t=r.values["sigma_t"] / truth[1] - 1, per_iteration_s=r.wall_s / max(r.iterations, 1),
                          mc_stderr_s=(r.mc_stderr or {}).get("sigma_s", float("nan")) / truth[0],
@@ -171,7 +172,7 @@ def fit_rows(a, sub):
     for solver, spp, n_keys in runs:
         keys = [str(7 + i) for i in range(n_keys)]
         for f in sub("--fit", solver, "--size", "64", "--spp", str(spp), "--fit-steps", str(a.fit_steps),
-                     "--fit-key", *keys):
+                     "--fit-key", *keys, *(["--fit-estimator", a.fit_estimator] if a.fit_estimator else [])):
             rows.append(f)
             first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
             settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
@@ -237,12 +238,14 @@ def main():
     ap.add_argument("--fit-spp", type=lambda v: [int(x) for x in v.split(",")], default=[16, 4],
                     help="spp per render of the gn fit rows, comma-separated (default 16,4)")
     ap.add_argument("--fit-key", type=int, nargs="+", default=[7], help=argparse.SUPPRESS)
+    ap.add_argument("--fit-estimator", default=None,
+                    help="estimator of the fits (default: fit()'s own choice for the scene)")
     a = ap.parse_args()
     if a.grad >= 0:
         print(json.dumps(run_gradients(a.size, a.spp, a.max_depth, a.repeats, bool(a.grad))))
         return
     if a.fit:
-        print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit, a.fit_steps, a.fit_key)))
+        print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit, a.fit_steps, a.fit_key, a.fit_estimator)))
         return
     if a.one and a.progressive >= 0:
         print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth, bool(a.progressive))))

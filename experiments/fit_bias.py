@@ -37,14 +37,22 @@ def main(argv=None):
     p.add_argument("--target-spp", type=int, default=16384)
     p.add_argument("--keys", type=int, default=8)
     p.add_argument("--max-steps", type=int, default=64)
+    p.add_argument("--target-per-key", action="store_true",
+                   help="render an independent target for every key (then the target's own noise is part of "
+                        "the spread, not a bias shared by every key)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     scene = jaxvpt.load_scene(HERE.parent / "scenes" / f"{a.scene}.toml", width=a.size, height=a.size,
                               max_depth=a.max_depth)
     truth = {"sigma_s": float(scene.medium.sigma_s), "sigma_t": float(scene.medium.sigma_t)}
-    target = np.asarray(jaxvpt.render(scene, key=jax.random.key(2024), spp=a.target_spp))
+    def make_target(k):
+        return np.asarray(jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=a.target_spp))
+
+    target = make_target(0)
     rows = []
     for k in range(a.keys):
+        if a.target_per_key and k:
+            target = make_target(k)
         r = jaxvpt.fit(scene, target, init=truth, spp=a.spp, max_depth=a.max_depth, max_steps=a.max_steps,
                        tol=0.0, key=jax.random.key(100 + k))
         row = {q: dict(err=r.values[q] / truth[q] - 1, mc=r.mc_stderr[q] / truth[q], gn=r.stderr[q] / truth[q])

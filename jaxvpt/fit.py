@@ -223,13 +223,21 @@ def camera_fog_length(scene, n: int = 16) -> float:
     """Mean length of fog along camera rays through an n x n grid of pixel centres, up to
     their first surface (rays that leave the scene count their whole medium part)."""
     cam = dataclasses.replace(scene.camera, width=n, height=n)
-    pix = jnp.arange(n * n)
-    half = jnp.full((n * n,), 0.5, scene.medium.sigma_t.dtype)
+    return float(_camera_fog_length(cam, scene.quads, scene.boxes, scene.lights, scene.medium))
+
+
+@eqx.filter_jit
+def _camera_fog_length(cam, quads, boxes, lights, medium):
+    # compiled (op by op it took 0.1 s of every fit's start); the scene's parts only, so a
+    # change of spp or max_depth does not recompile it
+    n2 = cam.width * cam.height
+    pix = jnp.arange(n2)
+    half = jnp.full((n2,), 0.5, medium.sigma_t.dtype)
     o, d = camera_mod.generate_rays(cam, pix, half, half)
-    hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, jnp.full((n * n,), geometry.MISS))
-    _, length = medium_mod.medium_segment(scene.medium, o, d, hit.t)
+    hit = geometry.closest_hit(quads, boxes, lights, o, d, jnp.full((n2,), geometry.MISS))
+    _, length = medium_mod.medium_segment(medium, o, d, hit.t)
     length = jnp.where(jnp.isfinite(length), length, 0.0)
-    return float(jnp.mean(length))
+    return jnp.mean(length)
 
 
 def _with_sigma(scene, sigma_s, sigma_t, proposal):

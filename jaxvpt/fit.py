@@ -36,6 +36,7 @@ error is about ``hypot(stderr, mc_stderr)``.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from pathlib import Path
@@ -400,12 +401,44 @@ def _logit_index(params):
 
 
 def _step_limits(params, theta) -> np.ndarray:
-    """Largest step per coordinate of theta (``GN_MAX_STEP``, or more for a far-out logit)."""
+    """The box ``(lo, hi)`` (``(2, p)``) the step of each coordinate of theta must stay in:
+    ``+-GN_MAX_STEP``, or more for a far-out logit, and for the logit no further than
+    ``+-GN_LOGIT_BOUND``."""
     logit = _logit_index(params)
     lim = np.full(len(theta), GN_MAX_STEP)
+    lo, hi = -lim, lim.copy()
     if logit is not None:
-        lim[logit] = min(max(GN_MAX_STEP, GN_LOGIT_STEP * abs(float(theta[logit]))), GN_LOGIT_MAX_STEP)
-    return lim
+        x = float(theta[logit])
+        m = min(max(GN_MAX_STEP, GN_LOGIT_STEP * abs(x)), GN_LOGIT_MAX_STEP)
+        lo[logit], hi[logit] = max(-m, -GN_LOGIT_BOUND - x), min(m, GN_LOGIT_BOUND - x)
+    return np.stack([lo, hi])
+
+
+def _bounded_step(H, g, lo, hi):
+    """The minimiser of the Gauss-Newton model ``g.s + s.H.s / 2`` over the box
+    ``[lo, hi]`` (``-H^-1 g`` where that is inside): exactly, by trying every
+    face (each coordinate free, at ``lo`` or at ``hi``, the free ones solved
+    given the others; ``3^p`` cases, ``p <= 2``).
+
+    Scaling the whole step down instead (direction kept) froze fits whose
+    albedo reached 1: there the logit's column of J vanishes, its step is
+    huge, and scaling it to the logit's bound left sigma_t's step at ~1e-5
+    (dense fog at 16x16: the iterate stuck at +47% / +18% for 8 iterations;
+    white fog, albedo 1: fits stopped 1-1.5% off, python experiments/fit_fog.py --truths white).
+    """
+    p = len(g)
+    best, best_q = np.zeros(p), 0.0
+    for faces in itertools.product((None, 0, 1), repeat=p):
+        s = np.array([0.0 if f is None else (lo, hi)[f][j] for j, f in enumerate(faces)])
+        free = np.array([f is None for f in faces])
+        if free.any():
+            fixed = ~free
+            s[free] = -np.linalg.pinv(H[np.ix_(free, free)]) @ (g[free] + H[np.ix_(free, fixed)] @ s[fixed])
+        s = np.clip(s, lo, hi)
+        q = float(g @ s + 0.5 * s @ H @ s)
+        if np.isfinite(q) and q < best_q:
+            best, best_q = s, q
+    return best
 
 
 def _window_mean(derivs: list, w0: int):
@@ -482,8 +515,9 @@ def _denoised(H, Hc):
 
 
 def _gn_step(r: GNRenders, target, L, d_mean_sigma=None, limits=None, d_noise=None):
-    """The Gauss-Newton step in theta (numpy, float64), scaled down (direction kept) to
-    within ``limits`` per coordinate (default ``GN_MAX_STEP``; see :func:`_step_limits`).
+    """The Gauss-Newton step in theta (numpy, float64), kept within the box ``limits``
+    (``(lo, hi)`` per coordinate, default ``+-GN_MAX_STEP``; see :func:`_step_limits`
+    and :func:`_bounded_step`).
 
     ``L``: ``(h, w, 3, 3)`` per-pixel whitening (``L^T L`` = the inverse of the
     covariance of a pixel's three channels: they share paths, so their noise
@@ -523,12 +557,12 @@ def _gn_step(r: GNRenders, target, L, d_mean_sigma=None, limits=None, d_noise=No
             D = [whiten(L, dk).reshape(p, -1).T @ f64(r.dsigma)[cols] for dk in d_noise]
             H = _denoised(H, H - sum(x.T @ x for x in D) / len(D) ** 2)
     Hinv = np.linalg.pinv(H)
-    step = -Hinv @ (0.5 * (ga + gb))
     half_diff = 0.5 * (Hinv @ (ga - gb))
-    if not np.all(np.isfinite(step)):
+    box = np.stack([np.full(p, -GN_MAX_STEP), np.full(p, GN_MAX_STEP)]) if limits is None else np.asarray(limits)
+    if np.all(np.isfinite(H)) and np.all(np.isfinite(ga + gb)):
+        step = _bounded_step(H, 0.5 * (ga + gb), box[0], box[1])
+    else:
         step = np.zeros(p)
-    limits = np.full(p, GN_MAX_STEP) if limits is None else np.asarray(limits)
-    step = step * min(1.0, float(np.min(limits / np.maximum(np.abs(step), 1e-30))))
     return step, 0.25 * float(ra @ ra + rb @ rb), half_diff
 
 
@@ -608,6 +642,26 @@ def _drifting(window: np.ndarray) -> bool:
     a, b = window[: k // 2], window[k // 2:]
     se = np.hypot(_mc_stderr(a), _mc_stderr(b))
     return bool(np.any(np.abs(b.mean(0) - a.mean(0)) > GN_DRIFT_Z * se))
+
+
+def _theta_average(params, window: np.ndarray, fixed) -> tuple:
+    """The estimate from the window of iterates (rows of theta): the mean in theta,
+    mapped to scene units, and its Monte Carlo standard error there (of the
+    iterates linearised about the mean, so the delta method with the
+    autocorrelation correction of :func:`_mc_stderr`).
+
+    Averaging theta, not sigma: a GN iterate's noise is linear in the renders'
+    noise, so it has mean 0 in theta; ``sigma = exp(log sigma_t)`` of a noisy
+    iterate is biased up by about half its variance, which averaging does not
+    remove (dense fog at 16x16, iterate noise 20-50%: several percent).
+    """
+    mean = window.mean(0)
+    ss, st = _sigma_host(params, mean, fixed)
+    est = {"sigma_s": ss, "sigma_t": st}
+    at = lambda th: np.array([dict(zip(PARAMS, _sigma_host(params, th, fixed)))[p] for p in params])  # noqa: E731
+    h = 1e-6
+    jac = np.stack([(at(mean + h * e) - at(mean - h * e)) / (2 * h) for e in np.eye(len(params))], 1)
+    return est, _mc_stderr(at(mean) + (window - mean) @ jac.T)
 
 
 def _mc_stderr(samples: np.ndarray) -> np.ndarray:
@@ -860,16 +914,14 @@ def fit(
             if start is None and (quiet or _burned_in(steps_seen) or i + 1 >= max_steps // 2):
                 start = i + 1  # iterates from here on are averaged
             elif start is not None:
-                after.append([vals[p] for p in params])
+                after.append(np.array(y))
             est = dict(vals)
             drifting = False
             if after:  # the mean of the iterates in the window (since burn-in, less any drift)
                 if _drifting(np.asarray(after[w0:])):
                     w0 += (len(after) - w0) // 2  # still converging: forget the older half
                     drifting = True
-                window = np.asarray(after[w0:])
-                est.update({p: float(v) for p, v in zip(params, window.mean(0))})
-                se = _mc_stderr(window)
+                est, se = _theta_average(params, np.asarray(after[w0:]), fixed)
             history["loss"].append(loss)
             history["values"].append(vals)
             history["estimates"].append(est)

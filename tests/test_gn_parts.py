@@ -93,3 +93,39 @@ def test_whitening_inverts_the_channel_covariance():
     assert np.all(L[0, 0][:, 1] == 0)
     counts[2, 2] = 0
     assert np.all(F._whitening(C * n_pairs, np.full((4, 4, 1), n_pairs), counts, mask, 1.0, 8)[2, 2] == 0)
+
+
+def test_bounded_step_solves_the_free_coordinate_on_the_face():
+    """A coordinate held at its bound leaves the other the minimiser of the quadratic
+    model given it (not a step scaled down along the unbounded direction)."""
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        A = rng.normal(size=(2, 2))
+        H = A @ A.T + 1e-3 * np.eye(2)
+        g = rng.normal(size=2) * 10
+        lo, hi = np.array([-0.5, -0.3]), np.array([0.5, 0.3])
+        s = F._bounded_step(H, g, lo, hi)
+        assert np.all(s >= lo - 1e-12) and np.all(s <= hi + 1e-12)
+        free = -np.linalg.solve(H, g)
+        if np.all((free >= lo) & (free <= hi)):
+            np.testing.assert_allclose(s, free, rtol=1e-9)
+            continue
+        # no point of the box has a lower model value q(s) = g.s + s.H.s / 2 (grid check)
+        q = lambda x: g @ x + 0.5 * x @ H @ x  # noqa: E731
+        grid = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 101), np.linspace(lo[1], hi[1], 101)), -1).reshape(-1, 2)
+        qs = np.einsum("i,ni->n", g, grid) + 0.5 * np.einsum("ni,ij,nj->n", grid, H, grid)
+        assert q(s) <= qs.min() + 1e-6 * (1 + abs(qs.min()))
+
+
+def test_saturated_albedo_does_not_freeze_sigma_t():
+    """At albedo 1 the logit's column of J vanishes and its Gauss-Newton step is huge;
+    the log sigma_t step must still be the one given the logit held at its bound."""
+    J = np.array([[1.0, 1e-6], [0.5, 2e-6], [0.2, 1e-6]])  # columns: log sigma_t, logit
+    r = np.array([0.1, 0.05, 0.02])
+    H, g = J.T @ J, J.T @ r
+    lo, hi = F._step_limits(F.PARAMS, np.array([0.0, F.GN_LOGIT_BOUND - 0.01]))
+    s = F._bounded_step(H, g, lo, hi)
+    assert s[1] <= 0.01 + 1e-12
+    expect = -(g[0] + H[0, 1] * s[1]) / H[0, 0]
+    np.testing.assert_allclose(s[0], expect, rtol=1e-6)
+    assert abs(s[0]) > 0.09  # ... and not ~0 as when the whole step was scaled to the logit's room

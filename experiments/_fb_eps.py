@@ -1,0 +1,80 @@
+"""Is the default fit unbiased, and are its error bars right?  Many keys, one target.
+
+    python experiments/fit_bias.py                 # 16x16, max_depth 8, 8 keys, 64 iterations (~3 min on 2 cores)
+
+The target is rendered at ``--target-spp`` with the fit's own max_depth (so
+depth truncation cannot bias anything), then ``jaxvpt.fit`` (solver ``gn``)
+starts at the truth with ``--keys`` different keys.  Printed: each fit's
+relative error with its Monte Carlo error and GN standard error, then the
+mean error over keys with its standard error (an unbiased fit gives a mean
+within about 2 of them of 0) and the spread of the errors next to the mean
+reported ``hypot(stderr, mc_stderr)`` (calibrated error bars: about equal).
+Writes ``--out/fit_bias.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+
+import jaxvpt  # noqa: E402
+import importlib, os
+_F = importlib.import_module("jaxvpt.fit"); _F.PROPOSAL_EPS = tuple(float(x) for x in os.environ["EPS"].split(",")); print("eps", _F.PROPOSAL_EPS)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scene", default="cornell_fog")
+    p.add_argument("--size", type=int, default=16)
+    p.add_argument("--max-depth", type=int, default=8)
+    p.add_argument("--spp", type=int, default=16)
+    p.add_argument("--target-spp", type=int, default=16384)
+    p.add_argument("--keys", type=int, default=8)
+    p.add_argument("--max-steps", type=int, default=64)
+    p.add_argument("--target-per-key", action="store_true",
+                   help="render an independent target for every key (then the target's own noise is part of "
+                        "the spread, not a bias shared by every key)")
+    p.add_argument("--out", type=Path, default=HERE / "results")
+    a = p.parse_args(argv)
+    scene = jaxvpt.load_scene(HERE.parent / "scenes" / f"{a.scene}.toml", width=a.size, height=a.size,
+                              max_depth=a.max_depth)
+    truth = {"sigma_s": float(scene.medium.sigma_s), "sigma_t": float(scene.medium.sigma_t)}
+    def make_target(k):
+        return np.asarray(jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=a.target_spp))
+
+    target = make_target(0)
+    rows = []
+    for k in range(a.keys):
+        if a.target_per_key and k:
+            target = make_target(k)
+        r = jaxvpt.fit(scene, target, init=truth, spp=a.spp, max_depth=a.max_depth, max_steps=a.max_steps,
+                       tol=0.0, key=jax.random.key(100 + k))
+        row = {q: dict(err=r.values[q] / truth[q] - 1, mc=r.mc_stderr[q] / truth[q], gn=r.stderr[q] / truth[q])
+               for q in r.params}
+        rows.append(row)
+        print(f"key {k}: " + "  ".join(f"{q} {v['err']:+.2%} (MC {v['mc']:.2%}, GN {v['gn']:.2%})"
+                                      for q, v in row.items()), flush=True)
+    summary = {}
+    for q in truth:
+        e = np.array([r[q]["err"] for r in rows])
+        bars = np.array([np.hypot(r[q]["mc"], r[q]["gn"]) for r in rows])
+        summary[q] = dict(mean_err=float(e.mean()), se_mean=float(e.std(ddof=1) / np.sqrt(len(e))),
+                          spread=float(e.std(ddof=1)), mean_reported=float(bars.mean()))
+        s = summary[q]
+        print(f"{q}: mean error {s['mean_err']:+.2%} +- {s['se_mean']:.2%} over {len(e)} keys; spread "
+              f"{s['spread']:.2%} against a mean reported error of {s['mean_reported']:.2%}")
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "fit_bias.json").write_text(json.dumps(dict(config={k: str(v) for k, v in vars(a).items()},
+                                                         fits=rows, summary=summary), indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -196,8 +196,12 @@ PROPOSAL_SPAN = 8.0  # the thin component of the distance proposal is sigma_t / 
 # (rendering seconds for a 1% standard error, python experiments/fit_parts.py --compare --scene S):
 # in cornell_fog (tau 1.4) weights 0.5 / 0.25 / 0.1 / 0 (plain free flight) need 2.3 / 1.6 / 1.2 /
 # 1.0 s; in dense fog (tau 7) 5.7 / 5.5 / 9.4 / 14.3 s: the thin component pays where camera rays
-# rarely reach the walls and costs information elsewhere.
-PROPOSAL_EPS = (0.1, 0.5)
+# rarely reach the walls and costs information elsewhere.  With thinning (the fit's default since),
+# 0.5 is the worst of them in dense fog: over 512 renders at 32x32, the image total's relative sd per
+# render is 0.26 with 0.5 (as with plain free flight), 0.15 with 0.25, 0.13 with 0.1, and
+# python experiments/fit_bias.py --scene dense --keys 12 --max-depth 24 --target-per-key gave
+# +16.8% +- 2.9% / +8.2% +- 1.6% with 0.5 against +6.6% +- 3.3% / +4.7% +- 1.6% with 0.25.
+PROPOSAL_EPS = (0.1, 0.25)
 PROPOSAL_TAU = (2.0, 6.0)
 
 
@@ -653,7 +657,8 @@ def _theta_average(params, window: np.ndarray, fixed) -> tuple:
     Averaging theta, not sigma: a GN iterate's noise is linear in the renders'
     noise, so it has mean 0 in theta; ``sigma = exp(log sigma_t)`` of a noisy
     iterate is biased up by about half its variance, which averaging does not
-    remove (dense fog at 16x16, iterate noise 20-50%: several percent).
+    remove (by that formula 0.03% at cornell_fog's 2.5% iterate noise, 2-5% at
+    the 20-30% of dense fog at 16x16).
     """
     mean = window.mean(0)
     ss, st = _sigma_host(params, mean, fixed)

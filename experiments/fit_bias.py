@@ -1,9 +1,12 @@
-"""Is the default fit unbiased, and are its error bars right?  Many keys, one target.
+"""Is the default fit unbiased, and are its error bars right?  Many keys, one target (or one per key).
 
     python experiments/fit_bias.py                 # 16x16, max_depth 8, 8 keys, 64 iterations (~3 min on 2 cores)
 
 The target is rendered at ``--target-spp`` with the fit's own max_depth (so
-depth truncation cannot bias anything), then ``jaxvpt.fit`` (solver ``gn``)
+depth truncation cannot bias anything); with ``--target-per-key`` every key
+gets its own independent target, so that the target's noise is part of the
+spread rather than a shift shared by every fit (the sound test; one shared
+target is the default for speed).  Then ``jaxvpt.fit`` (solver ``gn``)
 starts at the truth with ``--keys`` different keys.  Printed: each fit's
 relative error with its Monte Carlo error and GN standard error, then the
 mean error over keys with its standard error (an unbiased fit gives a mean

@@ -220,6 +220,30 @@ def test_mc_stderr_is_calibrated_on_ar1_iterates(rho):
     assert 0.75 < float(np.mean(z * z)) < 1.35
 
 
+def test_theta_average_is_unbiased_and_calibrated_in_scene_units():
+    """gn's estimate from iterates with symmetric noise in theta (log sigma_t, logit albedo):
+    over 1000 windows of 24 iterates with 20% noise, the mean error of sigma_s and sigma_t
+    is within 2 standard errors of 0 (the mean of sigma itself would be biased up by
+    about half the iterates' variance, 2%; checked), and z = error / reported error has
+    variance ~1 (delta method)."""
+    rng = np.random.default_rng(2)
+    truth = F.to_theta(F.PARAMS, 0.8e-3, 1e-3)
+    ss_t, st_t = 0.8e-3, 1e-3
+    errs, zs, naive = [], [], []
+    for _ in range(1000):
+        w = truth + 0.2 * rng.standard_normal((24, 2))
+        est, se = F._theta_average(F.PARAMS, w, (ss_t, st_t))
+        e = np.array([est["sigma_s"] / ss_t - 1, est["sigma_t"] / st_t - 1])
+        errs.append(e)
+        zs.append(e / (np.asarray(se) / np.array([ss_t, st_t])))
+        naive.append(np.mean([F._sigma_host(F.PARAMS, th, (ss_t, st_t))[1] for th in w]) / st_t - 1)
+    errs, zs = np.array(errs), np.array(zs)
+    se_mean = errs.std(0, ddof=1) / np.sqrt(len(errs))
+    assert np.all(np.abs(errs.mean(0)) < 2 * se_mean + 1e-3)  # + the delta method's O(var/24) curvature
+    assert 0.75 < float(np.mean(zs[:, 1] ** 2)) < 1.35 and 0.75 < float(np.mean(zs[:, 0] ** 2)) < 1.35
+    assert np.mean(naive) > 0.015  # averaging sigma, not theta: biased by about 0.2^2 / 2
+
+
 def test_burn_in_waits_for_every_coordinate_to_turn():
     assert not F._burned_in([np.array([-0.5, 0.2])])
     assert not F._burned_in([np.array([-0.5, 0.2]), np.array([0.1, 0.3])])  # only the first turned

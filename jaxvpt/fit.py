@@ -6,8 +6,9 @@ and channel.  Solvers:
 * ``gn`` (default): stochastic Gauss-Newton.  Every iteration renders twice
   with fresh independent keys, each with a forward-mode Jacobian; residuals
   are weighted by the per-pixel noise measured so far; after burn-in the
-  step uses the window's mean Jacobian, and the estimate is the mean of the
-  iterates in the window (dropped in halves while they still drift).  It
+  step (the model's minimum over a box of allowed steps) uses the window's
+  mean Jacobian, and the estimate is the mean of the iterates in the window,
+  taken in theta (dropped in halves while they still drift).  It
   converges to the coefficients whose *mean* image matches the target.
 * ``lm``, ``bfgs``, ``adam``: optimistix's Levenberg-Marquardt, BFGS (on
   the L2 loss) and optax's Adam through ``optx.OptaxMinimiser``, each on one

@@ -885,7 +885,6 @@ def fit(
         steps_seen, after, images, derivs, se, start, w0, noise, dnoise = [], [], [], [], None, None, 0, [], []
         est = {"sigma_s": ss0, "sigma_t": st0}
         fixed = (ss0, st0)
-        logit = _logit_index(params)
         for i in range(max_steps):
             ss, st = _sigma_host(params, y, fixed)
             # burn-in pairs each render's residual with the other's Jacobian; afterwards the step uses
@@ -911,9 +910,7 @@ def fit(
                 images.append(0.5 * (ia + ib))
                 derivs.append(d_now)
                 dnoise.append(_d_sigma(rr, half_difference=True))
-            y = np.asarray(y, np.float64) + step
-            if logit is not None:
-                y[logit] = np.clip(y[logit], -GN_LOGIT_BOUND, GN_LOGIT_BOUND)
+            y = np.asarray(y, np.float64) + step  # (the step box keeps the logit within +-GN_LOGIT_BOUND)
             ss, st = _sigma_host(params, y, fixed)
             vals = {"sigma_s": ss, "sigma_t": st}
             steps_seen.append(step)

@@ -94,7 +94,7 @@ def _fit(args) -> None:
 
     result = fit(
         scene, args.target, params=params, init=_parse_init(args.init), solver=args.solver, spp=args.spp,
-        max_depth=args.max_depth, thin_depth=args.thin_depth, key=jax.random.key(args.seed), restarts=args.restarts,
+        max_depth=args.max_depth, thin_depth=args.thin_depth, sampler=args.sampler, key=jax.random.key(args.seed), restarts=args.restarts,
         max_steps=args.max_steps, tol=args.tol, callback=progress,
     )
     print(result.table())
@@ -152,7 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
     f.add_argument("--spp", type=int, help="samples per pixel per render (default 16)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
-    f.add_argument("--thin-depth", type=int, help="path thinning depth of the fit's renders (default 8; 0: off)")
+    f.add_argument("--thin-depth", type=int, help="path thinning depth of the fit's renders (default 6; 0: off)")
+    f.add_argument("--sampler", choices=SAMPLERS,
+                   help="sampler of the fit's renders (default stratified)")
     f.add_argument("--solver", choices=SOLVERS, default="gn",
                    help="gn: stochastic Gauss-Newton with averaging (default, unbiased); lm, bfgs, adam: "
                         "optimistix on one fixed-key objective")

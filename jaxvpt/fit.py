@@ -56,9 +56,11 @@ PARAMS = ("sigma_s", "sigma_t")
 SOLVERS = ("lm", "gn", "bfgs", "adam")
 ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of experiments/fit_fog.py)
 # Defaults chosen from the depth-truncation measurement in the README.
-# thin_depth 8 (bounces 8-15 on a quarter of the paths, 16-23 on a sixteenth) halves a render's time
-# and keeps its information: python experiments/fit_parts.py --compare.
-FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=8)
+# thin_depth 6 (bounces 6-11 on a quarter of the paths, 12-17 on a sixteenth, ...) and the stratified
+# sampler (each pixel's camera jitter and first bounce a Latin hypercube): per second of rendering,
+# 1.6x the information of stop 13's thin_depth 8 with independent numbers in cornell_fog and 3.9x in
+# dense fog (python experiments/fit_parts.py --samplers; see the README).
+FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="stratified")
 # The estimator is the scene's (free flight by default; gn and the fixed-key solvers draw it
 # from the frozen mixture proposal of _proposal).  Other estimators carry more information per
 # second of rendering in some scenes (python experiments/fit_parts.py --compare), but with
@@ -621,6 +623,7 @@ def _diagonal_whitening(weight):
     return np.eye(3) * np.asarray(weight, np.float64)[..., None, :]
 
 
+GN_NOISE_FROM, GN_QUIET_AFTER = 1, 2
 GN_BURN_Z = 2.0  # burn-in also ends once every coordinate's step is within this many of its noise sds
 # (measured from the two renders' separate steps, from the second iteration on)
 
@@ -791,6 +794,7 @@ def fit(
     max_depth: Optional[int] = None,
     estimator: Optional[str] = None,
     thin_depth: Optional[int] = None,
+    sampler: Optional[str] = None,
     key: Optional[jax.Array] = None,
     mask=None,
     restarts: int = 0,
@@ -807,8 +811,9 @@ def fit(
     its size must match the scene's camera.  ``init``: starting values in
     scene units (default: the scene's own).  ``spp``/``max_depth`` default to
     ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
-    than its standard error; see the README); ``thin_depth`` (default 8) thins
-    the fit's paths after every 8 bounces (:func:`jaxvpt.integrator.thin`).  ``key``: the fit's PRNG key
+    than its standard error; see the README); ``thin_depth`` (default 6) thins
+    the fit's paths after every 6 bounces (:func:`jaxvpt.integrator.thin`); ``sampler``
+    (default ``"stratified"``) is the renders' sampler.  ``key``: the fit's PRNG key
     (use a different one than any jaxvpt render that made the target).
     ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
     ``presearch``: first evaluate the loss on a coarse grid around ``init``
@@ -839,6 +844,7 @@ def fit(
         max_depth=FIT_DEFAULTS["max_depth"] if max_depth is None else max_depth,
         estimator=estimator,
         thin_depth=FIT_DEFAULTS["thin_depth"] if thin_depth is None else thin_depth,
+        sampler=sampler or FIT_DEFAULTS["sampler"],
     )
     tgt, where = _load_target(target, scene)
     m = _check_mask(mask, scene)
@@ -869,7 +875,7 @@ def fit(
     tags = frozenset()
     step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
 
-    gn_iter, gn_images = _Timed(_gn_renders), _Timed(_gn_images)
+    gn_iter, gn_images, gn_coarse = _Timed(_gn_renders), _Timed(_gn_images), _Timed(_gn_renders)
     grid_loss, fixed_loss = _Timed(_grid_loss), _Timed(_loss_jit)
     gn_out: dict = {}
 
@@ -896,10 +902,10 @@ def fit(
             rr = (gn_iter if jac else gn_images)(y_, problem, key_, prop_)
             d_now = _d_sigma(rr)
             step, loss, half_diff = _gn_step(rr, tgt, L, j_mean, _step_limits(params, y), j_noise)
-            if i >= 1:  # (the whitening is measured from iteration 1 on)
+            if i >= GN_NOISE_FROM:  # (the whitening is measured from iteration 1 on)
                 noise.append(half_diff**2)
             # the step is within its noise: the iterate has reached the fixed point
-            quiet = len(noise) >= 2 and bool(np.all(np.abs(step) < GN_BURN_Z * np.sqrt(np.mean(noise, 0))))
+            quiet = len(noise) >= GN_QUIET_AFTER and bool(np.all(np.abs(step) < GN_BURN_Z * np.sqrt(np.mean(noise, 0))))
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
             dab = ia - ib
             cs_sum += 0.5 * dab[..., :, None] * dab[..., None, :] * counts[..., None]  # one path's covariance
@@ -1002,6 +1008,7 @@ def fit(
         if (presearch is None or presearch) and solver == "gn":  # the mean image's mismatch, cheaper renders
             coarse = _coarse_problem(problem, tgt, m, scene.spp)
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
+            theta = _coarse_gn(params, theta, coarse, key, fog_len, (ss0, st0), gn_coarse)
         elif presearch is None or presearch:  # fixed-key solvers: the best start for their own objective
             theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)), fixed_loss)
         for j in range(restarts + 1):
@@ -1058,6 +1065,7 @@ def fit(
     np.fill_diagonal(corr, 1.0)
 
     t_compile = step.compile_s + terminate.compile_s + gn_iter.compile_s + gn_images.compile_s + grid_loss.compile_s
+    t_compile += gn_coarse.compile_s
     t_compile += fixed_loss.compile_s
     t_compile += (covariance.first or 0.0) - (np.mean(step.rest) if step.rest else 0.0)
     t_compile = max(t_compile, 0.0) + t_init
@@ -1189,6 +1197,31 @@ def _presearch(params, theta0, args, loss=_grid_loss):
     losses = [float(loss(jnp.asarray(g, dtype), args)) for g in grid]
     losses = [v if math.isfinite(v) else math.inf for v in losses]
     return grid[int(np.argmin(losses))]
+
+
+GN_COARSE_STEPS = 6  # Gauss-Newton steps on the presearch's block grid before the full-size fit
+COARSE_STREAM = 0x7FFFFF00  # fold_in index (plus the step) of the coarse steps' keys
+
+
+def _coarse_gn(params, theta0, coarse: "_Problem", key, fog_len, fixed, renders=_gn_renders):
+    """Gauss-Newton steps on the presearch's coarse problem (block means of the target, a render
+    of the block grid's size at max_depth 8): from the grid's best point (within a factor of
+    about 2) to within a few percent, at a small fraction of a full-size iteration's cost.
+    The start of the full-size fit is the mean (in theta) of the second half of the iterates."""
+    if GN_COARSE_STEPS <= 0:
+        return theta0
+    dtype = coarse.fixed.dtype
+    L = _diagonal_whitening(coarse.weight)
+    tgt = np.asarray(coarse.target, np.float64)
+    y, ys = np.asarray(theta0, np.float64), []
+    for i in range(GN_COARSE_STEPS):
+        _, st = _sigma_host(params, y, fixed)
+        rr = renders(jnp.asarray(y, dtype), coarse, jax.random.fold_in(key, COARSE_STREAM + i),
+                     jnp.asarray(_proposal(st, fog_len), dtype))
+        step, _, _ = _gn_step(rr, tgt, L, None, _step_limits(params, y))
+        y = y + step
+        ys.append(y)
+    return np.mean(ys[len(ys) // 2:], 0)
 
 
 class _Timed:

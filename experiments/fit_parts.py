@@ -4,10 +4,12 @@
 
     python experiments/fit_parts.py --compare  # information per second for each estimator / proposal / roulette / thinning
 
+    python experiments/fit_parts.py --samplers --scene S --renders 256  # the same for gn's sampler and thinning depth
+
 1. Times: one gn iteration with and without derivative images, and gn's
    presearch (two renders per grid point of the 16x16 block-mean problem)
    (medians of 7 calls after compilation; the presearch: one call after a
-   compiling one), at the fit's settings (thin_depth 8).
+   compiling one), at the fit's settings (``FIT_DEFAULTS``: thin_depth 6, stratified sampler).
 2. Information per render: at the truth, the Gauss-Newton step from each of
    ``--renders`` independent renders, with gn's whitening (per-pixel channel
    covariance from 8 other render pairs, box-blurred) and a mean Jacobian from 16
@@ -56,10 +58,13 @@ def main():
     ap.add_argument("--renders", type=int, default=64, help="renders for the information measurement (default 64)")
     ap.add_argument("--compare", action="store_true",
                     help="only the information per second of rendering, for each estimator, proposal and roulette")
+    ap.add_argument("--samplers", action="store_true",
+                    help="only the information per second of gn's renders for each sampler and thinning depth")
     a = ap.parse_args()
-    if a.compare:
+    if a.compare or a.samplers:
         return compare(a)
-    sc, theta, problem = setup(a, "cornell_fog", thin_depth=F.FIT_DEFAULTS["thin_depth"])
+    sc, theta, problem = setup(a, "cornell_fog", thin_depth=F.FIT_DEFAULTS["thin_depth"],
+                               sampler=F.FIT_DEFAULTS["sampler"])
     ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
     proposal = jnp.asarray(F._proposal(st, F.camera_fog_length(sc)), jnp.float32)
     full = median_time(lambda i: F._gn_renders(theta, problem, jax.random.key(i), proposal))
@@ -90,6 +95,11 @@ def main():
         print(f"- a standard error of {goal:.2%} needs the mean of about {n:.0f} renders: {n * one:.1f} s of rendering")
 
 
+SAMPLERS = [  # (estimator, proposal, rr_depth, thin_depth, sampler): gn's renders (now: thin 6, stratified)
+    ("freeflight", "mixture", 0, 6, "stratified"), ("freeflight", "mixture", 0, 8, "independent"),
+    ("freeflight", "mixture", 0, 4, "stratified"), ("freeflight", "mixture", 0, 8, "stratified"),
+    ("freeflight", "mixture", 0, 6, "independent"),
+]
 COMPARE = [  # (estimator, proposal, rr_depth, thin_depth)
     ("freeflight", "mixture", 0, 8), ("freeflight", "mixture", 0, 0), ("freeflight", "equal mixture", 0, 0),
     ("freeflight", "plain", 0, 0), ("freeflight", "plain", 8, 0),
@@ -118,10 +128,11 @@ def compare(a):
     the rendering time a 1% standard error needs."""
     print(f"{a.scene} {a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, {a.renders} renders each, "
           f"{jax.devices()[0]}\n")
-    print("| estimator | free-flight proposal | rr_depth | thin_depth | one render s | one-render spread sigma_s / "
-          "sigma_t | rendering for a 1% standard error |\n|---|---|---|---|---|---|---|")
-    for est, prop, rr, thin in COMPARE:
-        sc, theta, problem = setup(a, a.scene, estimator=est, rr_depth=rr, thin_depth=thin)
+    print("| estimator | free-flight proposal | rr_depth | thin_depth | sampler | one render s | one-render spread "
+          "sigma_s / sigma_t | rendering for a 1% standard error |\n|---|---|---|---|---|---|---|---|")
+    rows = SAMPLERS if a.samplers else [r + ("independent",) for r in COMPARE]
+    for est, prop, rr, thin, sampler in rows:
+        sc, theta, problem = setup(a, a.scene, estimator=est, rr_depth=rr, thin_depth=thin, sampler=sampler)
         ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)
         # "mixture": gn's (thin weight from the camera rays' optical depth); "equal mixture": weight 1/2
         proposal = {"mixture": F._proposal(st, F.camera_fog_length(sc)), "equal mixture": F._proposal(st),
@@ -129,9 +140,12 @@ def compare(a):
         proposal = jnp.asarray(proposal, jnp.float32)
         spread = information(sc, problem, theta, proposal, a.renders)
         scene = F._with_sigma(sc, jnp.float32(ss), jnp.float32(st), proposal)
-        one = median_time(lambda i: jaxvpt.render(scene, key=jax.random.key(i)))
+        if a.samplers:  # the fit's own program: two renders vmap-ed over their keys, per render
+            one = median_time(lambda i: F._gn_images(theta, problem, jax.random.key(i), proposal).image_a, n=15) / 2
+        else:
+            one = median_time(lambda i: jaxvpt.render(scene, key=jax.random.key(i)))
         need = (max(spread) / 0.01) ** 2 * one
-        print(f"| {est} | {prop} | {rr or 'off'} | {thin or 'off'} | {one:.3f} | {spread[0]:.2%} / {spread[1]:.2%} | {need:.1f} s |",
+        print(f"| {est} | {prop} | {rr or 'off'} | {thin or 'off'} | {sampler} | {one:.3f} | {spread[0]:.2%} / {spread[1]:.2%} | {need:.1f} s |",
               flush=True)
 
 

@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
     f.add_argument("--thin-depth", type=int, help="path thinning depth of the fit's renders (default 6; 0: off)")
     f.add_argument("--sampler", choices=SAMPLERS,
-                   help="sampler of the fit's renders (default stratified)")
+                   help="sampler of the fit's renders (default independent)")
     f.add_argument("--solver", choices=SOLVERS, default="gn",
                    help="gn: stochastic Gauss-Newton with averaging (default, unbiased); lm, bfgs, adam: "
                         "optimistix on one fixed-key objective")

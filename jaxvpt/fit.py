@@ -56,11 +56,12 @@ PARAMS = ("sigma_s", "sigma_t")
 SOLVERS = ("lm", "gn", "bfgs", "adam")
 ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of experiments/fit_fog.py)
 # Defaults chosen from the depth-truncation measurement in the README.
-# thin_depth 6 (bounces 6-11 on a quarter of the paths, 12-17 on a sixteenth, ...) and the stratified
-# sampler (each pixel's camera jitter and first bounce a Latin hypercube): per second of rendering,
-# 1.6x the information of stop 13's thin_depth 8 with independent numbers in cornell_fog and 3.9x in
-# dense fog (python experiments/fit_parts.py --samplers; see the README).
-FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="stratified")
+# thin_depth 6 (bounces 6-11 on a quarter of the paths, 12-17 on a sixteenth, ...): in cornell_fog
+# a render of the fit costs 0.027 s against 0.039 s with stop 13's thin_depth 8, at the same
+# one-render spread (python experiments/fit_parts.py --samplers --renders 256).  The stratified
+# sampler changed that spread by less than its uncertainty there (3.46% against 3.43%), so the
+# fit keeps independent numbers.
+FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="independent")
 # The estimator is the scene's (free flight by default; gn and the fixed-key solvers draw it
 # from the frozen mixture proposal of _proposal).  Other estimators carry more information per
 # second of rendering in some scenes (python experiments/fit_parts.py --compare), but with
@@ -623,7 +624,6 @@ def _diagonal_whitening(weight):
     return np.eye(3) * np.asarray(weight, np.float64)[..., None, :]
 
 
-GN_NOISE_FROM, GN_QUIET_AFTER = 1, 2
 GN_BURN_Z = 2.0  # burn-in also ends once every coordinate's step is within this many of its noise sds
 # (measured from the two renders' separate steps, from the second iteration on)
 
@@ -799,6 +799,7 @@ def fit(
     mask=None,
     restarts: int = 0,
     presearch: bool = True,
+    coarse_steps: Optional[int] = None,
     max_steps: int = 64,
     tol: float = 0.005,
     rtol: float = 1e-4,
@@ -813,14 +814,17 @@ def fit(
     ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
     than its standard error; see the README); ``thin_depth`` (default 6) thins
     the fit's paths after every 6 bounces (:func:`jaxvpt.integrator.thin`); ``sampler``
-    (default ``"stratified"``) is the renders' sampler.  ``key``: the fit's PRNG key
+    (default ``"independent"``) is the renders' sampler.  ``key``: the fit's PRNG key
     (use a different one than any jaxvpt render that made the target).
     ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
     ``presearch``: first evaluate the loss on a coarse grid around ``init``
     (sigma_t x 1/8 .. 8, several albedos) and start from the best point;
     measured necessary for starts 5x off (``gn``: the mismatch of the mean
     image, from two cheaper renders per point; the other solvers: their own
-    fixed-key loss).  ``tol`` (``gn``): stop once the
+    fixed-key loss).  ``coarse_steps`` (``gn``, default ``GN_COARSE_STEPS`` = 6):
+    Gauss-Newton steps on the presearch's 16x16 block grid before the full-size
+    fit (images larger than 16x16 only; 0 skips them and their compilation,
+    about 20 s at 64x64).  ``tol`` (``gn``): stop once the
     Monte Carlo error of the estimate is below ``tol`` relative for every
     coefficient (``max_steps`` bounds the iterations of every solver).
     ``callback(info)`` is called after every iteration with a dict of
@@ -837,6 +841,9 @@ def fit(
         raise FitError(f"solver = {solver!r}: expected one of {SOLVERS}")
     if not isinstance(max_steps, int) or max_steps < 1:
         raise FitError(f"max_steps = {max_steps!r} must be a positive integer")
+    coarse_steps = GN_COARSE_STEPS if coarse_steps is None else coarse_steps
+    if not isinstance(coarse_steps, int) or coarse_steps < 0:
+        raise FitError(f"coarse_steps = {coarse_steps!r} must be a non-negative integer")
     if not isinstance(restarts, int) or restarts < 0:
         raise FitError(f"restarts = {restarts!r} must be a non-negative integer")
     scene = scene.replace(
@@ -902,10 +909,10 @@ def fit(
             rr = (gn_iter if jac else gn_images)(y_, problem, key_, prop_)
             d_now = _d_sigma(rr)
             step, loss, half_diff = _gn_step(rr, tgt, L, j_mean, _step_limits(params, y), j_noise)
-            if i >= GN_NOISE_FROM:  # (the whitening is measured from iteration 1 on)
+            if i >= 1:  # (the whitening is measured from iteration 1 on)
                 noise.append(half_diff**2)
             # the step is within its noise: the iterate has reached the fixed point
-            quiet = len(noise) >= GN_QUIET_AFTER and bool(np.all(np.abs(step) < GN_BURN_Z * np.sqrt(np.mean(noise, 0))))
+            quiet = len(noise) >= 2 and bool(np.all(np.abs(step) < GN_BURN_Z * np.sqrt(np.mean(noise, 0))))
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
             dab = ia - ib
             cs_sum += 0.5 * dab[..., :, None] * dab[..., None, :] * counts[..., None]  # one path's covariance
@@ -1008,7 +1015,9 @@ def fit(
         if (presearch is None or presearch) and solver == "gn":  # the mean image's mismatch, cheaper renders
             coarse = _coarse_problem(problem, tgt, m, scene.spp)
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
-            theta = _coarse_gn(params, theta, coarse, key, fog_len, (ss0, st0), gn_coarse)
+            if coarse_steps and _block_factor(scene.height) * _block_factor(scene.width) > 1:  # (else no cheaper)
+                coarse = _coarse_problem(problem, tgt, m, scene.spp, max_depth=scene.max_depth)
+                theta = _coarse_gn(params, theta, coarse, key, fog_len, (ss0, st0), gn_coarse, coarse_steps)
         elif presearch is None or presearch:  # fixed-key solvers: the best start for their own objective
             theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)), fixed_loss)
         for j in range(restarts + 1):
@@ -1139,17 +1148,19 @@ def _block_mean(img, fy: int, fx: int):
     return img.reshape(h // fy, fy, w // fx, fx, *img.shape[2:]).mean((1, 3))
 
 
-def _coarse_problem(problem: "_Problem", tgt, m, spp: int) -> "_Problem":
+def _coarse_problem(problem: "_Problem", tgt, m, spp: int, max_depth: Optional[int] = None) -> "_Problem":
     """The presearch's problem: block means of the (masked) target against a render of the
     block grid's size (a mask is applied per block: blocks keep their unmasked pixels' mean
-    and are weighted by their unmasked fraction, which only approximates the masked loss)."""
+    and are weighted by their unmasked fraction, which only approximates the masked loss).
+    ``max_depth``: default ``min(max_depth, PRESEARCH_DEPTH)`` (the presearch's; gn's coarse
+    steps use the fit's own, see :func:`_coarse_gn`)."""
     scene = problem.scene
     fy, fx = _block_factor(scene.height), _block_factor(scene.width)
     cover = _block_mean(m, fy, fx)
     t = _block_mean(tgt * m, fy, fx) / np.maximum(cover, 1e-12)
     t_mean = float((t * cover).sum() / max(cover.sum(), 1e-12))
     coarse = scene.replace(width=scene.width // fx, height=scene.height // fy,
-                           max_depth=min(scene.max_depth, PRESEARCH_DEPTH))
+                           max_depth=min(scene.max_depth, PRESEARCH_DEPTH) if max_depth is None else max_depth)
     coarse = coarse.replace(spp=presearch_spp(coarse, spp))
     return _Problem(scene=coarse, target=jnp.asarray(t, problem.target.dtype),
                     weight=jnp.asarray(_relative_weights(t, cover, t_mean)), fixed=problem.fixed, params=problem.params)
@@ -1203,18 +1214,21 @@ GN_COARSE_STEPS = 6  # Gauss-Newton steps on the presearch's block grid before t
 COARSE_STREAM = 0x7FFFFF00  # fold_in index (plus the step) of the coarse steps' keys
 
 
-def _coarse_gn(params, theta0, coarse: "_Problem", key, fog_len, fixed, renders=_gn_renders):
-    """Gauss-Newton steps on the presearch's coarse problem (block means of the target, a render
-    of the block grid's size at max_depth 8): from the grid's best point (within a factor of
-    about 2) to within a few percent, at a small fraction of a full-size iteration's cost.
-    The start of the full-size fit is the mean (in theta) of the second half of the iterates."""
-    if GN_COARSE_STEPS <= 0:
+def _coarse_gn(params, theta0, coarse: "_Problem", key, fog_len, fixed, renders=_gn_renders, steps=None):
+    """Gauss-Newton steps on the presearch's block grid (``coarse``: block means of the target
+    against a render of the block grid's size, at the fit's max_depth): from the grid's best
+    point (within a factor of about 2) to within a few percent, at a small fraction of a
+    full-size iteration's cost.  The start of the full-size fit is the mean (in theta) of the
+    second half of the iterates.  (At the presearch's max_depth 8 the steps inherited its
+    truncation bias, large in dense fog, and burn-in did not always remove it.)"""
+    steps = GN_COARSE_STEPS if steps is None else steps
+    if steps <= 0:
         return theta0
     dtype = coarse.fixed.dtype
     L = _diagonal_whitening(coarse.weight)
     tgt = np.asarray(coarse.target, np.float64)
     y, ys = np.asarray(theta0, np.float64), []
-    for i in range(GN_COARSE_STEPS):
+    for i in range(steps):
         _, st = _sigma_host(params, y, fixed)
         rr = renders(jnp.asarray(y, dtype), coarse, jax.random.fold_in(key, COARSE_STREAM + i),
                      jnp.asarray(_proposal(st, fog_len), dtype))

@@ -67,6 +67,29 @@ def test_fit_recovers_within_its_error(fitted):
         assert err < 0.1 * TRUTH[p]
 
 
+def test_coarse_steps_move_the_start_toward_the_truth(fitted, scene, target):
+    """gn's Gauss-Newton steps on the presearch's block grid (here the image itself: it is
+    16x16), from albedo 0.5 and sigma_t 2x too dense, end far closer to the truth in theta
+    on every key.  (The coarse steps' noise here is about 0.1 in theta; a sign error or a
+    step that ignores the Jacobian would not close 70% of the gap on three keys.)"""
+    import jax.numpy as jnp
+
+    sc = scene.replace(spp=16, max_depth=DEPTH, thin_depth=F.FIT_DEFAULTS["thin_depth"],
+                       sampler=F.FIT_DEFAULTS["sampler"])
+    m = F._check_mask(None, sc)
+    t_mean = float((target * m).sum() / m.sum())
+    fixed = (TRUTH["sigma_s"], TRUTH["sigma_t"])
+    problem = F._Problem(scene=sc, target=jnp.asarray(target), weight=jnp.asarray(F._relative_weights(target, m, t_mean)),
+                         fixed=jnp.asarray(fixed, jnp.float32), params=F.PARAMS)
+    coarse = F._coarse_problem(problem, target, m, sc.spp)
+    truth = np.asarray(F.to_theta(F.PARAMS, *fixed), np.float64)
+    start = np.asarray(F.to_theta(F.PARAMS, 1e-3, 2e-3), np.float64)
+    gap = np.abs(start - truth).max()
+    for k in range(3):
+        th = F._coarse_gn(F.PARAMS, start, coarse, jax.random.key(k), F.camera_fog_length(sc), fixed)
+        assert np.abs(th - truth).max() < 0.3 * gap, (k, th, truth)
+
+
 def test_fit_result_is_complete_and_json(fitted, tmp_path):
     r = fitted
     assert set(r.values) == set(r.stderr) == set(F.PARAMS)
@@ -179,6 +202,8 @@ def test_bad_arguments_get_clear_errors(scene, target):
         F.fit(load("nofog", width=SIZE, height=SIZE), target)
     with pytest.raises(F.FitError, match="mask"):
         F.fit(scene, target, mask=np.ones((3, 3)))
+    with pytest.raises(F.FitError, match="coarse_steps"):
+        F.fit(scene, target, coarse_steps=-1)
 
 
 # ----------------------------------------------------------------------------- CLI

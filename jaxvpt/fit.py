@@ -10,6 +10,8 @@ and channel.  Solvers:
   mean Jacobian, and the estimate is the mean of the iterates in the window,
   taken in theta (dropped in halves while they still drift).  It
   converges to the coefficients whose *mean* image matches the target.
+  It starts from the best point of a grid presearch on 16x16 block means,
+  refined by a few Gauss-Newton steps there (``coarse_steps``).
 * ``lm``, ``bfgs``, ``adam``: optimistix's Levenberg-Marquardt, BFGS (on
   the L2 loss) and optax's Adam through ``optx.OptaxMinimiser``, each on one
   fixed-key objective.  Within one solve the key is fixed (common random

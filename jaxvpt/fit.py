@@ -1216,16 +1216,14 @@ GN_COARSE_STEPS = 6  # Gauss-Newton steps on the presearch's block grid before t
 COARSE_STREAM = 0x7FFFFF00  # fold_in index (plus the step) of the coarse steps' keys
 
 
-def _coarse_gn(params, theta0, coarse: "_Problem", key, fog_len, fixed, renders=_gn_renders, steps=None):
+def _coarse_gn(params, theta0, coarse: "_Problem", key, fog_len, fixed, renders=_gn_renders,
+               steps: int = GN_COARSE_STEPS):
     """Gauss-Newton steps on the presearch's block grid (``coarse``: block means of the target
     against a render of the block grid's size, at the fit's max_depth): from the grid's best
     point (within a factor of about 2) to within a few percent, at a small fraction of a
     full-size iteration's cost.  The start of the full-size fit is the mean (in theta) of the
     second half of the iterates.  (At the presearch's max_depth 8 the steps inherited its
     truncation bias, large in dense fog, and burn-in did not always remove it.)"""
-    steps = GN_COARSE_STEPS if steps is None else steps
-    if steps <= 0:
-        return theta0
     dtype = coarse.fixed.dtype
     L = _diagonal_whitening(coarse.weight)
     tgt = np.asarray(coarse.target, np.float64)
@@ -1237,7 +1235,7 @@ def _coarse_gn(params, theta0, coarse: "_Problem", key, fog_len, fixed, renders=
         step, _, _ = _gn_step(rr, tgt, L, None, _step_limits(params, y))
         y = y + step
         ys.append(y)
-    return np.mean(ys[len(ys) // 2:], 0)
+    return np.mean(ys[len(ys) // 2:], 0) if ys else np.asarray(theta0, np.float64)
 
 
 class _Timed:

@@ -60,6 +60,7 @@ def main():
                     help="only the information per second of rendering, for each estimator, proposal and roulette")
     ap.add_argument("--samplers", action="store_true",
                     help="only the information per second of gn's renders for each sampler and thinning depth")
+    ap.add_argument("--rows", default=None, help="comma-separated indices of the --samplers rows to run (default all)")
     a = ap.parse_args()
     if a.compare or a.samplers:
         return compare(a)
@@ -95,10 +96,10 @@ def main():
         print(f"- a standard error of {goal:.2%} needs the mean of about {n:.0f} renders: {n * one:.1f} s of rendering")
 
 
-SAMPLERS = [  # (estimator, proposal, rr_depth, thin_depth, sampler): gn's renders (now: thin 6, stratified)
-    ("freeflight", "mixture", 0, 6, "stratified"), ("freeflight", "mixture", 0, 8, "independent"),
-    ("freeflight", "mixture", 0, 4, "stratified"), ("freeflight", "mixture", 0, 8, "stratified"),
-    ("freeflight", "mixture", 0, 6, "independent"),
+SAMPLERS = [  # (estimator, proposal, rr_depth, thin_depth, sampler): gn's renders
+    ("freeflight", "mixture", 0, 6, "independent"), ("equiangular", "mixture", 0, 6, "independent"),
+    ("equiangular", "mixture", 0, 8, "independent"), ("freeflight+equiangular", "mixture", 0, 6, "independent"),
+    ("equiangular", "plain", 0, 6, "independent"),
 ]
 COMPARE = [  # (estimator, proposal, rr_depth, thin_depth)
     ("freeflight", "mixture", 0, 8), ("freeflight", "mixture", 0, 0), ("freeflight", "equal mixture", 0, 0),
@@ -131,6 +132,8 @@ def compare(a):
     print("| estimator | free-flight proposal | rr_depth | thin_depth | sampler | one render s | one-render spread "
           "sigma_s / sigma_t | rendering for a 1% standard error |\n|---|---|---|---|---|---|---|---|")
     rows = SAMPLERS if a.samplers else [r + ("independent",) for r in COMPARE]
+    if a.rows:
+        rows = [rows[int(i)] for i in a.rows.split(",")]
     for est, prop, rr, thin, sampler in rows:
         sc, theta, problem = setup(a, a.scene, estimator=est, rr_depth=rr, thin_depth=thin, sampler=sampler)
         ss, st = float(sc.medium.sigma_s), float(sc.medium.sigma_t)

@@ -94,8 +94,8 @@ def _fit(args) -> None:
 
     result = fit(
         scene, args.target, params=params, init=_parse_init(args.init), solver=args.solver, spp=args.spp,
-        max_depth=args.max_depth, thin_depth=args.thin_depth, sampler=args.sampler, key=jax.random.key(args.seed), restarts=args.restarts,
-        max_steps=args.max_steps, tol=args.tol, callback=progress,
+        max_depth=args.max_depth, estimator=args.estimator, thin_depth=args.thin_depth, sampler=args.sampler,
+        key=jax.random.key(args.seed), restarts=args.restarts, max_steps=args.max_steps, tol=args.tol, callback=progress,
     )
     print(result.table())
     if json_path is not None:
@@ -153,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--spp", type=int, help="samples per pixel per render (default 16)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
     f.add_argument("--thin-depth", type=int, help="path thinning depth of the fit's renders (default 6; 0: off)")
+    f.add_argument("--estimator", choices=ESTIMATORS,
+                   help="estimator of the fit's renders (gn default: equiangular below optical depth 3 "
+                        "along the camera rays, freeflight above; other solvers: the scene's)")
     f.add_argument("--sampler", choices=SAMPLERS,
                    help="sampler of the fit's renders (default independent)")
     f.add_argument("--solver", choices=SOLVERS, default="gn",

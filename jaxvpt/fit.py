@@ -38,7 +38,9 @@ error is about ``hypot(stderr, mc_stderr)``.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import functools
 import itertools
 import math
 import time
@@ -64,11 +66,20 @@ ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of exp
 # sampler changed that spread by less than its uncertainty there (3.46% against 3.43%), so the
 # fit keeps independent numbers.
 FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="independent")
-# The estimator is the scene's (free flight by default; gn and the fixed-key solvers draw it
-# from the frozen mixture proposal of _proposal).  Other estimators carry more information per
-# second of rendering in some scenes (python experiments/fit_parts.py --compare), but with
-# transmittance-branch gn failed in the recovery study (white fog from 5x too dense stopped at
-# +19%), so none replaces it yet; see the README.
+# The estimator: gn picks one from the optical depth tau of the camera rays at its start (after the
+# presearch) unless ``fit(estimator=...)`` names one: "equiangular" below GN_EQUIANGULAR_TAU, where its
+# NEE sample along the ray carries more information per second of rendering, "freeflight" above, where
+# equiangular NEE loses (python experiments/fit_parts.py --samplers --scene S --rows 0,1 --renders 256,
+# 64x64, 16 spp, max_depth 24, thin_depth 6: rendering seconds for a 1% standard error; cornell_fog,
+# tau 1.2: freeflight 0.28 s, equiangular 0.17 s; dense.toml with sigma 2.5e-3 / 2e-3, tau 3: 0.91 s
+# against 0.89 s, the crossover; dense, tau 6: 0.37 s against 1.13 s).  The fixed-key solvers keep the scene's estimator.  With
+# transmittance-branch gn failed in the recovery study (white fog from 5x too dense stopped at +19%).
+GN_EQUIANGULAR_TAU = 3.0
+
+
+def gn_estimator(tau: float) -> str:
+    """The estimator gn renders with at camera-ray optical depth ``tau`` (see GN_EQUIANGULAR_TAU)."""
+    return "equiangular" if tau < GN_EQUIANGULAR_TAU else "freeflight"
 NO_FOG_DEPTH = 0.2  # below this optical depth across the fog box's diagonal the fit warns "no fog"
 ALBEDO_CLIP = 1e-3  # init albedos are clipped into [ALBEDO_CLIP, 1 - ALBEDO_CLIP]
 
@@ -785,6 +796,31 @@ def _check_init(init, scene, params):
 # ----------------------------------------------------------------------------- the fit
 
 
+def _one_blas_thread(f):
+    """Run ``f`` with numpy's BLAS limited to one thread (``threadpoolctl``, where installed).
+
+    The fit's host-side algebra between renders (``J.T @ J`` over every pixel, ...)
+    woke OpenBLAS's threads, which then spin-wait and took a core from the next
+    render: in cornell_fog at 64x64 an image-only gn call took 0.112 s inside a
+    fit against 0.078 s replayed alone, and 0.080 s inside a fit with one BLAS
+    thread (40-iteration fit 5.9 -> 4.5 s; ad hoc trace of the compiled calls).
+    """
+
+    @functools.wraps(f)
+    def wrapped(*args, **kwargs):
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:  # (optional: the fit is only slower without it)
+            limits = contextlib.nullcontext()
+        else:
+            limits = threadpool_limits(limits=1, user_api="blas")
+        with limits:
+            return f(*args, **kwargs)
+
+    return wrapped
+
+
+@_one_blas_thread
 def fit(
     scene,
     target,
@@ -814,7 +850,10 @@ def fit(
     its size must match the scene's camera.  ``init``: starting values in
     scene units (default: the scene's own).  ``spp``/``max_depth`` default to
     ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
-    than its standard error; see the README); ``thin_depth`` (default 6) thins
+    than its standard error; see the README); ``estimator`` (``gn``, default:
+    ``"equiangular"`` where the camera rays' optical depth at the start, after
+    the presearch, is below ``GN_EQUIANGULAR_TAU`` = 3, else ``"freeflight"``;
+    the other solvers: the scene's); ``thin_depth`` (default 6) thins
     the fit's paths after every 6 bounces (:func:`jaxvpt.integrator.thin`); ``sampler``
     (default ``"independent"``) is the renders' sampler.  ``key``: the fit's PRNG key
     (use a different one than any jaxvpt render that made the target).
@@ -1014,14 +1053,20 @@ def fit(
     try:
         theta = to_theta(params, ss0, st0)
         proposal = _proposal(st0, fog_len)
-        if (presearch is None or presearch) and solver == "gn":  # the mean image's mismatch, cheaper renders
+        searched = presearch is None or bool(presearch)
+        if searched and solver == "gn":  # the mean image's mismatch, cheaper renders
             coarse = _coarse_problem(problem, tgt, m, scene.spp)
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
-            if coarse_steps and _block_factor(scene.height) * _block_factor(scene.width) > 1:  # (else no cheaper)
-                coarse = _coarse_problem(problem, tgt, m, scene.spp, max_depth=scene.max_depth)
-                theta = _coarse_gn(params, theta, coarse, key, fog_len, (ss0, st0), gn_coarse, coarse_steps)
-        elif presearch is None or presearch:  # fixed-key solvers: the best start for their own objective
+        elif searched:  # fixed-key solvers: the best start for their own objective
             theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)), fixed_loss)
+        if solver == "gn" and estimator is None:  # from the optical depth at the start (a named one is kept)
+            scene = scene.replace(estimator=gn_estimator(_sigma_host(params, theta, (ss0, st0))[1] * fog_len))
+            problem = _Problem(scene=scene, target=problem.target, weight=problem.weight, fixed=problem.fixed,
+                               params=params)
+        if (searched and solver == "gn" and coarse_steps
+                and _block_factor(scene.height) * _block_factor(scene.width) > 1):  # (else no cheaper)
+            coarse = _coarse_problem(problem, tgt, m, scene.spp, max_depth=scene.max_depth)
+            theta = _coarse_gn(params, theta, coarse, key, fog_len, (ss0, st0), gn_coarse, coarse_steps)
         for j in range(restarts + 1):
             k = key if j == 0 else jax.random.fold_in(key, j)
             theta_j, steps, msg = solve_once(theta if j == 0 else solves[0][0], k, proposal, j, history, best)

@@ -67,6 +67,17 @@ def test_fit_recovers_within_its_error(fitted):
         assert err < 0.1 * TRUTH[p]
 
 
+def test_gn_picks_its_estimator_from_the_optical_depth(fitted, scene):
+    """gn renders with equiangular NEE below GN_EQUIANGULAR_TAU (optical depth of the camera
+    rays at its start) and with free flight above; here the truth's depth is 1.2, and the
+    presearch lands within one grid step (2x) of it.  (A named estimator is kept:
+    test_fit_one_parameter.)"""
+    assert F.gn_estimator(0.5 * F.GN_EQUIANGULAR_TAU) == "equiangular"
+    assert F.gn_estimator(2.0 * F.GN_EQUIANGULAR_TAU) == "freeflight"
+    assert 2.0 * TRUTH["sigma_t"] * F.camera_fog_length(scene) < F.GN_EQUIANGULAR_TAU
+    assert fitted.estimator == "equiangular"
+
+
 def test_coarse_steps_move_the_start_toward_the_truth(fitted, scene, target):
     """gn's Gauss-Newton steps on the presearch's block grid (here the image itself: it is
     16x16), from albedo 0.5 and sigma_t 2x too dense, end far closer to the truth in theta
@@ -130,8 +141,8 @@ def test_adam_runs_and_reports(scene, target, solver):
 
 def test_fit_one_parameter(scene, target):
     r = F.fit(scene, target, params=("sigma_t",), init={"sigma_s": 0.8e-3, "sigma_t": 2e-3}, spp=16,
-              max_depth=DEPTH, key=jax.random.key(2), presearch=False, max_steps=10)
-    assert r.params == ("sigma_t",)
+              max_depth=DEPTH, key=jax.random.key(2), presearch=False, max_steps=10, estimator="freeflight")
+    assert r.params == ("sigma_t",) and r.estimator == "freeflight"  # (a named estimator is kept)
     assert abs(r.values["sigma_t"] - TRUTH["sigma_t"]) < 4 * r.stderr["sigma_t"] + 0.05 * TRUTH["sigma_t"]
 
 

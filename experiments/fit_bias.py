@@ -11,7 +11,8 @@ starts at the truth with ``--keys`` different keys.  Printed: each fit's
 relative error with its Monte Carlo error and GN standard error, then the
 mean error over keys with its standard error (an unbiased fit gives a mean
 within about 2 of them of 0) and the spread of the errors next to the mean
-reported ``hypot(stderr, mc_stderr)`` (calibrated error bars: about equal).
+reported ``total_stderr`` (calibrated error bars: about equal; the RMS of
+error / total_stderr near 1).
 Writes ``--out/fit_bias.json``.
 """
 
@@ -58,20 +59,25 @@ def main(argv=None):
             target = make_target(k)
         r = jaxvpt.fit(scene, target, init=truth, spp=a.spp, max_depth=a.max_depth, max_steps=a.max_steps,
                        tol=0.0, key=jax.random.key(100 + k))
-        row = {q: dict(err=r.values[q] / truth[q] - 1, mc=r.mc_stderr[q] / truth[q], gn=r.stderr[q] / truth[q])
+        row = {q: dict(err=r.values[q] / truth[q] - 1, mc=r.mc_stderr[q] / truth[q], gn=r.stderr[q] / truth[q],
+                       total=r.total_stderr[q] / truth[q])
                for q in r.params}
         rows.append(row)
-        print(f"key {k}: " + "  ".join(f"{q} {v['err']:+.2%} (MC {v['mc']:.2%}, GN {v['gn']:.2%})"
+        print(f"key {k}: " + "  ".join(f"{q} {v['err']:+.2%} (total {v['total']:.2%}; MC {v['mc']:.2%}, "
+                                      f"GN {v['gn']:.2%})"
                                       for q, v in row.items()), flush=True)
     summary = {}
     for q in truth:
         e = np.array([r[q]["err"] for r in rows])
-        bars = np.array([np.hypot(r[q]["mc"], r[q]["gn"]) for r in rows])
+        bars = np.array([r[q]["total"] for r in rows])
+        hyp = np.array([np.hypot(r[q]["mc"], r[q]["gn"]) for r in rows])
         summary[q] = dict(mean_err=float(e.mean()), se_mean=float(e.std(ddof=1) / np.sqrt(len(e))),
-                          spread=float(e.std(ddof=1)), mean_reported=float(bars.mean()))
+                          spread=float(e.std(ddof=1)), mean_reported=float(bars.mean()),
+                          mean_hypot=float(hyp.mean()), z_rms=float(np.sqrt(np.mean((e / bars) ** 2))))
         s = summary[q]
         print(f"{q}: mean error {s['mean_err']:+.2%} +- {s['se_mean']:.2%} over {len(e)} keys; spread "
-              f"{s['spread']:.2%} against a mean reported error of {s['mean_reported']:.2%}")
+              f"{s['spread']:.2%} against a mean reported total_stderr of {s['mean_reported']:.2%} "
+              f"(hypot(stderr, mc_stderr) {s['mean_hypot']:.2%}); RMS of error / total_stderr {s['z_rms']:.2f}")
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "fit_bias.json").write_text(json.dumps(dict(config={k: str(v) for k, v in vars(a).items()},
                                                          fits=rows, summary=summary), indent=2) + "\n")

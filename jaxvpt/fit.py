@@ -80,6 +80,8 @@ GN_EQUIANGULAR_TAU = 3.0
 def gn_estimator(tau: float) -> str:
     """The estimator gn renders with at camera-ray optical depth ``tau`` (see GN_EQUIANGULAR_TAU)."""
     return "equiangular" if tau < GN_EQUIANGULAR_TAU else "freeflight"
+
+
 NO_FOG_DEPTH = 0.2  # below this optical depth across the fog box's diagonal the fit warns "no fog"
 ALBEDO_CLIP = 1e-3  # init albedos are clipped into [ALBEDO_CLIP, 1 - ALBEDO_CLIP]
 
@@ -98,8 +100,14 @@ class FitResult:
     sample standard deviation (the Monte Carlo error of one fit; zero
     restarts give none).  ``mc_stderr`` (solver ``gn``): the Monte Carlo
     standard error of the averaged estimate, from the spread of its iterates
-    (corrected for their autocorrelation); the total error of a gn fit is
-    about ``hypot(stderr, mc_stderr)``.  ``renders`` counts renders (each
+    (corrected for their autocorrelation).  ``total_stderr``: the error to
+    quote.  For gn, ``stderr`` comes from the residual of the averaged image,
+    which holds the averaged renders' noise (already in ``mc_stderr``) and
+    the target's noise and any model mismatch; ``total_stderr`` is
+    ``sqrt(mc_stderr^2 + share * stderr^2)``, ``share`` the part of the
+    residual's variance that the renders' measured noise does not explain
+    (:func:`_target_share`); for the other solvers it is ``stderr``.
+    ``renders`` counts renders (each
     with its Jacobian).  ``result`` is optimistix's result message
     ("successful" when it terminated normally; for gn: when ``tol`` was met).
     ``value_history``: the iterates; ``estimate_history``: the estimate
@@ -129,6 +137,7 @@ class FitResult:
     time_history: list = dataclasses.field(default_factory=list)
     interrupted: bool = False
     warnings: list = dataclasses.field(default_factory=list)
+    total_stderr: Optional[dict] = None
 
     @property
     def success(self) -> bool:
@@ -138,12 +147,12 @@ class FitResult:
         return dataclasses.asdict(self) | {"success": self.success}
 
     def table(self) -> str:
-        rows = [f"{'param':<8} {'value':>12} {'stderr':>11} {'rel':>7}" + ("  MC error" if self.mc_stderr else "")
-                + ("  spread" if self.spread else "")]
+        rows = [f"{'param':<8} {'value':>12} {'total err':>11} {'rel':>7} {'GN stderr':>11}"
+                + ("  MC error" if self.mc_stderr else "") + ("  spread" if self.spread else "")]
         for p in self.params:
-            v, e = self.values[p], self.stderr[p]
+            v, e = self.values[p], (self.total_stderr or self.stderr)[p]
             rel = e / abs(v) if v else float("inf")
-            line = f"{p:<8} {v:12.5g} {e:11.3g} {rel:7.2%}"
+            line = f"{p:<8} {v:12.5g} {e:11.3g} {rel:7.2%} {self.stderr[p]:11.3g}"
             if self.mc_stderr:
                 line += f"  {self.mc_stderr[p]:8.3g}"
             if self.spread:
@@ -608,6 +617,21 @@ def _d_sigma(r: GNRenders, half_difference: bool = False):
     return np.einsum("jhwc,jk->khwc", d, np.linalg.inv(ds))
 
 
+def _target_share(s2: float, L, cov_render, renders: int, n: int) -> float:
+    """The share of the whitened residual's variance ``s2`` (per element, from the
+    averaged image) that the averaged renders' own noise does not explain: the
+    target's noise and any model mismatch.  ``L``: the whitening; ``cov_render``:
+    one render's measured per-pixel channel covariance ``(h, w, 3, 3)``;
+    ``renders``: how many renders the averaged image holds; ``n``: the residual's
+    elements.  The renders' part is ``tr(L C L^T) / (renders n)`` (what
+    remains of it after the fit's projection is about ``(n - p) / n`` of it,
+    as for ``s2``'s own ``n - p`` degrees of freedom).  In [0, 1]."""
+    if not (s2 > 0 and renders > 0):
+        return 1.0
+    render = float(np.einsum("hwab,hwbc,hwac->", L, cov_render, L)) / (renders * n)
+    return float(min(max(1.0 - render / s2, 0.0), 1.0))
+
+
 def _covariance_per_path(cs_sum, cs_n, spp: int, floor: float):
     """One path's 3x3 channel covariance per pixel, ``(h, w, 3, 3)``: the measured one
     box-blurred over the pixels measured, plus ``spp * floor^2`` on the diagonal (as
@@ -996,10 +1020,12 @@ def fit(
             image=np.mean(images[w0:], 0) if len(images) - w0 >= 2 else None,
             d_sigma=_window_mean(derivs, w0) if len(images) - w0 >= 2 else None,
             whitening=L, averaged=len(after) - w0,
+            cov_render=_covariance_per_path(cs_sum, cs_n, scene.spp, 0.0) / np.maximum(counts, 1.0)[..., None],
             # still trending at the end: the sign of the last step in log sigma_t (params' first
             # theta coordinate is log sigma_t or logit albedo; steps_seen holds theta steps)
-            drifting=bool(_drifting(np.asarray(after[-2 * GN_MIN_AVERAGE:])) if len(after) >= GN_MIN_AVERAGE
-                          else message != "successful"),
+            # (a fit that met tol stopped on an undrifting window: no warning)
+            drifting=message != "successful" and (bool(_drifting(np.asarray(after[-2 * GN_MIN_AVERAGE:])))
+                                                 if len(after) >= GN_MIN_AVERAGE else True),
             falling=bool(np.mean([st_ < 0 for st_ in np.asarray(steps_seen[-8:])[:, 0]]) > 0.5)
             if steps_seen and params != ("sigma_s",) else False,
         )
@@ -1115,6 +1141,11 @@ def fit(
         cov = np.full((len(params), len(params)), np.inf)
         warnings.append("the Jacobian is singular at the optimum: the image does not determine these parameters")
     se = np.sqrt(np.diag(cov))
+    if gn_out.get("image") is not None and gn_out.get("mc_stderr") is not None:  # (2 renders per image)
+        share = _target_share(s2, gn_out["whitening"], gn_out["cov_render"], 2 * gn_out["averaged"], n)
+        total = {p: math.sqrt(gn_out["mc_stderr"][p] ** 2 + share * e**2) for p, e in zip(params, se)}
+    else:
+        total = {p: float(e) for p, e in zip(params, se)}
     with np.errstate(invalid="ignore", divide="ignore"):
         corr = cov / np.outer(se, se)
     corr = np.where(np.isfinite(corr), corr, 0.0)
@@ -1164,6 +1195,7 @@ def fit(
         time_history=history["time"],
         interrupted=interrupted,
         warnings=warnings,
+        total_stderr=total,
     )
 
 

@@ -129,3 +129,25 @@ def test_saturated_albedo_does_not_freeze_sigma_t():
     expect = -(g[0] + H[0, 1] * s[1]) / H[0, 0]
     np.testing.assert_allclose(s[0], expect, rtol=1e-6)
     assert abs(s[0]) > 0.09  # ... and not ~0 as when the whole step was scaled to the logit's room
+
+
+@pytest.mark.parametrize("target_var", [0.0, 1.0, 3.0])
+def test_target_share_separates_the_renders_noise_from_the_targets(target_var):
+    """_target_share on synthetic residuals: an averaged image of K renders (per-pixel
+    channel covariance C / K, C random and correlated) minus a target with noise of
+    ``target_var`` times that covariance, whitened with L^T L = C^-1.  The target's share
+    of the residual's variance is target_var / (1 + target_var): 0, 1/2, 3/4.  (A share
+    that forgot the render count, or counted channels as independent, misses by far more
+    than the 0.05 allowed; the sampling noise of s^2 over 3072 elements is about 0.03.)"""
+    rng = np.random.default_rng(int(10 * target_var))
+    h = w = 32
+    K = 12
+    A = rng.normal(size=(h, w, 3, 3))
+    C = A @ np.swapaxes(A, -1, -2) + 0.2 * np.eye(3)  # one render's covariance per pixel
+    L = np.swapaxes(np.linalg.cholesky(np.linalg.inv(C)), -1, -2)
+    chol = np.linalg.cholesky(C)
+    noise = lambda var: np.einsum("hwab,hwb->hwa", chol, rng.normal(size=(h, w, 3))) * np.sqrt(var / K)  # noqa: E731
+    r = F.whiten(L, noise(1.0) - noise(target_var) if target_var else noise(1.0)).ravel()
+    n = r.size
+    share = F._target_share(float(r @ r) / n, L, C, K, n)
+    assert abs(share - target_var / (1 + target_var)) < 0.05

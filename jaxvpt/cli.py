@@ -152,7 +152,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
     f.add_argument("--spp", type=int, help="samples per pixel per render (default 16)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
-    f.add_argument("--thin-depth", type=int, help="path thinning depth of the fit's renders (default 6; 0: off)")
+    f.add_argument("--thin-depth", type=int,
+                   help="path thinning depth of the fit's renders (0: off; gn default: 6 below optical depth 3 "
+                        "along the camera rays, off above; other solvers: 6)")
     f.add_argument("--estimator", choices=ESTIMATORS,
                    help="estimator of the fit's renders (gn default: equiangular below optical depth 3 "
                         "along the camera rays, freeflight above; other solvers: the scene's)")

@@ -66,20 +66,29 @@ ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of exp
 # sampler changed that spread by less than its uncertainty there (3.46% against 3.43%), so the
 # fit keeps independent numbers.
 FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="independent")
-# The estimator: gn picks one from the optical depth tau of the camera rays at its start (after the
-# presearch) unless ``fit(estimator=...)`` names one: "equiangular" below GN_EQUIANGULAR_TAU, where its
-# NEE sample along the ray carries more information per second of rendering, "freeflight" above, where
-# equiangular NEE loses (python experiments/fit_parts.py --samplers --scene S --rows 0,1 --renders 256,
-# 64x64, 16 spp, max_depth 24, thin_depth 6: rendering seconds for a 1% standard error; cornell_fog,
-# tau 1.2: freeflight 0.28 s, equiangular 0.17 s; dense.toml with sigma 2.5e-3 / 2e-3, tau 3: 0.91 s
-# against 0.89 s, the crossover; dense, tau 6: 0.37 s against 1.13 s).  The fixed-key solvers keep the scene's estimator.  With
-# transmittance-branch gn failed in the recovery study (white fog from 5x too dense stopped at +19%).
-GN_EQUIANGULAR_TAU = 3.0
+# The estimator and thinning of gn: unless ``fit(estimator=..., thin_depth=...)`` names them, gn picks
+# them from the optical depth tau of the camera rays at its start (after the presearch), :func:`gn_settings`.
+# Below GN_DENSE_TAU: "equiangular", whose NEE sample along the ray carries more information per
+# second of rendering, and thin_depth 6; above: "freeflight", where equiangular NEE loses
+# (python experiments/fit_parts.py --samplers --scene S --rows 0,1 --renders 256, 64x64, 16 spp,
+# max_depth 24, thin_depth 6: rendering seconds for a 1% standard error; cornell_fog, tau 1.2:
+# freeflight 0.28 s, equiangular 0.17 s; dense.toml with sigma 2.5e-3 / 2e-3, tau 3: 0.91 s against
+# 0.89 s, the crossover; dense, tau 6: 0.37 s against 1.13 s), and no thinning: thinning's x4 and x16
+# weights on the deep bounces that carry dense fog's light made the fit's errors heavy-tailed
+# (python experiments/fit_bias.py --scene dense --keys 12 --max-depth 24 --target-per-key:
+# +17.7% +- 7.9% / +9.6% +- 4.2% with thin_depth 6, +6.6% +- 3.3% / +4.7% +- 1.6% with 8,
+# +4.7% +- 2.5% / +3.0% +- 1.2% without, the last with calibrated error bars).  The fixed-key solvers
+# keep the scene's estimator and FIT_DEFAULTS' thinning.  With transmittance-branch gn failed in the
+# recovery study (white fog from 5x too dense stopped at +19%).
+GN_DENSE_TAU = 3.0
 
 
-def gn_estimator(tau: float) -> str:
-    """The estimator gn renders with at camera-ray optical depth ``tau`` (see GN_EQUIANGULAR_TAU)."""
-    return "equiangular" if tau < GN_EQUIANGULAR_TAU else "freeflight"
+def gn_settings(tau: float) -> dict:
+    """The ``estimator`` and ``thin_depth`` gn renders with at camera-ray optical depth ``tau``
+    (see GN_DENSE_TAU)."""
+    if tau < GN_DENSE_TAU:
+        return dict(estimator="equiangular", thin_depth=FIT_DEFAULTS["thin_depth"])
+    return dict(estimator="freeflight", thin_depth=0)
 
 
 NO_FOG_DEPTH = 0.2  # below this optical depth across the fog box's diagonal the fit warns "no fog"
@@ -138,6 +147,7 @@ class FitResult:
     interrupted: bool = False
     warnings: list = dataclasses.field(default_factory=list)
     total_stderr: Optional[dict] = None
+    thin_depth: Optional[int] = None
 
     @property
     def success(self) -> bool:
@@ -874,11 +884,12 @@ def fit(
     its size must match the scene's camera.  ``init``: starting values in
     scene units (default: the scene's own).  ``spp``/``max_depth`` default to
     ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
-    than its standard error; see the README); ``estimator`` (``gn``, default:
-    ``"equiangular"`` where the camera rays' optical depth at the start, after
-    the presearch, is below ``GN_EQUIANGULAR_TAU`` = 3, else ``"freeflight"``;
-    the other solvers: the scene's); ``thin_depth`` (default 6) thins
-    the fit's paths after every 6 bounces (:func:`jaxvpt.integrator.thin`); ``sampler``
+    than its standard error; see the README); ``estimator`` and ``thin_depth``
+    (``gn``, default: :func:`gn_settings` of the camera rays' optical depth at
+    the start, after the presearch: ``"equiangular"`` and thinning after every
+    6 bounces (:func:`jaxvpt.integrator.thin`) below ``GN_DENSE_TAU`` = 3,
+    ``"freeflight"`` without thinning above; the other solvers: the scene's
+    estimator and thin_depth 6); ``sampler``
     (default ``"independent"``) is the renders' sampler.  ``key``: the fit's PRNG key
     (use a different one than any jaxvpt render that made the target).
     ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
@@ -1085,8 +1096,10 @@ def fit(
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
         elif searched:  # fixed-key solvers: the best start for their own objective
             theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)), fixed_loss)
-        if solver == "gn" and estimator is None:  # from the optical depth at the start (a named one is kept)
-            scene = scene.replace(estimator=gn_estimator(_sigma_host(params, theta, (ss0, st0))[1] * fog_len))
+        if solver == "gn" and (estimator is None or thin_depth is None):  # (named ones are kept)
+            auto = gn_settings(_sigma_host(params, theta, (ss0, st0))[1] * fog_len)  # at the start's depth
+            scene = scene.replace(estimator=auto["estimator"] if estimator is None else None,
+                                  thin_depth=auto["thin_depth"] if thin_depth is None else None)
             problem = _Problem(scene=scene, target=problem.target, weight=problem.weight, fixed=problem.fixed,
                                params=params)
         if (searched and solver == "gn" and coarse_steps
@@ -1188,6 +1201,7 @@ def fit(
         spp=scene.spp,
         max_depth=scene.max_depth,
         estimator=scene.estimator,
+        thin_depth=scene.thin_depth,
         restart_values=[{p: s[1][p] for p in params} for s in solves],
         spread=spread,
         mc_stderr=gn_out.get("mc_stderr"),

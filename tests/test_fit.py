@@ -70,14 +70,15 @@ def test_fit_recovers_within_its_error(fitted):
 
 
 def test_gn_picks_its_estimator_from_the_optical_depth(fitted, scene):
-    """gn renders with equiangular NEE below GN_EQUIANGULAR_TAU (optical depth of the camera
-    rays at its start) and with free flight above; here the truth's depth is 1.2, and the
-    presearch lands within one grid step (2x) of it.  (A named estimator is kept:
-    test_fit_one_parameter.)"""
-    assert F.gn_estimator(0.5 * F.GN_EQUIANGULAR_TAU) == "equiangular"
-    assert F.gn_estimator(2.0 * F.GN_EQUIANGULAR_TAU) == "freeflight"
-    assert 2.0 * TRUTH["sigma_t"] * F.camera_fog_length(scene) < F.GN_EQUIANGULAR_TAU
-    assert fitted.estimator == "equiangular"
+    """gn renders with equiangular NEE and thinning below GN_DENSE_TAU (optical depth of the
+    camera rays at its start) and with free flight without thinning above; here the truth's
+    depth is 1.2, and the presearch lands within one grid step (2x) of it.  (Named settings
+    are kept: test_fit_one_parameter.)"""
+    thin = F.FIT_DEFAULTS["thin_depth"]
+    assert F.gn_settings(0.5 * F.GN_DENSE_TAU) == dict(estimator="equiangular", thin_depth=thin)
+    assert F.gn_settings(2.0 * F.GN_DENSE_TAU) == dict(estimator="freeflight", thin_depth=0)
+    assert 2.0 * TRUTH["sigma_t"] * F.camera_fog_length(scene) < F.GN_DENSE_TAU
+    assert (fitted.estimator, fitted.thin_depth) == ("equiangular", thin)
 
 
 def test_coarse_steps_move_the_start_toward_the_truth(fitted, scene, target):
@@ -143,8 +144,9 @@ def test_adam_runs_and_reports(scene, target, solver):
 
 def test_fit_one_parameter(scene, target):
     r = F.fit(scene, target, params=("sigma_t",), init={"sigma_s": 0.8e-3, "sigma_t": 2e-3}, spp=16,
-              max_depth=DEPTH, key=jax.random.key(2), presearch=False, max_steps=10, estimator="freeflight")
-    assert r.params == ("sigma_t",) and r.estimator == "freeflight"  # (a named estimator is kept)
+              max_depth=DEPTH, key=jax.random.key(2), presearch=False, max_steps=10, estimator="freeflight",
+              thin_depth=3)
+    assert r.params == ("sigma_t",) and (r.estimator, r.thin_depth) == ("freeflight", 3)  # (named ones are kept)
     assert abs(r.values["sigma_t"] - TRUTH["sigma_t"]) < 4 * r.stderr["sigma_t"] + 0.05 * TRUTH["sigma_t"]
 
 

@@ -13,7 +13,7 @@ mean error over keys with its standard error (an unbiased fit gives a mean
 within about 2 of them of 0) and the spread of the errors next to the mean
 reported ``total_stderr`` (calibrated error bars: about equal; the RMS of
 error / total_stderr near 1).
-Writes ``--out/fit_bias.json``.
+Writes ``--out/fit_bias.json`` (other scenes: ``fit_bias_SCENE.json``).
 """
 
 from __future__ import annotations
@@ -79,7 +79,8 @@ def main(argv=None):
               f"{s['spread']:.2%} against a mean reported total_stderr of {s['mean_reported']:.2%} "
               f"(hypot(stderr, mc_stderr) {s['mean_hypot']:.2%}); RMS of error / total_stderr {s['z_rms']:.2f}")
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "fit_bias.json").write_text(json.dumps(dict(config={k: str(v) for k, v in vars(a).items()},
+    name = "fit_bias.json" if a.scene == "cornell_fog" else f"fit_bias_{a.scene}.json"
+    (a.out / name).write_text(json.dumps(dict(config={k: str(v) for k, v in vars(a).items()},
                                                          fits=rows, summary=summary), indent=2) + "\n")
 
 

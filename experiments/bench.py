@@ -116,6 +116,7 @@ def run_fit_to_1pct(size, spp, solver, max_steps=64, keys=(7,), estimator=None):
     target = fit_target(scene, size)
     t0 = time.perf_counter()
     # warm-up from the truth: compiles the presearch and every program of the solver (gn: past burn-in)
+    spp = spp or None  # 0: the fit's own default
     jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=12 if solver == "gn" else 2, solver=solver,
                estimator=estimator)
     compile_s = time.perf_counter() - t0  # (the warm-up's iterations included)
@@ -129,7 +130,7 @@ def run_fit_to_1pct(size, spp, solver, max_steps=64, keys=(7,), estimator=None):
         settle = next((i for i in range(len(ok)) if all(ok[i:])), None)
         first = ok.index(True) if True in ok else None
         t = [x - r.compile_s for x in r.time_history]
-        rows.append(dict(size=size, spp=spp, solver=solver, key=k, estimator=r.estimator, max_depth=r.max_depth, wall_s=r.wall_s,
+        rows.append(dict(size=size, spp=spp or 0, fit_spp=r.spp, solver=solver, key=k, estimator=r.estimator, max_depth=r.max_depth, wall_s=r.wall_s,
                          compile_s=compile_s, iterations=r.iterations, err_s=r.values["sigma_s"] / truth[0] - 1,
                          err_t=r.values["sigma_t"] / truth[1] - 1, per_iteration_s=r.wall_s / max(r.iterations, 1),
                          mc_stderr_s=(r.mc_stderr or {}).get("sigma_s", float("nan")) / truth[0],
@@ -176,7 +177,8 @@ def fit_rows(a, sub):
             rows.append(f)
             first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
             settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
-            lines.append(f"| {solver} | {spp} | {f['key']} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
+            label = f"{f['fit_spp']} (default)" if not spp else str(spp)
+            lines.append(f"| {solver} | {label} | {f['key']} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
                          f"{f['per_iteration_s']:.2f} | {f['wall_s']:.1f} | {f['compile_s']:.1f} | {first} | {settled} |")
     med = lambda xs: statistics.median(xs) if xs else None  # noqa: E731
     lines.append("")
@@ -185,7 +187,8 @@ def fit_rows(a, sub):
         firsts = [f["first_1pct_s"] if f["first_1pct_s"] is not None else math.inf for f in gn]
         settles = [f["settled_1pct_s"] if f["settled"] else math.inf for f in gn]
         sec = lambda x: "never" if not math.isfinite(x) else f"{x:.1f} s"  # noqa: E731
-        lines += [f"gn at {spp} spp over {len(gn)} keys: median first within 1% {sec(med(firsts))}, median settled "
+        label = f"its default spp ({gn[0]['fit_spp']})" if not spp and gn else f"{spp} spp"
+        lines += [f"gn at {label} over {len(gn)} keys: median first within 1% {sec(med(firsts))}, median settled "
                   f"from {sec(med(settles))}, {sum(f['settled'] for f in gn)} of {len(gn)} settled; RMS final error "
                   f"sigma_s {math.sqrt(statistics.mean(f['err_s'] ** 2 for f in gn)):.2%}, "
                   f"sigma_t {math.sqrt(statistics.mean(f['err_t'] ** 2 for f in gn)):.2%}.", ""]
@@ -235,8 +238,8 @@ def main():
     ap.add_argument("--fit-only", action="store_true", help="only the fit rows (bench_fit.{md,json})")
     ap.add_argument("--fit-steps", type=int, default=96, help="iterations of each timed fit (default 96)")
     ap.add_argument("--fit-keys", type=int, default=4, help="gn fits (keys) per spp in the fit rows (default 4)")
-    ap.add_argument("--fit-spp", type=lambda v: [int(x) for x in v.split(",")], default=[16, 4],
-                    help="spp per render of the gn fit rows, comma-separated (default 16,4)")
+    ap.add_argument("--fit-spp", type=lambda v: [int(x) for x in v.split(",")], default=[0, 16],
+                    help="spp per render of the gn fit rows, comma-separated, 0: the fit's default (default 0,16)")
     ap.add_argument("--fit-key", type=int, nargs="+", default=[7], help=argparse.SUPPRESS)
     ap.add_argument("--fit-estimator", default=None,
                     help="estimator of the fits (default: fit()'s own choice for the scene)")

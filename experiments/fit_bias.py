@@ -37,7 +37,7 @@ def main(argv=None):
     p.add_argument("--scene", default="cornell_fog")
     p.add_argument("--size", type=int, default=16)
     p.add_argument("--max-depth", type=int, default=8)
-    p.add_argument("--spp", type=int, default=16)
+    p.add_argument("--spp", type=int, default=None, help="fit spp (default: jaxvpt.fit's)")
     p.add_argument("--target-spp", type=int, default=16384)
     p.add_argument("--keys", type=int, default=8)
     p.add_argument("--max-steps", type=int, default=64)

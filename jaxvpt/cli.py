@@ -150,7 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--scene", required=True, help="scene TOML (its medium values are the default init)")
     f.add_argument("--params", default="sigma_s,sigma_t", help="comma list (default sigma_s,sigma_t)")
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
-    f.add_argument("--spp", type=int, help="samples per pixel per render (default 16)")
+    f.add_argument("--spp", type=int, help="samples per pixel per render (gn default: 4 below optical depth 3 "
+                                             "along the camera rays, 16 above; other solvers: 16)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
     f.add_argument("--thin-depth", type=int,
                    help="path thinning depth of the fit's renders (0: off; gn default: 6 below optical depth 3 "

@@ -32,8 +32,11 @@ Uncertainty: the Gauss-Newton covariance ``s^2 (J^T J)^-1``,
 ``s^2 = sum r^2 / (n - p)``, with J the Jacobian of the residual with respect
 to the coefficients in scene units, gives ``stderr`` and the correlation
 (for ``gn`` on the window's mean image and Jacobian).  ``gn`` also reports
-``mc_stderr``, the Monte Carlo error of its averaged estimate; the total
-error is about ``hypot(stderr, mc_stderr)``.
+``mc_stderr``, the Monte Carlo error of its averaged estimate, and
+``total_stderr``, that combined with the target's share of ``stderr`` (the
+residual behind ``stderr`` already holds the averaged renders' noise).
+gn picks its estimator and path thinning from the optical depth
+(:func:`gn_settings`).
 """
 
 from __future__ import annotations
@@ -83,12 +86,18 @@ FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="independent")
 GN_DENSE_TAU = 3.0
 
 
+GN_SPP = 4  # gn's spp per render below GN_DENSE_TAU: cheaper iterations settle sooner (see the README)
+
+
 def gn_settings(tau: float) -> dict:
-    """The ``estimator`` and ``thin_depth`` gn renders with at camera-ray optical depth ``tau``
-    (see GN_DENSE_TAU)."""
+    """The ``estimator``, ``thin_depth`` and ``spp`` gn renders with after its presearch, at
+    camera-ray optical depth ``tau`` (see GN_DENSE_TAU).  Below it 4 spp: over 16 keys from
+    5x too dense at 64x64 (python experiments/bench.py --fit gn --size 64 --spp S --fit-steps 96
+    --fit-key 7 ... 22) the median fit settled within 1% after 0.65 s at 4 spp against 1.05 s at
+    16; dense fog keeps 16 spp, where the many-key bias check was made."""
     if tau < GN_DENSE_TAU:
-        return dict(estimator="equiangular", thin_depth=FIT_DEFAULTS["thin_depth"])
-    return dict(estimator="freeflight", thin_depth=0)
+        return dict(estimator="equiangular", thin_depth=FIT_DEFAULTS["thin_depth"], spp=GN_SPP)
+    return dict(estimator="freeflight", thin_depth=0, spp=FIT_DEFAULTS["spp"])
 
 
 NO_FOG_DEPTH = 0.2  # below this optical depth across the fog box's diagonal the fit warns "no fog"
@@ -882,14 +891,15 @@ def fit(
 
     ``target``: ``(height, width, 3)`` linear radiance (array) or an EXR path;
     its size must match the scene's camera.  ``init``: starting values in
-    scene units (default: the scene's own).  ``spp``/``max_depth`` default to
+    scene units (default: the scene's own).  ``max_depth`` defaults to
     ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
-    than its standard error; see the README); ``estimator`` and ``thin_depth``
-    (``gn``, default: :func:`gn_settings` of the camera rays' optical depth at
-    the start, after the presearch: ``"equiangular"`` and thinning after every
-    6 bounces (:func:`jaxvpt.integrator.thin`) below ``GN_DENSE_TAU`` = 3,
-    ``"freeflight"`` without thinning above; the other solvers: the scene's
-    estimator and thin_depth 6); ``sampler``
+    than its standard error; see the README); ``estimator``, ``thin_depth``
+    and ``spp`` (``gn``, default: :func:`gn_settings` of the camera rays'
+    optical depth at the start, after the presearch, which renders at 16 spp:
+    ``"equiangular"``, thinning after every 6 bounces
+    (:func:`jaxvpt.integrator.thin`) and 4 spp below ``GN_DENSE_TAU`` = 3,
+    ``"freeflight"`` without thinning at 16 spp above; the other solvers:
+    the scene's estimator, thin_depth 6 and 16 spp); ``sampler``
     (default ``"independent"``) is the renders' sampler.  ``key``: the fit's PRNG key
     (use a different one than any jaxvpt render that made the target).
     ``mask``: ``(h, w)`` or ``(h, w, 3)`` weights or booleans (0 excludes).
@@ -1096,10 +1106,11 @@ def fit(
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
         elif searched:  # fixed-key solvers: the best start for their own objective
             theta = _presearch(params, theta, (problem, jax.random.split(key), jnp.asarray(proposal, dtype)), fixed_loss)
-        if solver == "gn" and (estimator is None or thin_depth is None):  # (named ones are kept)
+        if solver == "gn" and None in (estimator, thin_depth, spp):  # (named ones are kept)
             auto = gn_settings(_sigma_host(params, theta, (ss0, st0))[1] * fog_len)  # at the start's depth
             scene = scene.replace(estimator=auto["estimator"] if estimator is None else None,
-                                  thin_depth=auto["thin_depth"] if thin_depth is None else None)
+                                  thin_depth=auto["thin_depth"] if thin_depth is None else None,
+                                  spp=auto["spp"] if spp is None else None)
             problem = _Problem(scene=scene, target=problem.target, weight=problem.weight, fixed=problem.fixed,
                                params=params)
         if (searched and solver == "gn" and coarse_steps

@@ -75,10 +75,11 @@ def test_gn_picks_its_estimator_from_the_optical_depth(fitted, scene):
     depth is 1.2, and the presearch lands within one grid step (2x) of it.  (Named settings
     are kept: test_fit_one_parameter.)"""
     thin = F.FIT_DEFAULTS["thin_depth"]
-    assert F.gn_settings(0.5 * F.GN_DENSE_TAU) == dict(estimator="equiangular", thin_depth=thin)
-    assert F.gn_settings(2.0 * F.GN_DENSE_TAU) == dict(estimator="freeflight", thin_depth=0)
+    assert F.gn_settings(0.5 * F.GN_DENSE_TAU) == dict(estimator="equiangular", thin_depth=thin, spp=F.GN_SPP)
+    assert F.gn_settings(2.0 * F.GN_DENSE_TAU) == dict(estimator="freeflight", thin_depth=0,
+                                                      spp=F.FIT_DEFAULTS["spp"])
     assert 2.0 * TRUTH["sigma_t"] * F.camera_fog_length(scene) < F.GN_DENSE_TAU
-    assert (fitted.estimator, fitted.thin_depth) == ("equiangular", thin)
+    assert (fitted.estimator, fitted.thin_depth, fitted.spp) == ("equiangular", thin, 16)  # (spp=16 named)
 
 
 def test_coarse_steps_move_the_start_toward_the_truth(fitted, scene, target):

@@ -86,15 +86,16 @@ FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="independent")
 GN_DENSE_TAU = 3.0
 
 
-GN_SPP = 4  # gn's spp per render below GN_DENSE_TAU: cheaper iterations settle sooner (see the README)
+GN_SPP = 4  # gn's spp per render (its presearch's too), 16 above GN_DENSE_TAU (see gn_settings)
 
 
 def gn_settings(tau: float) -> dict:
     """The ``estimator``, ``thin_depth`` and ``spp`` gn renders with after its presearch, at
-    camera-ray optical depth ``tau`` (see GN_DENSE_TAU).  Below it 4 spp: over 16 keys from
-    5x too dense at 64x64 (python experiments/bench.py --fit gn --size 64 --spp S --fit-steps 96
-    --fit-key 7 ... 22) the median fit settled within 1% after 0.65 s at 4 spp against 1.05 s at
-    16; dense fog keeps 16 spp, where the many-key bias check was made."""
+    camera-ray optical depth ``tau`` (see GN_DENSE_TAU).  Below it 4 spp (the presearch's
+    too): over 32 keys from 5x too dense at 64x64 (python experiments/bench.py --fit gn --size
+    64 --spp 4 --fit-steps 96 --fit-key 7 ... 38) the median fit settled within 1% after 0.74 s,
+    against 1.05 s with 4 spp after a 16-spp presearch and (keys 7-22) 1.05 s at 16 spp; dense
+    fog gets 16 spp, where the many-key bias check was made."""
     if tau < GN_DENSE_TAU:
         return dict(estimator="equiangular", thin_depth=FIT_DEFAULTS["thin_depth"], spp=GN_SPP)
     return dict(estimator="freeflight", thin_depth=0, spp=FIT_DEFAULTS["spp"])
@@ -895,7 +896,7 @@ def fit(
     ``FIT_DEFAULTS`` (deep enough that depth truncation biases the fit less
     than its standard error; see the README); ``estimator``, ``thin_depth``
     and ``spp`` (``gn``, default: :func:`gn_settings` of the camera rays'
-    optical depth at the start, after the presearch, which renders at 16 spp:
+    optical depth at the start, after the presearch, which renders at 4 spp:
     ``"equiangular"``, thinning after every 6 bounces
     (:func:`jaxvpt.integrator.thin`) and 4 spp below ``GN_DENSE_TAU`` = 3,
     ``"freeflight"`` without thinning at 16 spp above; the other solvers:
@@ -933,7 +934,7 @@ def fit(
     if not isinstance(restarts, int) or restarts < 0:
         raise FitError(f"restarts = {restarts!r} must be a non-negative integer")
     scene = scene.replace(
-        spp=spp or FIT_DEFAULTS["spp"],
+        spp=spp or (GN_SPP if solver == "gn" else FIT_DEFAULTS["spp"]),
         max_depth=FIT_DEFAULTS["max_depth"] if max_depth is None else max_depth,
         estimator=estimator,
         thin_depth=FIT_DEFAULTS["thin_depth"] if thin_depth is None else thin_depth,

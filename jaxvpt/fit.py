@@ -69,8 +69,9 @@ ADAM_LR = 0.05  # Adam's step in log sigma_t / logit albedo (the baseline of exp
 # sampler changed that spread by less than its uncertainty there (3.46% against 3.43%), so the
 # fit keeps independent numbers.
 FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="independent")
-# The estimator and thinning of gn: unless ``fit(estimator=..., thin_depth=...)`` names them, gn picks
-# them from the optical depth tau of the camera rays at its start (after the presearch), :func:`gn_settings`.
+# The estimator, thinning and spp of gn: unless ``fit(estimator=..., thin_depth=..., spp=...)`` names
+# them, gn picks them from the optical depth tau of the camera rays at its start (after the presearch,
+# which renders at GN_SPP), :func:`gn_settings`.
 # Below GN_DENSE_TAU: "equiangular", whose NEE sample along the ray carries more information per
 # second of rendering, and thin_depth 6; above: "freeflight", where equiangular NEE loses
 # (python experiments/fit_parts.py --samplers --scene S --rows 0,1 --renders 256, 64x64, 16 spp,
@@ -84,16 +85,15 @@ FIT_DEFAULTS = dict(spp=16, max_depth=24, thin_depth=6, sampler="independent")
 # keep the scene's estimator and FIT_DEFAULTS' thinning.  With transmittance-branch gn failed in the
 # recovery study (white fog from 5x too dense stopped at +19%).
 GN_DENSE_TAU = 3.0
-
-
 GN_SPP = 4  # gn's spp per render (its presearch's too), 16 above GN_DENSE_TAU (see gn_settings)
 
 
 def gn_settings(tau: float) -> dict:
     """The ``estimator``, ``thin_depth`` and ``spp`` gn renders with after its presearch, at
-    camera-ray optical depth ``tau`` (see GN_DENSE_TAU).  Below it 4 spp (the presearch's
-    too): over 32 keys from 5x too dense at 64x64 (python experiments/bench.py --fit gn --size
-    64 --spp 4 --fit-steps 96 --fit-key 7 ... 38) the median fit settled within 1% after 0.74 s,
+    camera-ray optical depth ``tau`` (see GN_DENSE_TAU; above it :func:`fit` repeats the
+    presearch at 16 spp).  Below it 4 spp (the presearch's too): over 32 keys from 5x too
+    dense at 64x64 (python experiments/bench.py --fit gn --size 64 --spp 4 --fit-steps 96
+    --fit-key 7 ... 38) the median fit settled within 1% after 0.74 s,
     against 1.05 s with 4 spp after a 16-spp presearch and (keys 7-22) 1.05 s at 16 spp; dense
     fog gets 16 spp, where the many-key bias check was made."""
     if tau < GN_DENSE_TAU:
@@ -970,7 +970,7 @@ def fit(
     step, terminate, covariance = _Timed(_step_jit), _Timed(_terminate_jit), _Timed(_covariance)
 
     gn_iter, gn_images, gn_coarse = _Timed(_gn_renders), _Timed(_gn_images), _Timed(_gn_renders)
-    grid_loss, fixed_loss = _Timed(_grid_loss), _Timed(_loss_jit)
+    grid_loss, fixed_loss, grid_loss_dense = _Timed(_grid_loss), _Timed(_loss_jit), _Timed(_grid_loss)
     gn_out: dict = {}
 
     def solve_gn(theta0, solve_key, solve_index, history, best):
@@ -1101,7 +1101,7 @@ def fit(
     try:
         theta = to_theta(params, ss0, st0)
         proposal = _proposal(st0, fog_len)
-        searched = presearch is None or bool(presearch)
+        searched, searched_spp = presearch is None or bool(presearch), scene.spp
         if searched and solver == "gn":  # the mean image's mismatch, cheaper renders
             coarse = _coarse_problem(problem, tgt, m, scene.spp)
             theta = _presearch(params, theta, (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss)
@@ -1114,6 +1114,10 @@ def fit(
                                   spp=auto["spp"] if spp is None else None)
             problem = _Problem(scene=scene, target=problem.target, weight=problem.weight, fixed=problem.fixed,
                                params=params)
+            if searched and scene.spp > searched_spp:  # dense fog: the presearch again, at its 16 spp
+                coarse = _coarse_problem(problem, tgt, m, scene.spp)
+                theta = _presearch(params, to_theta(params, ss0, st0),
+                                   (coarse, jax.random.split(key), jnp.asarray(proposal, dtype)), grid_loss_dense)
         if (searched and solver == "gn" and coarse_steps
                 and _block_factor(scene.height) * _block_factor(scene.width) > 1):  # (else no cheaper)
             coarse = _coarse_problem(problem, tgt, m, scene.spp, max_depth=scene.max_depth)
@@ -1177,7 +1181,7 @@ def fit(
     np.fill_diagonal(corr, 1.0)
 
     t_compile = step.compile_s + terminate.compile_s + gn_iter.compile_s + gn_images.compile_s + grid_loss.compile_s
-    t_compile += gn_coarse.compile_s
+    t_compile += gn_coarse.compile_s + grid_loss_dense.compile_s
     t_compile += fixed_loss.compile_s
     t_compile += (covariance.first or 0.0) - (np.mean(step.rest) if step.rest else 0.0)
     t_compile = max(t_compile, 0.0) + t_init

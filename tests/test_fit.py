@@ -82,6 +82,18 @@ def test_gn_picks_its_estimator_from_the_optical_depth(fitted, scene):
     assert (fitted.estimator, fitted.thin_depth, fitted.spp) == ("equiangular", thin, 16)  # (spp=16 named)
 
 
+def test_dense_fog_gets_free_flight_without_thinning_at_16_spp():
+    """Above GN_DENSE_TAU gn switches to free flight, no thinning and 16 spp after its 4-spp
+    presearch, and repeats the presearch at 16 spp (a smoke test of that path: 8x8, two
+    iterations; the bias check in dense fog is experiments/fit_bias.py)."""
+    sc = load("dense", width=8, height=8, max_depth=4)
+    tgt = np.asarray(jaxvpt.render(sc, key=jax.random.key(98), spp=64))
+    r = F.fit(sc, tgt, max_depth=4, key=jax.random.key(4), max_steps=2)
+    assert 5e-3 * F.camera_fog_length(sc) >= F.GN_DENSE_TAU
+    assert (r.estimator, r.thin_depth, r.spp) == ("freeflight", 0, 16)
+    assert all(np.isfinite(v) and v > 0 for v in r.values.values())
+
+
 def test_coarse_steps_move_the_start_toward_the_truth(fitted, scene, target):
     """gn's Gauss-Newton steps on the presearch's block grid (here the image itself: it is
     16x16), from albedo 0.5 and sigma_t 2x too dense, end far closer to the truth in theta

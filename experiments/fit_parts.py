@@ -9,7 +9,7 @@
 1. Times: one gn iteration with and without derivative images, and gn's
    presearch (two renders per grid point of the 16x16 block-mean problem)
    (medians of 7 calls after compilation; the presearch: one call after a
-   compiling one), at the fit's settings (``FIT_DEFAULTS``: thin_depth 6, stratified sampler).
+   compiling one), at the fit's settings (``FIT_DEFAULTS``: thin_depth 6, independent sampler; the freeflight estimator).
 2. Information per render: at the truth, the Gauss-Newton step from each of
    ``--renders`` independent renders, with gn's whitening (per-pixel channel
    covariance from 8 other render pairs, box-blurred) and a mean Jacobian from 16

@@ -87,7 +87,8 @@ def _fit(args) -> None:
         v, b = info["values"], info["best_values"]
         print(f"[solve {info['solve']}] iter {info['iteration']:3d}  loss {info['loss']:.6g}  "
               + "  ".join(f"{p} {v[p]:.6g}" for p in params)
-              + ("  estimate " + " ".join(f"{b[p]:.6g}" for p in params) if b != v else ""), flush=True)
+              + ("  estimate " + " ".join(f"{b[p]:.6g}" for p in params) if b != v else "")
+              + (f"  ({info['pairs']} render pairs)" if info.get("pairs", 1) > 1 else ""), flush=True)
         state["last"] = info
         if json_path is not None:
             io.write_json(json_path, {"status": "running", **info})

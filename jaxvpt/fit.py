@@ -127,7 +127,10 @@ class FitResult:
     residual's variance that the renders' measured noise does not explain
     (:func:`_target_share`); for the other solvers it is ``stderr``.
     ``renders`` counts renders (each
-    with its Jacobian).  ``result`` is optimistix's result message
+    with its Jacobian); ``pairs`` (gn): the render pairs averaged per
+    iteration at the end (:data:`GN_STEP_NOISE`), ``pairs_history`` per
+    iteration; ``step_sd`` (gn): the measured standard deviation of one
+    iteration's step at the end, in theta (log sigma_t, logit albedo).  ``result`` is optimistix's result message
     ("successful" when it terminated normally; for gn: when ``tol`` was met).
     ``value_history``: the iterates; ``estimate_history``: the estimate
     after each iteration (gn: the running average after burn-in);
@@ -158,6 +161,9 @@ class FitResult:
     warnings: list = dataclasses.field(default_factory=list)
     total_stderr: Optional[dict] = None
     thin_depth: Optional[int] = None
+    pairs: int = 1
+    pairs_history: list = dataclasses.field(default_factory=list)
+    step_sd: Optional[dict] = None
 
     @property
     def success(self) -> bool:
@@ -181,7 +187,8 @@ class FitResult:
         if len(self.params) == 2:
             rows.append(f"correlation {self.correlation[0][1]:+.3f}")
         rows.append(
-            f"{self.solver}: {self.iterations} iterations, {self.renders} renders, {self.wall_s:.2f} s "
+            f"{self.solver}: {self.iterations} iterations, {self.renders} renders"
+            + (f" (up to {self.pairs} pairs per iteration)" if self.pairs > 1 else "") + f", {self.wall_s:.2f} s "
             f"(+{self.compile_s:.2f} s compile), {self.result}" + (", interrupted" if self.interrupted else "")
         )
         rows += [f"warning: {w}" for w in self.warnings]
@@ -443,6 +450,19 @@ GN_MIN_AVERAGE = 8  # iterates averaged before the tolerance may stop a gn fit
 # the window's mean Jacobian); the others render the two images alone, at 0.66-0.71x the cost
 # (64x64, 16 spp, max_depth 24: python experiments/fit_parts.py)
 GN_JACOBIAN_EVERY = 4
+# render pairs per iteration: a GN iterate's noise is that of one iteration's renders (full steps), and the
+# average of noisy iterates is biased where the image is curved in theta, by about the iterates' variance
+# times the curvature.  After each step with the window's Jacobian (from GN_PAIRS_AFTER such steps on),
+# the step's noise is the mean of their half-differences^2 (fireflies included); where its sd exceeds
+# GN_STEP_NOISE (log sigma_t, logit albedo), gn raises the independent pairs averaged per iteration (at most
+# GN_MAX_PAIRS) to what brings it below, drops the noisier iterates from the average and goes on from their
+# mean.  One pair's step sd (python experiments/step_noise.py): cornell_fog 64x64 at 4 spp 0.02-0.03 /
+# 0.09-0.13, 32x32 0.04 / 0.15-0.17 (unbiased at one pair, experiments/fit_bias.py); dense at 16 spp,
+# 32x32 0.07-0.13 / 0.5-0.9 and 16x16 0.15-0.33 / over 100 (leaned +1% and +3% in sigma_t at one pair).
+GN_STEP_NOISE = (0.06, 0.25)
+GN_MAX_PAIRS = 8
+GN_PAIRS_AFTER = 4
+PAIRS_STREAM = 0x7FFF0000  # fold_in index (plus the pair) of an iteration's further pairs' keys
 
 
 def _logit_index(params):
@@ -542,6 +562,33 @@ def _gn_images(theta, problem: _Problem, key, proposal) -> GNRenders:
     sigma = sigma_of(theta)
     img = jax.vmap(lambda k: _render_at(sigma, problem.scene, k, proposal))(jax.random.split(key))
     return GNRenders(img[0], img[1], None, None, jax.jacfwd(sigma_of)(theta))
+
+
+def _mean_renders(rs: list) -> GNRenders:
+    """The mean of independent :class:`GNRenders` at one theta (render a with a, b with b)."""
+    if len(rs) == 1:
+        return rs[0]
+    mean = lambda xs: None if xs[0] is None else sum(np.asarray(x, np.float64) for x in xs) / len(xs)  # noqa: E731
+    return GNRenders(*(mean([getattr(r, f) for r in rs]) for f in ("image_a", "image_b", "d_a", "d_b")),
+                     dsigma=rs[0].dsigma)
+
+
+def _theta_coordinates(params) -> tuple:
+    """Which of (log sigma_t, logit albedo) each coordinate of theta is."""
+    logit = _logit_index(params)
+    return tuple(1 if j == logit else 0 for j in range(len(params)))
+
+
+def pairs_needed(params, step_var) -> int:
+    """Render pairs per iteration that bring a step's noise below :data:`GN_STEP_NOISE`:
+    ``step_var`` ``(k, p)`` holds ``k`` unbiased estimates of the variance of one
+    pair's step (theta coordinates of ``params``); their mean is the variance
+    (the rare fireflies of heavy-tailed renders included: they are what throws
+    iterates far).  In ``[1, GN_MAX_PAIRS]``."""
+    thr = np.asarray(GN_STEP_NOISE, np.float64)[list(_theta_coordinates(params))]
+    var = np.mean(np.asarray(step_var, np.float64), axis=0)
+    need = float(np.max(var / thr**2))
+    return int(min(GN_MAX_PAIRS, max(1, math.ceil(need)))) if np.isfinite(need) else GN_MAX_PAIRS
 
 
 def whiten(L, x):
@@ -913,10 +960,13 @@ def fit(
     fit (images larger than 16x16 only; 0 skips them and their compilation,
     about 20 s at 64x64).  ``tol`` (``gn``): stop once the
     Monte Carlo error of the estimate is below ``tol`` relative for every
-    coefficient (``max_steps`` bounds the iterations of every solver).
+    coefficient (``max_steps`` bounds the iterations of every solver);
+    where one render pair's step is noisier than ``GN_STEP_NOISE``, ``gn``
+    averages more independent pairs per iteration (``FitResult.pairs``).
     ``callback(info)`` is called after every iteration with a dict of
     ``iteration``, ``solve``, ``loss``, ``values``, ``best_values``,
-    ``best_loss`` (for ``gn``, ``best_values`` is the current estimate).
+    ``best_loss`` (for ``gn``, ``best_values`` is the current estimate, and
+    ``pairs`` the render pairs the iteration averaged, see ``GN_STEP_NOISE``).
     Ctrl-C stops the fit and returns the best values so far (``gn``: the
     current estimate) with ``interrupted=True``.
     """
@@ -972,6 +1022,7 @@ def fit(
     gn_iter, gn_images, gn_coarse = _Timed(_gn_renders), _Timed(_gn_images), _Timed(_gn_renders)
     grid_loss, fixed_loss, grid_loss_dense = _Timed(_grid_loss), _Timed(_loss_jit), _Timed(_grid_loss)
     gn_out: dict = {}
+    gn_count = {"renders": 0}
 
     def solve_gn(theta0, solve_key, solve_index, history, best):
         """Stochastic Gauss-Newton: fresh keys every iteration, residuals whitened per pixel
@@ -983,6 +1034,7 @@ def fit(
         cs_sum, cs_n = np.zeros(tgt.shape + (3,)), np.zeros(counts.shape)  # one path's channel covariance
         message = _result_message(optx.RESULTS.nonlinear_max_steps_reached)
         steps_seen, after, images, derivs, se, start, w0, noise, dnoise = [], [], [], [], None, None, 0, [], []
+        pairs, step_var = 1, []  # render pairs per iteration; one pair's step variance after burn-in
         est = {"sigma_s": ss0, "sigma_t": st0}
         fixed = (ss0, st0)
         for i in range(max_steps):
@@ -993,11 +1045,17 @@ def fit(
             j_noise = None if j_mean is None else _window_noise(derivs, dnoise, w0)
             jac = j_mean is None or (i - start) % GN_JACOBIAN_EVERY == 0
             y_, key_, prop_ = jnp.asarray(y, dtype), jax.random.fold_in(solve_key, i), jnp.asarray(_proposal(st, fog_len), dtype)
-            rr = (gn_iter if jac else gn_images)(y_, problem, key_, prop_)
+            render = gn_iter if jac else gn_images
+            rr = _mean_renders([render(y_, problem, key_ if j == 0 else jax.random.fold_in(key_, PAIRS_STREAM + j),
+                                       prop_) for j in range(pairs)])
+            gn_count["renders"] += 2 * pairs
+            used_pairs = pairs
             d_now = _d_sigma(rr)
             step, loss, half_diff = _gn_step(rr, tgt, L, j_mean, _step_limits(params, y), j_noise)
             if i >= 1:  # (the whitening is measured from iteration 1 on)
                 noise.append(half_diff**2)
+            if j_mean is not None:  # (one pair's step variance)
+                step_var.append(half_diff**2 * pairs)
             # the step is within its noise: the iterate has reached the fixed point
             quiet = len(noise) >= 2 and bool(np.all(np.abs(step) < GN_BURN_Z * np.sqrt(np.mean(noise, 0))))
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
@@ -1019,8 +1077,17 @@ def fit(
             elif start is not None:
                 after.append(np.array(y))
             est = dict(vals)
+            if len(step_var) >= GN_PAIRS_AFTER and pairs < GN_MAX_PAIRS and i + 1 + 2 * GN_MIN_AVERAGE <= max_steps:
+                need = pairs_needed(params, step_var)
+                if need > pairs:  # more renders per iteration from now on: the noisier iterates are dropped,
+                    if len(after) > w0:  # and the next starts from their mean (not a far, noisy one)
+                        y = np.mean(after[w0:], 0)
+                        est = dict(zip(("sigma_s", "sigma_t"), _sigma_host(params, y, fixed)))
+                    pairs, step_var, w0 = need, [], len(after)
+                    counts = np.full(counts.shape, float(scene.spp * pairs))
+                    L = _whitening(cs_sum, cs_n, counts, m, t_mean, scene.spp)
             drifting = False
-            if after:  # the mean of the iterates in the window (since burn-in, less any drift)
+            if len(after) > w0:  # the mean of the iterates in the window (since burn-in, less any drift)
                 if _drifting(np.asarray(after[w0:])):
                     w0 += (len(after) - w0) // 2  # still converging: forget the older half
                     drifting = True
@@ -1029,10 +1096,11 @@ def fit(
             history["values"].append(vals)
             history["estimates"].append(est)
             history["time"].append(time.perf_counter() - t_start)
+            history["pairs"].append(used_pairs)
             best.update(loss=loss, values=est)
             if callback is not None:
                 callback(dict(iteration=len(history["loss"]), solve=solve_index, loss=loss, values=vals,
-                              best_values=est, best_loss=loss))
+                              best_values=est, best_loss=loss, pairs=used_pairs))
             if se is not None and not drifting and len(after) - w0 >= GN_MIN_AVERAGE and all(
                     e <= tol * abs(est[p]) for p, e in zip(params, se)):
                 message = "successful"
@@ -1041,7 +1109,10 @@ def fit(
             mc_stderr=None if se is None else {p: float(e) for p, e in zip(params, se)},
             image=np.mean(images[w0:], 0) if len(images) - w0 >= 2 else None,
             d_sigma=_window_mean(derivs, w0) if len(images) - w0 >= 2 else None,
-            whitening=L, averaged=len(after) - w0,
+            whitening=L, averaged=len(after) - w0, pairs=pairs,
+            step_sd=None if not step_var else {q: float(v) for q, v in zip(
+                [("log sigma_t", "logit albedo")[c] for c in _theta_coordinates(params)],
+                np.sqrt(np.mean(step_var, 0) / pairs))},
             cov_render=_covariance_per_path(cs_sum, cs_n, scene.spp, 0.0) / np.maximum(counts, 1.0)[..., None],
             # still trending at the end: the sign of the last step in log sigma_t (params' first
             # theta coordinate is log sigma_t or logit albedo; steps_seen holds theta steps)
@@ -1095,7 +1166,7 @@ def fit(
             result = optx.RESULTS.nonlinear_max_steps_reached
         return np.asarray(y), steps, _result_message(result)
 
-    history = {"loss": [], "values": [], "estimates": [], "time": []}
+    history = {"loss": [], "values": [], "estimates": [], "time": [], "pairs": []}
     best = {"loss": math.inf, "values": {"sigma_s": ss0, "sigma_t": st0}}
     solves, total_steps, message, interrupted = [], 0, "successful", False
     try:
@@ -1189,6 +1260,15 @@ def fit(
     no_fog = values["sigma_t"] * fog_extent < NO_FOG_DEPTH
     if "sigma_t" in params:
         no_fog |= bool(se[params.index("sigma_t")] > values["sigma_t"])
+    noisy = {c: v for c, v in (gn_out.get("step_sd") or {}).items()
+             if v > GN_STEP_NOISE[("log sigma_t", "logit albedo").index(c)]}
+    if noisy:  # (even at GN_MAX_PAIRS, or raised too late to use more)
+        warnings.append(
+            "one iteration's step is noisier than GN_STEP_NOISE (sd " + ", ".join(f"{v:.2g} in {c}" for c, v in
+                                                                     noisy.items())
+            + f" at {gn_out['pairs']} render pairs): the estimate may lean by about the iterates' variance times "
+              "the image's curvature, more than its error bars say (dense fog at 16x16: +1-2%); a larger image "
+              "or more spp reduces it")
     if gn_out.get("drifting"):
         warnings.append(f"the estimate was still moving when the fit stopped after {max_steps} iterations: "
                         "it has not converged; raise max_steps")
@@ -1205,9 +1285,9 @@ def fit(
         stderr={p: float(e) for p, e in zip(params, se)},
         correlation=corr.tolist(),
         iterations=len(history["loss"]),
-        # gn: two renders (with Jacobians) per iteration; others: one per step, + the covariance Jacobian;
+        # gn: two renders (with Jacobians) per pair per iteration; others: one per step, + the covariance Jacobian;
         # both + the init render
-        renders=2 * total_steps + 1 if solver == "gn" else total_steps + 2,
+        renders=gn_count["renders"] + 1 if solver == "gn" else total_steps + 2,
         wall_s=time.perf_counter() - t_start - t_compile,
         compile_s=t_compile,
         loss_history=history["loss"],
@@ -1218,6 +1298,9 @@ def fit(
         max_depth=scene.max_depth,
         estimator=scene.estimator,
         thin_depth=scene.thin_depth,
+        pairs=gn_out.get("pairs", 1),
+        pairs_history=history["pairs"],
+        step_sd=gn_out.get("step_sd"),
         restart_values=[{p: s[1][p] for p in params} for s in solves],
         spread=spread,
         mc_stderr=gn_out.get("mc_stderr"),

@@ -124,6 +124,9 @@ def test_fit_result_is_complete_and_json(fitted, tmp_path):
     assert c.shape == (2, 2) and np.allclose(np.diag(c), 1) and abs(c[0, 1]) <= 1
     assert len(r.loss_history) == len(r.value_history) == r.iterations
     assert r.renders >= r.iterations and r.wall_s > 0 and r.compile_s >= 0
+    assert len(r.pairs_history) == r.iterations and r.pairs == r.pairs_history[-1]
+    assert r.renders == 2 * sum(r.pairs_history) + 1  # two renders per pair, + the noise render at the init
+    assert set(r.step_sd) == {"log sigma_t", "logit albedo"} and all(v > 0 for v in r.step_sd.values())
     io.write_json(tmp_path / "r.json", r.to_json())
     back = json.loads((tmp_path / "r.json").read_text())
     assert back["values"] == r.values and back["result"] == r.result
@@ -312,3 +315,52 @@ def test_window_mean_skips_iterations_without_derivatives():
     assert np.allclose(F._window_mean([a, None, b, None, c], 2), 3.0)
     assert np.allclose(F._window_mean([a, None, b, None, None], 3), 2.0)  # none in the window: the latest
 
+
+
+@settings(max_examples=80, deadline=None)
+@given(st.floats(1e-6, 10.0), st.floats(1e-6, 10.0), st.integers(1, 5))
+def test_pairs_needed_is_the_fewest_that_bring_the_step_noise_below_its_threshold(v_log, v_logit, k):
+    """Averaging n independent pairs divides a step's variance by n: pairs_needed is the
+    smallest n (at most GN_MAX_PAIRS) with mean variance / n <= GN_STEP_NOISE^2 in every
+    fitted coordinate (log sigma_t, logit albedo; one-parameter fits use theirs)."""
+    thr = np.asarray(F.GN_STEP_NOISE) ** 2
+    rng = np.random.default_rng(k)
+    var = rng.exponential(1.0, (k, 2)) * [v_log, v_logit]  # k noisy estimates
+    mean = var.mean(0)
+    for params, cols in ((F.PARAMS, [0, 1]), (("sigma_t",), [0]), (("sigma_s",), [1])):
+        n = F.pairs_needed(params, var[:, cols])
+        assert 1 <= n <= F.GN_MAX_PAIRS
+        if n < F.GN_MAX_PAIRS:
+            assert np.all(mean[cols] / n <= thr[cols] * (1 + 1e-9))
+        if n > 1:
+            assert np.any(mean[cols] / (n - 1) > thr[cols])
+    assert F.pairs_needed(F.PARAMS, [[np.inf, 0.0]]) == F.GN_MAX_PAIRS
+
+
+def test_mean_renders_averages_each_render_with_its_own():
+    a = F.GNRenders(*(np.full((1, 2, 3), v) for v in (1.0, 2.0, 3.0, 4.0)), dsigma=np.eye(2))
+    b = F.GNRenders(*(np.full((1, 2, 3), v) for v in (3.0, 6.0, 5.0, 0.0)), dsigma=np.eye(2))
+    m = F._mean_renders([a, b])
+    assert [float(np.mean(x)) for x in m[:4]] == [2.0, 4.0, 4.0, 2.0] and np.all(m.dsigma == np.eye(2))
+    assert F._mean_renders([a]) is a
+    assert F._mean_renders([a._replace(d_a=None, d_b=None)] * 2).d_a is None
+
+
+def test_gn_raises_its_pairs_when_a_step_is_noisier_than_allowed(scene, target, monkeypatch):
+    """With a threshold no step meets, gn goes from one pair per iteration to GN_MAX_PAIRS
+    (here 3) once GN_PAIRS_AFTER steps with the window's Jacobian have measured the noise
+    (early enough to leave 2 GN_MIN_AVERAGE iterations), counts every render and warns that
+    the step is still too noisy; with a threshold no step exceeds it keeps one pair and
+    does not warn.  (Same settings as the module's fit: nothing new compiles.)"""
+    kw = dict(init=TRUTH, spp=16, max_depth=DEPTH, key=jax.random.key(3), max_steps=40, tol=0.0)
+    monkeypatch.setattr(F, "GN_MAX_PAIRS", 3)
+    monkeypatch.setattr(F, "GN_STEP_NOISE", (1e-9, 1e-9))
+    r = F.fit(scene, target, **kw)
+    h = r.pairs_history
+    assert h[0] == 1 and r.pairs == 3 and h == sorted(h) and set(h) == {1, 3}
+    assert r.renders == 2 * sum(h) + 1 and all(np.isfinite(v) for v in r.values.values())
+    assert any("noisier than GN_STEP_NOISE" in w for w in r.warnings)  # (still, at the cap)
+    monkeypatch.setattr(F, "GN_STEP_NOISE", (1e9, 1e9))
+    r = F.fit(scene, target, **kw)
+    assert set(r.pairs_history) == {1} and r.renders == 2 * r.iterations + 1
+    assert not any("GN_STEP_NOISE" in w for w in r.warnings)

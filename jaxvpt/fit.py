@@ -33,10 +33,12 @@ Uncertainty: the Gauss-Newton covariance ``s^2 (J^T J)^-1``,
 to the coefficients in scene units, gives ``stderr`` and the correlation
 (for ``gn`` on the window's mean image and Jacobian).  ``gn`` also reports
 ``mc_stderr``, the Monte Carlo error of its averaged estimate, and
-``total_stderr``, that combined with the target's share of ``stderr`` (the
-residual behind ``stderr`` already holds the averaged renders' noise).
-gn picks its estimator and path thinning from the optical depth
-(:func:`gn_settings`).
+``total_stderr``, that combined with the target's part of the residual's
+sandwich covariance (:func:`_target_covariance`; the residual behind
+``stderr`` already holds the averaged renders' noise).  gn picks its
+estimator and path thinning from the optical depth (:func:`gn_settings`)
+and the render pairs it averages per iteration from its step's noise
+(:data:`GN_STEP_NOISE`).
 """
 
 from __future__ import annotations
@@ -120,12 +122,12 @@ class FitResult:
     restarts give none).  ``mc_stderr`` (solver ``gn``): the Monte Carlo
     standard error of the averaged estimate, from the spread of its iterates
     (corrected for their autocorrelation).  ``total_stderr``: the error to
-    quote.  For gn, ``stderr`` comes from the residual of the averaged image,
-    which holds the averaged renders' noise (already in ``mc_stderr``) and
-    the target's noise and any model mismatch; ``total_stderr`` is
-    ``sqrt(mc_stderr^2 + share * stderr^2)``, ``share`` the part of the
-    residual's variance that the renders' measured noise does not explain
-    (:func:`_target_share`); for the other solvers it is ``stderr``.
+    quote.  For gn, ``stderr`` (the GN covariance ``s^2 (J^T J)^-1``) comes
+    from the residual of the averaged image, which holds the averaged
+    renders' noise (already in ``mc_stderr``) and the target's noise and any
+    model mismatch; ``total_stderr`` is ``sqrt(mc_stderr^2 + c)``, ``c`` the
+    target's part of the sandwich covariance of the residual
+    (:func:`_target_covariance`); for the other solvers it is ``stderr``.
     ``renders`` counts renders (each
     with its Jacobian); ``pairs`` (gn): the render pairs averaged per
     iteration at the end (:data:`GN_STEP_NOISE`), ``pairs_history`` per
@@ -684,19 +686,26 @@ def _d_sigma(r: GNRenders, half_difference: bool = False):
     return np.einsum("jhwc,jk->khwc", d, np.linalg.inv(ds))
 
 
-def _target_share(s2: float, L, cov_render, renders: int, n: int) -> float:
-    """The share of the whitened residual's variance ``s2`` (per element, from the
-    averaged image) that the averaged renders' own noise does not explain: the
-    target's noise and any model mismatch.  ``L``: the whitening; ``cov_render``:
-    one render's measured per-pixel channel covariance ``(h, w, 3, 3)``;
-    ``renders``: how many renders the averaged image holds; ``n``: the residual's
-    elements.  The renders' part is ``tr(L C L^T) / (renders n)`` (what
-    remains of it after the fit's projection is about ``(n - p) / n`` of it,
-    as for ``s2``'s own ``n - p`` degrees of freedom).  In [0, 1]."""
-    if not (s2 > 0 and renders > 0):
-        return 1.0
-    render = float(np.einsum("hwab,hwbc,hwac->", L, cov_render, L)) / (renders * n)
-    return float(min(max(1.0 - render / s2, 0.0), 1.0))
+def _target_covariance(J, r, L, cov_render, renders: int):
+    """The covariance of the fitted coefficients from the target's noise and any model
+    mismatch: the sandwich ``A^-1 (B - B_render) A^-1`` with ``A = J^T J``, ``B`` the
+    sum over pixels of ``(J_p^T r_p)(J_p^T r_p)^T`` (heteroscedasticity-consistent:
+    whatever the target's noise is per pixel, heavy tails included) and ``B_render``
+    that sum's expectation from the averaged renders' own noise (already in
+    ``mc_stderr``).  ``J``: whitened derivative images ``(p, h, w, 3)``; ``r``: the
+    whitened residual of the averaged image ``(h, w, 3)``; ``L``: the whitening;
+    ``cov_render``: one render's per-pixel channel covariance ``(h, w, 3, 3)``;
+    ``renders``: how many renders the averaged image holds.  Clipped to be positive
+    semi-definite.  Where the target's noise has the shape the weights assume,
+    this is the GN covariance times the target's share of the residual; in dense
+    fog it was not (16384-spp targets at 32x32: the GN part was 3x too small)."""
+    A = np.einsum("jhwc,khwc->jk", J, J)
+    score = np.einsum("jhwc,hwc->hwj", J, r).reshape(-1, J.shape[0])
+    M = np.einsum("hwab,hwbc,hwdc->hwad", L, cov_render, L) / max(renders, 1)  # L C L^T / renders
+    B = score.T @ score - np.einsum("jhwa,hwab,khwb->jk", J, M, J)
+    Ai = np.linalg.inv(A)
+    e, V = np.linalg.eigh(Ai @ B @ Ai)
+    return (V * np.clip(e, 0.0, None)) @ V.T
 
 
 def _covariance_per_path(cs_sum, cs_n, spp: int, floor: float):
@@ -1241,9 +1250,11 @@ def fit(
         cov = np.full((len(params), len(params)), np.inf)
         warnings.append("the Jacobian is singular at the optimum: the image does not determine these parameters")
     se = np.sqrt(np.diag(cov))
-    if gn_out.get("image") is not None and gn_out.get("mc_stderr") is not None:  # (2 renders per image)
-        share = _target_share(s2, gn_out["whitening"], gn_out["cov_render"], 2 * gn_out["averaged"], n)
-        total = {p: math.sqrt(gn_out["mc_stderr"][p] ** 2 + share * e**2) for p, e in zip(params, se)}
+    if gn_out.get("image") is not None and gn_out.get("mc_stderr") is not None and np.all(np.isfinite(se)):
+        L = gn_out["whitening"]  # (2 renders per pair and averaged iteration)
+        c_t = np.diag(_target_covariance(J.T.reshape((len(params),) + tgt.shape), r.reshape(tgt.shape), L,
+                                         gn_out["cov_render"], 2 * gn_out["averaged"]))
+        total = {p: math.sqrt(gn_out["mc_stderr"][p] ** 2 + c) for p, c in zip(params, c_t)}
     else:
         total = {p: float(e) for p, e in zip(params, se)}
     with np.errstate(invalid="ignore", divide="ignore"):

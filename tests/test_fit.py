@@ -58,12 +58,12 @@ def fitted(scene, target):
 
 def test_fit_recovers_within_its_error(fitted):
     """gn from a 5x-off start: the truth is within 4 total errors (the Monte Carlo error of
-    the averaged estimate and the target's share of the GN stderr) of each fitted value, and
-    those are small and no larger than hypot(stderr, mc_stderr)."""
+    the averaged estimate and the target's part of the sandwich covariance) of each fitted
+    value, and those are small."""
     assert fitted.iterations > 0 and fitted.solver == "gn" and fitted.mc_stderr is not None
     for p in F.PARAMS:
         err = fitted.total_stderr[p]
-        assert fitted.mc_stderr[p] <= err <= math.hypot(fitted.stderr[p], fitted.mc_stderr[p]) + 1e-30
+        assert fitted.mc_stderr[p] <= err
         z = (fitted.values[p] - TRUTH[p]) / err
         assert abs(z) < 4, f"{p}: {fitted.values[p]:.4g} vs {TRUTH[p]:.4g} (z = {z:.1f})"
         assert err < 0.1 * TRUTH[p]

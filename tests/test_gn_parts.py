@@ -131,23 +131,39 @@ def test_saturated_albedo_does_not_freeze_sigma_t():
     assert abs(s[0]) > 0.09  # ... and not ~0 as when the whole step was scaled to the logit's room
 
 
-@pytest.mark.parametrize("target_var", [0.0, 1.0, 3.0])
-def test_target_share_separates_the_renders_noise_from_the_targets(target_var):
-    """_target_share on synthetic residuals: an averaged image of K renders (per-pixel
-    channel covariance C / K, C random and correlated) minus a target with noise of
-    ``target_var`` times that covariance, whitened with L^T L = C^-1.  The target's share
-    of the residual's variance is target_var / (1 + target_var): 0, 1/2, 3/4.  (A share
-    that forgot the render count, or counted channels as independent, misses by far more
-    than the 0.05 allowed; the sampling noise of s^2 over 3072 elements is about 0.03.)"""
-    rng = np.random.default_rng(int(10 * target_var))
-    h = w = 32
-    K = 12
-    A = rng.normal(size=(h, w, 3, 3))
-    C = A @ np.swapaxes(A, -1, -2) + 0.2 * np.eye(3)  # one render's covariance per pixel
+@pytest.mark.parametrize("target_scale", [0.0, 1.0, 3.0])
+def test_target_covariance_matches_the_spread_the_target_causes(target_scale):
+    """_target_covariance on a synthetic linear problem: an averaged image of K renders
+    (per-pixel channel covariance C / K, C random and correlated) minus a target whose noise
+    is heteroscedastic and heavy-tailed in a way the weights (L^T L = C^-1) do not know
+    (a few pixels 30x noisier, where the Jacobian is large).  Over 300 targets, the mean of
+    the reported covariance's diagonal matches the variance of the estimate's error that the
+    target causes, A^-1 J^T r_target (within 20%; the classic s^2 (J^T J)^-1 times the
+    target's share is 5-9x too small here, checked), and with a noise-free target it is near 0
+    against the renders' part."""
+    rng = np.random.default_rng(int(10 * target_scale) + 1)
+    h = w = 16
+    K, p = 12, 2
+    A_ = rng.normal(size=(h, w, 3, 3))
+    C = A_ @ np.swapaxes(A_, -1, -2) + 0.2 * np.eye(3)  # one render's covariance per pixel
     L = np.swapaxes(np.linalg.cholesky(np.linalg.inv(C)), -1, -2)
     chol = np.linalg.cholesky(C)
-    noise = lambda var: np.einsum("hwab,hwb->hwa", chol, rng.normal(size=(h, w, 3))) * np.sqrt(var / K)  # noqa: E731
-    r = F.whiten(L, noise(1.0) - noise(target_var) if target_var else noise(1.0)).ravel()
-    n = r.size
-    share = F._target_share(float(r @ r) / n, L, C, K, n)
-    assert abs(share - target_var / (1 + target_var)) < 0.05
+    J = F.whiten(L, rng.normal(size=(p, h, w, 3)))
+    hot = np.zeros((h, w, 1))
+    hot[:3, :3] = 30.0  # the target's outlier pixels
+    J[:, :3, :3] *= 3.0
+    A = np.einsum("jhwc,khwc->jk", J, J)
+    errs, reported, render_part = [], [], []
+    for _ in range(300):
+        render = np.einsum("hwab,hwb->hwa", chol, rng.normal(size=(h, w, 3))) / np.sqrt(K)
+        t_noise = np.einsum("hwab,hwb->hwa", chol, rng.standard_t(3, size=(h, w, 3))) / np.sqrt(K)
+        t_noise *= target_scale * (1.0 + hot)
+        r = F.whiten(L, render - t_noise)
+        errs.append(np.linalg.solve(A, np.einsum("jhwc,hwc->j", J, F.whiten(L, t_noise))))
+        reported.append(np.diag(F._target_covariance(J, r, L, C, K)))
+        render_part.append(np.diag(np.linalg.inv(A)) / K)  # the averaged renders' part (in mc_stderr)
+    true_var, rep = np.var(errs, 0), np.mean(reported, 0)
+    if target_scale:
+        assert np.all(np.abs(rep / true_var - 1) < 0.2), (rep, true_var)
+    else:
+        assert np.all(rep < 0.2 * np.mean(render_part, 0))

@@ -575,8 +575,11 @@ def _mean_renders(rs: list) -> GNRenders:
                      dsigma=rs[0].dsigma)
 
 
+THETA_NAMES = ("log sigma_t", "logit albedo")  # the kinds of theta coordinate (GN_STEP_NOISE's order)
+
+
 def _theta_coordinates(params) -> tuple:
-    """Which of (log sigma_t, logit albedo) each coordinate of theta is."""
+    """Which of THETA_NAMES each coordinate of theta is."""
     logit = _logit_index(params)
     return tuple(1 if j == logit else 0 for j in range(len(params)))
 
@@ -1031,7 +1034,6 @@ def fit(
     gn_iter, gn_images, gn_coarse = _Timed(_gn_renders), _Timed(_gn_images), _Timed(_gn_renders)
     grid_loss, fixed_loss, grid_loss_dense = _Timed(_grid_loss), _Timed(_loss_jit), _Timed(_grid_loss)
     gn_out: dict = {}
-    gn_count = {"renders": 0}
 
     def solve_gn(theta0, solve_key, solve_index, history, best):
         """Stochastic Gauss-Newton: fresh keys every iteration, residuals whitened per pixel
@@ -1057,7 +1059,6 @@ def fit(
             render = gn_iter if jac else gn_images
             rr = _mean_renders([render(y_, problem, key_ if j == 0 else jax.random.fold_in(key_, PAIRS_STREAM + j),
                                        prop_) for j in range(pairs)])
-            gn_count["renders"] += 2 * pairs
             used_pairs = pairs
             d_now = _d_sigma(rr)
             step, loss, half_diff = _gn_step(rr, tgt, L, j_mean, _step_limits(params, y), j_noise)
@@ -1120,7 +1121,7 @@ def fit(
             d_sigma=_window_mean(derivs, w0) if len(images) - w0 >= 2 else None,
             whitening=L, averaged=len(after) - w0, pairs=pairs,
             step_sd=None if not step_var else {q: float(v) for q, v in zip(
-                [("log sigma_t", "logit albedo")[c] for c in _theta_coordinates(params)],
+                [THETA_NAMES[c] for c in _theta_coordinates(params)],
                 np.sqrt(np.mean(step_var, 0) / pairs))},
             cov_render=_covariance_per_path(cs_sum, cs_n, scene.spp, 0.0) / np.maximum(counts, 1.0)[..., None],
             # still trending at the end: the sign of the last step in log sigma_t (params' first
@@ -1251,9 +1252,8 @@ def fit(
         warnings.append("the Jacobian is singular at the optimum: the image does not determine these parameters")
     se = np.sqrt(np.diag(cov))
     if gn_out.get("image") is not None and gn_out.get("mc_stderr") is not None and np.all(np.isfinite(se)):
-        L = gn_out["whitening"]  # (2 renders per pair and averaged iteration)
-        c_t = np.diag(_target_covariance(J.T.reshape((len(params),) + tgt.shape), r.reshape(tgt.shape), L,
-                                         gn_out["cov_render"], 2 * gn_out["averaged"]))
+        c_t = np.diag(_target_covariance(J.T.reshape((len(params),) + tgt.shape), r.reshape(tgt.shape),
+                                         gn_out["whitening"], gn_out["cov_render"], 2 * gn_out["averaged"]))
         total = {p: math.sqrt(gn_out["mc_stderr"][p] ** 2 + c) for p, c in zip(params, c_t)}
     else:
         total = {p: float(e) for p, e in zip(params, se)}
@@ -1272,7 +1272,7 @@ def fit(
     if "sigma_t" in params:
         no_fog |= bool(se[params.index("sigma_t")] > values["sigma_t"])
     noisy = {c: v for c, v in (gn_out.get("step_sd") or {}).items()
-             if v > GN_STEP_NOISE[("log sigma_t", "logit albedo").index(c)]}
+             if v > GN_STEP_NOISE[THETA_NAMES.index(c)]}
     if noisy:  # (even at GN_MAX_PAIRS, or raised too late to use more)
         warnings.append(
             "one iteration's step is noisier than GN_STEP_NOISE (sd " + ", ".join(f"{v:.2g} in {c}" for c, v in
@@ -1298,7 +1298,7 @@ def fit(
         iterations=len(history["loss"]),
         # gn: two renders (with Jacobians) per pair per iteration; others: one per step, + the covariance Jacobian;
         # both + the init render
-        renders=gn_count["renders"] + 1 if solver == "gn" else total_steps + 2,
+        renders=2 * sum(history["pairs"]) + 1 if solver == "gn" else total_steps + 2,
         wall_s=time.perf_counter() - t_start - t_compile,
         compile_s=t_compile,
         loss_history=history["loss"],

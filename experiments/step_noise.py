@@ -1,12 +1,12 @@
 """How noisy is one gn iteration, and how many render pairs does gn average per iteration?
 
-    python experiments/step_noise.py                     # cornell_fog 16/32/64 and dense 16/32 (about 4 minutes)
+    python experiments/step_noise.py                     # cornell_fog 16/32/64, dense 16/32, white 32 (about 5 minutes)
     python experiments/step_noise.py --specs dense:16 cornell_fog:64
 
 For each ``SCENE:SIZE``: a 4096-spp target, then ``--keys`` gn fits from the
 truth (the fit's default spp, max_depth 24), first held to one render pair
 per iteration (``GN_MAX_PAIRS = 1``: the measured ``step_sd`` of one pair's
-step, in theta = log sigma_t, logit albedo), then with gn's own choice
+step, in log sigma_t and log albedo: ``NOISE_NAMES``), then with gn's own choice
 (``pairs``, see ``jaxvpt.fit.GN_STEP_NOISE``).  Prints a markdown table and
 writes ``--out/step_noise.json``.
 """
@@ -33,13 +33,13 @@ F = importlib.import_module("jaxvpt.fit")
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--specs", nargs="+", default=["cornell_fog:16", "cornell_fog:32", "cornell_fog:64",
-                                                   "dense:16", "dense:32"])
+                                                   "dense:16", "dense:32", "white:32"])
     p.add_argument("--keys", type=int, default=2)
     p.add_argument("--max-steps", type=int, default=40)
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     rows = []
-    print(f"| scene | size | spp | one pair's step sd (log sigma_t / logit albedo) | gn's pairs | "
+    print(f"| scene | size | spp | one pair's step sd (log sigma_t / log albedo) | gn's pairs | "
           f"threshold {F.GN_STEP_NOISE[0]} / {F.GN_STEP_NOISE[1]} |")
     print("|---|---|---|---|---|---|")
     for spec in a.specs:
@@ -57,7 +57,7 @@ def main(argv=None):
             finally:
                 F.GN_MAX_PAIRS = cap
             own = F.fit(scene, target, **kw)
-            sd = [one.step_sd[c] for c in ("log sigma_t", "logit albedo")]
+            sd = [one.step_sd[c] for c in F.NOISE_NAMES]
             row = dict(scene=name, size=int(size), spp=one.spp, key=100 + k, step_sd=sd, pairs=own.pairs,
                        err_one={q: one.values[q] / truth[q] - 1 for q in one.params},
                        err_own={q: own.values[q] / truth[q] - 1 for q in own.params})

@@ -132,7 +132,7 @@ class FitResult:
     with its Jacobian); ``pairs`` (gn): the render pairs averaged per
     iteration at the end (:data:`GN_STEP_NOISE`), ``pairs_history`` per
     iteration; ``step_sd`` (gn): the measured standard deviation of one
-    iteration's step at the end, in theta (log sigma_t, logit albedo).  ``result`` is optimistix's result message
+    iteration's step at the end, in log sigma_t and log albedo (``NOISE_NAMES``).  ``result`` is optimistix's result message
     ("successful" when it terminated normally; for gn: when ``tol`` was met).
     ``value_history``: the iterates; ``estimate_history``: the estimate
     after each iteration (gn: the running average after burn-in);
@@ -455,13 +455,16 @@ GN_JACOBIAN_EVERY = 4
 # render pairs per iteration: a GN iterate's noise is that of one iteration's renders (full steps), and the
 # average of noisy iterates is biased where the image is curved in theta, by about the iterates' variance
 # times the curvature.  After each step with the window's Jacobian (from GN_PAIRS_AFTER such steps on),
-# the step's noise is the mean of their half-differences^2 (fireflies included); where its sd exceeds
-# GN_STEP_NOISE (log sigma_t, logit albedo), gn raises the independent pairs averaged per iteration (at most
+# the step's noise is the mean of their half-differences^2 (fireflies included), measured in NOISE_NAMES
+# (log sigma_t and log albedo: a logit step moves log albedo by (1 - albedo) times as much, and the image
+# is about as curved in log albedo at any albedo, while near albedo 1 it hardly changes with the logit);
+# where its sd exceeds GN_STEP_NOISE, gn raises the independent pairs averaged per iteration (at most
 # GN_MAX_PAIRS) to what brings it below, drops the noisier iterates from the average and goes on from their
 # mean.  One pair's step sd (python experiments/step_noise.py): cornell_fog 64x64 at 4 spp 0.02-0.03 /
-# 0.09-0.13, 32x32 0.04 / 0.15-0.17 (unbiased at one pair, experiments/fit_bias.py); dense at 16 spp,
-# 32x32 0.07-0.13 / 0.5-0.9 and 16x16 0.15-0.33 / over 100 (leaned +1% and +3% in sigma_t at one pair).
-GN_STEP_NOISE = (0.06, 0.25)
+# 0.018-0.026, 32x32 0.04 / 0.03 (unbiased at one pair, experiments/fit_bias.py); dense at 16 spp,
+# 32x32 0.07-0.13 / 0.1-0.18 and 16x16 0.15-0.33 / over 20 (leaned +1% and +3% in sigma_t at one pair).
+# (0.05 in log albedo is stop 16's 0.25 in logit albedo at albedo 0.8, these scenes' albedo.)
+GN_STEP_NOISE = (0.06, 0.05)
 GN_MAX_PAIRS = 8
 GN_PAIRS_AFTER = 4
 PAIRS_STREAM = 0x7FFF0000  # fold_in index (plus the pair) of an iteration's further pairs' keys
@@ -575,22 +578,35 @@ def _mean_renders(rs: list) -> GNRenders:
                      dsigma=rs[0].dsigma)
 
 
-THETA_NAMES = ("log sigma_t", "logit albedo")  # the kinds of theta coordinate (GN_STEP_NOISE's order)
+NOISE_NAMES = ("log sigma_t", "log albedo")  # where a step's noise is measured (GN_STEP_NOISE's order)
 
 
-def _theta_coordinates(params) -> tuple:
-    """Which of THETA_NAMES each coordinate of theta is."""
+def _noise_coordinates(params) -> tuple:
+    """Which of NOISE_NAMES each coordinate of theta moves (the one-parameter fits:
+    ``sigma_t`` moves log sigma_t, ``sigma_s`` log albedo, sigma_t held)."""
     logit = _logit_index(params)
     return tuple(1 if j == logit else 0 for j in range(len(params)))
+
+
+def _noise_scale(params, theta, fixed) -> np.ndarray:
+    """d (its NOISE_NAMES coordinate) / d theta per coordinate of theta: 1 for log
+    sigma_t, ``1 - albedo`` for logit albedo (d log a / d logit a) and for the
+    ``sigma_t`` fit's log sigma_a (d log sigma_t / d log sigma_a)."""
+    ss, st = _sigma_host(params, theta, fixed)
+    one_minus_a = 1.0 - ss / st if st > 0 else 1.0
+    if params == PARAMS:
+        return np.array([1.0, one_minus_a])
+    return np.array([one_minus_a])
 
 
 def pairs_needed(params, step_var) -> int:
     """Render pairs per iteration that bring a step's noise below :data:`GN_STEP_NOISE`:
     ``step_var`` ``(k, p)`` holds ``k`` unbiased estimates of the variance of one
-    pair's step (theta coordinates of ``params``); their mean is the variance
+    pair's step (in the NOISE_NAMES coordinate each theta coordinate of ``params``
+    moves, :func:`_noise_scale`); their mean is the variance
     (the rare fireflies of heavy-tailed renders included: they are what throws
     iterates far).  In ``[1, GN_MAX_PAIRS]``."""
-    thr = np.asarray(GN_STEP_NOISE, np.float64)[list(_theta_coordinates(params))]
+    thr = np.asarray(GN_STEP_NOISE, np.float64)[list(_noise_coordinates(params))]
     var = np.mean(np.asarray(step_var, np.float64), axis=0)
     need = float(np.max(var / thr**2))
     return int(min(GN_MAX_PAIRS, max(1, math.ceil(need)))) if np.isfinite(need) else GN_MAX_PAIRS
@@ -1064,8 +1080,8 @@ def fit(
             step, loss, half_diff = _gn_step(rr, tgt, L, j_mean, _step_limits(params, y), j_noise)
             if i >= 1:  # (the whitening is measured from iteration 1 on)
                 noise.append(half_diff**2)
-            if j_mean is not None:  # (one pair's step variance)
-                step_var.append(half_diff**2 * pairs)
+            if j_mean is not None:  # (one pair's step variance, in NOISE_NAMES at the renders' iterate)
+                step_var.append((half_diff * _noise_scale(params, y, fixed))**2 * pairs)
             # the step is within its noise: the iterate has reached the fixed point
             quiet = len(noise) >= 2 and bool(np.all(np.abs(step) < GN_BURN_Z * np.sqrt(np.mean(noise, 0))))
             ia, ib = np.asarray(rr.image_a, np.float64), np.asarray(rr.image_b, np.float64)
@@ -1121,7 +1137,7 @@ def fit(
             d_sigma=_window_mean(derivs, w0) if len(images) - w0 >= 2 else None,
             whitening=L, averaged=len(after) - w0, pairs=pairs,
             step_sd=None if not step_var else {q: float(v) for q, v in zip(
-                [THETA_NAMES[c] for c in _theta_coordinates(params)],
+                [NOISE_NAMES[c] for c in _noise_coordinates(params)],
                 np.sqrt(np.mean(step_var, 0) / pairs))},
             cov_render=_covariance_per_path(cs_sum, cs_n, scene.spp, 0.0) / np.maximum(counts, 1.0)[..., None],
             # still trending at the end: the sign of the last step in log sigma_t (params' first
@@ -1272,7 +1288,7 @@ def fit(
     if "sigma_t" in params:
         no_fog |= bool(se[params.index("sigma_t")] > values["sigma_t"])
     noisy = {c: v for c, v in (gn_out.get("step_sd") or {}).items()
-             if v > GN_STEP_NOISE[THETA_NAMES.index(c)]}
+             if v > GN_STEP_NOISE[NOISE_NAMES.index(c)]}
     if noisy:  # (even at GN_MAX_PAIRS, or raised too late to use more)
         warnings.append(
             "one iteration's step is noisier than GN_STEP_NOISE (sd " + ", ".join(f"{v:.2g} in {c}" for c, v in

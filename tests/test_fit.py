@@ -126,7 +126,7 @@ def test_fit_result_is_complete_and_json(fitted, tmp_path):
     assert r.renders >= r.iterations and r.wall_s > 0 and r.compile_s >= 0
     assert len(r.pairs_history) == r.iterations and r.pairs == r.pairs_history[-1]
     assert r.renders == 2 * sum(r.pairs_history) + 1  # two renders per pair, + the noise render at the init
-    assert set(r.step_sd) == {"log sigma_t", "logit albedo"} and all(v > 0 for v in r.step_sd.values())
+    assert set(r.step_sd) == {"log sigma_t", "log albedo"} and all(v > 0 for v in r.step_sd.values())
     io.write_json(tmp_path / "r.json", r.to_json())
     back = json.loads((tmp_path / "r.json").read_text())
     assert back["values"] == r.values and back["result"] == r.result
@@ -322,7 +322,7 @@ def test_window_mean_skips_iterations_without_derivatives():
 def test_pairs_needed_is_the_fewest_that_bring_the_step_noise_below_its_threshold(v_log, v_logit, k):
     """Averaging n independent pairs divides a step's variance by n: pairs_needed is the
     smallest n (at most GN_MAX_PAIRS) with mean variance / n <= GN_STEP_NOISE^2 in every
-    fitted coordinate (log sigma_t, logit albedo; one-parameter fits use theirs)."""
+    fitted coordinate (log sigma_t, log albedo; one-parameter fits use theirs)."""
     thr = np.asarray(F.GN_STEP_NOISE) ** 2
     rng = np.random.default_rng(k)
     var = rng.exponential(1.0, (k, 2)) * [v_log, v_logit]  # k noisy estimates
@@ -335,6 +335,25 @@ def test_pairs_needed_is_the_fewest_that_bring_the_step_noise_below_its_threshol
         if n > 1:
             assert np.any(mean[cols] / (n - 1) > thr[cols])
     assert F.pairs_needed(F.PARAMS, [[np.inf, 0.0]]) == F.GN_MAX_PAIRS
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.floats(-9.0, -3.0), st.floats(-6.0, 6.0))
+def test_noise_scale_is_the_derivative_of_the_noise_coordinates(log_st, logit):
+    """A theta step of h moves each coordinate's NOISE_NAMES quantity (log sigma_t,
+    log albedo) by _noise_scale * h: central differences through _sigma_host."""
+    st_ = math.exp(log_st)
+    ss_ = st_ / (1 + math.exp(-logit))
+    for params in (F.PARAMS, ("sigma_t",), ("sigma_s",)):
+        fixed = (ss_, st_)
+        th = F.to_theta(params, ss_, st_)
+        quantity = lambda t: [math.log(F._sigma_host(params, t, fixed)[1]),  # noqa: E731
+                              math.log(F._sigma_host(params, t, fixed)[0] / F._sigma_host(params, t, fixed)[1])]
+        scale = F._noise_scale(params, th, fixed)
+        for j, c in enumerate(F._noise_coordinates(params)):
+            h = 1e-5 * np.eye(len(th))[j]
+            fd = (quantity(th + h)[c] - quantity(th - h)[c]) / 2e-5
+            assert abs(fd - scale[j]) <= 1e-5 + 1e-4 * abs(scale[j])
 
 
 def test_mean_renders_averages_each_render_with_its_own():

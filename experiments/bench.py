@@ -131,7 +131,7 @@ def run_fit_to_1pct(size, spp, solver, max_steps=64, keys=(7,), estimator=None):
         first = ok.index(True) if True in ok else None
         t = [x - r.compile_s for x in r.time_history]
         rows.append(dict(size=size, spp=spp or 0, fit_spp=r.spp, solver=solver, key=k, estimator=r.estimator, max_depth=r.max_depth, wall_s=r.wall_s,
-                         compile_s=compile_s, iterations=r.iterations, err_s=r.values["sigma_s"] / truth[0] - 1,
+                         compile_s=compile_s, iterations=r.iterations, renders=r.renders, pairs=r.pairs, err_s=r.values["sigma_s"] / truth[0] - 1,
                          err_t=r.values["sigma_t"] / truth[1] - 1, per_iteration_s=r.wall_s / max(r.iterations, 1),
                          mc_stderr_s=(r.mc_stderr or {}).get("sigma_s", float("nan")) / truth[0],
                          mc_stderr_t=(r.mc_stderr or {}).get("sigma_t", float("nan")) / truth[1],

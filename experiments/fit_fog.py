@@ -134,7 +134,7 @@ def recovery(args):
             row = dict(truth=name, start=start, solver=solver, sigma_s=r.values["sigma_s"], sigma_t=r.values["sigma_t"],
                        err_s=r.values["sigma_s"] / truth[0] - 1, err_t=r.values["sigma_t"] / truth[1] - 1,
                        stderr_s=r.stderr["sigma_s"], stderr_t=r.stderr["sigma_t"], iterations=r.iterations,
-                       renders=r.renders, wall_s=r.wall_s, compile_s=r.compile_s, result=r.result,
+                       renders=r.renders, pairs=r.pairs, wall_s=r.wall_s, compile_s=r.compile_s, result=r.result,
                        first_1pct_iteration=it1, first_1pct_s=t1, settled_1pct=settled, warnings=r.warnings)
             rows.append(row)
             print(f"{name:12s} {start:9s} {solver:5s} sigma_s {row['err_s']:+7.1%} sigma_t {row['err_t']:+7.1%} "

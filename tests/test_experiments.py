@@ -48,3 +48,19 @@ def test_notebook_runs_at_a_tiny_size(tmp_path):
     assert (tmp_path / "fit_convergence.png").stat().st_size > 0
     outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "sigma_s" in outputs and "sigma_t" in outputs
+
+
+def test_path_tails_hill_recovers_a_pareto_tail_index():
+    """path_tails' Hill estimate of Pareto(alpha) samples is within 4 of its standard
+    errors (alpha / sqrt(k)) of alpha, for a light and a heavy tail; and the top
+    share of equal values is the fraction itself."""
+    import numpy as np
+
+    pt = _module("path_tails")
+    rng = np.random.default_rng(0)
+    k = 2000
+    for alpha in (1.5, 3.0):
+        x = np.sort(rng.pareto(alpha, 200_000) + 1.0)[::-1]
+        assert abs(pt.hill(x, k) - alpha) < 4 * alpha / np.sqrt(k)
+    t = pt.tails(np.ones((100, 4, 5)))
+    assert t["paths"] == 2000 and abs(t["top_share"]["0.001"] - 0.001) < 1e-3

@@ -1,11 +1,11 @@
 """How heavy-tailed are one path's contributions?  (Why dense fog's error bars are hard.)
 
-    python experiments/path_tails.py                      # cornell_fog and dense, 32x32 (about 1 minute)
+    python experiments/path_tails.py                      # cornell_fog and dense, 32x32 (about 20 s)
     python experiments/path_tails.py --specs dense:32:freeflight+equiangular --renders 1024
 
 For each ``SCENE:SIZE[:ESTIMATOR]`` (max_depth 24): ``--renders`` one-path-per-pixel
 images with independent keys.  Each path's value (its RGB sum) is divided by
-its pixel's mean over the renders, and of all these ratios are reported:
+its pixel's mean over the renders; over all these ratios it reports:
 
 * the Hill estimate of the tail index from the largest ``k`` (a fraction of
   all paths): below 2 the variance is carried by rare paths, so a pixel's

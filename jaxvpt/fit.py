@@ -460,9 +460,10 @@ GN_JACOBIAN_EVERY = 4
 # is about as curved in log albedo at any albedo, while near albedo 1 it hardly changes with the logit);
 # where its sd exceeds GN_STEP_NOISE, gn raises the independent pairs averaged per iteration (at most
 # GN_MAX_PAIRS) to what brings it below, drops the noisier iterates from the average and goes on from their
-# mean.  One pair's step sd (python experiments/step_noise.py): cornell_fog 64x64 at 4 spp 0.02-0.03 /
-# 0.018-0.026, 32x32 0.04 / 0.03 (unbiased at one pair, experiments/fit_bias.py); dense at 16 spp,
-# 32x32 0.07-0.13 / 0.1-0.18 and 16x16 0.15-0.33 / over 20 (leaned +1% and +3% in sigma_t at one pair).
+# mean.  One pair's step sd (python experiments/step_noise.py): cornell_fog 64x64 at 4 spp 0.022-0.033 /
+# 0.018-0.027, 32x32 0.04 / 0.03 (unbiased at one pair, experiments/fit_bias.py); white 32x32 0.06-0.09 /
+# 0.03-0.05; dense at 16 spp, 32x32 0.07-0.13 / 0.08-0.13 and 16x16 0.15-0.33 / 0.14-0.27 (leaned +1% and
+# +3% in sigma_t at one pair).
 # (0.05 in log albedo is stop 16's 0.25 in logit albedo at albedo 0.8, these scenes' albedo.)
 GN_STEP_NOISE = (0.06, 0.05)
 GN_MAX_PAIRS = 8

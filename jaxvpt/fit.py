@@ -718,7 +718,10 @@ def _target_covariance(J, r, L, cov_render, renders: int):
     ``renders``: how many renders the averaged image holds.  Clipped to be positive
     semi-definite.  Where the target's noise has the shape the weights assume,
     this is the GN covariance times the target's share of the residual; in dense
-    fog it was not (16384-spp targets at 32x32: the GN part was 3x too small)."""
+    fog it was not (16384-spp targets at 32x32: the GN part was 3x too small).
+    It cannot see rare bright paths that the one target lacks: in dense fog at
+    32x32 it is 1.4x short of the targets' responses (python
+    experiments/fit_bias.py --scene dense --size 32 ... --reference-spp 262144)."""
     A = np.einsum("jhwc,khwc->jk", J, J)
     score = np.einsum("jhwc,hwc->hwj", J, r).reshape(-1, J.shape[0])
     M = np.einsum("hwab,hwbc,hwdc->hwad", L, cov_render, L) / max(renders, 1)  # L C L^T / renders

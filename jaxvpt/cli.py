@@ -7,7 +7,7 @@ import os
 import sys
 from pathlib import Path
 
-from .fit import SOLVERS
+from .fit.driver import SOLVERS
 from .medium import ESTIMATORS
 from .scene import MIS_HEURISTICS, SAMPLERS
 
@@ -33,7 +33,7 @@ def _render(args) -> None:
     import jax
 
     from . import io
-    from .render import render_progressive
+    from .progressive import render_progressive
     from .scene import load_scene
 
     scene = load_scene(
@@ -72,32 +72,37 @@ def _parse_init(text):
 
 
 def _fit(args) -> None:
+    import time
+
+    t0 = time.perf_counter()
+    say = lambda msg: print(f"[{time.perf_counter() - t0:5.1f} s] {msg}", flush=True)  # noqa: E731
+    say(f"loading {args.scene} and {args.target}")
     import jax
 
     from . import io
-    from .fit import fit
+    from .fit import FitConfig, fit, image_solver
     from .scene import load_scene
 
-    scene = load_scene(args.scene, chunk=args.chunk)
+    scene = load_scene(args.scene, width=args.width, height=args.height, chunk=args.chunk)
     params = tuple(p.strip() for p in args.params.split(",") if p.strip())
+    config = FitConfig(**{k: v for k, v in (("spp", args.spp), ("max_depth", args.max_depth),
+                                            ("estimator", args.estimator)) if v is not None})
+    solver = image_solver(tol=args.tol) if args.solver == "gn" else args.solver
     json_path = Path(args.json) if args.json else None
-    state = {}
 
     def progress(info):
-        v, b = info["values"], info["best_values"]
-        print(f"[solve {info['solve']}] iter {info['iteration']:3d}  loss {info['loss']:.6g}  "
-              + "  ".join(f"{p} {v[p]:.6g}" for p in params)
-              + ("  estimate " + " ".join(f"{b[p]:.6g}" for p in params) if b != v else "")
-              + (f"  ({info['pairs']} render pairs)" if info.get("pairs", 1) > 1 else ""), flush=True)
-        state["last"] = info
+        if args.verbose:
+            v, e, se = info["values"], info["estimate"], info["stderr"]
+            print(f"iter {info['iteration']:3d}  loss {info['loss']:.6g}  " + "  ".join(f"{p} {v[p]:.6g}" for p in params)
+                  + "  estimate " + " ".join(f"{e[p]:.6g}" + (f"±{se[p]:.2g}" if se else "") for p in params)
+                  + (f"  ({info['pairs']} render pairs)" if info.get("pairs", 1) > 1 else ""), flush=True)
         if json_path is not None:
             io.write_json(json_path, {"status": "running", **info})
 
-    result = fit(
-        scene, args.target, params=params, init=_parse_init(args.init), solver=args.solver, spp=args.spp,
-        max_depth=args.max_depth, estimator=args.estimator, thin_depth=args.thin_depth, sampler=args.sampler,
-        key=jax.random.key(args.seed), restarts=args.restarts, max_steps=args.max_steps, tol=args.tol, callback=progress,
-    )
+    result = fit(scene, args.target, params=params, init=_parse_init(args.init), solver=solver, config=config,
+                 key=jax.random.key(args.seed), max_steps=args.max_steps, callback=progress, status=say,
+                 progress=not (args.no_progress or args.verbose))
+    say("done")
     print(result.table())
     if json_path is not None:
         io.write_json(json_path, {"status": "interrupted" if result.interrupted else "done",
@@ -147,32 +152,28 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=_render)
 
     f = sub.add_parser("fit", help="fit sigma_s, sigma_t of a scene to a target EXR")
-    f.add_argument("target", help="target image (.exr, linear RGB, the scene's camera size)")
-    f.add_argument("--scene", required=True, help="scene TOML (its medium values are the default init)")
+    f.add_argument("target", help="target image (.exr, linear RGB); the fit renders at its size")
+    f.add_argument("--scene", required=True, help="scene TOML (its medium values are the default start)")
+    f.add_argument("--width", type=int, help="camera width (only its aspect with --height matters: the target's "
+                                             "size is used)")
+    f.add_argument("--height", type=int, help="camera height (see --width)")
     f.add_argument("--params", default="sigma_s,sigma_t", help="comma list (default sigma_s,sigma_t)")
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
-    f.add_argument("--spp", type=int, help="samples per pixel per render (gn default: 4 below optical depth 3 "
-                                             "along the camera rays, 16 above; other solvers: 16)")
+    f.add_argument("--spp", type=int, help="samples per pixel of one render (default 4; each iteration renders 2)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
-    f.add_argument("--thin-depth", type=int,
-                   help="path thinning depth of the fit's renders (0: off; gn default: 6 below optical depth 3 "
-                        "along the camera rays, off above; other solvers: 6)")
-    f.add_argument("--estimator", choices=ESTIMATORS,
-                   help="estimator of the fit's renders (gn default: equiangular below optical depth 3 "
-                        "along the camera rays, freeflight above; other solvers: the scene's)")
-    f.add_argument("--sampler", choices=SAMPLERS,
-                   help="sampler of the fit's renders (default independent)")
+    f.add_argument("--estimator", choices=ESTIMATORS, help="estimator of the fit's renders (default freeflight)")
     f.add_argument("--solver", choices=SOLVERS, default="gn",
                    help="gn: stochastic Gauss-Newton with averaging (default, unbiased); lm, bfgs, adam: "
-                        "optimistix on one fixed-key objective")
+                        "optimistix on one fixed-key objective (biased at low spp, for comparison)")
     f.add_argument("--tol", type=float, default=0.005,
                    help="gn: stop when the Monte Carlo error of the estimate is below this fraction (default 0.005)")
-    f.add_argument("--restarts", type=int, default=0, help="extra solves with fresh keys (spread = MC error)")
-    f.add_argument("--max-steps", type=int, default=64)
+    f.add_argument("--max-steps", type=int, default=64, help="iterations at most (default 64)")
     f.add_argument("--seed", type=int, default=1, help="the fit's random seed (default 1)")
     f.add_argument("--chunk", type=int, help="paths per chunk (memory bound)")
     f.add_argument("--json", help="write the result here (atomically, after every iteration)")
     f.add_argument("--plot", help="convergence plot (.png/.pdf)")
+    f.add_argument("--no-progress", action="store_true", help="no progress bar")
+    f.add_argument("-v", "--verbose", action="store_true", help="one line per iteration instead of the bar")
     f.set_defaults(func=_fit)
 
     e = sub.add_parser("export", help="export the analytic scene as a triangle mesh")

@@ -29,16 +29,20 @@ program contains no slab test, transmittance or distance sampling (the
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import NamedTuple, Optional
 
 import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from . import bsdf, geometry, light as light_mod, medium as medium_mod, phase, sampling
-from .rng import can_stratify, hash_uniform, stratified_uniforms, uniforms
+from . import bsdf, derivatives, geometry, light as light_mod, medium as medium_mod, phase, sampling
+from .derivatives import Gathered
+from .inscatter import equiangular_next_event, freeflight_nee_weight
+from .mis import emitter_hit_weight, light_sample_weight
+from .rng import can_stratify, stratified_uniforms, uniforms
 from .sampling import INV_4PI
 from .stage import stage
+from .thinning import scatter_back, thin, thinning_depths
 from .vec import V3, dot, where
 
 N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
@@ -75,43 +79,51 @@ class PathState(NamedTuple):
     origin: V3
     direction: V3
     throughput: V3  # RGB path weight
-    radiance: V3  # RGB radiance gathered so far
+    gathered: Gathered  # radiance gathered so far (and its sigma derivatives)
     alive: Bool[Array, " n"]
     prim: Int[Array, " n"]  # primitive the ray leaves from (MISS: none)
     pdf: Float[Array, " n"]  # solid-angle pdf of the direction (0: its emitter hits count nothing)
+    # with derivatives (:mod:`jaxvpt.derivatives`): medium length travelled and medium scatterings so far
+    length: Optional[Float[Array, " n"]] = None
+    scatters: Optional[Float[Array, " n"]] = None
 
 
-def initial_state(origin: V3, direction: V3) -> PathState:
+def initial_state(origin: V3, direction: V3, derivatives_on: bool = False) -> PathState:
     n = jnp.shape(direction.x)
     one, zero = jnp.ones_like(direction.x), jnp.zeros_like(direction.x)
+    extra = (zero, zero) if derivatives_on else (None, None)
     return PathState(
-        origin, direction, V3(one, one, one), V3(zero, zero, zero),
-        jnp.ones(n, bool), jnp.full(n, geometry.MISS, jnp.int32), zero,
+        origin, direction, V3(one, one, one), derivatives.empty(zero, derivatives_on),
+        jnp.ones(n, bool), jnp.full(n, geometry.MISS, jnp.int32), zero, *extra,
     )
 
 
-def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off, go=True):
+def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off, go=True, with_length: bool = False):
     """Radiance per unit throughput arriving at ``x`` straight from a light.
 
     Surface vertices weigh it by the Lambertian BRDF and cosine; medium
     vertices by the phase function (sigma_s is already in the throughput).
     The light sample is weighted by MIS against sampling the BSDF/phase
-    function toward it (:func:`light_sample_weight`), except where
+    function toward it (:func:`jaxvpt.mis.light_sample_weight`), except where
     ``mis_off`` (weight 1).  Everything but the colours (albedo, light
     radiance) is one grey factor, computed as one stage (:mod:`jaxvpt.stage`)
     so that the shadow ray is traced once for the three channels.  Returns
-    the radiance and the light point.
+    the radiance and the light point, and with ``with_length`` the shadow
+    ray's length inside the medium.
     """
     lp = light_mod.sample_light_point(scene.lights, u1, u2)
-    grey = stage(go, lambda *args: _next_event_factor(scene, *args), x, hit.normal, hit.prim, in_medium, mis_off, lp)
+    out = stage(go, lambda *args: _next_event_factor(scene, *args, with_length),
+                x, hit.normal, hit.prim, in_medium, mis_off, lp)
+    grey, shadow = out if with_length else (out, None)
     albedo = hit.albedo
     if scene.medium is not None:
         albedo = where(in_medium, 1.0, albedo)  # the phase function is grey
-    return albedo * (grey * lp.radiance), lp
+    return albedo * (grey * lp.radiance), lp, shadow
 
 
-def _next_event_factor(scene, x, normal, prim, in_medium, mis_off, lp):
-    """``f G V T w / pdf`` of NEE at ``x`` without the albedo and radiance."""
+def _next_event_factor(scene, x, normal, prim, in_medium, mis_off, lp, with_length):
+    """``f G V T w / pdf`` of NEE at ``x`` without the albedo and radiance
+    (and the shadow ray's medium length, with ``with_length``)."""
     wi, dist, geom = light_mod.connect(x, lp)
     f = bsdf.lambert_cosine(normal, wi)
     exclude = prim
@@ -120,88 +132,17 @@ def _next_event_factor(scene, x, normal, prim, in_medium, mis_off, lp):
         exclude = jnp.where(in_medium, geometry.MISS, prim)
     blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, exclude, lp.pick)
     g = jnp.where(blocked, 0.0, geom)
+    shadow = None
     if scene.medium is not None:
-        g = g * medium_mod.shadow_transmittance(scene.medium, x, wi, dist)
+        shadow = medium_mod.shadow_length(scene.medium, x, wi, dist)
+        g = g * medium_mod.transmittance(scene.medium, shadow)
     # MIS against sampling the BSDF / phase function toward the light (off where mis_off)
     p_scatter = sampling.pdf_cosine_hemisphere(dot(normal, wi))
     if scene.medium is not None:
         p_scatter = jnp.where(in_medium, INV_4PI, p_scatter)
     p_scatter = jnp.where(mis_off, 0.0, p_scatter)
-    return f * (g * light_sample_weight(scene.mis, geom, p_scatter))
-
-
-def light_sample_weight(heuristic: str, geom, p_scatter):
-    """MIS weight of a light sample with ``geom = cos_l / (r^2 pdf_area)``
-    (= 1 / its solid-angle pdf) against a scattering pdf ``p_scatter``.
-
-    Written with both pdfs multiplied by ``geom`` (``1 / (1 + q)``, ``q >= 0``),
-    so nothing divides by 0.
-    """
-    q = p_scatter * geom
-    return 1.0 / (1.0 + (q * q if heuristic == "power" else q))
-
-
-def emitter_hit_weight(heuristic: str, lights, quads_count: int, hit: geometry.Hit, d: V3, p_scatter):
-    """MIS weight of an emitter hit by a continuation ray sampled with solid-angle
-    pdf ``p_scatter`` against NEE's light sample of the same point
-    (``pdf_area t^2 / cos_l`` per solid angle)."""
-    pick = hit.prim - quads_count
-    pdf_area = light_mod.area_pdf(lights, pick)
-    cos_l = jnp.abs(dot(hit.normal, d))
-    t = jnp.where(jnp.isfinite(hit.t), hit.t, 0.0)
-    return mis_weight(heuristic, p_scatter * cos_l, pdf_area * t * t)
-
-
-def mis_weight(heuristic: str, p, q):
-    """Weight of the strategy with density ``p`` against one with density ``q``
-    (one sample each): balance ``p / (p + q)`` or power ``p^2 / (p^2 + q^2)``."""
-    if heuristic == "power":
-        p, q = p * p, q * q
-    s = p + q
-    return jnp.where(s > 0, p / jnp.where(s > 0, s, 1.0), 0.0)
-
-
-def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True) -> V3:
-    """In-scattered light along the medium part ``[a, a + length]`` of a segment.
-
-    One light point y, then one distance by equiangular sampling about y on
-    the part of the segment in front of the light (Kulla and Fajardo 2012),
-    then NEE from there.  Per unit throughput at the segment's start:
-    ``T(t - a) sigma_s phase G T_shadow Le / (pdf_area pdf_t)`` times the MIS
-    weight against free flight's medium sample (``equiangular``: weight 1).
-    The distance pdf does not depend on sigma, so nothing here needs a
-    detached sample.  The grey factor is one stage (:mod:`jaxvpt.stage`).
-    """
-    lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
-    return lp.radiance * stage(go, lambda *args: _equiangular_factor(scene, *args), o, d, a, length, u[2], lp)
-
-
-def _equiangular_factor(scene, o, d, a, length, u, lp):
-    med = scene.medium
-    a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
-    nonempty = b2 > a2
-    t, pdf_t = sampling.sample_equiangular(o, d, lp.point, a2, jnp.where(nonempty, b2, a2), u)
-    x = o + d * t
-    wi, dist, geom = light_mod.connect(x, lp)
-    blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, geometry.MISS, lp.pick)
-    ok = nonempty & (pdf_t > 0) & ~blocked
-    tr = medium_mod.transmittance(med, t - a) * medium_mod.shadow_transmittance(med, x, wi, dist)
-    if scene.estimator == "equiangular":
-        inv_pdf = 1.0 / jnp.where(ok, pdf_t, 1.0)
-    else:  # MIS weight / pdf
-        p_ff = medium_mod.freeflight_pdf(med, t - a)
-        inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
-    return jnp.where(ok, med.sigma_s * phase.eval_phase(t) * geom * tr * inv_pdf, 0.0)
-
-
-def _freeflight_nee_weight(scene, o, d, a, length, t, lp):
-    """MIS weight of NEE at free flight's medium vertex ``t`` (light point ``lp``)."""
-    if scene.estimator == "equiangular":
-        return jnp.zeros_like(t)
-    a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
-    p_eq = sampling.pdf_equiangular(o, d, lp.point, a2, jnp.maximum(a2, b2), t)
-    p_ff = medium_mod.freeflight_pdf(scene.medium, t - a)
-    return mis_weight(scene.mis, p_ff, p_eq)
+    factor = f * (g * light_sample_weight(scene.mis, geom, p_scatter))
+    return (factor, shadow) if with_length else factor
 
 
 def russian_roulette(beta: V3, u):
@@ -225,9 +166,11 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
 
     ``depth`` (traced int) is the index of the segment, 0 for the camera
     segment, the only one whose directly hit emitters are counted.
-    ``scatter`` (static) is False only for ``max_depth = 0``.
+    ``scatter`` (static) is False only for ``max_depth = 0``.  A state with
+    ``length`` set also gathers the sigma derivatives (:mod:`jaxvpt.derivatives`).
     """
-    o, d, beta, L, alive, prim, pdf_dir = state
+    o, d, beta, acc, alive, prim, pdf_dir, ell, n_sc = state
+    derivs = ell is not None
     first = depth == 0
     go = depth >= 0
     hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, prim, go)
@@ -236,37 +179,44 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     if scene.medium is None:
         in_medium = jnp.zeros_like(alive)
         t_event = hit.t
+        length = travelled = 0.0
     else:
         a, length, ev = stage(go, lambda *args: _segment_event(scene, *args), o, d, hit.t, u[0], u[1])
         in_medium = ev.in_medium
         t_event = jnp.where(in_medium, ev.t, hit.t)
         beta_segment = beta
         beta = beta * ev.weight
+        travelled = jnp.where(in_medium, ev.t - a, length)  # medium length up to the event
 
     at_surface = alive & ~in_medium & has_surface
     in_medium = alive & in_medium
     w_hit = emitter_hit_weight(scene.mis, scene.lights, scene.quads.count, hit, d, pdf_dir)
     w_hit = jnp.where(first, 1.0, w_hit)
-    L = L + where(at_surface & hit.is_light, beta * hit.emitted * w_hit, 0.0)
+    emitted = beta * hit.emitted * w_hit
+    acc = derivatives.add(acc, at_surface & hit.is_light, emitted, *((ell + length, n_sc) if derivs else ()))
 
     if not scatter:
-        return PathState(o, d, beta, L, jnp.zeros_like(alive), prim, pdf_dir)
+        return state._replace(throughput=beta, gathered=acc, alive=jnp.zeros_like(alive))
 
     vertex = in_medium | (at_surface & ~hit.is_light)
     x = o + d * jnp.where(vertex, t_event, 0.0)
     mis_off = jnp.broadcast_to(depth + 1 >= scene.max_depth, jnp.shape(alive))  # no continuation traced
     if uses_equiangular(scene):  # medium vertices: free flight against equiangular instead
         mis_off = mis_off | in_medium
-    nee, lp = next_event(scene, x, hit, in_medium, u[2], u[3], mis_off, go)
+    nee, lp, shadow = next_event(scene, x, hit, in_medium, u[2], u[3], mis_off, go, with_length=derivs)
+    if derivs:
+        ell_v, n_v = ell + travelled, n_sc + in_medium.astype(ell.dtype)  # at the vertex
     if uses_equiangular(scene):
         with jax.named_scope("equiangular"):
             a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
             t_safe = jnp.where(in_medium, t_event, a)
-            w = stage(go, lambda *args: _freeflight_nee_weight(scene, *args), o, d, a, length, t_safe, lp)
+            w = stage(go, lambda *args: freeflight_nee_weight(scene, *args), o, d, a, length, t_safe, lp)
             nee = where(in_medium, nee * w, nee)
-            eq = equiangular_next_event(scene, o, d, a, length, u[6:9], go)
-            L = L + where(alive & (length > 0), beta_segment * eq, 0.0)
-    L = L + where(vertex, beta * nee, 0.0)
+            eq = equiangular_next_event(scene, o, d, a, length, u[6:9], go, with_length=derivs)
+            eq, eq_len = eq if derivs else (eq, None)
+            acc = derivatives.add(acc, alive & (length > 0), beta_segment * eq,
+                                  *((ell + eq_len, n_sc + 1.0) if derivs else ()))
+    acc = derivatives.add(acc, vertex, beta * nee, *((ell_v + shadow, n_v) if derivs else ()))
 
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
     pdf_wo = sampling.pdf_cosine_hemisphere(dot(hit.normal, wo))
@@ -284,75 +234,40 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         beta = where(roulette, beta_rr, beta)
         vertex = vertex & (keep | ~roulette)
     new_prim = jnp.where(in_medium, geometry.MISS, hit.prim)
-    return PathState(x, wo, beta, L, vertex, new_prim, pdf_wo)
+    new = PathState(x, wo, beta, acc, vertex, new_prim, pdf_wo)
+    return new._replace(length=ell_v, scatters=n_v) if derivs else new
 
 
-THIN_FACTOR = 4  # path thinning: one path in THIN_FACTOR goes on at each thinning depth
-THIN_STREAM = 0x7A3C91E5  # mixed into a bounce's seed for the thinning choice
-
-
-def thinning_depths(scene, n: int) -> tuple:
-    """Static: the bounce indices at which ``trace`` thins ``n`` lanes (``scene.thin_depth``,
-    ``2 * thin_depth``, ... below max_depth, while the lane count divides by THIN_FACTOR)."""
-    d = scene.thin_depth
-    if d <= 0 or scene.max_depth <= d:
-        return ()
-    out, lanes = [], n
-    for k in range(d, scene.max_depth, d):
-        if lanes % THIN_FACTOR:
-            break
-        out.append(k)
-        lanes //= THIN_FACTOR
-    return tuple(out)
-
-
-def thin(state: PathState, index, seed, f: int = THIN_FACTOR):
-    """One path of each group of ``f`` consecutive lanes, chosen uniformly at random
-    (hash of ``seed`` and the group), goes on with throughput ``f``; its radiance
-    restarts at 0.  Returns the thinned state, its path counters and the choice.
-
-    Each path goes on with probability ``1/f`` independently of its own random
-    numbers, so adding ``f`` times what the chosen paths gather later to the
-    radiance gathered so far is unbiased for every pixel (the lanes of a group
-    are consecutive pixels, so no pixel loses its samples' continuations
-    systematically).
-    """
-    n = jnp.shape(index)[0]
-    groups = jnp.arange(n // f, dtype=jnp.uint32)
-    pick = jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), groups) * f).astype(jnp.int32), f - 1)
-    take = lambda x: jnp.take_along_axis(x.reshape(n // f, f), pick[:, None], axis=1)[:, 0]  # noqa: E731
-    sub = jax.tree.map(take, state)
-    zero = jnp.zeros_like(sub.alive, dtype=sub.radiance.x.dtype)
-    sub = sub._replace(throughput=sub.throughput * float(f), radiance=V3(zero, zero, zero))
-    return sub, take(index), pick
-
-
-def _scatter_back(radiance: V3, sub: V3, pick, f: int = THIN_FACTOR) -> V3:
-    """``radiance`` plus ``sub`` at the lanes ``thin`` chose."""
-    n = jnp.shape(radiance.x)[0]
-    hot = jnp.arange(f)[None, :] == pick[:, None]
-
-    def add(full, part):
-        return (full.reshape(n // f, f) + jnp.where(hot, part[:, None], 0.0)).reshape(n)
-
-    return V3(add(radiance.x, sub.x), add(radiance.y, sub.y), add(radiance.z, sub.z))
-
-
-def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False) -> V3:
-    """Radiance estimates for the rays ``(origin, direction)``.
+def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, derivatives: bool = False):
+    """Radiance estimates for the rays ``(origin, direction)`` (a :class:`V3`).
 
     ``record=True`` returns the radiance gathered after each bounce instead
     (leading axis: bounce), i.e. the estimate truncated at every max_depth up
     to the scene's, from the same paths (without thinning).
+    ``derivatives=True`` returns a :class:`jaxvpt.derivatives.Gathered`: the
+    radiance and its exact derivatives with respect to the medium's sigma_t
+    and log sigma_s, from the same paths (the scene must have a medium).
 
     ``seeds``: uint32 ``(steps, n_dims(scene))``, one row per bounce (from
     the key); ``index``: uint32 per path, the counter the uniforms are hashed
-    from.  With Russian roulette on, a bounce is skipped (``lax.cond``) once
-    every path of the batch has ended, which is where roulette saves time.
+    from.  With Russian roulette on, the paths it ends are compacted away
+    (:mod:`jaxvpt.wavefront`; with thinning as well, a bounce is skipped once
+    every path of the batch has ended).
     With ``scene.thin_depth`` set, the bounces after each thinning depth run on
-    a quarter of the lanes (:func:`thin`): deep bounces, which carry little of
-    the image, cost a quarter, a sixteenth, ... of the first ones.
+    a quarter of the lanes (:mod:`jaxvpt.thinning`): deep bounces, which carry
+    little of the image, cost a quarter, a sixteenth, ... of the first ones.
     """
+    if derivatives and (record or scene.medium is None):
+        raise ValueError("trace: derivatives need a scene with a medium and record=False")
+    if scene.rr_depth > 0 and scene.thin_depth == 0 and not record:
+        from .wavefront import trace_compacted  # (imports this module)
+
+        return trace_compacted(scene, origin, direction, seeds, index, derivatives)
+    return trace_scan(scene, origin, direction, seeds, index, record, derivatives)
+
+
+def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = False, derivatives: bool = False):
+    """:func:`trace` as one fixed-length scan over every lane (ended paths included)."""
     scatter = scene.max_depth > 0
     steps = max(scene.max_depth, 1)
     dtype = jnp.result_type(direction.x)
@@ -374,29 +289,29 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False) 
                 state = jax.lax.cond(jnp.any(state.alive), advance, lambda s, *_: s, state, k, seed_row)
             else:
                 state = advance(state, k, seed_row)
-            return state, (state.radiance if record else None)
+            return state, (state.gathered.radiance if record else None)
 
         if scene.checkpoint:  # reverse mode stores only the carry between bounces
             step = jax.checkpoint(step)
         return jax.lax.scan(step, state, (jnp.arange(k0, k1), seeds[k0:k1]))
 
-    state = initial_state(origin, direction)
+    state = initial_state(origin, direction, derivatives)
     cuts = () if record else thinning_depths(scene, jnp.shape(index)[0])
-    if not cuts:
-        state, per_bounce = walk(state, index, 0, steps)
-        return per_bounce if record else state.radiance
 
     def deeper(state, lanes, level):
-        """Radiance of ``state``'s paths from bounce ``cuts[level - 1]`` (0 for level 0) on."""
+        """What ``state``'s paths gather from bounce ``cuts[level - 1]`` (0 for level 0) on."""
         k0 = cuts[level - 1] if level else 0
         k1 = cuts[level] if level < len(cuts) else steps
-        state, _ = walk(state, lanes, k0, k1)
+        state, per_bounce = walk(state, lanes, k0, k1)
+        if record:
+            return per_bounce
         if level == len(cuts):
-            return state.radiance
+            return state.gathered
         with jax.named_scope("thinning"):
             sub, sub_lanes, pick = thin(state, lanes, seeds[k1, 0])
         rest = deeper(sub, sub_lanes, level + 1)
         with jax.named_scope("thinning"):
-            return _scatter_back(state.radiance, rest, pick)
+            return scatter_back(state.gathered, rest, pick)
 
-    return deeper(state, index, 0)
+    out = deeper(state, index, 0)
+    return out if record or derivatives else out.radiance

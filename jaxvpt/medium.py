@@ -94,10 +94,11 @@ def transmittance(medium: HomogeneousMedium, length):
     return jnp.exp(-medium.sigma_t * length)
 
 
-def shadow_transmittance(medium: HomogeneousMedium, o, d, dist):
-    """Transmittance along a shadow ray of unit direction to distance ``dist``."""
+def shadow_length(medium: HomogeneousMedium, o, d, dist):
+    """Length inside the medium of a shadow ray of unit direction to distance ``dist``
+    (its transmittance is ``transmittance(medium, shadow_length(...))``)."""
     _, length = medium_segment(medium, o, d, dist)
-    return transmittance(medium, length)
+    return length
 
 
 def seed_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:

@@ -28,14 +28,14 @@ def plot_fit(result, path, truth=None) -> None:
         est = r.get("estimate_history") or []
         if est and est != r["value_history"]:
             ax.plot(it, [v[p] for v in est], "-", color="C2", label="estimate (running average)")
-        v, e = r["values"][p], r["stderr"][p]
-        ax.axhspan(v - e, v + e, color="C1", alpha=0.3, label="fit +/- stderr")
+        v, e = r["values"][p], r["total_stderr"][p]
+        ax.axhspan(v - e, v + e, color="C1", alpha=0.3, label="fit +/- error")
         if truth and p in truth:
             ax.axhline(truth[p], color="k", ls="--", label="truth")
         ax.set_xlabel("iteration")
         ax.set_ylabel(p)
         ax.legend(fontsize=7)
-    fig.suptitle(f"{r['solver']}: {r['iterations']} iterations, {r['wall_s']:.1f} s, {r['result']}", fontsize=9)
+    fig.suptitle(f"{r['solver']}: {r['iterations']} iterations, {r['timings']['total']:.1f} s, {r['result']}", fontsize=9)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format=str(path).rsplit(".", 1)[-1])

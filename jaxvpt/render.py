@@ -9,7 +9,6 @@ the key, never on the chunking.
 
 from __future__ import annotations
 
-import time
 from typing import NamedTuple, Optional
 
 import equinox as eqx
@@ -18,6 +17,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .camera import generate_rays
+from . import derivatives as derivatives_mod
 from .integrator import n_dims, stratified, trace
 from .rng import seeds as make_seeds, stratified_uniforms, uniforms
 
@@ -32,7 +32,8 @@ class RenderStats(NamedTuple):
     render_s: Optional[float] = None  # wall time after compilation
 
 
-def _seeds(scene, key):
+def path_seeds(scene, key):
+    """The uint32 seeds (bounce x dimension) of a render with ``key``."""
     steps = max(scene.max_depth, 1)
     return make_seeds(key, (steps + 1, n_dims(scene)))
 
@@ -48,7 +49,7 @@ def chunk_size(scene, pixels=None) -> int:
     return min(scene.chunk, n_paths(scene, pixels))
 
 
-def _chunk_paths(scene, seeds, start, pixels=None):
+def chunk_paths(scene, seeds, start, pixels=None):
     """Path counters, validity, pixels and camera rays of the chunk starting at path ``start``
     (path ``p`` goes through pixel ``p mod H*W``, or ``pixels[p]``)."""
     hw = scene.width * scene.height
@@ -69,7 +70,7 @@ def _chunk_paths(scene, seeds, start, pixels=None):
 def chunk_sums(scene, seeds, start, pixels=None) -> tuple[Float[Array, "p 3"], Float[Array, "p 3"]]:
     """Sum and sum of squares per pixel of the paths ``start .. start+chunk-1``."""
     hw = scene.width * scene.height
-    p, valid, pixel, o, d = _chunk_paths(scene, seeds, start, pixels)
+    p, valid, pixel, o, d = chunk_paths(scene, seeds, start, pixels)
     radiance = trace(scene, o, d, seeds[1:], p)
     radiance = jnp.where(valid[:, None], radiance.stack(axis=-1), 0.0)
     s = jax.ops.segment_sum(radiance, pixel, num_segments=hw)
@@ -82,7 +83,7 @@ def n_chunks(scene, pixels=None) -> int:
 
 
 def _sums(scene, key, pixels=None):
-    seeds = _seeds(scene, key)
+    seeds = path_seeds(scene, key)
     hw = scene.width * scene.height
     dtype = scene.camera.eye.dtype
 
@@ -97,7 +98,7 @@ def _sums(scene, key, pixels=None):
     return jax.lax.fori_loop(0, n_chunks(scene, pixels), body, (zero, zero))
 
 
-def _finish(scene, s, s2) -> RenderStats:
+def finish_stats(scene, s, s2) -> RenderStats:
     n = scene.spp
     mean = s / n
     var = jnp.maximum(s2 / n - mean * mean, 0.0) * (n / max(n - 1, 1))
@@ -107,10 +108,10 @@ def _finish(scene, s, s2) -> RenderStats:
 
 @eqx.filter_jit
 def _render_stats(scene, key):
-    return _finish(scene, *_sums(scene, key))
+    return finish_stats(scene, *_sums(scene, key))
 
 
-def _configure(scene, spp, max_depth, estimator, checkpoint=None):
+def configure(scene, spp, max_depth, estimator, checkpoint=None):
     return scene.replace(spp=spp, max_depth=max_depth, estimator=estimator, checkpoint=checkpoint)
 
 
@@ -125,7 +126,7 @@ def render(scene, *, key: jax.Array, spp: Optional[int] = None, max_depth: Optio
     work; ``checkpoint=True`` makes reverse mode recompute each bounce and
     chunk instead of storing them (memory independent of spp and depth).
     """
-    return _render_stats(_configure(scene, spp, max_depth, estimator, checkpoint), key).mean
+    return _render_stats(configure(scene, spp, max_depth, estimator, checkpoint), key).mean
 
 
 def sample_counts(pixels, n_pixels: int):
@@ -160,18 +161,18 @@ def _render_allocated(scene, key, pixels):
 
 def render_stats(scene, *, key, spp=None, max_depth=None, estimator=None, checkpoint=None) -> RenderStats:
     """Like :func:`render` but also returns the per-pixel standard error."""
-    return _render_stats(_configure(scene, spp, max_depth, estimator, checkpoint), key)
+    return _render_stats(configure(scene, spp, max_depth, estimator, checkpoint), key)
 
 
 @eqx.filter_jit
 def _depth_sums(scene, key):
-    seeds = _seeds(scene, key)
+    seeds = path_seeds(scene, key)
     hw = scene.width * scene.height
     steps = max(scene.max_depth, 1)
     dtype = scene.camera.eye.dtype
 
     def body(i, acc):
-        p, valid, pixel, o, d = _chunk_paths(scene, seeds, (i * chunk_size(scene)).astype(jnp.uint32))
+        p, valid, pixel, o, d = chunk_paths(scene, seeds, (i * chunk_size(scene)).astype(jnp.uint32))
         per = trace(scene, o, d, seeds[1:], p, record=True).stack(axis=-1)  # (steps, chunk, 3)
         per = jnp.where(valid[None, :, None], per, 0.0)
         last = per[-1]
@@ -193,7 +194,7 @@ def render_depths(scene, *, key, spp=None, max_depth=None, estimator=None):
     less noise than a difference of two renders) and ``bias_stderr`` its
     per-pixel standard error.  ``max_depth`` must be at least 1.
     """
-    scene = _configure(scene, spp, max_depth, estimator)
+    scene = configure(scene, spp, max_depth, estimator)
     if scene.max_depth < 1:
         raise ValueError("render_depths needs max_depth >= 1")
     s, sd, sd2 = _depth_sums(scene, key)
@@ -204,75 +205,51 @@ def render_depths(scene, *, key, spp=None, max_depth=None, estimator=None):
     return (s / n).reshape(shape), bias.reshape(shape), jnp.sqrt(var / n).reshape(shape)
 
 
-def group_sums(scene, seeds, first, count: int):
-    """Sums over ``count`` consecutive chunks starting at chunk ``first``."""
+class Derivatives(NamedTuple):
+    """An image and its exact derivatives with respect to the medium's coefficients,
+    from the same paths (:mod:`jaxvpt.derivatives`); each ``(..., h, w, 3)``."""
+
+    image: Float[Array, "*g h w 3"]
+    d_sigma_t: Float[Array, "*g h w 3"]  # dI / dsigma_t
+    d_log_sigma_s: Float[Array, "*g h w 3"]  # sigma_s dI / dsigma_s (= dI / dlog sigma_s)
+
+
+def render_derivatives(scene, *, key: jax.Array, groups: int = 1) -> Derivatives:
+    """The image and its derivatives with respect to ``scene.medium``'s sigma_t and
+    log sigma_s in one pass, at about the cost of :func:`render`.
+
+    They equal ``jax.jacfwd`` of :func:`render` with the same key (to float
+    rounding), without tracing a derivative of the bounce.  ``groups > 1``
+    splits each pixel's ``spp`` samples into ``groups`` disjoint sets and
+    returns one estimate per set (leading axis ``groups``): independent
+    renders in one program, for estimators that pair them.  Needs a scene with
+    a medium, ``spp`` divisible by ``groups`` and, for ``groups > 1``, the
+    independent sampler (a stratified pixel's samples are not independent).
+    """
+    if scene.medium is None:
+        raise ValueError("render_derivatives: the scene has no medium, so there is nothing to differentiate")
+    if groups < 1 or scene.spp % groups:
+        raise ValueError(f"render_derivatives: spp = {scene.spp} must be a multiple of groups = {groups}")
+    if groups > 1 and scene.sampler != "independent":
+        raise ValueError("render_derivatives: groups > 1 needs sampler = 'independent' "
+                         "(a stratified pixel's samples are not independent)")
+    return _render_derivatives(scene, key, groups)
+
+
+@eqx.filter_jit
+def _render_derivatives(scene, key, groups: int):
+    seeds = path_seeds(scene, key)
     hw = scene.width * scene.height
-    dtype = scene.camera.eye.dtype
+    per_group = scene.spp // groups
 
     def body(i, acc):
-        a, b = chunk_sums(scene, seeds, ((first + i) * chunk_size(scene)).astype(jnp.uint32))
-        return acc[0] + a, acc[1] + b
+        p, valid, pixel, o, d = chunk_paths(scene, seeds, (i * chunk_size(scene)).astype(jnp.uint32))
+        g = derivatives_mod.stack(trace(scene, o, d, seeds[1:], p, derivatives=True))
+        seg = pixel + hw * (p // jnp.uint32(hw) // jnp.uint32(per_group)).astype(jnp.int32)
+        return acc + jax.ops.segment_sum(jnp.where(valid[:, None], g, 0.0), seg, num_segments=groups * hw)
 
-    zero = jnp.zeros((hw, 3), dtype)
-    return jax.lax.fori_loop(0, count, body, (zero, zero))
-
-
-_group_jit = eqx.filter_jit(group_sums, donate="none")
-
-
-def render_progressive(scene, *, key, spp=None, max_depth=None, estimator=None, progress=True,
-                       callback=None, group: int = 8, devices=None) -> RenderStats:
-    """Host-driven render with a progress bar, spread over all local devices.
-
-    Chunks are dispatched in groups of ``group`` (one jitted call each),
-    round-robin over ``devices`` (default: ``jax.local_devices()``; on the
-    CPU see the README for using both cores).  Gives the same image as
-    :func:`render` for the same key (same paths, same random numbers; sums
-    may differ in the last float bits).  ``callback(done, total, s, s2)`` is
-    called after every group with the running per-pixel sums.
-    """
-    scene = _configure(scene, spp, max_depth, estimator)
-    seeds = _seeds(scene, key)
-    hw = scene.width * scene.height
-    dtype = scene.camera.eye.dtype
-    n = n_chunks(scene)
-    group = max(1, min(group, n))
-    devices = list(devices or jax.local_devices())
-    starts = list(range(0, n, group))
-    t0 = time.perf_counter()
-    per_dev = [(jax.device_put(scene, d), jax.device_put(seeds, d)) for d in devices]
-    compiled = {  # one executable per (device, group size)
-        (i, cnt): _group_jit.lower(sc, se, jax.device_put(jnp.uint32(0), devices[i]), cnt).compile()
-        for i, (sc, se) in enumerate(per_dev)
-        for cnt in sorted({min(group, n - a) for a in starts})
-    }
-    t1 = time.perf_counter()
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n, unit="chunk", desc=f"{scene.width}x{scene.height} {scene.spp}spp", leave=False)
-    s = jnp.zeros((hw, 3), dtype)
-    s2 = jnp.zeros((hw, 3), dtype)
-    pending = []
-    try:
-        for j, a in enumerate(starts):
-            cnt = min(group, n - a)
-            sc, se = per_dev[j % len(devices)]
-            dev = devices[j % len(devices)]
-            run = compiled[(j % len(devices), cnt)]
-            pending.append((cnt, run(sc, se, jax.device_put(jnp.uint32(a), dev), cnt)))
-            # keep every device busy: wait only for the oldest group
-            while len(pending) > len(devices) or (j == len(starts) - 1 and pending):
-                done, (x, y) = pending.pop(0)
-                s, s2 = s + jax.device_put(x, devices[0]), s2 + jax.device_put(y, devices[0])
-                if bar is not None:
-                    bar.update(done)
-                if callback is not None:
-                    callback(done, n, s, s2)
-    finally:
-        if bar is not None:
-            bar.close()
-    out = _finish(scene, s, s2)
-    jax.block_until_ready(out)
-    return out._replace(compile_s=t1 - t0, render_s=time.perf_counter() - t1)
+    zero = jnp.zeros((groups * hw, 9), scene.camera.eye.dtype)
+    s = jax.lax.fori_loop(0, n_chunks(scene), body, zero) / per_group
+    s = s.reshape(groups, scene.height, scene.width, 3, 3)
+    out = Derivatives(s[..., 0, :], s[..., 1, :], s[..., 2, :])  # (quantity, channel) per pixel
+    return jax.tree.map(lambda x: x[0], out) if groups == 1 else out

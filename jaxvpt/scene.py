@@ -29,7 +29,7 @@ SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkp
             "thin_depth", "sampler")
 DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 16,
                 checkpoint=False, mis="balance", rr_depth=0, thin_depth=0, sampler="independent")
-MIS_HEURISTICS = ("balance", "power")
+MIS_HEURISTICS = ("balance", "power", "nee")
 SAMPLERS = ("independent", "stratified")
 
 
@@ -49,7 +49,7 @@ class Scene(eqx.Module):
     chunk: int = eqx.field(static=True)
     # reverse mode: recompute each bounce and chunk instead of storing them
     checkpoint: bool = eqx.field(static=True, default=False)
-    # freeflight+equiangular: MIS heuristic, "balance" or "power"
+    # MIS of light samples and emitter hits: "balance", "power" or "nee" (light samples alone, a reference)
     mis: str = eqx.field(static=True, default="balance")
     # Russian roulette after this many vertices (0: off)
     rr_depth: int = eqx.field(static=True, default=0)

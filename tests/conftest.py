@@ -1,5 +1,18 @@
-import jax
-import pytest
+"""Test settings: strict dtype and rank promotion; JAX's persistent compilation cache in a
+temporary directory for the session (so subprocesses and notebook kernels reuse programs);
+the session's shared scene, target and fit (each program compiled once)."""
+
+import os
+import tempfile
+
+os.environ.setdefault("JAXVPT_CACHE_DIR", tempfile.mkdtemp(prefix="jaxvpt-test-cache-"))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+import jaxvpt  # noqa: E402  (points the compilation cache at the directory above)
+from helpers import FIT_CONFIG, FIT_SIZE, load  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 
@@ -8,3 +21,22 @@ jax.config.update("jax_numpy_rank_promotion", "raise")
 def _strict_dtypes():
     with jax.numpy_dtype_promotion("strict"):
         yield
+
+
+@pytest.fixture(scope="session")
+def scene():
+    """cornell_fog at the fit tests' size."""
+    return load("cornell_fog", width=FIT_SIZE, height=FIT_SIZE)
+
+
+@pytest.fixture(scope="session")
+def target(scene):
+    """A 512-spp render of cornell_fog's truth at the fit tests' depth (key 99)."""
+    return np.asarray(jaxvpt.render(scene, key=jax.random.key(99), spp=512, max_depth=FIT_CONFIG.max_depth))
+
+
+@pytest.fixture(scope="session")
+def fitted(scene, target):
+    """The default solver from a start 5x too dense (both coefficients), key 1."""
+    return jaxvpt.fit(scene, target, init={"sigma_s": 4e-3, "sigma_t": 5e-3}, config=FIT_CONFIG,
+                      key=jax.random.key(1), max_steps=64)

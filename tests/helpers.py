@@ -19,6 +19,8 @@ from jaxvpt.vec import V3
 render_mod = importlib.import_module("jaxvpt.render")
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
+FIT_SIZE = 16
+FIT_CONFIG = jaxvpt.FitConfig(spp=4, max_depth=6)  # every fit test renders with these: one program
 
 
 def scene_dict(name: str = "cornell_fog") -> dict:
@@ -74,7 +76,7 @@ def assert_agree(m1, se1, m2, se2, alpha: float = 1e-3, what: str = ""):
 
 def trace_ray(scene, origin, direction, n: int, key, chunk: int = 1 << 14):
     """Mean and standard error of the radiance along one ray, from n paths."""
-    seeds = render_mod._seeds(scene, key)
+    seeds = render_mod.path_seeds(scene, key)
 
     @jax.jit
     def run(start):

@@ -192,7 +192,7 @@ def test_single_scattering_gradient_matches_quadrature(estimator):
     @jax.jit
     def jac(p, start, key):
         s = _set_sigma(scene, p)
-        seeds = render_mod._seeds(s, key)
+        seeds = render_mod.path_seeds(s, key)
         idx = start + jnp.arange(chunk, dtype=jnp.uint32)
         o = V3(*(jnp.full(chunk, c, jnp.float32) for c in (0.0, 0.0, -300.0)))
         d = V3(*(jnp.full(chunk, c, jnp.float32) for c in (0.0, 0.0, 1.0)))

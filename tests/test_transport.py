@@ -11,7 +11,7 @@ import pytest
 
 import jaxvpt
 from helpers import assert_agree, load, render_mod, stats, trace_ray, with_values
-from jaxvpt import integrator
+from jaxvpt import integrator, thinning
 from jaxvpt.medium import ESTIMATORS
 
 
@@ -153,11 +153,11 @@ def test_estimators_agree_with_freeflight(small_fog, freeflight_reference, case)
 def test_thinning_depths_are_static():
     """Thinning happens at multiples of thin_depth below max_depth, while the lanes divide by 4."""
     s = load("cornell_fog", width=4, height=4, spp=1, max_depth=8)
-    assert integrator.thinning_depths(s.replace(thin_depth=3), 4096) == (3, 6)
-    assert integrator.thinning_depths(s.replace(thin_depth=3), 8) == (3,)  # 8 -> 2 lanes, 2 % 4 != 0
-    assert integrator.thinning_depths(s.replace(thin_depth=3), 6) == ()
-    assert integrator.thinning_depths(s.replace(thin_depth=8), 4096) == ()  # nothing below max_depth
-    assert integrator.thinning_depths(s, 4096) == ()  # off
+    assert thinning.thinning_depths(s.replace(thin_depth=3), 4096) == (3, 6)
+    assert thinning.thinning_depths(s.replace(thin_depth=3), 8) == (3,)  # 8 -> 2 lanes, 2 % 4 != 0
+    assert thinning.thinning_depths(s.replace(thin_depth=3), 6) == ()
+    assert thinning.thinning_depths(s.replace(thin_depth=8), 4096) == ()  # nothing below max_depth
+    assert thinning.thinning_depths(s, 4096) == ()  # off
 
 
 def test_mixture_proposal_agrees_with_freeflight(small_fog, freeflight_reference):
@@ -197,7 +197,7 @@ def test_vanishing_fog_equals_no_fog():
 def _primitive_counts(scene):
     """Primitive counts of the render's jaxpr, plus ``scope:NAME`` counts of
     the equations traced inside ``jax.named_scope(NAME)``."""
-    jaxpr = jax.make_jaxpr(lambda s, k: render_mod._render_stats(s, k).mean)(scene, jax.random.key(0))
+    jaxpr = jax.make_jaxpr(lambda s, k: jaxvpt.render_stats(s, key=k).mean)(scene, jax.random.key(0))
     counts = {}
 
     def walk(j):
@@ -239,7 +239,7 @@ def test_only_requested_effects_are_compiled():
     assert sum(eq.values()) > sum(ff.values()) + 50
     assert rr.get("scope:roulette", 0) > 0 and ff.get("scope:roulette", 0) == 0
     assert nofog_eq == nofog
-    assert rr.get("cond", 0) == ff.get("cond", 0) + 1  # roulette's skip of finished chunks (the rest: stages)
+    assert rr.get("while", 0) > ff.get("while", 0)  # roulette's compacting walk (jaxvpt.wavefront)
     assert nofog_eq.get("exp", 0) == 0  # a fog-free scene has no medium code, whatever the estimator
     strat = _primitive_counts(load("cornell_fog", sampler="stratified", **kw))
     assert strat.get("scope:stratified", 0) > 0 and strat.get("cond", 0) == ff.get("cond", 0) + 1
@@ -270,14 +270,14 @@ def test_same_key_same_bits_and_chunking_invariance(tiny):
 
 
 def test_no_retrace_for_new_values(tiny):
-    counted = eqx.debug.assert_max_traces(lambda s, k: render_mod._finish(s, *render_mod._sums(s, k)), max_traces=1)
+    counted = eqx.debug.assert_max_traces(lambda s, k: jaxvpt.render_stats(s, key=k), max_traces=1)
     f = eqx.filter_jit(counted)
     for st in (1e-3, 2e-3, 5e-4):
         f(with_values(tiny, sigma_t=st, sigma_s=0.5 * st), jax.random.key(0)).mean.block_until_ready()
 
 
 def test_bounce_carry_changes(tiny):
-    seeds = render_mod._seeds(tiny, jax.random.key(0))
+    seeds = render_mod.path_seeds(tiny, jax.random.key(0))
     n = 256
     idx = jnp.arange(n, dtype=jnp.uint32)
     from jaxvpt.camera import generate_rays
@@ -292,7 +292,7 @@ def test_bounce_carry_changes(tiny):
         assert not np.allclose(np.asarray(a.origin.stack()), np.asarray(b.origin.stack()))
         assert not np.allclose(np.asarray(a.direction.stack()), np.asarray(b.direction.stack()))
         assert not np.allclose(np.asarray(a.throughput.stack()), np.asarray(b.throughput.stack()))
-    assert np.asarray(s2.radiance.stack()).sum() > np.asarray(s0.radiance.stack()).sum()
+    assert np.asarray(s2.gathered.radiance.stack()).sum() > np.asarray(s0.gathered.radiance.stack()).sum()
 
 
 def test_vmap_over_sigma_matches_individual_renders(tiny):
@@ -304,17 +304,12 @@ def test_vmap_over_sigma_matches_individual_renders(tiny):
         assert np.allclose(np.asarray(batch[i]), np.asarray(one), rtol=1e-4, atol=1e-6)
 
 
-def test_light_and_scatter_mis_agrees_with_nee_only(monkeypatch):
-    """The MIS of NEE with emitter hits (power heuristic) renders the NEE-only image.
-
-    The reference switches the combination off (light samples weight 1, emitter
-    hits after the camera segment weight 0: the estimator without MIS, which is
-    unbiased but has infinite variance next to the light).
-    """
+def test_light_and_scatter_mis_agrees_with_nee_only():
+    """The MIS of NEE with emitter hits (power heuristic) renders the NEE-only image
+    (``mis = "nee"``: light samples weight 1, emitter hits after the camera segment
+    weight 0, the estimator without MIS, unbiased but with infinite variance next
+    to the light)."""
     scene = load("cornell_fog", width=10, height=10, spp=1024, max_depth=4, estimator="freeflight")
     m1, s1 = stats(scene.replace(mis="power"), seed=3)
-    monkeypatch.setattr(integrator, "light_sample_weight", lambda h, geom, p: jnp.ones_like(geom))
-    monkeypatch.setattr(integrator, "emitter_hit_weight", lambda h, lights, q, hit, d, p: jnp.zeros_like(hit.t))
-    # a chunk size (static) no other test uses: a fresh trace that sees the patched weights
-    m0, s0 = stats(scene.replace(chunk=3 * 1024), seed=4)
+    m0, s0 = stats(scene.replace(mis="nee"), seed=4)
     assert_agree(m1, s1, m0, s0, alpha=1e-3, what="MIS vs NEE only")

@@ -1,0 +1,22 @@
+"""Inverse rendering: recover sigma_s and sigma_t from a target image.
+
+``fit`` drives :class:`StochasticGaussNewton` (an optimistix least-squares
+solver) over the residual :func:`fog_residual`; :func:`setup` builds what
+``optx.least_squares`` needs to run the same fit as one compiled program.
+The method is described in ``docs/fitting.md``.
+"""
+
+from .config import FitConfig
+from .coordinates import Coordinates
+from .driver import SOLVERS, fit
+from .params import PARAMS, FitError, FogCoordinates
+from .problem import BoxBlur, FogProblem, Proposal, camera_fog_length, fog_residual
+from .result import FitResult
+from .setup import FitSetup, image_solver, setup
+from .solver import GNState, StochasticGaussNewton
+
+__all__ = [
+    "BoxBlur", "Coordinates", "FitConfig", "FitError", "FitResult", "FitSetup", "FogCoordinates", "FogProblem",
+    "GNState", "PARAMS", "Proposal", "SOLVERS", "StochasticGaussNewton", "camera_fog_length", "fit",
+    "fog_residual", "image_solver", "setup",
+]

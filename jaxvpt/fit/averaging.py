@@ -1,0 +1,70 @@
+"""Averaging iterates: the estimate, its Monte Carlo error, and drift.
+
+The iterates of a stochastic Gauss-Newton fit, once past burn-in, scatter
+about the fixed point with the noise of one iteration's renders; their mean
+is the estimate and the spread of the window of averaged iterates gives its
+Monte Carlo error.  The window lives in a fixed-size buffer of rows
+``history[lo:hi]`` (masked), so everything here compiles to a few small
+reductions.
+
+Iterates are averaged in theta (not in scene units): a Gauss-Newton
+iterate's noise is linear in the renders' noise, so it has mean 0 in theta,
+while ``sigma = exp(log sigma_t)`` of a noisy iterate is biased up by about
+half its variance.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+
+def _mask(n_rows: int, lo, hi):
+    rows = jnp.arange(n_rows)
+    return (rows >= lo) & (rows < hi)
+
+
+def window_mean(history, lo, hi):
+    """Mean of the rows ``lo..hi-1`` (the first row where the window is empty)."""
+    m = _mask(history.shape[0], lo, hi).astype(history.dtype)
+    k = jnp.sum(m)
+    mean = jnp.sum(history * m[:, None], 0) / jnp.maximum(k, 1.0)
+    return jnp.where(k > 0, mean, history[jnp.clip(lo, 0, history.shape[0] - 1)])
+
+
+def mc_stderr(values, mask):
+    """The mean of the rows of ``values`` ``(n, q)`` where ``mask`` and the standard
+    error of that mean for autocorrelated rows: ``sd / sqrt(K)`` inflated by
+    ``(1 + rho) / (1 - rho)``, ``rho`` the lag-1 autocorrelation corrected for its
+    small-sample bias (``+ (1 + 3 rho) / K``, Kendall's approximation) and clipped to
+    ``[0, 0.9]``; inf for fewer than 3 rows."""
+    m = mask.astype(values.dtype)[:, None]
+    k = jnp.sum(m)
+    mean = jnp.sum(values * m, 0) / jnp.maximum(k, 1.0)
+    x = (values - mean[None]) * m
+    ss = jnp.sum(x * x, 0)
+    var = ss / jnp.maximum(k - 1.0, 1.0)
+    lag = jnp.sum(x[1:] * x[:-1], 0)  # (rows outside the mask are 0)
+    rho = jnp.where(ss > 0, lag / jnp.where(ss > 0, ss, 1.0), 0.0)
+    rho = jnp.clip(rho + (1.0 + 3.0 * rho) / jnp.maximum(k, 1.0), 0.0, 0.9)
+    se = jnp.sqrt(var / jnp.maximum(k, 1.0) * (1.0 + rho) / (1.0 - rho))
+    return mean, jnp.where(k >= 3, se, jnp.inf)
+
+
+def window(history, lo, hi, jacobian_of_map, min_rows: int, z: float):
+    """Statistics of the window ``lo..hi-1`` in mapped coordinates (rows linearised
+    with ``jacobian_of_map``, ``d map / d y`` at the window's mean: the delta method).
+
+    Returns ``(se, drift, se_late)``: the Monte Carlo error of the window's mean,
+    whether the window still drifts (the means of its two halves differ by more
+    than ``z`` combined standard errors in some coordinate, a Geweke-style check;
+    never below ``min_rows`` rows) and the error of its later half alone (the
+    window after a drift drops the older half).
+    """
+    n = history.shape[0]
+    mid = lo + (hi - lo) // 2
+    v = history @ jacobian_of_map.T
+    _, se = mc_stderr(v, _mask(n, lo, hi))
+    early, se_early = mc_stderr(v, _mask(n, lo, mid))
+    late, se_late = mc_stderr(v, _mask(n, mid, hi))
+    drift = (hi - lo >= min_rows) & jnp.any(jnp.abs(late - early) > z * jnp.hypot(se_early, se_late))
+    return se, drift, se_late

@@ -1,0 +1,105 @@
+"""Input checks of a fit: target, mask, start values.  Every message names the input
+and says what to do."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .params import PARAMS, FitError
+
+
+def load_target(target, scene):
+    """``(image (h, w, 3) float32, where)`` from an array or an EXR path.
+
+    The fit renders at the target's size; its aspect must be the scene
+    camera's (a square camera takes any square target).
+    """
+    where = "target"
+    if isinstance(target, (str, Path)):
+        from ..io import read_exr
+
+        where = str(target)
+        try:
+            target = read_exr(target)
+        except Exception as e:  # OpenEXR raises several kinds
+            raise FitError(f"{where}: cannot read EXR ({e})") from None
+    t = np.asarray(target, np.float32)
+    if t.ndim == 3 and t.shape[-1] == 4:
+        t = t[..., :3]
+    if t.ndim != 3 or t.shape[-1] != 3 or min(t.shape[:2]) < 1:
+        raise FitError(f"{where}: image has shape {t.shape}; expected (height, width, 3) RGB")
+    h, w = t.shape[:2]
+    if h * scene.width != w * scene.height:
+        raise FitError(
+            f"{where}: image is {w}x{h} (width x height) but the scene's camera is {scene.width}x{scene.height}, "
+            f"a different aspect ratio; render the target with that camera's aspect or change the scene's "
+            f"width/height to {w}x{h}"
+        )
+    bad = ~np.isfinite(t)
+    if bad.any():
+        n = int(bad.any(-1).sum())
+        raise FitError(f"{where}: {n} pixel(s) are NaN or infinite; mask them out or repair the image")
+    if (t < 0).any():
+        raise FitError(f"{where}: {int((t < 0).any(-1).sum())} pixel(s) are negative")
+    return t, where
+
+
+def check_mask(mask, shape):
+    """``(h, w, 3)`` float weights from ``None``, ``(h, w)`` or ``(h, w, 3)``."""
+    h, w = shape[:2]
+    if mask is None:
+        return np.ones((h, w, 3), np.float32)
+    m = np.asarray(mask)
+    if m.shape == (h, w):
+        m = np.repeat(m[..., None], 3, -1)
+    if m.shape != (h, w, 3):
+        raise FitError(f"mask has shape {m.shape}; expected ({h}, {w}) or ({h}, {w}, 3), the target's size")
+    m = m.astype(np.float32)
+    if not np.all(np.isfinite(m)) or (m < 0).any():
+        raise FitError("mask must be finite and non-negative (0 excludes a pixel)")
+    if m.sum() < 3:
+        raise FitError("mask selects no pixels")
+    return m
+
+
+def check_init(init, scene, params):
+    """``(sigma_s, sigma_t)`` to start from: the scene's, with ``init`` applied."""
+    ss, st = float(scene.medium.sigma_s), float(scene.medium.sigma_t)
+    init = dict(init or {})
+    unknown = set(init) - set(PARAMS)
+    if unknown:
+        raise FitError(f"init has unknown key(s) {sorted(unknown)}; expected {', '.join(PARAMS)}")
+    for k, v in init.items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise FitError(f"init {k} = {v!r} must be a finite number")
+    ss, st = float(init.get("sigma_s", ss)), float(init.get("sigma_t", st))
+    if st <= 0:
+        raise FitError(f"init sigma_t = {st:g} must be > 0 (the fit works with log sigma_t)")
+    if ss < 0:
+        raise FitError(f"init sigma_s = {ss:g} must be >= 0")
+    if ss > st:
+        raise FitError(f"init sigma_s = {ss:g} exceeds sigma_t = {st:g} (need sigma_s <= sigma_t)")
+    if params == ("sigma_t",) and st <= ss:
+        raise FitError(f"fitting sigma_t alone needs init sigma_t > sigma_s = {ss:g}")
+    return ss, st
+
+
+def relative_weights(target, mask, floor: float):
+    """``mask / (local target + floor * mean target)``: residuals relative to the local
+    brightness (a 3x3 box mean of the masked target, normalised by the mask so
+    masked pixels do not leak into their neighbours)."""
+    t_mean = float((target * mask).sum() / mask.sum())
+    local = _blur(target * mask) / np.maximum(_blur(mask), 1e-12)
+    return (mask / (local + floor * t_mean)).astype(np.float32), t_mean
+
+
+def _blur(img, r: int = 1):
+    p = np.pad(img, ((r, r), (r, r), (0, 0)), mode="edge")
+    out = np.zeros_like(img, dtype=np.float64)
+    for dy in range(2 * r + 1):
+        for dx in range(2 * r + 1):
+            out += p[dy:dy + img.shape[0], dx:dx + img.shape[1]]
+    return out / (2 * r + 1) ** 2

@@ -1,0 +1,47 @@
+"""``FitConfig``: how a fit renders and weights, in one immutable object.
+
+The defaults are the settings that finish a default fit soonest from process
+start, compilation included (``experiments/results/fit_settings.md``): one
+program, free flight with a frozen mixture proposal, no path thinning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+from .problem import Proposal
+
+
+@dataclasses.dataclass(frozen=True)
+class FitConfig:
+    """Settings of a fit's renders and residual.
+
+    ``spp``: samples per pixel of one render (each iteration renders two,
+    and more pairs where one pair's step is too noisy); ``max_depth``: deep
+    enough that the truncation bias is far below the error bars (24:
+    ``docs/fitting.md``); ``estimator``/``thin_depth``: the renders'
+    estimator and path thinning (see ``docs/rendering.md``); ``chunk``: paths
+    per chunk (None: the scene's).  ``relative_floor``: residuals are divided by
+    the local target brightness plus this fraction of the mean (so dark
+    pixels do not dominate before the noise is measured).  ``proposal``: the free-flight
+    proposal (:class:`.problem.Proposal`).  ``presearch``: ``sigma_t`` scales
+    tried at the start's albedo before the first step (``()``: none).
+    ``no_fog_depth``: below this optical depth across the fog box the fit
+    warns that the target shows little fog.  ``albedo_clip``: a start's
+    albedo is clipped into ``[albedo_clip, 1 - albedo_clip]``.
+    """
+
+    spp: int = 4
+    max_depth: int = 24
+    estimator: str = "freeflight"
+    thin_depth: int = 0
+    chunk: Optional[int] = None
+    relative_floor: float = 0.1
+    proposal: Proposal = Proposal()
+    presearch: tuple = ()
+    no_fog_depth: float = 0.2
+    albedo_clip: float = 1e-3
+
+    def replace(self, **changes) -> "FitConfig":
+        return dataclasses.replace(self, **changes)

@@ -1,0 +1,132 @@
+"""``fit``: recover sigma_s and sigma_t from a target image.
+
+The default solver (``"gn"``) is :class:`.solver.StochasticGaussNewton`
+driven step by step from the host, so every iteration can report progress,
+call ``callback`` and be interrupted; each step is one compiled program
+(render pair, derivatives, statistics), compiled once per image size and
+settings and cached on disk (:mod:`jaxvpt.cache`).
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable, Optional, Sequence
+
+import equinox as eqx
+import jax
+import numpy as np
+
+from ..timing import CompileTimer
+from . import report
+from .config import FitConfig
+from .params import PARAMS, FitError
+from .result import FitResult
+from .setup import RESIDUAL, image_solver, setup
+from .solver import StochasticGaussNewton
+
+SOLVERS = ("gn", "lm", "bfgs", "adam")
+
+
+@eqx.filter_jit
+def _init(solver, fn, y, args, options, f_struct):
+    return solver.init(fn, y, args, options, f_struct, None, frozenset())
+
+
+@eqx.filter_jit
+def _advance(solver, fn, y, args, options, state):
+    """One step and its stopping test; also the coefficients of the iterate and estimate."""
+    y, state, _ = solver.step(fn, y, args, options, state, frozenset())
+    done, result = solver.terminate(fn, y, args, options, state, frozenset())
+    coords = options["coordinates"]
+    return y, state, done, coords.sigma(y), coords.sigma(state.estimate)
+
+
+def fit(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] = None, solver="gn",
+        config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None, max_steps: int = 64,
+        callback: Optional[Callable[[dict], None]] = None, status: Optional[Callable[[str], None]] = None,
+        progress: bool = False) -> FitResult:
+    """Fit the fog coefficients of ``scene`` so that its render matches ``target``.
+
+    ``target``: ``(h, w, 3)`` linear radiance or an EXR path; the fit renders
+    at its size, which must have the scene camera's aspect.  ``params``: the
+    coefficients to fit, ``sigma_s`` and/or ``sigma_t`` (the other is held at
+    its start).  ``init``: start values in scene units (default: the scene's).
+    ``solver``: ``"gn"`` (default, :func:`.setup.image_solver`), a
+    :class:`StochasticGaussNewton` with other settings, or a fixed-key
+    baseline: ``"lm"``, ``"bfgs"``, ``"adam"`` or any optimistix least-squares
+    solver or minimiser (:mod:`.baselines`).  ``config``: render and weighting
+    settings (:class:`FitConfig`).  ``key``: the fit's PRNG key (use another
+    than the one that rendered a synthetic target).  ``mask``: ``(h, w)`` or
+    ``(h, w, 3)`` weights, 0 excludes.  ``max_steps``: iterations at most.
+    ``callback(info)`` after every iteration, with ``iteration``, ``loss``,
+    ``values`` (the iterate), ``estimate``, ``stderr`` (its Monte Carlo error,
+    None before averaging) and ``pairs``; ``status(message)`` when a phase
+    begins (compiling, fitting); ``progress``: a progress bar.  Ctrl-C stops
+    the fit and returns the estimate so far with ``interrupted=True``.
+    """
+    if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
+        raise FitError(f"max_steps = {max_steps!r} must be a positive integer")
+    t0 = time.perf_counter()
+    baseline = not (isinstance(solver, str) and solver == "gn" or isinstance(solver, StochasticGaussNewton))
+    with CompileTimer() as timer:
+        s = setup(scene, target, params=params, init=init, config=config, key=key, mask=mask)
+        if baseline:
+            from . import baselines
+
+            run = baselines.run(s, solver, max_steps, callback, status)
+        else:
+            gn = image_solver() if isinstance(solver, str) else solver
+            if gn.history < max_steps:
+                gn = eqx.tree_at(lambda g: g.history, gn, max_steps)
+            run = _run(gn, s, max_steps, callback, status, progress, t0)
+    if baseline:
+        return baselines.finish(s, run, timer, t0)
+    return report.finish(gn, s, run, timer, t0)
+
+
+def _run(gn, s, max_steps, callback, status, progress, t0) -> dict:
+    """The host loop: one compiled step per iteration, histories, Ctrl-C."""
+    h, w = s.target.shape[:2]
+    f_struct = jax.ShapeDtypeStruct((2, h, w, 3), s.y0.dtype)
+    if status:
+        status(f"compiling the fit's render program ({w}x{h}, {s.scene.spp} spp x 2, max_depth "
+               f"{s.scene.max_depth}; once per size and settings, then cached)")
+    state = _init(gn, RESIDUAL, s.y0, s.args, s.options, f_struct)
+    y = s.y0
+    hist = {k: [] for k in ("loss", "values", "estimates", "time", "pairs", "stderr")}
+    interrupted, bar = False, None
+    try:
+        for i in range(max_steps):
+            pairs = int(state.pairs)
+            y, state, done, sig, est = _advance(gn, RESIDUAL, y, s.args, s.options, state)
+            loss, sig, est, se = jax.device_get((state.loss, sig, est, state.mc_stderr))
+            if i == 0:
+                report.check_brightness(s, np.asarray(state.last_residual))
+                if status:
+                    status("fitting")
+                if progress:
+                    from tqdm.auto import tqdm
+
+                    bar = tqdm(total=max_steps, unit="it", leave=False)
+            vals = dict(zip(PARAMS, map(float, sig)))
+            estimate = dict(zip(PARAMS, map(float, est)))
+            stderr = dict(zip(s.coordinates.params, map(float, se))) if np.all(np.isfinite(se)) else None
+            for k, v in (("loss", float(loss)), ("values", vals), ("estimates", estimate),
+                         ("time", time.perf_counter() - t0), ("pairs", pairs), ("stderr", stderr)):
+                hist[k].append(v)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(report.progress_text(s.coordinates.params, estimate, stderr), refresh=False)
+            if callback is not None:
+                callback(dict(iteration=i + 1, loss=float(loss), values=vals, estimate=estimate, stderr=stderr,
+                              pairs=pairs))
+            if bool(done):
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    if not hist["loss"]:
+        raise KeyboardInterrupt  # interrupted before the first iterate: nothing to report
+    return dict(state=state, history=hist, interrupted=interrupted, converged=bool(state.converged))

@@ -1,0 +1,137 @@
+"""The residual of a fog fit: weighted differences of renders and the target.
+
+:func:`fog_residual` is the ``fn`` of :class:`.solver.StochasticGaussNewton`:
+it renders two independent images at ``theta`` in one program (the samples
+of each pixel split in two groups) and returns their weighted differences
+from the target.  Its derivative with respect to ``theta`` comes from the
+same pass (:func:`jaxvpt.render.render_derivatives`), so ``jax.jvp`` and
+``jax.jacfwd`` of it trace no derivative of the renderer.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Optional
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from .. import camera as camera_mod, geometry, medium as medium_mod
+from ..render import render_derivatives
+from .params import FogCoordinates
+
+
+class Proposal(eqx.Module):
+    """The free-flight distance proposal of the fit's renders: a frozen mixture of
+    ``sigma_t / span`` (weight ``eps``) and ``sigma_t``, so distances do not follow
+    the coefficients being differentiated and weights stay bounded for any
+    ``sigma_t >= sigma_t / span``.  ``eps`` grows from ``eps[0]`` to ``eps[1]`` with
+    the optical depth of the camera rays between ``tau[0]`` and ``tau[1]``: the
+    thin component pays where camera rays rarely reach the walls
+    (``experiments/results/fit_proposal.md``)."""
+
+    span: float = eqx.field(static=True, default=8.0)
+    eps: tuple = eqx.field(static=True, default=(0.1, 0.25))
+    tau: tuple = eqx.field(static=True, default=(2.0, 6.0))
+
+    def __call__(self, sigma_t, fog_length):
+        tau = sigma_t * fog_length
+        f = jnp.clip((tau - self.tau[0]) / (self.tau[1] - self.tau[0]), 0.0, 1.0)
+        eps = self.eps[0] + f * (self.eps[1] - self.eps[0])
+        return jax.lax.stop_gradient(jnp.stack([sigma_t / self.span, sigma_t, eps]))
+
+
+class BoxBlur(eqx.Module):
+    """Normalised box filter of ``radius`` pixels over the image ``axes`` of ``x``
+    (linear in ``x``; near an edge a pixel averages the neighbours inside)."""
+
+    radius: int = eqx.field(static=True, default=2)
+    axes: tuple = eqx.field(static=True, default=(0, 1))
+
+    def __call__(self, x):
+        r = self.radius
+        if r <= 0:
+            return x
+        win = tuple(2 * r + 1 if a in self.axes else 1 for a in range(x.ndim))
+        total = jax.lax.reduce_window(x, 0.0, jax.lax.add, win, (1,) * x.ndim, "SAME")
+        # neighbours inside the image: a product of 1-D counts, from the static shape (a
+        # reduce_window over ones would be constant-folded by XLA, seconds per call)
+        count = np.ones((1,) * x.ndim)
+        for a in self.axes:
+            i = np.arange(x.shape[a])
+            c = np.minimum(i, r) + np.minimum(x.shape[a] - 1 - i, r) + 1.0
+            count = count * c.reshape([-1 if k == a else 1 for k in range(x.ndim)])
+        return total / jnp.asarray(count, x.dtype)
+
+
+class FogProblem(eqx.Module):
+    """Everything :func:`fog_residual` needs; arrays are traced, so a new target,
+    mask or start does not recompile.  ``scene``: the fit's render settings, its
+    ``spp`` twice one render's (the two replicas); ``weight``: per-pixel weights
+    (mask / local brightness); ``fog_length``: mean medium length of the camera
+    rays (for the proposal).  ``groups``: independent renders per
+    call (2 for the stochastic solver, 1 for a fixed-key objective);
+    ``frozen_sigma_t``: if set, distances are drawn from the proposal at this
+    extinction whatever sigma is (a fixed key then gives a smooth objective)."""
+
+    scene: object
+    target: Float[Array, "h w 3"]
+    weight: Float[Array, "h w 3"]
+    coordinates: FogCoordinates
+    fog_length: Float[Array, ""]
+    proposal: Proposal = Proposal()
+    groups: int = eqx.field(static=True, default=2)
+    frozen_sigma_t: Optional[Float[Array, ""]] = None
+
+
+def _with_sigma(scene, sigma, proposal):
+    return eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t, s.medium.sigma_sample), scene,
+                       (sigma[0], sigma[1], proposal), is_leaf=lambda x: x is None)
+
+
+@jax.custom_jvp
+def fog_images(sigma, problem: FogProblem, key):
+    """``problem.groups`` independent renders ``(groups, h, w, 3)`` at ``sigma = (sigma_s, sigma_t)``."""
+    return _derivatives(sigma, problem, key).image
+
+
+def _derivatives(sigma, problem, key):
+    st = sigma[1] if problem.frozen_sigma_t is None else problem.frozen_sigma_t
+    prop = problem.proposal(st, problem.fog_length)
+    d = render_derivatives(_with_sigma(problem.scene, sigma, prop), key=key, groups=problem.groups)
+    return d if problem.groups > 1 else jax.tree.map(lambda x: x[None], d)
+
+
+@fog_images.defjvp
+def _fog_images_jvp(primals, tangents):
+    sigma, problem, key = primals
+    d = _derivatives(sigma, problem, key)
+    ss = sigma[0]
+    ds = jnp.where(ss > 0, d.d_log_sigma_s / jnp.where(ss > 0, ss, 1.0), 0.0)  # dI / dsigma_s
+    return d.image, ds * tangents[0][0] + d.d_sigma_t * tangents[0][1]
+
+
+def fog_residual(theta, args):
+    """``(render - target) * weight`` of ``problem.groups`` independent renders,
+    ``(groups, h, w, 3)`` (two for :class:`.solver.StochasticGaussNewton`).
+
+    ``args = (key, problem)``; the solver folds its step into the key.
+    """
+    key, problem = args
+    sigma = problem.coordinates.sigma(theta)
+    return (fog_images(sigma, problem, key) - problem.target[None]) * problem.weight[None]
+
+
+def camera_fog_length(scene, n: int = 16) -> float:
+    """Mean length of fog along camera rays through an ``n x n`` grid of pixel centres,
+    up to their first surface (rays that leave count their whole medium part)."""
+    cam = dataclasses.replace(scene.camera, width=n, height=n)
+    pix = jnp.arange(n * n)
+    half = jnp.full((n * n,), 0.5, scene.medium.sigma_t.dtype)
+    o, d = camera_mod.generate_rays(cam, pix, half, half)
+    hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, jnp.full((n * n,), geometry.MISS))
+    _, length = medium_mod.medium_segment(scene.medium, o, d, hit.t)
+    return float(jnp.mean(jnp.where(jnp.isfinite(length), length, 0.0)))

@@ -1,0 +1,107 @@
+"""From a finished stochastic Gauss-Newton state to a :class:`FitResult`: error bars,
+warnings in the user's terms, timings."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from . import noise, uncertainty
+from .params import PARAMS, FitError
+from .result import FitResult
+from .setup import dof
+
+
+def check_brightness(s, residual) -> None:
+    """After the first render: a target far darker than the render at the start is
+    in other units (or the scene's light is wrong)."""
+    w = np.asarray(s.args[1].weight)
+    ok = (w > 0) & (s.mask > 0)
+    render = np.where(ok, residual / np.where(ok, w, 1.0) + s.target, 0.0)
+    r_mean = float(render.sum() / max(ok.sum(), 1))
+    if s.target_mean <= 1e-6 * max(r_mean, 1e-30):
+        raise FitError(f"{s.where}: the target is black or nearly so (mean {s.target_mean:.3g} against {r_mean:.3g} "
+                       "rendered at the start): check its units/exposure and the scene's light")
+
+
+def progress_text(params, estimate, stderr) -> str:
+    if stderr is None:
+        return " ".join(f"{p} {estimate[p]:.4g}" for p in params) + " (burn-in)"
+    return " ".join(f"{p} {estimate[p]:.4g}±{stderr[p] / abs(estimate[p]):.1%}" for p in params)
+
+
+def _errors(gn, s, state):
+    """GN covariance (scene units), the target's part of the sandwich, and warnings."""
+    dt = np.float64
+    params = s.coordinates.params
+    cov_one = np.asarray(noise.covariance(state.noise, gn.noise_smoothing, gn.noise_shrink), dt)
+    pairs = int(state.pairs)
+    L = uncertainty.whitening(cov_one / pairs, gn.noise_floor)
+    n_res, n_jac = int(state.residuals), int(state.jacobians)
+    r = np.asarray(state.residual, dt) / n_res if n_res >= 2 else np.asarray(state.last_residual, dt)
+    J = np.asarray(state.jacobian, dt) / max(n_jac, 1) if n_jac else np.asarray(state.latest_jacobian, dt)
+    rw, Jw = uncertainty.whiten(L, r), uncertainty.whiten(L[None], J)
+    cov, singular = uncertainty.gauss_newton_covariance(Jw, rw, dof(s.mask))
+    target = None
+    if not singular and n_res >= 2:
+        target = np.diag(uncertainty.target_covariance(Jw, rw, L, cov_one, 2 * n_res * pairs))
+    return cov, singular, target, params
+
+
+def finish(gn, s, run, timer, t0) -> FitResult:
+    state, hist = run["state"], run["history"]
+    cov, singular, target, params = _errors(gn, s, state)
+    se = np.sqrt(np.diag(cov))
+    est = hist["estimates"][-1]
+    mc = hist["stderr"][-1]
+    if mc is not None and target is not None:
+        total = {p: math.sqrt(mc[p] ** 2 + c) for p, c in zip(params, target)}
+    else:
+        total = {p: float(e) for p, e in zip(params, se)}
+    step_sd = None
+    if int(state.step_vars):
+        sd = np.sqrt(np.asarray(state.step_var) / int(state.step_vars) / int(state.pairs))
+        step_sd = dict(zip(params, map(float, sd)))
+    warnings = _warnings(gn, s, state, run, est, dict(zip(params, se)), singular, step_sd, len(hist["loss"]))
+    timings = timer.report()
+    total_s = time.perf_counter() - t0
+    timings.update(total=total_s, solve=max(total_s - timings["trace"] - timings["lower"] - timings["compile"]
+                                            - timings["cache_load"], 0.0))
+    timings.pop("run", None)
+    scene = s.scene
+    return FitResult(
+        params=params, values={p: est[p] for p in params}, stderr={p: float(e) for p, e in zip(params, se)},
+        total_stderr=total, correlation=uncertainty.correlation(cov).tolist(), iterations=len(hist["loss"]),
+        renders=2 * sum(hist["pairs"]), result="successful" if run["converged"] else "max_steps reached",
+        solver="gn", spp=scene.spp, max_depth=scene.max_depth, estimator=scene.estimator, width=scene.width,
+        height=scene.height, timings=timings, loss_history=hist["loss"], value_history=hist["values"],
+        estimate_history=hist["estimates"], time_history=hist["time"], mc_stderr=mc, pairs=int(state.pairs),
+        pairs_history=hist["pairs"], step_sd=step_sd, interrupted=run["interrupted"], warnings=warnings,
+    )
+
+
+def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list:
+    out = []
+    if singular:
+        out.append("the Jacobian is singular at the estimate: the image does not determine these coefficients")
+    if step_sd and int(state.pairs) >= gn.max_pairs and max(step_sd.values()) > gn.step_noise:
+        worst = max(step_sd, key=step_sd.get)
+        out.append(f"one iteration's step is still noisy at {int(state.pairs)} render pairs ({worst}: {step_sd[worst]:.1%} "
+                   "per pair): the estimate may lean by more than its error bars; a larger image or more spp helps")
+    if not run["converged"] and not run["interrupted"]:
+        if bool(state.drifting) or int(state.start) >= gn.history:
+            out.append(f"the estimate was still moving when the fit stopped after {iterations} iterations: it has "
+                       "not converged; raise max_steps")
+        else:
+            out.append(f"the Monte Carlo error did not reach tol = {gn.tol:g} in {iterations} iterations; the error "
+                       "bars are valid, raise max_steps for smaller ones")
+    bounds = s.args[1].scene.medium.bounds
+    extent = float(np.linalg.norm(np.asarray(bounds.hi) - np.asarray(bounds.lo)))
+    depth = est["sigma_t"] * extent
+    no_fog = depth < s.config.no_fog_depth or ("sigma_t" in se and se["sigma_t"] > est["sigma_t"])
+    if no_fog:
+        out.append(f"the target shows little or no fog: sigma_t = {est['sigma_t']:.3g} gives optical depth {depth:.2g} "
+                   "across the fog box; the coefficients are near 0 and poorly determined")
+    return out

@@ -1,0 +1,101 @@
+"""From a scene and a target to what a solver needs: ``fn``, ``y0``, ``args``, ``options``."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Callable, NamedTuple, Optional, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .checks import check_init, check_mask, load_target, relative_weights
+from .config import FitConfig
+from .params import PARAMS, FitError, FogCoordinates, check_params
+from .problem import BoxBlur, FogProblem, camera_fog_length, fog_residual
+from .solver import StochasticGaussNewton
+
+
+class WithNoAux(eqx.Module):
+    """``fn`` as optimistix calls it inside a solver: ``(out, aux)`` with no aux."""
+
+    fn: Callable = eqx.field(static=True)
+
+    def __call__(self, y, args):
+        return self.fn(y, args), None
+
+
+RESIDUAL = WithNoAux(fog_residual)
+
+
+class FitSetup(NamedTuple):
+    """A fog fit ready for a solver: ``optx.least_squares(fog_residual, solver, y0, args,
+    options)`` (with :func:`image_solver` or any optimistix least-squares solver on one
+    fixed key).  ``coordinates.sigma(y)`` gives ``(sigma_s, sigma_t)`` of a solution."""
+
+    y0: jax.Array
+    args: tuple  # (key, FogProblem)
+    options: dict
+    coordinates: FogCoordinates
+    target: np.ndarray
+    mask: np.ndarray
+    where: str
+    target_mean: float
+    start: tuple  # (sigma_s, sigma_t) of the start
+    scene: Any  # the fit's render settings (spp: one render's)
+    config: FitConfig
+
+
+def image_solver(**settings) -> StochasticGaussNewton:
+    """:class:`StochasticGaussNewton` with the settings for images: the noise of a
+    pixel's three channels measured as one block and smoothed over 2 pixels, and
+    burn-in's one-render Jacobians smoothed over 2 pixels
+    (``experiments/results/fit_jacobian_blur.md``)."""
+    settings.setdefault("noise_block", 3)
+    settings.setdefault("noise_smoothing", BoxBlur(2))
+    settings.setdefault("jacobian_smoothing", BoxBlur(2, axes=(1, 2)))
+    return StochasticGaussNewton(**settings)
+
+
+def setup(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] = None,
+          config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None) -> FitSetup:
+    """Check the inputs and build the fit's problem (no rendering, no compilation).
+
+    The fit renders at the target's size (the scene camera's aspect); see
+    :func:`jaxvpt.fit.fit` for the arguments.
+    """
+    config = config or FitConfig()
+    if scene.medium is None:
+        raise FitError("the scene has no [medium]: there are no fog coefficients to fit")
+    params = check_params(params)
+    tgt, where = load_target(target, scene)
+    h, w = tgt.shape[:2]
+    m = check_mask(mask, tgt.shape)
+    ss0, st0 = check_init(init, scene, params)
+    if float((tgt * m).sum()) <= 0.0:
+        raise FitError(f"{where}: the target is black where the mask selects pixels: check its units/exposure "
+                       "and the scene's light")
+    weight, t_mean = relative_weights(tgt, m, config.relative_floor)
+    fit_scene = scene.replace(width=w, height=h, spp=2 * config.spp, max_depth=config.max_depth,
+                              estimator=config.estimator, thin_depth=config.thin_depth, sampler="independent",
+                              chunk=config.chunk, rr_depth=0)
+    dtype = scene.medium.sigma_t.dtype
+    coords = FogCoordinates(jnp.asarray([ss0, st0], dtype), params)
+    problem = FogProblem(scene=fit_scene, target=jnp.asarray(tgt), weight=jnp.asarray(weight), coordinates=coords,
+                         fog_length=jnp.asarray(camera_fog_length(scene), dtype), proposal=config.proposal)
+    y0 = coords.theta(ss0, st0, config.albedo_clip)
+    options: dict = {"coordinates": coords}
+    if config.presearch and "sigma_t" in params:
+        cands = [y0.copy() for _ in config.presearch]
+        for c, scale in zip(cands, config.presearch):
+            c[0] += math.log(scale)
+        options["presearch"] = jnp.asarray(np.stack(cands + [y0]))
+    key = jax.random.key(0x5EED) if key is None else key
+    return FitSetup(jnp.asarray(y0), (key, problem), options, coords, tgt, m, where, t_mean, (ss0, st0),
+                    fit_scene.replace(spp=config.spp), config)
+
+
+def dof(mask) -> int:
+    """Residual components that count (unmasked pixel channels)."""
+    return int(np.count_nonzero(np.asarray(mask)))

@@ -1,0 +1,64 @@
+"""Path thinning: deep bounces on a random quarter of the paths.
+
+Every ``scene.thin_depth`` bounces, one path of each group of ``THIN_FACTOR``
+consecutive lanes goes on with its throughput multiplied by ``THIN_FACTOR``;
+the bounces after that run on a quarter of the lanes.  Deep bounces carry
+little of the image, so they cost a quarter, a sixteenth, ... of the first.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .rng import hash_uniform
+
+THIN_FACTOR = 4  # one path in THIN_FACTOR goes on at each thinning depth
+THIN_STREAM = 0x7A3C91E5  # mixed into a bounce's seed for the thinning choice
+
+
+def thinning_depths(scene, n: int) -> tuple:
+    """Static: the bounce indices at which ``trace`` thins ``n`` lanes (``scene.thin_depth``,
+    ``2 * thin_depth``, ... below max_depth, while the lane count divides by THIN_FACTOR)."""
+    d = scene.thin_depth
+    if d <= 0 or scene.max_depth <= d:
+        return ()
+    out, lanes = [], n
+    for k in range(d, scene.max_depth, d):
+        if lanes % THIN_FACTOR:
+            break
+        out.append(k)
+        lanes //= THIN_FACTOR
+    return tuple(out)
+
+
+def thin(state, index, seed, f: int = THIN_FACTOR):
+    """One path of each group of ``f`` consecutive lanes, chosen uniformly at random
+    (hash of ``seed`` and the group), goes on with throughput ``f``; what it has
+    gathered restarts at 0.  Returns the thinned state, its path counters and the
+    choice.
+
+    Each path goes on with probability ``1/f`` independently of its own random
+    numbers, so adding ``f`` times what the chosen paths gather later to what
+    was gathered so far is unbiased for every pixel (the lanes of a group are
+    consecutive pixels, so no pixel loses its samples' continuations
+    systematically).
+    """
+    n = jnp.shape(index)[0]
+    groups = jnp.arange(n // f, dtype=jnp.uint32)
+    pick = jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), groups) * f).astype(jnp.int32), f - 1)
+    take = lambda x: jnp.take_along_axis(x.reshape(n // f, f), pick[:, None], axis=1)[:, 0]  # noqa: E731
+    sub = jax.tree.map(take, state)
+    sub = sub._replace(throughput=sub.throughput * float(f), gathered=jax.tree.map(jnp.zeros_like, sub.gathered))
+    return sub, take(index), pick
+
+
+def scatter_back(gathered, sub, pick, f: int = THIN_FACTOR):
+    """``gathered`` plus ``sub`` (both pytrees of per-lane arrays) at the lanes ``thin`` chose."""
+    n = jnp.shape(jax.tree.leaves(gathered)[0])[0]
+    hot = jnp.arange(f)[None, :] == pick[:, None]
+
+    def add(full, part):
+        return (full.reshape(n // f, f) + jnp.where(hot, part[:, None], 0.0)).reshape(n)
+
+    return jax.tree.map(add, gathered, sub)

@@ -1,0 +1,78 @@
+"""The path walk with dead lanes compacted away (Russian roulette that saves time).
+
+In a fixed-length scan a path that Russian roulette ends still costs a lane
+for every later bounce.  Here, after every bounce the live paths are moved
+to the front of the lane array (a stable partition) and the next bounce runs
+only over the blocks of ``block`` lanes that hold live paths: a loop with a
+dynamic trip count around one compiled bounce, so the work follows the
+number of live paths while the program has a single bounce body.
+
+Every path keeps its counter, so its random numbers, and the image, are
+those of :func:`jaxvpt.integrator.trace` with the same key (to float
+rounding of the sums); what a path gathered is moved back to its lane at the
+end.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .integrator import bounce, initial_state, stratified
+from .rng import stratified_uniforms, uniforms
+
+
+BLOCK = 1024  # lanes per block (python experiments/bench.py --blocks: the fastest at 64x64)
+
+
+def block_size(n: int, target: int) -> int:
+    """The largest divisor of ``n`` not above ``target`` (the lanes of one block)."""
+    b = max(1, min(n, target))
+    while n % b:
+        b -= 1
+    return b
+
+
+def _live_first(alive):
+    """Lane indices, live lanes first in order (a stable partition from prefix sums,
+    O(n); a sort is far slower on the CPU), and the number of live lanes."""
+    a = alive.astype(jnp.int32)
+    live = jnp.sum(a)
+    dest = jnp.where(a > 0, jnp.cumsum(a) - 1, live + jnp.cumsum(1 - a) - 1)
+    order = jnp.zeros_like(dest).at[dest].set(jnp.arange(dest.shape[0], dtype=dest.dtype), unique_indices=True)
+    return order, live
+
+
+def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = False, block: int = BLOCK):
+    """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette: every bounce
+    traces only the blocks of live paths (their lanes gathered, bounced and put
+    back), so ended paths cost nothing."""
+    n = jnp.shape(index)[0]
+    b = block_size(n, block)
+    steps = max(scene.max_depth, 1)
+    scatter = scene.max_depth > 0
+    dtype = jnp.result_type(direction.x)
+    state = initial_state(origin, direction, derivatives)
+
+    def one_bounce(carry):
+        k, state, order, live = carry
+
+        def one_block(j, state):
+            lanes = jax.lax.dynamic_slice_in_dim(order, j * b, b)  # distinct lanes (live ones first)
+            sub = jax.tree.map(lambda x: x[lanes], state)
+            if stratified(scene):  # the first bounce's numbers: a Latin hypercube per pixel
+                px = scene.width * scene.height
+                u = jax.lax.cond(k == 0, lambda: stratified_uniforms(seeds[k], index[lanes], px, scene.spp),
+                                 lambda: uniforms(seeds[k], index[lanes]))
+            else:
+                u = uniforms(seeds[k], index[lanes])
+            new = bounce(scene, sub, u.astype(dtype), k, scatter)
+            return jax.tree.map(lambda x, y: x.at[lanes].set(y, unique_indices=True), state, new)
+
+        state = jax.lax.fori_loop(0, (live + b - 1) // b, one_block, state)
+        return (k + 1, state) + _live_first(state.alive)
+
+    order, live = _live_first(state.alive)
+    carry = (jnp.int32(0), state, order, live)
+    _, state, _, _ = jax.lax.while_loop(lambda c: (c[0] < steps) & (c[3] > 0), one_bounce, carry)  # until all ended
+    return state.gathered if derivatives else state.gathered.radiance

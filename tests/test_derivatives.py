@@ -1,0 +1,101 @@
+"""``render_derivatives``: the image's sigma derivatives from the same pass are exactly
+forward-mode AD of ``render`` with the same key; the compacting walk of Russian
+roulette takes exactly the scan's paths."""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvpt
+from helpers import load
+from jaxvpt import integrator, wavefront
+from jaxvpt.render import chunk_paths, path_seeds
+
+CASES = {
+    "freeflight": dict(estimator="freeflight"),
+    "seed": dict(estimator="seed"),
+    "transmittance-branch": dict(estimator="transmittance-branch"),
+    "equiangular": dict(estimator="equiangular"),
+    "freeflight+equiangular": dict(estimator="freeflight+equiangular"),
+    "thinning": dict(estimator="freeflight", thin_depth=2),
+    "roulette": dict(estimator="freeflight+equiangular", rr_depth=2),
+    "stratified": dict(estimator="freeflight", sampler="stratified"),
+}
+
+
+def _scene(**kw):
+    return load("cornell_fog", width=8, height=8, spp=4, max_depth=5, **kw)
+
+
+def _ad_and_one_pass(scene, key, tangent):
+    """AD's directional derivative of the image along ``tangent`` (in ``(sigma_s,
+    sigma_t)``) and the one-pass derivatives, both compiled."""
+    sigma = jnp.asarray([float(scene.medium.sigma_s), float(scene.medium.sigma_t)], jnp.float32)
+
+    def image(p):
+        return jaxvpt.render(eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t), scene, (p[0], p[1])), key=key)
+
+    img, jvp = jax.jit(lambda t: jax.jvp(image, (sigma,), (t,)))(jnp.asarray(tangent, jnp.float32))
+    return np.asarray(img), np.asarray(jvp), jaxvpt.render_derivatives(scene, key=key), np.asarray(sigma)
+
+
+@pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
+def test_derivatives_are_forward_mode_ad_with_the_same_key(case):
+    """Per pixel, AD's derivative along a direction that moves both coefficients equals
+    the one-pass derivatives' combination (and the images are the same bits)."""
+    t = (0.6, -0.8)
+    img, jvp, d, sigma = _ad_and_one_pass(_scene(**CASES[case]), jax.random.key(3), t)
+    one_pass = t[0] * np.asarray(d.d_log_sigma_s) / sigma[0] + t[1] * np.asarray(d.d_sigma_t)
+    np.testing.assert_allclose(np.asarray(d.image), img, rtol=1e-5, atol=1e-7)  # (fused differently)
+    np.testing.assert_allclose(one_pass, jvp, atol=3e-6 * np.abs(jvp).max())
+    assert np.abs(jvp).max() > 0
+
+
+def test_each_coefficients_derivative_alone():
+    """Along sigma_s alone and sigma_t alone (free flight)."""
+    for t, part in (((1.0, 0.0), "d_log_sigma_s"), ((0.0, 1.0), "d_sigma_t")):
+        _, jvp, d, sigma = _ad_and_one_pass(_scene(estimator="freeflight"), jax.random.key(3), t)
+        mine = np.asarray(getattr(d, part)) / (sigma[0] if part == "d_log_sigma_s" else 1.0)
+        np.testing.assert_allclose(mine, jvp, atol=3e-6 * np.abs(jvp).max())
+
+
+def test_derivatives_with_a_frozen_mixture_proposal_and_groups():
+    """With the fit's frozen proposal the derivatives are still AD's, and ``groups``
+    splits each pixel's samples into independent renders whose mean is the image."""
+    scene = _scene(estimator="freeflight")
+    st = float(scene.medium.sigma_t)
+    scene = eqx.tree_at(lambda s: s.medium.sigma_sample, scene, jnp.asarray([st / 8, st, 0.2], jnp.float32),
+                        is_leaf=lambda x: x is None)
+    key = jax.random.key(4)
+
+    def image(t):
+        return jaxvpt.render(eqx.tree_at(lambda s: s.medium.sigma_t, scene, t), key=key)
+
+    J = np.asarray(jax.jit(lambda t: jax.jvp(image, (t,), (jnp.float32(1.0),))[1])(jnp.float32(st)))
+    d1 = jaxvpt.render_derivatives(scene, key=key)
+    np.testing.assert_allclose(np.asarray(d1.d_sigma_t), J, atol=2e-6 * np.abs(J).max())
+    d2 = jaxvpt.render_derivatives(scene, key=key, groups=2)
+    assert d2.image.shape == (2, 8, 8, 3) and not np.allclose(d2.image[0], d2.image[1])
+    np.testing.assert_allclose(np.asarray(d2.image).mean(0), np.asarray(d1.image), rtol=1e-5, atol=1e-7)
+    with pytest.raises(ValueError, match="independent"):
+        jaxvpt.render_derivatives(scene.replace(sampler="stratified"), key=key, groups=2)
+    with pytest.raises(ValueError, match="multiple"):
+        jaxvpt.render_derivatives(scene, key=key, groups=3)
+    with pytest.raises(ValueError, match="no medium"):
+        jaxvpt.render_derivatives(load("nofog", width=4, height=4), key=key)
+
+
+@pytest.mark.parametrize("block", [16, 64])
+def test_compacting_walk_takes_the_scans_paths(block):
+    """Russian roulette with ended paths compacted away gathers what the fixed-length
+    scan over every lane gathers, path by path (to float rounding), derivatives
+    included."""
+    scene = load("cornell_fog", width=8, height=8, spp=4, max_depth=12, rr_depth=2, sampler="stratified")
+    seeds = path_seeds(scene, jax.random.key(5))
+    p, _, _, o, d = chunk_paths(scene, seeds, jnp.uint32(0))
+    a = jax.jit(lambda o, d: integrator.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
+    b = jax.jit(lambda o, d: wavefront.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True, block=block))(o, d)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):  # (two programs: rounding differs)
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(x)).max())

@@ -1,0 +1,201 @@
+"""StochasticGaussNewton on a synthetic problem whose answer is known, and its parts.
+
+The problem: two independent replicas of a linear residual ``A (y - y*)`` with
+Gaussian noise, and a Jacobian with noise of its own (``custom_jvp``), so the
+fixed point, the iterates' spread and the Monte Carlo error are known.
+"""
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from jaxvpt.fit import Coordinates, StochasticGaussNewton, averaging, gauss_newton, noise
+
+N, P = 300, 2
+Y_STAR = np.array([0.3, -0.2], np.float32)
+
+
+class Linear(eqx.Module):
+    A: jax.Array
+    y_star: jax.Array
+    sd: float = 1.0
+    jac_sd: float = 0.3
+
+
+@jax.custom_jvp
+def linear_residual(y, args):
+    key, prob = args
+    return jnp.stack([prob.A @ (y - prob.y_star)] * 2) + prob.sd * jax.random.normal(key, (2, N))
+
+
+@linear_residual.defjvp
+def _linear_jvp(primals, tangents):
+    y, (key, prob) = primals
+    noisy = prob.A[None] + prob.jac_sd * jax.random.normal(jax.random.fold_in(key, 1), (2, N, P))
+    return linear_residual(y, (key, prob)), jnp.einsum("rnp,p->rn", noisy, tangents[0])
+
+
+def problem():
+    A = jnp.asarray(np.random.default_rng(0).normal(size=(N, P)), jnp.float32)
+    return Linear(A, jnp.asarray(Y_STAR))
+
+
+OPTIONS = {"coordinates": Coordinates()}
+
+
+def solve(solver, key, y0=(2.0, -2.0), max_steps=48, options=OPTIONS):
+    return optx.least_squares(linear_residual, solver, jnp.asarray(y0, jnp.float32), (key, problem()), options,
+                              max_steps=max_steps, throw=False)
+
+
+def test_estimate_is_unbiased_and_its_monte_carlo_error_calibrated():
+    """Over 40 keys (one compiled, vmapped fit), from a start far off: the estimate
+    minus the truth, divided by the reported Monte Carlo error, has mean ~0 and
+    variance ~1 in both coordinates."""
+    solver = StochasticGaussNewton(tol=0.0, history=48, step_noise=1e9)
+    out = jax.vmap(lambda k: solve(solver, k))(jax.random.split(jax.random.key(0), 40))
+    z = (np.asarray(out.value) - Y_STAR) / np.asarray(out.stats["mc_stderr"])
+    assert np.all(np.isfinite(z))
+    assert abs(z.mean()) < 4 / np.sqrt(z.size), z.mean(0)
+    assert 0.55 < float(np.mean(z * z)) < 1.6, np.mean(z * z, 0)
+
+
+def test_pairs_rise_only_when_one_pairs_step_is_too_noisy():
+    loud = solve(StochasticGaussNewton(tol=0.0, history=48, step_noise=1e-6, max_pairs=3), jax.random.key(1))
+    quiet = solve(StochasticGaussNewton(tol=0.0, history=48, step_noise=1e6, max_pairs=3), jax.random.key(1))
+    assert int(loud.stats["pairs"]) == 3 and int(quiet.stats["pairs"]) == 1
+    assert np.all(np.abs(np.asarray(loud.value) - Y_STAR) < 0.05)
+
+
+def test_stops_once_the_tolerance_is_met():
+    sol = solve(StochasticGaussNewton(tol=0.05, history=200, step_noise=1e9), jax.random.key(2), max_steps=200)
+    assert sol.result == optx.RESULTS.successful and int(sol.stats["num_steps"]) < 200
+    assert np.all(np.asarray(sol.stats["mc_stderr"]) <= 0.05 * np.abs(np.asarray(sol.value)) + 1e-7)
+
+
+def test_presearch_goes_on_from_the_best_candidate():
+    """The first k steps only evaluate the candidates; the iterate after them is the one
+    whose mean residual is smallest (here the candidate next to the truth)."""
+    solver = StochasticGaussNewton(tol=0.0, history=16)
+    cands = jnp.asarray([[3.0, 3.0], [0.32, -0.21], [-4.0, 1.0]], jnp.float32)
+    options = {"coordinates": Coordinates(), "presearch": cands}
+    fn = lambda y, a: (linear_residual(y, a), None)  # noqa: E731
+    args = (jax.random.key(3), problem())
+    y = jnp.asarray([5.0, 5.0], jnp.float32)
+    state = solver.init(fn, y, args, options, jax.ShapeDtypeStruct((2, N), jnp.float32), None, frozenset())
+    for _ in range(3):
+        y, state, _ = solver.step(fn, y, args, options, state, frozenset())
+    np.testing.assert_allclose(np.asarray(y), [0.32, -0.21])
+
+
+def test_rejects_a_residual_without_two_replicas():
+    fn = lambda y, a: (y, None)  # noqa: E731
+    with pytest.raises(ValueError, match="two independent residual replicas"):
+        StochasticGaussNewton().init(fn, jnp.zeros(2), None, {}, jax.ShapeDtypeStruct((3,), jnp.float32), None,
+                                     frozenset())
+
+
+# ----------------------------------------------------------------------------- its parts
+
+
+def test_bounded_step_is_the_minimum_of_the_model_over_the_box():
+    """For p = 1, 2 (closed form) and 3 (faces enumerated): no point of a fine grid over
+    the box has a lower model value ``g.s + s.H.s / 2``."""
+    rng = np.random.default_rng(0)
+    for p, trials in ((1, 20), (2, 40), (3, 10)):
+        for _ in range(trials):
+            A = rng.normal(size=(p, p))
+            H = A @ A.T + 1e-3 * np.eye(p)
+            g = rng.normal(size=p) * 5
+            lo, hi = -rng.uniform(0.1, 1, p), rng.uniform(0.1, 1, p)
+            s = np.asarray(gauss_newton.bounded_step(*(jnp.asarray(x, jnp.float32) for x in (H, g, lo, hi))))
+            assert np.all(s >= lo - 1e-6) and np.all(s <= hi + 1e-6)
+            axes = np.meshgrid(*[np.linspace(lo[j], hi[j], 61 if p < 3 else 25) for j in range(p)])
+            grid = np.stack([a.ravel() for a in axes], -1)
+            qs = grid @ g + 0.5 * np.einsum("ni,ij,nj->n", grid, H, grid)
+            assert g @ s + 0.5 * s @ H @ s <= min(qs.min(), 0.0) + 1e-3 * (1 + abs(qs.min()))
+
+
+def test_saturated_albedo_does_not_freeze_the_other_coordinate():
+    """A vanishing column of J (albedo 1) makes that coordinate's step huge; the other
+    coordinate's step must be the one given it held at its bound, not scaled to ~0."""
+    J = np.array([[1.0, 1e-6], [0.5, 2e-6], [0.2, 1e-6]])
+    r = np.array([0.1, 0.05, 0.02])
+    H, g = J.T @ J, J.T @ r
+    lo, hi = np.array([-0.5, -0.5]), np.array([0.5, 0.01])
+    s = np.asarray(gauss_newton.bounded_step(*(jnp.asarray(x, jnp.float32) for x in (H, g, lo, hi))))
+    assert s[1] <= 0.01 + 1e-7 and abs(s[0] - (-(g[0] + H[0, 1] * s[1]) / H[0, 0])) < 1e-3 and abs(s[0]) > 0.09
+
+
+def test_denoised_stays_between_a_quarter_and_all_of_h():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        a = rng.normal(size=(2, 2))
+        H = a @ a.T + 0.1 * np.eye(2)
+        Hc = H - rng.normal(size=(2, 2)) @ rng.normal(size=(2, 2)).T * rng.uniform(0, 3)
+        D = np.asarray(gauss_newton.denoised(jnp.asarray(H, jnp.float32), jnp.asarray(0.5 * (Hc + Hc.T), jnp.float32),
+                                             0.25), np.float64)
+        Li = np.linalg.inv(np.linalg.cholesky(H))
+        mu = np.linalg.eigvalsh(Li @ D @ Li.T)
+        assert np.all(mu >= 0.25 - 1e-4) and np.all(mu <= 1 + 1e-4)
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.3])
+def test_mc_stderr_is_calibrated_on_ar1_iterates(rho):
+    """mean / mc_stderr over 1000 AR(1) series of 24 iterates has variance ~1."""
+    rng = np.random.default_rng(1)
+    k, n = 24, 1000
+    e = rng.standard_normal((n, k + 40, 2))
+    x = np.zeros_like(e)
+    for i in range(1, k + 40):
+        x[:, i] = rho * x[:, i - 1] + e[:, i]
+    f = jax.jit(jax.vmap(lambda s: averaging.mc_stderr(s, jnp.ones(k, bool))))
+    mean, se = (np.asarray(a) for a in f(jnp.asarray(x[:, 40:], jnp.float32)))
+    assert 0.75 < float(np.mean((mean / se) ** 2)) < 1.35
+
+
+def test_drift_is_found_in_a_trend_and_not_in_noise():
+    rng = np.random.default_rng(3)
+    noise_only = rng.normal(size=(64, 2)).astype(np.float32)
+    trend = noise_only + np.linspace(0, 5, 64)[:, None].astype(np.float32)
+    eye = jnp.eye(2)
+    assert not bool(averaging.window(jnp.asarray(noise_only), 0, 64, eye, 8, 3.0)[1])
+    assert bool(averaging.window(jnp.asarray(trend), 0, 64, eye, 8, 3.0)[1])
+    assert not bool(averaging.window(jnp.asarray(trend), 0, 6, eye, 8, 3.0)[1])  # too few rows to tell
+
+
+def test_whitening_inverts_the_measured_channel_covariance():
+    """With many pairs, L^T L is the inverse of one replica's covariance plus the floor;
+    off-diagonal terms are shrunk while few pairs are measured."""
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(3, 3))
+    C = a @ a.T + 0.1 * np.eye(3)
+    chol = np.linalg.cholesky(C)
+    sums = noise.empty((4, 4, 3), 3, jnp.float32)
+    for _ in range(400):
+        d = np.einsum("ab,hwb->hwa", chol, rng.normal(size=(4, 4, 3))) * np.sqrt(2.0)  # a - b of two replicas
+        sums = noise.add(sums, jnp.asarray(d, jnp.float32), 1.0)
+    cov = np.asarray(noise.covariance(sums, shrink=2.0))
+    np.testing.assert_allclose(cov.mean((0, 1)), C, atol=0.15 * np.abs(C).max())
+    L = np.asarray(noise.factor(jnp.asarray(cov, jnp.float32), 0.01))
+    want = np.linalg.inv(cov[1, 1] + 1e-4 * np.eye(3))
+    np.testing.assert_allclose(L[1, 1].T @ L[1, 1], want, rtol=2e-3, atol=1e-4 * np.abs(want).max())
+    few = noise.add(noise.empty((1, 1, 3), 3, jnp.float32), jnp.ones((1, 1, 3)), 1.0)
+    c1 = np.asarray(noise.covariance(few, shrink=2.0))[0, 0]
+    assert np.allclose(c1[0, 1], 0.5 * (1 - 2 / 3)) and np.allclose(np.diag(c1), 0.5)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(-3.0, 3.0), st.floats(-3.0, 3.0))
+def test_solve_small_and_inverse_small_match_numpy(a, b):
+    A = np.array([[2.0 + a * a, a * b], [a * b, 1.0 + b * b]])
+    rhs = np.array([a, b + 1.0])
+    np.testing.assert_allclose(np.asarray(gauss_newton.solve_small(jnp.asarray(A), jnp.asarray(rhs))),
+                               np.linalg.solve(A, rhs), rtol=1e-4, atol=1e-5)
+    M = np.array([[1.5, a], [b, 2.0 + abs(a * b)]])
+    np.testing.assert_allclose(np.asarray(gauss_newton.inverse_small(jnp.asarray(M))), np.linalg.inv(M), rtol=1e-4,
+                               atol=1e-5)

@@ -1,0 +1,60 @@
+"""Error bars: the sandwich covariance of the target's part and the Gauss-Newton covariance."""
+
+import numpy as np
+import pytest
+
+from jaxvpt.fit import uncertainty
+
+
+@pytest.mark.parametrize("target_scale", [0.0, 1.0, 3.0])
+def test_target_covariance_matches_the_spread_the_target_causes(target_scale):
+    """_target_covariance on a synthetic linear problem: an averaged image of K renders
+    (per-pixel channel covariance C / K, C random and correlated) minus a target whose noise
+    is heteroscedastic and heavy-tailed in a way the weights (L^T L = C^-1) do not know
+    (a few pixels 30x noisier, where the Jacobian is large).  Over 300 targets, the mean of
+    the reported covariance's diagonal matches the variance of the estimate's error that the
+    target causes, A^-1 J^T r_target (within 20%; the classic s^2 (J^T J)^-1 times the
+    target's share is 5-9x too small here, checked), and with a noise-free target it is near 0
+    against the renders' part."""
+    rng = np.random.default_rng(int(10 * target_scale) + 1)
+    h = w = 16
+    K, p = 12, 2
+    A_ = rng.normal(size=(h, w, 3, 3))
+    C = A_ @ np.swapaxes(A_, -1, -2) + 0.2 * np.eye(3)  # one render's covariance per pixel
+    L = np.swapaxes(np.linalg.cholesky(np.linalg.inv(C)), -1, -2)
+    chol = np.linalg.cholesky(C)
+    J = uncertainty.whiten(L, rng.normal(size=(p, h, w, 3)))
+    hot = np.zeros((h, w, 1))
+    hot[:3, :3] = 30.0  # the target's outlier pixels
+    J[:, :3, :3] *= 3.0
+    A = np.einsum("jhwc,khwc->jk", J, J)
+    errs, reported, render_part = [], [], []
+    for _ in range(300):
+        render = np.einsum("hwab,hwb->hwa", chol, rng.normal(size=(h, w, 3))) / np.sqrt(K)
+        t_noise = np.einsum("hwab,hwb->hwa", chol, rng.standard_t(3, size=(h, w, 3))) / np.sqrt(K)
+        t_noise *= target_scale * (1.0 + hot)
+        r = uncertainty.whiten(L, render - t_noise)
+        errs.append(np.linalg.solve(A, np.einsum("jhwc,hwc->j", J, uncertainty.whiten(L, t_noise))))
+        reported.append(np.diag(uncertainty.target_covariance(J, r, L, C, K)))
+        render_part.append(np.diag(np.linalg.inv(A)) / K)  # the averaged renders' part (in mc_stderr)
+    true_var, rep = np.var(errs, 0), np.mean(reported, 0)
+    if target_scale:
+        assert np.all(np.abs(rep / true_var - 1) < 0.2), (rep, true_var)
+    else:
+        assert np.all(rep < 0.2 * np.mean(render_part, 0))
+
+
+def test_gauss_newton_covariance_matches_least_squares_theory():
+    """For a linear model with unit-variance noise, s^2 (J^T J)^-1 over 400 draws has the
+    spread of the least-squares estimates (within 15%), and a zero column is singular."""
+    rng = np.random.default_rng(5)
+    J = rng.normal(size=(2, 12, 12, 3))
+    Jm = J.reshape(2, -1).T
+    est, rep = [], []
+    for _ in range(400):
+        r = rng.normal(size=(12, 12, 3))
+        est.append(np.linalg.lstsq(Jm, r.ravel(), rcond=None)[0])
+        rep.append(np.diag(uncertainty.gauss_newton_covariance(J, r - (Jm @ est[-1]).reshape(r.shape), 432)[0]))
+    assert np.all(np.abs(np.mean(rep, 0) / np.var(est, 0) - 1) < 0.15)
+    J[1] = 0
+    assert uncertainty.gauss_newton_covariance(J, r, 432)[1]

@@ -53,7 +53,8 @@ sys.path.insert(0, str(ROOT))
 import jaxvpt  # noqa: E402
 from jaxvpt import io  # noqa: E402
 from jaxvpt.medium import ESTIMATORS  # noqa: E402
-from jaxvpt.render import _render_stats, render_depths, render_progressive  # noqa: E402
+from jaxvpt.progressive import render_progressive  # noqa: E402
+from jaxvpt.render import lower_render, render_depths  # noqa: E402
 
 SCENES = ("cornell_fog", "thin", "dense", "white")
 BLOCK = 16  # spp per render for N >= 16
@@ -130,7 +131,7 @@ def depth_bias(name, args, ref_mean, mask):
 
 def compile_for(scene):
     t = time.perf_counter()
-    c = _render_stats.lower(scene, jax.random.key(0)).compile()
+    c = lower_render(scene, jax.random.key(0)).compile()
     return c, time.perf_counter() - t
 
 

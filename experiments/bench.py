@@ -1,7 +1,8 @@
-"""Benchmark: forward paths/s per estimator, roulette, gradients and a fit to 1%.
+"""Benchmark: forward paths/s per estimator, roulette, gradients, and what a user waits for.
 
     python experiments/bench.py                 # 128x128, 64 spp, max_depth 8 (gradient rows 64x64, 16 spp)
-    python experiments/bench.py --spp 16 --size 64 --repeats 2 --skip-fit   # quicker
+    python experiments/bench.py --spp 16 --size 64 --repeats 2 --skip-e2e   # quicker
+    python experiments/bench.py --e2e-only      # jaxvpt render / jaxvpt fit end to end, cold and warm
 
 Each configuration runs in its own process (so peak memory is its own) and
 is timed as the median of ``--repeats`` renders after compilation.  Prints a
@@ -36,7 +37,7 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0,
     import jax
 
     import jaxvpt
-    from jaxvpt.render import _render_stats
+    from jaxvpt.render import lower_render
 
     kw = dict(width=size, height=size, spp=spp, max_depth=depth, estimator=estimator, rr_depth=rr_depth,
               thin_depth=thin_depth)
@@ -46,7 +47,7 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0,
     key = jax.random.key(0)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     t0 = time.perf_counter()
-    compiled = _render_stats.lower(scene, key).compile()
+    compiled = lower_render(scene, key).compile()
     compile_s = time.perf_counter() - t0
     times = []
     for i in range(repeats):
@@ -103,43 +104,6 @@ def run_gradients(size, spp, depth, repeats, checkpoint):
     return out
 
 
-def run_fit_to_1pct(size, spp, solver, max_steps=64, keys=(7,), estimator=None):
-    """Wall time until both estimates are within 1% of the truth (and whether they stay
-    there), from a start 5x too dense, one fit per key; a first fit compiles, the timed
-    ones reuse it."""
-    import jax
-
-    import jaxvpt
-
-    scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size)
-    truth = (float(scene.medium.sigma_s), float(scene.medium.sigma_t))
-    target = fit_target(scene, size)
-    t0 = time.perf_counter()
-    # warm-up from the truth: compiles the presearch and every program of the solver (gn: past burn-in)
-    spp = spp or None  # 0: the fit's own default
-    jaxvpt.fit(scene, target, spp=spp, key=jax.random.key(99), max_steps=12 if solver == "gn" else 2, solver=solver,
-               estimator=estimator)
-    compile_s = time.perf_counter() - t0  # (the warm-up's iterations included)
-    rows = []
-    for k in keys:
-        r = jaxvpt.fit(scene, target, init=dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), spp=spp, solver=solver,
-                       key=jax.random.key(k), max_steps=max_steps, tol=0.0, estimator=estimator)
-        ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01
-              for v in r.estimate_history]
-        # first iteration from which every later estimate stays within 1%
-        settle = next((i for i in range(len(ok)) if all(ok[i:])), None)
-        first = ok.index(True) if True in ok else None
-        t = [x - r.compile_s for x in r.time_history]
-        rows.append(dict(size=size, spp=spp or 0, fit_spp=r.spp, solver=solver, key=k, estimator=r.estimator, max_depth=r.max_depth, wall_s=r.wall_s,
-                         compile_s=compile_s, iterations=r.iterations, renders=r.renders, pairs=r.pairs, err_s=r.values["sigma_s"] / truth[0] - 1,
-                         err_t=r.values["sigma_t"] / truth[1] - 1, per_iteration_s=r.wall_s / max(r.iterations, 1),
-                         mc_stderr_s=(r.mc_stderr or {}).get("sigma_s", float("nan")) / truth[0],
-                         mc_stderr_t=(r.mc_stderr or {}).get("sigma_t", float("nan")) / truth[1],
-                         first_1pct_s=None if first is None else t[first],
-                         settled_1pct_s=None if settle is None else t[settle], settled=settle is not None))
-    return rows
-
-
 FIT_TARGET_SPP, FIT_TARGET_DEPTH = 4096, 64
 
 
@@ -160,43 +124,81 @@ def fit_target(scene, size):
     return io.read_exr(path)[..., :3]
 
 
-def fit_rows(a, sub):
-    """Time-to-1% fit rows (each fit in its own process); also written to bench_fit.{md,json}."""
-    lines = [f"Fit of cornell_fog at 64x64 from a start 5x too dense (both coefficients), "
-             f"target {FIT_TARGET_SPP} spp at max_depth {FIT_TARGET_DEPTH} (cached EXR), {a.fit_steps} iterations, "
-             "one fit per key; times exclude compilation (a first fit compiles):", "",
-             "| solver | spp | key | sigma_s error | sigma_t error | iterations | s / iteration | wall s | compile s | "
-             "first within 1% | settled within 1% from |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+FIT_START = "sigma_s=1.5e-3,sigma_t=3e-3"  # about 2x and 3x the truth
+
+
+def _timed_command(cmd, env):
+    """Wall seconds of a fresh process, its peak RSS (MB, from GNU time where present) and output."""
+    time_bin = "/usr/bin/time"
+    use_time = os.path.exists(time_bin)
+    full = [time_bin, "-f", "RSS_KB %M"] + cmd if use_time else cmd
+    t0 = time.perf_counter()
+    out = subprocess.run(full, capture_output=True, text=True, env=env)
+    wall = time.perf_counter() - t0
+    if out.returncode:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
+    rss = [int(line.split()[1]) / 1024 for line in out.stderr.splitlines() if line.startswith("RSS_KB")]
+    return wall, (rss[-1] if rss else None), out.stdout
+
+
+def end_to_end_rows(a):
+    """What a user waits for, each in a fresh process: ``jaxvpt render`` (the README's
+    first command) and ``jaxvpt fit`` of a 64x64 target with the unmodified scene file,
+    with an empty compilation cache (cold) and then again (warm); warm fits at looser
+    tolerances too."""
+    import tempfile
+
+    import jaxvpt
+
+    scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=64, height=64)
+    target = fit_target(scene, 64)
     rows = []
-    runs = [("gn", spp, a.fit_keys) for spp in a.fit_spp] + [("lm", 16, 1)]
-    for solver, spp, n_keys in runs:
-        keys = [str(7 + i) for i in range(n_keys)]
-        for f in sub("--fit", solver, "--size", "64", "--spp", str(spp), "--fit-steps", str(a.fit_steps),
-                     "--fit-key", *keys, *(["--fit-estimator", a.fit_estimator] if a.fit_estimator else [])):
-            rows.append(f)
-            first = f"{f['first_1pct_s']:.1f} s" if f["first_1pct_s"] is not None else "never"
-            settled = f"{f['settled_1pct_s']:.1f} s" if f["settled"] else "never"
-            label = f"{f['fit_spp']} (default)" if not spp else str(spp)
-            lines.append(f"| {solver} | {label} | {f['key']} | {f['err_s']:+.2%} | {f['err_t']:+.2%} | {f['iterations']} | "
-                         f"{f['per_iteration_s']:.2f} | {f['wall_s']:.1f} | {f['compile_s']:.1f} | {first} | {settled} |")
-    med = lambda xs: statistics.median(xs) if xs else None  # noqa: E731
-    lines.append("")
-    for spp in a.fit_spp:
-        gn = [f for f in rows if f["solver"] == "gn" and f["spp"] == spp]
-        firsts = [f["first_1pct_s"] if f["first_1pct_s"] is not None else math.inf for f in gn]
-        settles = [f["settled_1pct_s"] if f["settled"] else math.inf for f in gn]
-        sec = lambda x: "never" if not math.isfinite(x) else f"{x:.1f} s"  # noqa: E731
-        label = f"its default spp ({gn[0]['fit_spp']})" if not spp and gn else f"{spp} spp"
-        lines += [f"gn at {label} over {len(gn)} keys: median first within 1% {sec(med(firsts))}, median settled "
-                  f"from {sec(med(settles))}, {sum(f['settled'] for f in gn)} of {len(gn)} settled; RMS final error "
-                  f"sigma_s {math.sqrt(statistics.mean(f['err_s'] ** 2 for f in gn)):.2%}, "
-                  f"sigma_t {math.sqrt(statistics.mean(f['err_t'] ** 2 for f in gn)):.2%}.", ""]
-    out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "bench_fit.md").write_text("\n".join(lines) + "\n")
-    (out / "bench_fit.json").write_text(json.dumps(rows, indent=2) + "\n")
-    return lines, rows
+    with tempfile.TemporaryDirectory() as tmp:
+        env = {**os.environ, "JAXVPT_CACHE_DIR": str(Path(tmp) / "cache")}
+        target_path = Path(tmp) / "target.exr"
+        from jaxvpt import io
+
+        io.write_exr(target_path, target)
+        render = ["jaxvpt", "render", str(ROOT / "scenes" / "cornell_fog.toml"), "-o", str(Path(tmp) / "r.exr"), "-q"]
+        for state in ("cold", "warm"):
+            wall, rss, out = _timed_command(render, env)
+            last = out.strip().splitlines()[-1]
+            rows.append(dict(what="render", cache=state, wall_s=wall, peak_rss_mb=rss, line=last))
+        runs = [("cold", 0.005), ("warm", 0.005), ("warm", 0.01), ("warm", 0.02)]
+        for state, tol in runs:
+            js = Path(tmp) / f"fit_{state}_{tol}.json"
+            cmd = ["jaxvpt", "fit", str(target_path), "--scene", str(ROOT / "scenes" / "cornell_fog.toml"), "--init",
+                   FIT_START, "--tol", str(tol), "--json", str(js), "--no-progress"]
+            wall, rss, _ = _timed_command(cmd, env)
+            r = json.loads(js.read_text())
+            rows.append(dict(what="fit", cache=state, tol=tol, wall_s=wall, peak_rss_mb=rss, timings=r["timings"],
+                             iterations=r["iterations"], result=r["result"], estimator=r["estimator"],
+                             err_s=r["values"]["sigma_s"] / 0.8e-3 - 1, err_t=r["values"]["sigma_t"] / 1e-3 - 1,
+                             total_s=r["total_stderr"]["sigma_s"] / r["values"]["sigma_s"],
+                             total_t=r["total_stderr"]["sigma_t"] / r["values"]["sigma_t"]))
+    return rows
+
+
+def end_to_end_lines(rows):
+    lines = ["End to end, each in a fresh process (wall from process start to output written; compilation cache "
+             "empty for 'cold', filled by the run before for 'warm'):", "",
+             "| command | cache | wall s | peak RSS MB | output |", "|---|---|---|---|---|"]
+    for r in rows:
+        if r["what"] == "render":
+            lines.append(f"| `jaxvpt render scenes/cornell_fog.toml -o r.exr` | {r['cache']} | {r['wall_s']:.1f} | "
+                         f"{r['peak_rss_mb'] or float('nan'):.0f} | {r['line']} |")
+    lines += ["", f"`jaxvpt fit TARGET_64x64.exr --scene scenes/cornell_fog.toml --init {FIT_START} --tol TOL` (truth "
+              "0.8e-3 / 1e-3; the target: 4096 spp, max_depth 64):", "",
+              "| cache | tol | wall s | peak RSS MB | trace s | compile s | load s | solve s | iterations | error "
+              "sigma_s / sigma_t | reported error |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["what"] == "fit":
+            t = r["timings"]
+            lines.append(f"| {r['cache']} | {r['tol']} | {r['wall_s']:.1f} | {r['peak_rss_mb'] or float('nan'):.0f} | "
+                         f"{t['trace'] + t['lower']:.2f} | {t['compile']:.2f} | {t['cache_load']:.2f} | {t['solve']:.1f} | "
+                         f"{r['iterations']} | {r['err_s']:+.2%} / {r['err_t']:+.2%} | "
+                         f"{r['total_s']:.2%} / {r['total_t']:.2%} |")
+    return lines
 
 
 def run_progressive(scene_name, estimator, size, spp, depth, all_cores):
@@ -218,6 +220,17 @@ def run_progressive(scene_name, estimator, size, spp, depth, all_cores):
                 compile_s=r.compile_s, render_s=r.render_s, mpaths_s=size * size * spp / r.render_s / 1e6)
 
 
+def write_e2e(a):
+    rows = end_to_end_rows(a)
+    lines = end_to_end_lines(rows)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "bench_e2e.md").write_text("\n".join(lines) + "\n")
+    (out / "bench_e2e.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print("\n".join(lines))
+    return lines
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--size", type=int, default=128)
@@ -231,24 +244,13 @@ def main():
     ap.add_argument("--rr", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--thin", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--grad", type=int, default=-1, help=argparse.SUPPRESS)
-    ap.add_argument("--fit", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--grad-size", type=int, default=64, help="image size of the gradient rows (default 64)")
     ap.add_argument("--grad-spp", type=int, default=16, help="spp of the gradient rows (default 16)")
-    ap.add_argument("--skip-fit", action="store_true", help="skip the time-to-1%% fit rows")
-    ap.add_argument("--fit-only", action="store_true", help="only the fit rows (bench_fit.{md,json})")
-    ap.add_argument("--fit-steps", type=int, default=96, help="iterations of each timed fit (default 96)")
-    ap.add_argument("--fit-keys", type=int, default=4, help="gn fits (keys) per spp in the fit rows (default 4)")
-    ap.add_argument("--fit-spp", type=lambda v: [int(x) for x in v.split(",")], default=[0, 16],
-                    help="spp per render of the gn fit rows, comma-separated, 0: the fit's default (default 0,16)")
-    ap.add_argument("--fit-key", type=int, nargs="+", default=[7], help=argparse.SUPPRESS)
-    ap.add_argument("--fit-estimator", default=None,
-                    help="estimator of the fits (default: fit()'s own choice for the scene)")
+    ap.add_argument("--skip-e2e", action="store_true", help="skip the end-to-end render and fit rows")
+    ap.add_argument("--e2e-only", action="store_true", help="only the end-to-end rows (bench_e2e.{md,json})")
     a = ap.parse_args()
     if a.grad >= 0:
         print(json.dumps(run_gradients(a.size, a.spp, a.max_depth, a.repeats, bool(a.grad))))
-        return
-    if a.fit:
-        print(json.dumps(run_fit_to_1pct(a.size, a.spp, a.fit, a.fit_steps, a.fit_key, a.fit_estimator)))
         return
     if a.one and a.progressive >= 0:
         print(json.dumps(run_progressive(*a.one, a.size, a.spp, a.max_depth, bool(a.progressive))))
@@ -262,9 +264,8 @@ def main():
         out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ)
         return json.loads(out.stdout.strip().splitlines()[-1])
 
-    if a.fit_only:
-        fl, fr = fit_rows(a, sub)
-        print("\n".join(fl))
+    if a.e2e_only:
+        write_e2e(a)
         return
 
     rows = []
@@ -329,10 +330,8 @@ def main():
               "", f"Peak RSS of the two processes (compilation included): {g[0]['peak_rss_mb']:.0f} and "
               f"{g[1]['peak_rss_mb']:.0f} MB."]
     rows += g
-    if not a.skip_fit:
-        fl, fr = fit_rows(a, sub)
-        lines += [""] + fl
-        rows += fr
+    if not a.skip_e2e:
+        lines += [""] + write_e2e(a)
     table = "\n".join(lines)
     print(table)
     out = Path(a.out)

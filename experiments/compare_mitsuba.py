@@ -183,18 +183,17 @@ def main(argv=None):
 
     import jaxvpt
     from jaxvpt import io
-    from jaxvpt.render import _render_stats
 
     kw = dict(width=args.size, height=args.size, max_depth=args.max_depth)
     scene = jaxvpt.load_scene(ROOT / "scenes" / f"{args.scene}.toml", spp=args.spp, estimator=args.estimator, **kw)
     paths = args.size * args.size * args.spp
 
     # jaxvpt: compile, then time renders with other keys (median); the first gives the image
-    _render_stats(scene, jax.random.key(0)).mean.block_until_ready()
+    jaxvpt.render_stats(scene, key=jax.random.key(0)).mean.block_until_ready()
     j_times = []
     for i in range(args.j_repeats):
         t = time.perf_counter()
-        r = _render_stats(scene, jax.random.key(1 + i))
+        r = jaxvpt.render_stats(scene, key=jax.random.key(1 + i))
         jax.block_until_ready(r)
         j_times.append(time.perf_counter() - t)
         if i == 0:

@@ -40,7 +40,8 @@ sys.path.insert(0, str(ROOT))
 
 import jaxvpt  # noqa: E402
 from jaxvpt import io  # noqa: E402
-from jaxvpt.fit import SOLVERS  # noqa: E402
+from jaxvpt.fit import FitConfig, image_solver  # noqa: E402
+from jaxvpt.fit.driver import SOLVERS  # noqa: E402
 
 TRUTHS = ("thin", "cornell_fog", "dense", "white")
 STARTS = {"5x-dense": 5.0, "5x-thin": 0.2}
@@ -56,8 +57,7 @@ def parse_args(argv=None):
     p.add_argument("--truths", default=",".join(TRUTHS))
     p.add_argument("--starts", default=",".join(STARTS))
     p.add_argument("--solvers", default=",".join(SOLVERS))
-    p.add_argument("--restarts", type=int, default=0)
-    p.add_argument("--max-steps", type=int, default=64)
+    p.add_argument("--max-steps", type=int, default=128)
     p.add_argument("--tol", type=float, default=0.005, help="gn's stopping tolerance (see jaxvpt.fit)")
     p.add_argument("--target-spp", type=int, default=1024)
     p.add_argument("--target-depth", type=int, default=64)
@@ -92,11 +92,21 @@ def truth_of(name):
     return float(s.medium.sigma_s), float(s.medium.sigma_t)
 
 
+def config(args, spp=None, max_depth=None):
+    """The fit's settings: its defaults, with what the command line names."""
+    over = dict(spp=spp or args.spp, max_depth=max_depth or args.max_depth, estimator=args.estimator)
+    return FitConfig(**{k: v for k, v in over.items() if v is not None})
+
+
+def solver_of(name, args):
+    return image_solver(tol=args.tol) if name == "gn" else name
+
+
 def one_fit(scene, tgt, init, solver, args, key, spp=None, max_depth=None):
-    r = jaxvpt.fit(scene, tgt, init=init, solver=solver, spp=spp or args.spp, max_depth=max_depth or args.max_depth,
-                   estimator=args.estimator, key=key, restarts=args.restarts, max_steps=args.max_steps,
-                   tol=args.tol)
-    return r, [t - r.compile_s for t in r.time_history]
+    r = jaxvpt.fit(scene, tgt, init=init, solver=solver_of(solver, args), config=config(args, spp, max_depth), key=key,
+                   max_steps=args.max_steps)
+    setup_s = r.timings["trace"] + r.timings["lower"] + r.timings["compile"] + r.timings["cache_load"]
+    return r, [t - setup_s for t in r.time_history]
 
 
 def within_1pct(r, truth, times):
@@ -111,10 +121,10 @@ def within_1pct(r, truth, times):
     return i + 1, times[i] if i < len(times) else None, all(ok[i:])
 
 
-def warm_steps(solver):
-    """Iterations of a warm-up fit that compile all of a solver's programs (gn: past burn-in,
-    where it switches to renders without derivatives; the presearch runs in every fit)."""
-    return 12 if solver == "gn" else 2
+def warm_up(scene, tgt, solver, args, spp=None, max_depth=None):
+    """A short fit that compiles the solver's program for these settings."""
+    jaxvpt.fit(scene, tgt, solver=solver_of(solver, args), config=config(args, spp, max_depth), key=jax.random.key(99),
+               max_steps=2)
 
 
 def recovery(args):
@@ -123,9 +133,8 @@ def recovery(args):
         truth = truth_of(name)
         tgt = target(name, args.size, args)
         scene = load(name, args.size)
-        for solver in args.solvers:  # warm-up: compile this solver's programs once
-            jaxvpt.fit(scene, tgt, solver=solver, spp=args.spp, max_depth=args.max_depth, estimator=args.estimator,
-                       key=jax.random.key(99), max_steps=warm_steps(solver))
+        for solver in args.solvers:  # warm-up: compile this solver's program once
+            warm_up(scene, tgt, solver, args)
         for start, solver in itertools.product(args.starts, args.solvers):
             f = STARTS[start]
             init = dict(sigma_s=truth[0] * f, sigma_t=truth[1] * f)
@@ -133,12 +142,16 @@ def recovery(args):
             it1, t1, settled = within_1pct(r, truth, times)
             row = dict(truth=name, start=start, solver=solver, sigma_s=r.values["sigma_s"], sigma_t=r.values["sigma_t"],
                        err_s=r.values["sigma_s"] / truth[0] - 1, err_t=r.values["sigma_t"] / truth[1] - 1,
-                       stderr_s=r.stderr["sigma_s"], stderr_t=r.stderr["sigma_t"], iterations=r.iterations,
-                       renders=r.renders, pairs=r.pairs, wall_s=r.wall_s, compile_s=r.compile_s, result=r.result,
-                       first_1pct_iteration=it1, first_1pct_s=t1, settled_1pct=settled, warnings=r.warnings)
+                       error_s=r.total_stderr["sigma_s"], error_t=r.total_stderr["sigma_t"],
+                       z_s=(r.values["sigma_s"] - truth[0]) / r.total_stderr["sigma_s"],
+                       z_t=(r.values["sigma_t"] - truth[1]) / r.total_stderr["sigma_t"], iterations=r.iterations,
+                       renders=r.renders, pairs=r.pairs, wall_s=r.timings["solve"], compile_s=r.timings["compile"],
+                       result=r.result, estimator=r.estimator, first_1pct_iteration=it1, first_1pct_s=t1,
+                       settled_1pct=settled, warnings=r.warnings)
             rows.append(row)
             print(f"{name:12s} {start:9s} {solver:5s} sigma_s {row['err_s']:+7.1%} sigma_t {row['err_t']:+7.1%} "
-                  f"{r.iterations:3d} it {r.wall_s:6.1f} s  1%: {it1}", flush=True)
+                  f"(z {row['z_s']:+.1f} {row['z_t']:+.1f}) {r.iterations:3d} it {row['wall_s']:6.1f} s  1%: {it1}",
+                  flush=True)
             io.write_json(args.out / "fit_fog_recovery.json", dict(config=vars_of(args), rows=rows))
     return rows
 
@@ -158,15 +171,14 @@ def sweep(args):
         tgt = target(name, size, args)
         scene = load(name, size)
         for spp, depth in itertools.product(spps, depths):
-            jaxvpt.fit(scene, tgt, spp=spp, max_depth=depth, estimator=args.estimator, key=jax.random.key(99),
-                       max_steps=warm_steps(args.solvers[0]), solver=args.solvers[0])  # compile
+            warm_up(scene, tgt, args.solvers[0], args, spp, depth)
             es, et, ws = [], [], []
             for k in range(args.sweep_keys):
                 r, _ = one_fit(scene, tgt, dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), args.solvers[0], args,
                                jax.random.key(100 + k), spp=spp, max_depth=depth)
                 es.append(r.values["sigma_s"] / truth[0] - 1)
                 et.append(r.values["sigma_t"] / truth[1] - 1)
-                ws.append(r.wall_s)
+                ws.append(r.timings["solve"])
             row = dict(size=size, spp=spp, max_depth=depth, rms_err_s=float(np.sqrt(np.mean(np.square(es)))),
                        rms_err_t=float(np.sqrt(np.mean(np.square(et)))), mean_err_s=float(np.mean(es)),
                        mean_err_t=float(np.mean(et)), wall_s=float(np.median(ws)), keys=args.sweep_keys)
@@ -179,13 +191,13 @@ def sweep(args):
 
 def report_recovery(rows, args):
     md = [f"# Fit recovery ({args.size}x{args.size}; targets {args.target_spp} spp at max_depth {args.target_depth})", "",
-          "| truth | start | solver | sigma_s error | sigma_t error | iterations | renders | wall s | compile s | "
-          "first within 1% (iter / s) | settled |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+          "| truth | start | solver | sigma_s error | sigma_t error | error / reported error | iterations | renders | "
+          "solve s | compile s | first within 1% (iter / s) | settled |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         first = f"{r['first_1pct_iteration']} / {r['first_1pct_s']:.1f}" if r["first_1pct_iteration"] else "never"
-        md.append(f"| {r['truth']} | {r['start']} | {r['solver']} | {r['err_s']:+.1%} | {r['err_t']:+.1%} | "
-                  f"{r['iterations']} | {r['renders']} | {r['wall_s']:.1f} | {r['compile_s']:.1f} | {first} | "
-                  f"{'yes' if r['settled_1pct'] else 'no'} |")
+        md.append(f"| {r['truth']} | {r['start']} | {r['solver']} | {r['err_s']:+.2%} | {r['err_t']:+.2%} | "
+                  f"{r['z_s']:+.1f} / {r['z_t']:+.1f} | {r['iterations']} | {r['renders']} | {r['wall_s']:.1f} | "
+                  f"{r['compile_s']:.1f} | {first} | {'yes' if r['settled_1pct'] else 'no'} |")
     return "\n".join(md) + "\n"
 
 

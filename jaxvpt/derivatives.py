@@ -50,6 +50,9 @@ def add(g: Gathered, mask, c: V3, length=None, scatters=None) -> Gathered:
     c = where(mask, c, 0.0)
     if g.d_sigma_t is None:
         return Gathered(g.radiance + c)
+    # a contribution whose length is not finite is 0 (exp(-sigma_t inf)); its unused samples
+    # can be NaN (e.g. an equiangular distance where the lane has no segment), so 0 * NaN is kept out
+    length = jnp.where(jnp.isfinite(length), length, 0.0)
     return Gathered(g.radiance + c, g.d_sigma_t - c * length, g.d_log_sigma_s + c * scatters)
 
 

@@ -111,6 +111,13 @@ def _render_stats(scene, key):
     return finish_stats(scene, *_sums(scene, key))
 
 
+def lower_render(scene, key):
+    """:func:`render_stats`'s program lowered for ``scene``'s structure: ``.compile()``
+    it to time compilation apart from rendering, and call the result with
+    ``(scene, key)`` (a benchmark's entry point)."""
+    return _render_stats.lower(scene, key)
+
+
 def configure(scene, spp, max_depth, estimator, checkpoint=None):
     return scene.replace(spp=spp, max_depth=max_depth, estimator=estimator, checkpoint=checkpoint)
 

@@ -8,6 +8,7 @@ how anything is compiled.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -59,6 +60,17 @@ class CompileTimer:
             _active.remove(self)
         self.wall = time.perf_counter() - self._t0
         return False
+
+    @contextlib.contextmanager
+    def paused(self):
+        """A block whose phases are not counted (its caller measures them itself)."""
+        with _lock:
+            _active.remove(self)
+        try:
+            yield
+        finally:
+            with _lock:
+                _active.append(self)
 
     def report(self) -> dict:
         """Seconds by phase: trace, lower, compile (XLA, without cache loads),

@@ -40,7 +40,7 @@ def test_notebook_runs_at_a_tiny_size(tmp_path):
     nb = nbformat.read(ROOT / "experiments" / "fit_fog.ipynb", as_version=4)
     params = [c for c in nb.cells if c.cell_type == "code"][0]
     assert "SIZE" in params.source
-    params.source = "SIZE = 8\nTARGET_SPP = 16\nFIT_SPP = 2\nRESTARTS = 0\nMAX_STEPS = 2"
+    params.source = "SIZE = 8\nTARGET_SPP = 16\nFIT_SPP = 2\nTOL = 0.01\nMAX_STEPS = 2"
     for c in nb.cells:  # run from a temporary copy of experiments/
         if c.cell_type == "code":
             c.source = c.source.replace('"../scenes/', f'"{ROOT}/scenes/')
@@ -64,3 +64,35 @@ def test_path_tails_hill_recovers_a_pareto_tail_index():
         assert abs(pt.hill(x, k) - alpha) < 4 * alpha / np.sqrt(k)
     t = pt.tails(np.ones((100, 4, 5)))
     assert t["paths"] == 2000 and abs(t["top_share"]["0.001"] - 0.001) < 1e-3
+
+
+def test_recovery_and_bias_studies_run_at_a_tiny_size(tmp_path):
+    """fit_fog.py's recovery part and fit_bias.py end to end at the fit tests' size and
+    settings (so they reuse the session's compiled fit)."""
+    from helpers import FIT_CONFIG, FIT_SIZE
+
+    ff = _module("fit_fog")
+    small = ["--size", str(FIT_SIZE), "--spp", str(FIT_CONFIG.spp), "--max-depth", str(FIT_CONFIG.max_depth),
+             "--out", str(tmp_path)]
+    ff.main(["--part", "recovery", "--truths", "cornell_fog", "--starts", "5x-dense", "--solvers", "gn",
+             "--target-spp", "64", "--target-depth", str(FIT_CONFIG.max_depth), "--max-steps", "6"] + small)
+    rec = json.loads((tmp_path / "fit_fog_recovery.json").read_text())
+    assert len(rec["rows"]) == 1 and rec["rows"][0]["iterations"] == 6
+    assert (tmp_path / "fit_fog_recovery.md").stat().st_size > 0
+    fb = _module("fit_bias")
+    fb.main(["--keys", "2", "--max-steps", "6", "--target-spp", "64"] + small)
+    bias = json.loads(next(tmp_path.glob("fit_bias*.json")).read_text())
+    assert len(bias["fits"]) == 2 and set(bias["summary"]) == {"sigma_s", "sigma_t"}
+
+
+def test_fit_settings_report_from_rows(tmp_path):
+    """fit_settings.py's table and plot from the rows its subprocesses return (the
+    fits themselves are the study's, measured in fresh processes)."""
+    fs = _module("fit_settings")
+    row = dict(key=1, iterations=10, result="successful", s_per_iteration=0.1, error={"sigma_s": 0.01, "sigma_t": 0.0},
+               step_sd=None, pairs=1, timings=dict(trace=1.0, lower=0.5, compile=5.0, cache_load=0.0, solve=2.0, total=9.0),
+               first={"0.02": dict(time=1.0, error={"sigma_s": 0.01, "sigma_t": 0.005})})
+    a = fs.argparse.Namespace(size=8, keys=1, out=tmp_path)
+    fs.write({"eq": [row]}, a)
+    md = (tmp_path / "fit_settings.md").read_text()
+    assert "| eq | 1.50 | 5.00 | 0.100 | 1.0 (1/1)" in md and (tmp_path / "fit_settings.png").stat().st_size > 0

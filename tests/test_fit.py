@@ -74,9 +74,11 @@ def test_target_sets_the_size(scene, target):
 
 @pytest.mark.parametrize("solver", ["lm", "bfgs"])
 def test_fixed_key_baselines_decrease_their_objective(scene, target, solver):
-    """Same key, same deterministic objective: each baseline ends below where it began."""
+    """Same key, same deterministic objective: each baseline ends below where it began
+    (BFGS starts with an identity Hessian, so its line search halves the first step
+    about ten times here)."""
     r = jaxvpt.fit(scene, target, init={"sigma_s": 0.5e-3, "sigma_t": 1.5e-3}, config=FIT_CONFIG,
-                   key=jax.random.key(1), solver=solver, max_steps=8)
+                   key=jax.random.key(1), solver=solver, max_steps=8 if solver == "lm" else 16)
     assert r.iterations > 0 and r.solver == solver
     assert all(math.isfinite(v) for v in list(r.values.values()) + list(r.stderr.values()))
     assert min(r.loss_history) < r.loss_history[0]

@@ -53,7 +53,8 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("path,value,message", CASES, ids=[c[0] + "=" + repr(c[1]) for c in CASES])
+@pytest.mark.parametrize("path,value,message", CASES,
+                         ids=[c[0] + ("=deleted" if c[1] is _DEL else "=" + repr(c[1])) for c in CASES])
 def test_validation_error(path, value, message):
     d = deep(scene_dict())
     _set(d, path, value)

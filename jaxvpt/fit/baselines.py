@@ -10,6 +10,8 @@ are biased at low spp, which is why the default is the stochastic solver.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import time
 
 import equinox as eqx
@@ -67,11 +69,8 @@ def _advance(solver, fn, y, args, state):
 def _fixed_problem(s):
     """One render per call, distances from the proposal at the start."""
     key, problem = s.args
-    problem = eqx.tree_at(lambda p: (p.scene, p.frozen_sigma_t), problem,
-                          (problem.scene.replace(spp=s.scene.spp), problem.coordinates.sigma(s.y0)[1]),
-                          is_leaf=lambda x: x is None)
-    problem = eqx.tree_at(lambda p: p.groups, problem, 1)
-    return key, problem
+    return key, dataclasses.replace(problem, scene=problem.scene.replace(spp=s.scene.spp), groups=1,
+                                    frozen_sigma_t=problem.coordinates.sigma(s.y0)[1])
 
 
 def run(s, solver, max_steps, callback, status) -> dict:
@@ -81,6 +80,13 @@ def run(s, solver, max_steps, callback, status) -> dict:
     args = _fixed_problem(s)
     if status:
         status(f"compiling {name} on a fixed-key objective")
+    # optax mixes Python floats and int32 step counts (refused under strict promotion)
+    promotion = jax.numpy_dtype_promotion("standard") if isinstance(opt, optx.OptaxMinimiser) else contextlib.nullcontext()
+    with promotion:
+        return _loop(s, opt, fn, args, name, max_steps, callback)
+
+
+def _loop(s, opt, fn, args, name, max_steps, callback) -> dict:
     y, state = s.y0, _init(opt, fn, s.y0, args)
     hist = {k: [] for k in ("loss", "values", "time")}
     result, interrupted, t0 = optx.RESULTS.nonlinear_max_steps_reached, False, time.perf_counter()

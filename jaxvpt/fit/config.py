@@ -2,7 +2,8 @@
 
 The defaults are the settings that finish a default fit soonest from process
 start, compilation included (``experiments/results/fit_settings.md``): one
-program, free flight with a frozen mixture proposal, no path thinning.
+program, equiangular NEE with a frozen mixture proposal, no path thinning, no
+roulette.
 """
 
 from __future__ import annotations
@@ -20,9 +21,13 @@ class FitConfig:
     ``spp``: samples per pixel of one render (each iteration renders two,
     and more pairs where one pair's step is too noisy); ``max_depth``: deep
     enough that the truncation bias is far below the error bars (24:
-    ``docs/fitting.md``); ``estimator``/``thin_depth``: the renders'
-    estimator and path thinning (see ``docs/rendering.md``); ``chunk``: paths
-    per chunk (None: the scene's).  ``relative_floor``: residuals are divided by
+    ``docs/fitting.md``); ``estimator``: the renders' estimator (see
+    ``docs/rendering.md``), ``"auto"``: ``equiangular``, or ``freeflight``
+    where the start's optical depth along the camera's central ray is at least
+    ``dense_depth`` (there the equiangular sample along the ray carries less);
+    ``thin_depth``: path thinning; ``chunk``: paths
+    per chunk (None: the scene's).  ``rr_depth``: Russian roulette after this many
+    vertices, its ended paths compacted away (:mod:`jaxvpt.wavefront`; 0: off).  ``relative_floor``: residuals are divided by
     the local target brightness plus this fraction of the mean (so dark
     pixels do not dominate before the noise is measured).  ``proposal``: the free-flight
     proposal (:class:`.problem.Proposal`).  ``presearch``: ``sigma_t`` scales
@@ -34,8 +39,10 @@ class FitConfig:
 
     spp: int = 4
     max_depth: int = 24
-    estimator: str = "freeflight"
+    estimator: str = "auto"
+    dense_depth: float = 6.0
     thin_depth: int = 0
+    rr_depth: int = 0
     chunk: Optional[int] = None
     relative_floor: float = 0.1
     proposal: Proposal = Proposal()

@@ -16,6 +16,7 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from .. import aot
 from ..timing import CompileTimer
 from . import report
 from .config import FitConfig
@@ -33,16 +34,23 @@ def _init(solver, fn, y, args, options, f_struct):
 
 
 @eqx.filter_jit
-def _advance(solver, fn, y, args, options, state):
-    """One step and its stopping test; also the coefficients of the iterate and estimate."""
+def _step(solver, fn, y, args, options, state):
+    """One step, its stopping test, and the coefficients of the iterate and estimate."""
     y, state, _ = solver.step(fn, y, args, options, state, frozenset())
-    done, result = solver.terminate(fn, y, args, options, state, frozenset())
+    done, _ = solver.terminate(fn, y, args, options, state, frozenset())
     coords = options["coordinates"]
     return y, state, done, coords.sigma(y), coords.sigma(state.estimate)
 
 
+def _program(solver, y, args, options, state):
+    """The step as a :mod:`jaxvpt.aot` job (compiled the first time, loaded from disk later)."""
+    sigma = jax.ShapeDtypeStruct((2,), y.dtype)
+    return ("fit-step", _step, (solver, RESIDUAL, y, args, options, state),
+            (y, state, jax.ShapeDtypeStruct((), bool), sigma, sigma))
+
+
 def fit(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] = None, solver="gn",
-        config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None, max_steps: int = 64,
+        config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None, max_steps: int = 128,
         callback: Optional[Callable[[dict], None]] = None, status: Optional[Callable[[str], None]] = None,
         progress: bool = False) -> FitResult:
     """Fit the fog coefficients of ``scene`` so that its render matches ``target``.
@@ -78,13 +86,13 @@ def fit(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] =
             gn = image_solver() if isinstance(solver, str) else solver
             if gn.history < max_steps:
                 gn = eqx.tree_at(lambda g: g.history, gn, max_steps)
-            run = _run(gn, s, max_steps, callback, status, progress, t0)
+            run = _run(gn, s, max_steps, callback, status, progress, t0, timer)
     if baseline:
         return baselines.finish(s, run, timer, t0)
     return report.finish(gn, s, run, timer, t0)
 
 
-def _run(gn, s, max_steps, callback, status, progress, t0) -> dict:
+def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
     """The host loop: one compiled step per iteration, histories, Ctrl-C."""
     h, w = s.target.shape[:2]
     f_struct = jax.ShapeDtypeStruct((2, h, w, 3), s.y0.dtype)
@@ -93,12 +101,15 @@ def _run(gn, s, max_steps, callback, status, progress, t0) -> dict:
                f"{s.scene.max_depth}; once per size and settings, then cached)")
     state = _init(gn, RESIDUAL, s.y0, s.args, s.options, f_struct)
     y = s.y0
+    name, step, _, out_like = _program(gn, y, s.args, s.options, state)
+    with timer.paused():  # (prepare measures its compile and load in wall seconds)
+        programs = aot.prepare([_program(gn, y, s.args, s.options, state)])
     hist = {k: [] for k in ("loss", "values", "estimates", "time", "pairs", "stderr")}
     interrupted, bar = False, None
     try:
         for i in range(max_steps):
             pairs = int(state.pairs)
-            y, state, done, sig, est = _advance(gn, RESIDUAL, y, s.args, s.options, state)
+            y, state, done, sig, est = aot.compiled(name, step, (gn, RESIDUAL, y, s.args, s.options, state), out_like)
             loss, sig, est, se = jax.device_get((state.loss, sig, est, state.mc_stderr))
             if i == 0:
                 report.check_brightness(s, np.asarray(state.last_residual))
@@ -129,4 +140,4 @@ def _run(gn, s, max_steps, callback, status, progress, t0) -> dict:
             bar.close()
     if not hist["loss"]:
         raise KeyboardInterrupt  # interrupted before the first iterate: nothing to report
-    return dict(state=state, history=hist, interrupted=interrupted, converged=bool(state.converged))
+    return dict(state=state, history=hist, interrupted=interrupted, converged=bool(state.converged), programs=programs)

@@ -19,7 +19,6 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from .. import camera as camera_mod, geometry, medium as medium_mod
 from ..render import render_derivatives
 from .params import FogCoordinates
 
@@ -125,13 +124,20 @@ def fog_residual(theta, args):
     return (fog_images(sigma, problem, key) - problem.target[None]) * problem.weight[None]
 
 
-def camera_fog_length(scene, n: int = 16) -> float:
-    """Mean length of fog along camera rays through an ``n x n`` grid of pixel centres,
-    up to their first surface (rays that leave count their whole medium part)."""
-    cam = dataclasses.replace(scene.camera, width=n, height=n)
-    pix = jnp.arange(n * n)
-    half = jnp.full((n * n,), 0.5, scene.medium.sigma_t.dtype)
-    o, d = camera_mod.generate_rays(cam, pix, half, half)
-    hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, jnp.full((n * n,), geometry.MISS))
-    _, length = medium_mod.medium_segment(scene.medium, o, d, hit.t)
-    return float(jnp.mean(jnp.where(jnp.isfinite(length), length, 0.0)))
+def camera_fog_length(scene) -> float:
+    """Length of the fog box along the camera's central ray, beyond the eye: the
+    optical depth ``sigma_t * length`` sets the proposal's thin component
+    (:class:`Proposal`; a heuristic for variance only, so a slab test on the host,
+    without the scene's surfaces, is enough)."""
+    eye, look = np.asarray(scene.camera.eye, np.float64), np.asarray(scene.camera.look_at, np.float64)
+    d = (look - eye) / np.linalg.norm(look - eye)
+    lo, hi = np.asarray(scene.medium.bounds.lo, np.float64), np.asarray(scene.medium.bounds.hi, np.float64)
+    t0, t1 = 0.0, np.inf
+    for k in range(3):
+        if d[k] == 0.0:  # parallel to this slab: inside it or never
+            if not lo[k] <= eye[k] <= hi[k]:
+                return 0.0
+            continue
+        a, b = sorted(((lo[k] - eye[k]) / d[k], (hi[k] - eye[k]) / d[k]))
+        t0, t1 = max(t0, a), min(t1, b)
+    return float(max(t1 - t0, 0.0))

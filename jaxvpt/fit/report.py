@@ -6,12 +6,18 @@ from __future__ import annotations
 import math
 import time
 
+import equinox as eqx
 import numpy as np
 
 from . import noise, uncertainty
 from .params import PARAMS, FitError
 from .result import FitResult
 from .setup import dof
+
+
+@eqx.filter_jit
+def _covariance(gn, sums):
+    return noise.covariance(sums, gn.noise_smoothing, gn.noise_shrink)
 
 
 def check_brightness(s, residual) -> None:
@@ -36,7 +42,7 @@ def _errors(gn, s, state):
     """GN covariance (scene units), the target's part of the sandwich, and warnings."""
     dt = np.float64
     params = s.coordinates.params
-    cov_one = np.asarray(noise.covariance(state.noise, gn.noise_smoothing, gn.noise_shrink), dt)
+    cov_one = np.asarray(_covariance(gn, state.noise), dt)
     pairs = int(state.pairs)
     L = uncertainty.whitening(cov_one / pairs, gn.noise_floor)
     n_res, n_jac = int(state.residuals), int(state.jacobians)
@@ -66,6 +72,8 @@ def finish(gn, s, run, timer, t0) -> FitResult:
         step_sd = dict(zip(params, map(float, sd)))
     warnings = _warnings(gn, s, state, run, est, dict(zip(params, se)), singular, step_sd, len(hist["loss"]))
     timings = timer.report()
+    for k, v in run["programs"].items():  # (wall seconds of the step's programs, compiled concurrently)
+        timings[k] = timings.get(k, 0.0) + v
     total_s = time.perf_counter() - t0
     timings.update(total=total_s, solve=max(total_s - timings["trace"] - timings["lower"] - timings["compile"]
                                             - timings["cache_load"], 0.0))
@@ -78,7 +86,8 @@ def finish(gn, s, run, timer, t0) -> FitResult:
         solver="gn", spp=scene.spp, max_depth=scene.max_depth, estimator=scene.estimator, width=scene.width,
         height=scene.height, timings=timings, loss_history=hist["loss"], value_history=hist["values"],
         estimate_history=hist["estimates"], time_history=hist["time"], mc_stderr=mc, pairs=int(state.pairs),
-        pairs_history=hist["pairs"], step_sd=step_sd, interrupted=run["interrupted"], warnings=warnings,
+        pairs_history=hist["pairs"], step_sd=step_sd, averaged=max(int(state.step) - int(state.window), 0),
+        interrupted=run["interrupted"], warnings=warnings,
     )
 
 

@@ -20,7 +20,8 @@ class FitResult:
     ``params`` order.  ``renders``: images rendered (each with its derivative
     images); ``pairs``: render pairs per iteration at the end, ``pairs_history``
     per iteration; ``step_sd``: the relative standard deviation of one pair's
-    step per coefficient.  ``result``: "successful" when the tolerance was met.
+    step per coefficient; ``averaged``: iterates in the final averaging window.
+    ``result``: "successful" when the tolerance was met.
     ``value_history``: the iterates; ``estimate_history``: the estimate after
     each iteration (``gn``: the window's mean once averaging has begun);
     ``time_history``: seconds since the fit started.  ``timings``: where the
@@ -51,6 +52,7 @@ class FitResult:
     pairs: int = 1
     pairs_history: list = dataclasses.field(default_factory=list)
     step_sd: Optional[dict] = None
+    averaged: int = 0
     interrupted: bool = False
     warnings: list = dataclasses.field(default_factory=list)
 

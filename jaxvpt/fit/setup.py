@@ -77,13 +77,17 @@ def setup(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict]
         raise FitError(f"{where}: the target is black where the mask selects pixels: check its units/exposure "
                        "and the scene's light")
     weight, t_mean = relative_weights(tgt, m, config.relative_floor)
+    fog_length = camera_fog_length(scene)
+    estimator = config.estimator
+    if estimator == "auto":
+        estimator = "freeflight" if st0 * fog_length >= config.dense_depth else "equiangular"
     fit_scene = scene.replace(width=w, height=h, spp=2 * config.spp, max_depth=config.max_depth,
-                              estimator=config.estimator, thin_depth=config.thin_depth, sampler="independent",
-                              chunk=config.chunk, rr_depth=0)
+                              estimator=estimator, thin_depth=config.thin_depth, sampler="independent",
+                              chunk=config.chunk, rr_depth=config.rr_depth)
     dtype = scene.medium.sigma_t.dtype
     coords = FogCoordinates(jnp.asarray([ss0, st0], dtype), params)
     problem = FogProblem(scene=fit_scene, target=jnp.asarray(tgt), weight=jnp.asarray(weight), coordinates=coords,
-                         fog_length=jnp.asarray(camera_fog_length(scene), dtype), proposal=config.proposal)
+                         fog_length=jnp.asarray(fog_length, dtype), proposal=config.proposal)
     y0 = coords.theta(ss0, st0, config.albedo_clip)
     options: dict = {"coordinates": coords}
     if config.presearch and "sigma_t" in params:

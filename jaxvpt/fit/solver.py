@@ -143,13 +143,25 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         )
 
     def step(self, fn, y, args, options, state: GNState, tags):
+        renders = self.render(fn, y, args, options, state.step, state.pairs, state.residual.shape)
+        return self.update(fn, y, args, options, state, renders)
+
+    def render(self, fn, y, args, options, step, pairs, shape: tuple):
+        """The first half of :meth:`step`: the mean of ``pairs`` independent replica
+        pairs of the residual (each of ``shape``) and their Jacobians, at the point
+        step ``step`` evaluates (``(r, J)``, ``(2, *shape)`` and ``(2, p, *shape)``).
+        A host loop may compile the halves as two programs (concurrently)."""
+        return _renders(fn, _eval_point(y, options, step), args, step, pairs, shape)
+
+    def update(self, fn, y, args, options, state: GNState, renders):
+        """The second half of :meth:`step`: everything after the renders."""
         coords = options.get("coordinates", Coordinates())
         cands = options.get("presearch")
         n_probe = 0 if cands is None else cands.shape[0]
         i, n = state.step, self.history
         probing = i < n_probe
-        y_eval = y if not n_probe else jnp.where(probing, cands[jnp.minimum(i, n_probe - 1)], y)
-        m = self._measure(fn, y_eval, args, options, state, coords)
+        y_eval = _eval_point(y, options, i)
+        m = self._measure(renders, y_eval, options, state, coords)
         gn_i = i - n_probe  # Gauss-Newton steps before this one
         y_step = y_eval + jnp.where(probing, 0.0, m.step)
         state = self._probe(state, m, probing, i, n_probe)
@@ -175,10 +187,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
 
     # ------------------------------------------------------------------ pieces of a step
 
-    def _measure(self, fn, y, args, options, state, coords) -> _Step:
-        """Render the step's pairs at ``y``, whiten, and form the Gauss-Newton step."""
+    def _measure(self, renders, y, options, state, coords) -> _Step:
+        """Whiten the step's renders at ``y`` and form the Gauss-Newton step."""
         dt = y.dtype
-        r, J = _renders(fn, y, args, state.step, state.pairs, state.residual.shape)  # (2, *f), (2, p, *f)
+        r, J = renders  # (2, *f), (2, p, *f)
         T = jax.jacfwd(coords.physical)(y)  # d physical / d y
         cov = noise.covariance(state.noise, self.noise_smoothing, self.noise_shrink) / state.pairs.astype(dt)
         L = noise.factor(cov, self.noise_floor)
@@ -280,6 +292,15 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         x = coords.physical(est)
         ok = averaging_on & ~drift & (hi - lo >= self.min_average) & jnp.all(se <= self.tol * jnp.abs(x))
         return eqx.tree_at(lambda s: (s.estimate, s.mc_stderr, s.drifting, s.converged), state, (est, se, drift, ok))
+
+
+def _eval_point(y, options, step):
+    """Where step ``step`` renders: the presearch's candidate during the presearch, else ``y``."""
+    cands = options.get("presearch")
+    if cands is None:
+        return y
+    n = cands.shape[0]
+    return jnp.where(step < n, cands[jnp.minimum(step, n - 1)], y)
 
 
 def _restart_window(state: GNState, when, row) -> GNState:

@@ -1,0 +1,191 @@
+"""Executables compiled once, kept on disk: a later process skips tracing too.
+
+JAX's persistent compilation cache (:mod:`jaxvpt.cache`) spares a new process
+the XLA compilation, not the tracing and lowering that compute its key (about
+3 s for a fit's step).  :func:`compiled` compiles a function of array pytrees
+the first time (in this process, or when its file is missing), stores the
+serialized executable in the cache directory and later loads it, untraced.
+The file name hashes the static structure of the arguments, their shapes and
+dtypes, jaxvpt's source, the JAX version and the backend, so a change of any
+of them compiles anew.  Without a cache directory the function is simply
+called (and compiled by JAX as usual).  A serialized executable is code:
+the files are the user's alone, in the cache's private directory.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import hashlib
+import os
+import re
+import time
+from pathlib import Path
+from typing import Callable
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+
+from . import cache
+
+_SOURCE: str | None = None
+_LOADED: dict = {}
+
+
+def _source_hash() -> str:
+    """Hash of jaxvpt's own source (a change of the code exports anew)."""
+    global _SOURCE
+    if _SOURCE is None:
+        h = hashlib.sha256()
+        root = Path(__file__).resolve().parent
+        for p in sorted(root.rglob("*.py")):
+            h.update(p.relative_to(root).as_posix().encode())
+            h.update(p.read_bytes())
+        _SOURCE = h.hexdigest()[:16]
+    return _SOURCE
+
+
+def _is_key(x) -> bool:
+    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _dynamic(x) -> bool:
+    return eqx.is_array(x) or isinstance(x, jax.ShapeDtypeStruct)
+
+
+def _split(tree):
+    """``(arrays, rebuild, structure)``: the array leaves (keys as their raw data;
+    ``ShapeDtypeStruct``s stand for arrays), a function that puts arrays of the same
+    structure back, and the static rest."""
+    tree = jax.tree.map(lambda x: _KeyData(jax.random.key_data(x)) if _is_key(x) else x, tree)
+    # Python floats (settings such as a solver's tolerance) become arguments: one program for every value
+    tree = jax.tree.map(lambda x: jnp.asarray(x, jnp.float32) if type(x) is float else x, tree)
+    is_struct = lambda x: isinstance(x, jax.ShapeDtypeStruct)  # noqa: E731
+    dynamic, static = eqx.partition(tree, _dynamic, is_leaf=is_struct)
+    leaves, treedef = jax.tree.flatten(dynamic, is_leaf=is_struct)
+
+    def rebuild(arrays):
+        t = eqx.combine(jax.tree.unflatten(treedef, arrays), static)
+        return jax.tree.map(lambda x: jax.random.wrap_key_data(x.data) if isinstance(x, _KeyData) else x, t,
+                            is_leaf=lambda x: isinstance(x, _KeyData))
+
+    return leaves, rebuild, (treedef, static)
+
+
+class _KeyData(eqx.Module):
+    data: jax.Array
+
+
+def _signature(name: str, leaves, structure) -> str:
+    h = hashlib.sha256()
+    text = re.sub(r" at 0x[0-9a-f]+", "", repr(structure))  # (function reprs carry addresses)
+    for part in (name, text, jax.__version__, _source_hash(), jax.default_backend()):
+        h.update(str(part).encode())
+    for x in leaves:
+        h.update(f"{x.shape}{x.dtype}".encode())
+    return h.hexdigest()[:32]
+
+
+def compiled(name: str, fn: Callable, args: tuple, out_like):
+    """``fn(*args)``, its executable taken from disk when it was compiled before.
+
+    ``fn`` must be a pure function of pytrees whose non-array parts are hashable
+    structure (they are fixed in the program); ``out_like``: a pytree with the
+    structure, shapes and dtypes of its outputs (so that a stored executable is
+    used without tracing ``fn``).
+    """
+    d = cache.current()
+    leaves, rebuild, structure = _split(args)
+    if d is None:
+        return fn(*rebuild(leaves))
+    sig = _signature(name, leaves, structure)
+    run = _LOADED.get(sig)
+    if run is None:
+        run = _load_or_compile(d / f"{name}-{sig}.xla", fn, rebuild, leaves, len(_leaves_of(out_like)))
+        _LOADED[sig] = run
+    return _rebuild_like(out_like, list(run(*leaves)))
+
+
+def _leaves_of(like):
+    is_struct = lambda x: isinstance(x, jax.ShapeDtypeStruct)  # noqa: E731
+    return jax.tree.leaves(eqx.filter(like, _dynamic, is_leaf=is_struct), is_leaf=is_struct)
+
+
+def _rebuild_like(like, arrays):
+    """A pytree with the structure of ``like`` (arrays or ``ShapeDtypeStruct``s) from its
+    array leaves."""
+    is_struct = lambda x: isinstance(x, jax.ShapeDtypeStruct)  # noqa: E731
+    dynamic, static = eqx.partition(like, _dynamic, is_leaf=is_struct)
+    treedef = jax.tree.structure(dynamic, is_leaf=is_struct)
+    return eqx.combine(jax.tree.unflatten(treedef, arrays), static)
+
+
+def _load(path: Path, leaves, n_out: int):
+    from jax.experimental import serialize_executable
+
+    try:
+        return serialize_executable.deserialize_and_load(path.read_bytes(), jax.tree.structure((tuple(leaves), {})),
+                                                         jax.tree.structure([0] * n_out))
+    except Exception:  # (an executable of another build: compile anew)
+        return None
+
+
+def _lower(fn, rebuild, leaves):
+    flat = jax.jit(lambda *a: _split(fn(*rebuild(list(a))))[0])
+    return flat.lower(*[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves])
+
+
+def _store(path: Path, run) -> None:
+    from jax.experimental import serialize_executable
+
+    blob, _, _ = serialize_executable.serialize(run)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "wb") as f:
+        f.write(blob)
+    os.replace(tmp, path)
+
+
+def _load_or_compile(path: Path, fn, rebuild, leaves, n_out: int):
+    run = _load(path, leaves, n_out) if path.exists() else None
+    if run is None:
+        run = _lower(fn, rebuild, leaves).compile()
+        _store(path, run)
+    return run
+
+
+def prepare(jobs) -> dict:
+    """Have the executables of ``jobs`` (``(name, fn, args, out_like)`` as for
+    :func:`compiled`; ``ShapeDtypeStruct``s may stand for arrays) ready: loaded from
+    disk, or traced one after the other and compiled concurrently (XLA compiles
+    outside Python's lock, so two programs take about the longer one's time on two
+    cores).  Returns wall seconds: ``trace`` (tracing and lowering), ``compile``,
+    ``cache_load``."""
+    out = dict(trace=0.0, compile=0.0, cache_load=0.0)
+    d = cache.current()
+    if d is None:
+        return out
+    todo = []
+    for name, fn, args, out_like in jobs:
+        leaves, rebuild, structure = _split(args)
+        sig = _signature(name, leaves, structure)
+        if sig in _LOADED:
+            continue
+        path, n_out = d / f"{name}-{sig}.xla", len(_leaves_of(out_like))
+        t0 = time.perf_counter()
+        run = _load(path, leaves, n_out) if path.exists() else None
+        if run is not None:
+            _LOADED[sig] = run
+            out["cache_load"] += time.perf_counter() - t0
+            continue
+        t0 = time.perf_counter()
+        todo.append((sig, path, _lower(fn, rebuild, leaves)))
+        out["trace"] += time.perf_counter() - t0
+    t0 = time.perf_counter()
+    with concurrent.futures.ThreadPoolExecutor(max_workers=max(len(todo), 1)) as pool:
+        runs = list(pool.map(lambda job: job[2].compile(), todo))
+    for (sig, path, _), run in zip(todo, runs):
+        _store(path, run)
+        _LOADED[sig] = run
+    out["compile"] = time.perf_counter() - t0 if todo else 0.0
+    return out

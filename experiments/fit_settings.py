@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -39,6 +40,8 @@ CONFIGS = {
     "eq-d16": dict(estimator="equiangular", max_depth=16),
     "eq-spp2": dict(estimator="equiangular", spp=2),
     "eq-spp8": dict(estimator="equiangular", spp=8),
+    "eq-thin6": dict(estimator="equiangular", thin_depth=6),
+    "eq-thin4": dict(estimator="equiangular", thin_depth=4),
 }
 TOLS = (0.02, 0.01, 0.005)
 TRUTH = {"sigma_s": 0.8e-3, "sigma_t": 1e-3}
@@ -96,9 +99,6 @@ def main(argv=None):
         return
     results = {}
     for name in a.configs.split(","):
-        env = {"JAXVPT_CACHE_DIR": "off", "PATH": "/usr/bin:/bin"}
-        import os
-
         env = {**os.environ, "JAXVPT_CACHE_DIR": "off"}
         out = subprocess.run([sys.executable, __file__, "--one", name, "--keys", str(a.keys), "--size", str(a.size),
                               "--max-steps", str(a.max_steps)], capture_output=True, text=True, env=env, check=True)

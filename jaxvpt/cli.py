@@ -161,7 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
     f.add_argument("--spp", type=int, help="samples per pixel of one render (default 4; each iteration renders 2)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
-    f.add_argument("--estimator", choices=ESTIMATORS, help="estimator of the fit's renders (default freeflight)")
+    f.add_argument("--estimator", choices=ESTIMATORS,
+                   help="estimator of the fit's renders (default: equiangular, freeflight where the start is dense)")
     f.add_argument("--solver", choices=SOLVERS, default="gn",
                    help="gn: stochastic Gauss-Newton with averaging (default, unbiased); lm, bfgs, adam: "
                         "optimistix on one fixed-key objective (biased at low spp, for comparison)")

@@ -3,9 +3,10 @@
 In a fixed-length scan a path that Russian roulette ends still costs a lane
 for every later bounce.  Here, after every bounce the live paths are moved
 to the front of the lane array (a stable partition) and the next bounce runs
-only over the blocks of ``block`` lanes that hold live paths: a loop with a
-dynamic trip count around one compiled bounce, so the work follows the
-number of live paths while the program has a single bounce body.
+only over the blocks of ``block`` lanes that hold live paths (a scan over
+blocks whose body is skipped past the live ones), so the work follows the
+number of live paths while the program has a single bounce body, and both
+forward and reverse mode differentiate it.
 
 Every path keeps its counter, so its random numbers, and the image, are
 those of :func:`jaxvpt.integrator.trace` with the same key (to float
@@ -36,10 +37,11 @@ def block_size(n: int, target: int) -> int:
 def _live_first(alive):
     """Lane indices, live lanes first in order (a stable partition from prefix sums,
     O(n); a sort is far slower on the CPU), and the number of live lanes."""
-    a = alive.astype(jnp.int32)
-    live = jnp.sum(a)
-    dest = jnp.where(a > 0, jnp.cumsum(a) - 1, live + jnp.cumsum(1 - a) - 1)
-    order = jnp.zeros_like(dest).at[dest].set(jnp.arange(dest.shape[0], dtype=dest.dtype), unique_indices=True)
+    with jax.named_scope("compaction"):
+        a = alive.astype(jnp.int32)
+        live = jnp.sum(a)
+        dest = jnp.where(a > 0, jnp.cumsum(a) - 1, live + jnp.cumsum(1 - a) - 1)
+        order = jnp.zeros_like(dest).at[dest].set(jnp.arange(dest.shape[0], dtype=dest.dtype), unique_indices=True)
     return order, live
 
 
@@ -54,25 +56,31 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     dtype = jnp.result_type(direction.x)
     state = initial_state(origin, direction, derivatives)
 
-    def one_bounce(carry):
-        k, state, order, live = carry
+    blocks = jnp.arange(n // b)
 
-        def one_block(j, state):
-            lanes = jax.lax.dynamic_slice_in_dim(order, j * b, b)  # distinct lanes (live ones first)
-            sub = jax.tree.map(lambda x: x[lanes], state)
-            if stratified(scene):  # the first bounce's numbers: a Latin hypercube per pixel
-                px = scene.width * scene.height
-                u = jax.lax.cond(k == 0, lambda: stratified_uniforms(seeds[k], index[lanes], px, scene.spp),
-                                 lambda: uniforms(seeds[k], index[lanes]))
-            else:
-                u = uniforms(seeds[k], index[lanes])
-            new = bounce(scene, sub, u.astype(dtype), k, scatter)
-            return jax.tree.map(lambda x, y: x.at[lanes].set(y, unique_indices=True), state, new)
+    def one_bounce(carry, k):
+        state, order, live = carry
 
-        state = jax.lax.fori_loop(0, (live + b - 1) // b, one_block, state)
-        return (k + 1, state) + _live_first(state.alive)
+        def one_block(state, j):
+            def run(state):
+                lanes = jax.lax.dynamic_slice_in_dim(order, j * b, b)  # distinct lanes (live ones first)
+                sub = jax.tree.map(lambda x: x[lanes], state)
+                if stratified(scene):  # the first bounce's numbers: a Latin hypercube per pixel
+                    px = scene.width * scene.height
+                    u = jax.lax.cond(k == 0, lambda: stratified_uniforms(seeds[k], index[lanes], px, scene.spp),
+                                     lambda: uniforms(seeds[k], index[lanes]))
+                else:
+                    u = uniforms(seeds[k], index[lanes])
+                new = bounce(scene, sub, u.astype(dtype), k, scatter)
+                return jax.tree.map(lambda x, y: x.at[lanes].set(y, unique_indices=True), state, new)
 
-    order, live = _live_first(state.alive)
-    carry = (jnp.int32(0), state, order, live)
-    _, state, _, _ = jax.lax.while_loop(lambda c: (c[0] < steps) & (c[3] > 0), one_bounce, carry)  # until all ended
+            return jax.lax.cond(j * b < live, run, lambda s: s, state), None
+
+        state, _ = jax.lax.scan(one_block, state, blocks)  # blocks past the live ones are skipped
+        return (state,) + _live_first(state.alive), None
+
+    if scene.checkpoint:  # reverse mode stores only the carry between bounces
+        one_bounce = jax.checkpoint(one_bounce)
+    carry = (state,) + _live_first(state.alive)
+    (state, _, _), _ = jax.lax.scan(one_bounce, carry, jnp.arange(steps))
     return state.gathered if derivatives else state.gathered.radiance

@@ -3,18 +3,28 @@ temporary directory for the session (so subprocesses and notebook kernels reuse 
 the session's shared scene, target and fit (each program compiled once)."""
 
 import os
+import shutil
 import tempfile
 
-os.environ.setdefault("JAXVPT_CACHE_DIR", tempfile.mkdtemp(prefix="jaxvpt-test-cache-"))
+# never the user's cache; xdist's workers inherit the controller's directory
+_OWN_CACHE = None
+if "JAXVPT_TEST_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = os.environ["JAXVPT_TEST_CACHE_DIR"] = tempfile.mkdtemp(prefix="jaxvpt-test-cache-")
+os.environ["JAXVPT_CACHE_DIR"] = os.environ["JAXVPT_TEST_CACHE_DIR"]
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 import jaxvpt  # noqa: E402  (points the compilation cache at the directory above)
-from helpers import FIT_CONFIG, FIT_SIZE, load  # noqa: E402
+from helpers import DENSE4, FIT_CONFIG, FIT_SIZE, load  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE and not hasattr(config, "workerinput"):  # the process that made it removes it
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 @pytest.fixture(autouse=True)
@@ -37,6 +47,6 @@ def target(scene):
 
 @pytest.fixture(scope="session")
 def fitted(scene, target):
-    """The default solver from a start 5x too dense (both coefficients), key 1."""
-    return jaxvpt.fit(scene, target, init={"sigma_s": 4e-3, "sigma_t": 5e-3}, config=FIT_CONFIG,
+    """The default solver from a start 4x too dense (both coefficients), key 1."""
+    return jaxvpt.fit(scene, target, init=DENSE4, config=FIT_CONFIG,
                       key=jax.random.key(1), max_steps=64)

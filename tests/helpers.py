@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
 FIT_SIZE = 16
 FIT_CONFIG = jaxvpt.FitConfig(spp=4, max_depth=6)  # every fit test renders with these: one program
+DENSE4 = {"sigma_s": 3.2e-3, "sigma_t": 4e-3}  # the fit tests' start: 4x cornell_fog's truth (equiangular renders)
 
 
 def scene_dict(name: str = "cornell_fog") -> dict:

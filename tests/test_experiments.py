@@ -40,7 +40,11 @@ def test_notebook_runs_at_a_tiny_size(tmp_path):
     nb = nbformat.read(ROOT / "experiments" / "fit_fog.ipynb", as_version=4)
     params = [c for c in nb.cells if c.cell_type == "code"][0]
     assert "SIZE" in params.source
-    params.source = "SIZE = 8\nTARGET_SPP = 16\nFIT_SPP = 2\nTOL = 0.01\nMAX_STEPS = 2"
+    from helpers import FIT_CONFIG, FIT_SIZE
+
+    # the fit tests' size and settings, so the kernel loads the session's compiled fit step
+    params.source = (f"SIZE = {FIT_SIZE}\nTARGET_SPP = 16\nFIT_SPP = {FIT_CONFIG.spp}\n"
+                     f"FIT_DEPTH = {FIT_CONFIG.max_depth}\nTOL = 0.01\nMAX_STEPS = 2")
     for c in nb.cells:  # run from a temporary copy of experiments/
         if c.cell_type == "code":
             c.source = c.source.replace('"../scenes/', f'"{ROOT}/scenes/')

@@ -10,16 +10,15 @@ import optimistix as optx
 import pytest
 
 import jaxvpt
-from helpers import FIT_CONFIG, SCENES, load, with_values
+from helpers import DENSE4, FIT_CONFIG, SCENES, load, with_values
 from jaxvpt import io
 from jaxvpt.fit import FitConfig, FitError, fog_residual, image_solver, setup
 
 TRUTH = {"sigma_s": 0.8e-3, "sigma_t": 1e-3}
-DENSE5 = {"sigma_s": 4e-3, "sigma_t": 5e-3}
 
 
 def test_fit_recovers_within_its_error(fitted):
-    """From a start 5x too dense: the truth is within 4 total errors of each fitted
+    """From a start 4x too dense: the truth is within 4 total errors of each fitted
     value, the errors are small, and the Monte Carlo part is part of the total."""
     r = fitted
     assert r.solver == "gn" and r.iterations > 0 and r.mc_stderr is not None
@@ -52,9 +51,8 @@ def test_one_program_least_squares_is_the_same_fit(scene, target, fitted):
     """``optx.least_squares`` with the same solver, start, key and settings runs the whole
     fit as one compiled program and stops at the same estimate as ``jaxvpt.fit``'s host
     loop (which calls the same step)."""
-    s = setup(scene, target, init=DENSE5, config=FIT_CONFIG, key=jax.random.key(1))
-    sol = optx.least_squares(fog_residual, image_solver(history=64), s.y0, s.args, s.options,
-                             max_steps=64, throw=False)
+    s = setup(scene, target, init=DENSE4, config=FIT_CONFIG, key=jax.random.key(1))
+    sol = optx.least_squares(fog_residual, image_solver(), s.y0, s.args, s.options, max_steps=64, throw=False)
     assert int(sol.stats["num_steps"]) == fitted.iterations
     sigma = np.asarray(s.coordinates.sigma(sol.value))
     np.testing.assert_allclose(sigma, [fitted.values["sigma_s"], fitted.values["sigma_t"]], rtol=1e-4)
@@ -70,6 +68,19 @@ def test_target_sets_the_size(scene, target):
         setup(big, np.asarray(target)[:8])
     wide = load("cornell_fog", width=32, height=16)
     assert setup(wide, np.concatenate([target, target], 1)).scene.width == 32
+
+
+def test_estimator_follows_the_starts_optical_depth(scene, target):
+    """``estimator="auto"`` renders with equiangular NEE unless the start's optical depth
+    along the camera's central ray reaches ``dense_depth``; a named estimator is kept."""
+    from jaxvpt.fit.problem import camera_fog_length
+
+    dense = {"sigma_s": 0.5 * FIT_CONFIG.dense_depth / camera_fog_length(scene),
+             "sigma_t": 1.01 * FIT_CONFIG.dense_depth / camera_fog_length(scene)}
+    assert setup(scene, target, init=DENSE4, config=FIT_CONFIG).scene.estimator == "equiangular"
+    assert setup(scene, target, init=dense, config=FIT_CONFIG).scene.estimator == "freeflight"
+    named = FitConfig(spp=4, max_depth=6, estimator="seed")
+    assert setup(scene, target, init=dense, config=named).scene.estimator == "seed"
 
 
 @pytest.mark.parametrize("solver", ["lm", "bfgs"])
@@ -119,7 +130,7 @@ def test_interrupt_returns_the_estimate_so_far(scene, target):
         if info["iteration"] == 3:
             raise KeyboardInterrupt
 
-    r = jaxvpt.fit(scene, target, init=DENSE5, config=FIT_CONFIG, key=jax.random.key(1), callback=stop)
+    r = jaxvpt.fit(scene, target, init=DENSE4, config=FIT_CONFIG, key=jax.random.key(1), callback=stop)
     assert r.interrupted and not r.success and r.iterations == 3
     assert r.values == {p: seen[-1]["estimate"][p] for p in r.params}
 

@@ -239,7 +239,7 @@ def test_only_requested_effects_are_compiled():
     assert sum(eq.values()) > sum(ff.values()) + 50
     assert rr.get("scope:roulette", 0) > 0 and ff.get("scope:roulette", 0) == 0
     assert nofog_eq == nofog
-    assert rr.get("while", 0) > ff.get("while", 0)  # roulette's compacting walk (jaxvpt.wavefront)
+    assert rr.get("scope:compaction", 0) > 0 and ff.get("scope:compaction", 0) == 0  # jaxvpt.wavefront
     assert nofog_eq.get("exp", 0) == 0  # a fog-free scene has no medium code, whatever the estimator
     strat = _primitive_counts(load("cornell_fog", sampler="stratified", **kw))
     assert strat.get("scope:stratified", 0) > 0 and strat.get("cond", 0) == ff.get("cond", 0) + 1

@@ -10,7 +10,6 @@ same pass (:func:`jaxvpt.render.render_derivatives`), so ``jax.jvp`` and
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Optional
 
 import equinox as eqx
@@ -29,8 +28,8 @@ class Proposal(eqx.Module):
     the coefficients being differentiated and weights stay bounded for any
     ``sigma_t >= sigma_t / span``.  ``eps`` grows from ``eps[0]`` to ``eps[1]`` with
     the optical depth of the camera rays between ``tau[0]`` and ``tau[1]``: the
-    thin component pays where camera rays rarely reach the walls
-    (``experiments/results/fit_proposal.md``)."""
+    thin component keeps the weights of paths that reach the walls bounded in
+    dense fog."""
 
     span: float = eqx.field(static=True, default=8.0)
     eps: tuple = eqx.field(static=True, default=(0.1, 0.25))

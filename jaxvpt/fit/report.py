@@ -10,7 +10,7 @@ import equinox as eqx
 import numpy as np
 
 from . import noise, uncertainty
-from .params import PARAMS, FitError
+from .params import FitError
 from .result import FitResult
 from .setup import dof
 

@@ -50,8 +50,8 @@ class FitSetup(NamedTuple):
 def image_solver(**settings) -> StochasticGaussNewton:
     """:class:`StochasticGaussNewton` with the settings for images: the noise of a
     pixel's three channels measured as one block and smoothed over 2 pixels, and
-    burn-in's one-render Jacobians smoothed over 2 pixels
-    (``experiments/results/fit_jacobian_blur.md``)."""
+    burn-in's one-render Jacobians smoothed over 2 pixels (the window's averaged
+    Jacobian is not smoothed: that would bias the step's length)."""
     settings.setdefault("noise_block", 3)
     settings.setdefault("noise_smoothing", BoxBlur(2))
     settings.setdefault("jacobian_smoothing", BoxBlur(2, axes=(1, 2)))

@@ -28,41 +28,14 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import optimistix as optx
-from jaxtyping import Array, Bool, Float, Int
 
 from . import averaging, noise
 from .coordinates import Coordinates
+from .replicas import eval_point, replica_pairs
+from .state import GNState, restart_window
 from .gauss_newton import (
     bounded_step, cross_step_terms, denoised, flat, inverse_small, solve_small, window_step_terms,
 )
-
-
-class GNState(eqx.Module):
-    step: Int[Array, ""]
-    history: Float[Array, "n p"]  # the iterate after each step
-    start: Int[Array, ""]  # first averaged row (len(history) while burning in)
-    window: Int[Array, ""]  # first row of the averaging window
-    pairs: Int[Array, ""]  # render pairs per step
-    noise: noise.NoiseSums
-    jacobian: Float[Array, "p *f"]  # sum of replica-mean Jacobians in physical coordinates (window)
-    gram: Float[Array, "p p"]  # sum of Grams of their whitened half-differences
-    jacobians: Int[Array, ""]
-    latest_jacobian: Float[Array, "p *f"]  # the last step's (physical coordinates)
-    residual: Float[Array, "*f"]  # sum of replica-mean residuals at averaged iterates (window)
-    residuals: Int[Array, ""]
-    last_residual: Float[Array, "*f"]
-    step_var: Float[Array, " p"]  # sum of one pair's step variance (noise coordinates)
-    step_vars: Int[Array, ""]
-    burn_noise: Float[Array, " p"]  # sum of squared half-difference steps (burn-in test)
-    burn_noises: Int[Array, ""]
-    first_sign: Float[Array, " p"]
-    turned: Bool[Array, " p"]
-    probe_loss: Float[Array, " k"]
-    estimate: Float[Array, " p"]  # the window's mean (the current iterate before averaging)
-    mc_stderr: Float[Array, " p"]  # its Monte Carlo error in physical coordinates
-    loss: Float[Array, ""]
-    drifting: Bool[Array, ""]
-    converged: Bool[Array, ""]
 
 
 class _Step(eqx.Module):
@@ -151,7 +124,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         pairs of the residual (each of ``shape``) and their Jacobians, at the point
         step ``step`` evaluates (``(r, J)``, ``(2, *shape)`` and ``(2, p, *shape)``).
         A host loop may compile the halves as two programs (concurrently)."""
-        return _renders(fn, _eval_point(y, options, step), args, step, pairs, shape)
+        return replica_pairs(fn, eval_point(y, options, step), args, step, pairs, shape)
 
     def update(self, fn, y, args, options, state: GNState, renders):
         """The second half of :meth:`step`: everything after the renders."""
@@ -160,7 +133,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         n_probe = 0 if cands is None else cands.shape[0]
         i, n = state.step, self.history
         probing = i < n_probe
-        y_eval = _eval_point(y, options, i)
+        y_eval = eval_point(y, options, i)
         m = self._measure(renders, y_eval, options, state, coords)
         gn_i = i - n_probe  # Gauss-Newton steps before this one
         y_step = y_eval + jnp.where(probing, 0.0, m.step)
@@ -271,7 +244,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         up = up & (need > state.pairs)
         rows = i >= state.window
         y_next = jnp.where(up & rows, averaging.window_mean(state.history, state.window, i + 1), y_step)
-        state = _restart_window(state, up, i + 1)
+        state = restart_window(state, up, i + 1)
         zp = jnp.zeros_like(state.step_var)
         return eqx.tree_at(lambda s: (s.pairs, s.step_var, s.step_vars), state,
                            (jnp.where(up, need, state.pairs), jnp.where(up, zp, state.step_var),
@@ -284,7 +257,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         T = jax.jacfwd(coords.physical)(averaging.window_mean(state.history, lo, hi))
         se, drift, se_late = averaging.window(state.history, lo, hi, T, self.min_average, self.drift_z)
         drift = averaging_on & drift
-        state = _restart_window(state, drift, lo + (hi - lo) // 2)
+        state = restart_window(state, drift, lo + (hi - lo) // 2)
         lo = state.window
         current = state.history[jnp.minimum(i, self.history - 1)]
         est = jnp.where(averaging_on & (hi > lo), averaging.window_mean(state.history, lo, hi), current)
@@ -292,47 +265,3 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         x = coords.physical(est)
         ok = averaging_on & ~drift & (hi - lo >= self.min_average) & jnp.all(se <= self.tol * jnp.abs(x))
         return eqx.tree_at(lambda s: (s.estimate, s.mc_stderr, s.drifting, s.converged), state, (est, se, drift, ok))
-
-
-def _eval_point(y, options, step):
-    """Where step ``step`` renders: the presearch's candidate during the presearch, else ``y``."""
-    cands = options.get("presearch")
-    if cands is None:
-        return y
-    n = cands.shape[0]
-    return jnp.where(step < n, cands[jnp.minimum(step, n - 1)], y)
-
-
-def _restart_window(state: GNState, when, row) -> GNState:
-    """Move the window to start at ``row`` where ``when``: the window's mean Jacobian
-    stays as one term (with its noise) and the residual sums restart."""
-    dt = state.gram.dtype
-    k = jnp.maximum(state.jacobians, 1).astype(dt)
-    one = jnp.minimum(state.jacobians, 1)
-    return eqx.tree_at(
-        lambda s: (s.window, s.jacobian, s.gram, s.jacobians, s.residual, s.residuals),
-        state,
-        (jnp.where(when, row, state.window), jnp.where(when, state.jacobian / k, state.jacobian),
-         jnp.where(when, state.gram / (k * k), state.gram), jnp.where(when, one, state.jacobians),
-         jnp.where(when, 0.0, state.residual), jnp.where(when, 0, state.residuals)),
-    )
-
-
-def _renders(fn, y, args, i, pairs, shape):
-    """The mean of ``pairs`` independent replica pairs of the residual (each of
-    ``shape``) and their Jacobians with respect to ``y`` (forward mode, one tangent
-    per coordinate), one render in the program whatever ``pairs`` is."""
-    key, data = args
-    key_i = jax.random.fold_in(key, i)
-    eye = jnp.eye(y.shape[0], dtype=y.dtype)
-
-    def body(j, acc):
-        a = (jax.random.fold_in(key_i, j), data)
-        f = lambda z: fn(z, a)[0]  # noqa: E731
-        r, J = jax.vmap(lambda t: jax.jvp(f, (y,), (t,)), out_axes=(None, 1))(eye)
-        return acc[0] + r, acc[1] + J
-
-    zero = jnp.zeros((2,) + shape, y.dtype), jnp.zeros((2, y.shape[0]) + shape, y.dtype)
-    r, J = jax.lax.fori_loop(0, pairs, body, zero)
-    k = pairs.astype(y.dtype)
-    return r / k, J / k

@@ -1,0 +1,76 @@
+"""The README's commands and Python run as written, at a tiny size.
+
+Shell blocks run in a fresh directory holding the scenes (``pip install`` and
+the test command itself are skipped); every ``jaxvpt render`` / ``jaxvpt fit``
+gets a tiny size appended (argparse keeps the last value).  Python blocks run
+one after another in one namespace, with image sizes and step counts shrunk.
+The fits use the fit tests' size and settings, so they load the session's
+compiled step.
+"""
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from helpers import FIT_CONFIG, FIT_SIZE
+
+ROOT = Path(__file__).resolve().parents[1]
+N = str(FIT_SIZE)
+TINY = {"render": ["--width", N, "--height", N, "--spp", "4", "-q"],
+        "fit": ["--max-steps", "2", "--no-progress", "--spp", str(FIT_CONFIG.spp), "--max-depth", str(FIT_CONFIG.max_depth)]}
+SHRINK = [(r"width=\d+", f"width={N}"), (r"height=\d+", f"height={N}"), (r"max_steps=\d+", "max_steps=2"),
+          (r"jaxvpt\.fit\(scene, target, ", "jaxvpt.fit(scene, target, max_steps=2, config=FIT_CONFIG, "),
+          (r"jaxvpt\.fit_setup\(scene, target, ", "jaxvpt.fit_setup(scene, target, config=FIT_CONFIG, ")]
+
+
+def blocks(text: str, lang: str) -> list[str]:
+    return re.findall(rf"^```{lang}\n(.*?)^```", text, flags=re.S | re.M)
+
+
+README = (ROOT / "README.md").read_text()
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("readme")
+    (d / "scenes").symlink_to(ROOT / "scenes")
+    return d
+
+
+def shell_commands():
+    for block in blocks(README, "sh"):
+        for line in block.strip().splitlines():
+            for cmd in line.split("&&"):
+                words = shlex.split(cmd)
+                if words and words[0] == "jaxvpt":
+                    yield words
+
+
+def test_readme_has_the_two_commands_and_examples():
+    sh = blocks(README, "sh")
+    assert sh[0].startswith("pip install -e . && jaxvpt render")
+    assert sh[1].strip() == "pip install -e '.[test]' && pytest -q"
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert "python3 -m pip install -q -e '.[test]' && python3 -m pytest -q" in ci
+    assert len(blocks(README, "python")) >= 3 and len(list(shell_commands())) >= 3
+
+
+def test_readme_shell_and_python_run(workdir, monkeypatch):
+    for words in shell_commands():
+        run = subprocess.run([sys.executable, "-m", "jaxvpt.cli", *words[1:], *TINY.get(words[1], [])],
+                             cwd=workdir, capture_output=True, text=True, env=os.environ | {"COLUMNS": "100"})
+        assert run.returncode == 0, f"{shlex.join(words)}:\n{run.stderr}"
+    monkeypatch.chdir(workdir)
+    namespace = {"FIT_CONFIG": FIT_CONFIG}
+    for block in blocks(README, "python"):
+        for pattern, repl in SHRINK:
+            block = re.sub(pattern, repl, block)
+        exec(compile(block, "README.md", "exec"), namespace)
+    assert namespace["image"].shape == (FIT_SIZE, FIT_SIZE, 3) and namespace["J"].shape == (FIT_SIZE, FIT_SIZE, 3, 2)
+    assert set(namespace["result"].values) == {"sigma_s", "sigma_t"}
+    assert float(namespace["sigma_t"]) > 0

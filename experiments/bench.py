@@ -12,6 +12,7 @@ markdown table and writes it with a plot to ``experiments/results/``.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
 import platform
@@ -179,7 +180,11 @@ def end_to_end_rows(a):
 
 
 def end_to_end_lines(rows):
-    lines = ["End to end, each in a fresh process (wall from process start to output written; compilation cache "
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
+    lines = ["# What a user waits for: `jaxvpt render` and `jaxvpt fit` from process start", "",
+             f"Command: `python experiments/bench.py --e2e-only`; commit {commit.strip() or 'unknown'}; "
+             f"{platform.machine()}, {os.cpu_count()} cores, jax {importlib.metadata.version('jax')}.", "",
+             "End to end, each in a fresh process (wall from process start to output written; compilation cache "
              "empty for 'cold', filled by the run before for 'warm'):", "",
              "| command | cache | wall s | peak RSS MB | output |", "|---|---|---|---|---|"]
     for r in rows:
@@ -197,6 +202,14 @@ def end_to_end_lines(rows):
                          f"{t['trace'] + t['lower']:.2f} | {t['compile']:.2f} | {t['cache_load']:.2f} | {t['solve']:.1f} | "
                          f"{r['iterations']} | {r['err_s']:+.2%} / {r['err_t']:+.2%} | "
                          f"{r['total_s']:.2%} / {r['total_t']:.2%} |")
+    fits = {(r["cache"], r["tol"]): r for r in rows if r["what"] == "fit"}
+    cold, warm = fits.get(("cold", 0.005)), fits.get(("warm", 0.005))
+    if cold and warm:
+        t = cold["timings"]
+        lines += ["", f"Conclusion: from an empty cache the default fit spends {t['trace'] + t['lower']:.1f} s tracing and "
+                  f"{t['compile']:.1f} s compiling; the filled cache removes both (the step loads in "
+                  f"{warm['timings']['cache_load']:.1f} s), and what is left is the solve, "
+                  f"{warm['timings']['solve']:.1f} s for {warm['iterations']} iterations."]
     return lines
 
 

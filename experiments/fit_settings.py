@@ -19,8 +19,10 @@ Writes ``--out/fit_settings.{json,md,png}``.
 from __future__ import annotations
 
 import argparse
+import importlib.metadata
 import json
 import os
+import platform
 import statistics
 import subprocess
 import sys
@@ -91,18 +93,20 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--max-steps", type=int, default=256)
     ap.add_argument("--out", type=Path, default=HERE / "results")
+    ap.add_argument("--merge", action="store_true", help="keep the other settings' rows of the existing results")
     ap.add_argument("--one", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     keys = list(range(1, a.keys + 1))
     if a.one:
         print(json.dumps(run_one(a.one, keys, a.size, a.max_steps)))
         return
-    results = {}
+    old = a.out / "fit_settings.json"
+    results = json.loads(old.read_text()) if a.merge and old.exists() else {}
     for name in a.configs.split(","):
         env = {**os.environ, "JAXVPT_CACHE_DIR": "off"}
         out = subprocess.run([sys.executable, __file__, "--one", name, "--keys", str(a.keys), "--size", str(a.size),
                               "--max-steps", str(a.max_steps)], capture_output=True, text=True, env=env, check=True)
-        results[name] = json.loads(out.stdout.strip().splitlines()[-1])
+        results[name] = [dict(r, commit=commit()) for r in json.loads(out.stdout.strip().splitlines()[-1])]
         print(summary_line(name, results[name]), flush=True)
     write(results, a)
 
@@ -137,11 +141,39 @@ def fmt(x, f):
     return "-" if x is None else format(x, f)
 
 
+def commit() -> str:
+    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    return out.stdout.strip() or "unknown"
+
+
+def conclusion(results) -> list[str]:
+    """The fastest setting to each tolerance, compilation included (cold) and excluded (warm)."""
+    lines = []
+    for t in TOLS:
+        def total(name, cold):
+            s = summary(results[name])
+            if s[f"time_{t}"] is None or s[f"met_{t}"] < len(results[name]):
+                return float("inf")
+            return s[f"time_{t}"] + (s["trace"] + s["compile"] if cold else 0.0)
+
+        cold, warm = (min(results, key=lambda n: total(n, c)) for c in (True, False))
+        lines.append(f"- to {t:.1%}: soonest from a cold start `{cold}` ({total(cold, True):.1f} s of tracing, "
+                     f"compiling and solving); with the step compiled already `{warm}` ({total(warm, False):.1f} s)")
+    return lines
+
+
 def write(results, a):
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "fit_settings.json").write_text(json.dumps(results, indent=2) + "\n")
-    lines = [f"Default fit of cornell_fog at {a.size}x{a.size} from a start 3x off, {a.keys} keys per setting, each "
-             "setting in a fresh process with the compilation cache off.", "",
+    commits = sorted({r.get("commit", "unknown") for rows in results.values() for r in rows})
+    lines = ["# Which render settings finish the default fit soonest?", "",
+             f"Default fit of cornell_fog at {a.size}x{a.size} from a start 3x off (sigma_s 1.5e-3, sigma_t 3e-3; "
+             f"truth 0.8e-3, 1e-3), {a.keys} keys per setting, each setting in a fresh process with the compilation "
+             "cache off. Times are medians over keys, from the fit's first iteration (solve only); tracing and "
+             "compilation are listed apart.", "",
+             f"Command: `python experiments/fit_settings.py` (rows merged with `--merge --configs ...`); "
+             f"commit(s) {', '.join(commits)}; {platform.machine()}, {os.cpu_count()} cores, jax "
+             f"{importlib.metadata.version('jax')}.", "",
              "| setting | trace+lower s | compile s | s / iteration | " + " | ".join(
                  f"to {t:.1%} s (met) | RMS error there sigma_s / sigma_t" for t in TOLS) + " |",
              "|---|---|---|---|" + "---|---|" * len(TOLS)]
@@ -153,7 +185,8 @@ def write(results, a):
             cells += [f"{fmt(s[f'time_{t}'], '.1f')} ({s[f'met_{t}']}/{len(rows)})",
                       f"{fmt(rms['sigma_s'], '.2%')} / {fmt(rms['sigma_t'], '.2%')}"]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", "Settings: " + "; ".join(f"{n}: {CONFIGS[n]}" for n in results)]
+    lines += ["", "Settings: " + "; ".join(f"{n}: {CONFIGS[n]}" for n in results), "", "Conclusion:", ""]
+    lines += conclusion(results)
     (a.out / "fit_settings.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     import matplotlib

@@ -15,6 +15,7 @@ the files are the user's alone, in the cache's private directory.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import hashlib
 import os
 import re
@@ -24,6 +25,7 @@ from typing import Callable
 
 import equinox as eqx
 import jax
+import jax.monitoring
 import jax.numpy as jnp
 
 from . import cache
@@ -146,11 +148,40 @@ def _store(path: Path, run) -> None:
     os.replace(tmp, path)
 
 
+_HITS: list = []
+
+
+def _count_hits(event: str, **_) -> None:
+    if event == "/jax/compilation_cache/cache_hits":
+        _HITS.append(1)
+
+
+jax.monitoring.register_event_listener(_count_hits)
+
+
+@contextlib.contextmanager
+def _fresh_compiles():
+    """Compile without JAX's persistent cache: an executable JAX loaded from its
+    cache serializes into a file that fails when run ("Function ... not found"
+    on the CPU), so these programs are neither written to it nor stored from a
+    hit (yields a callable that says whether one happened)."""
+    key = "jax_persistent_cache_min_compile_time_secs"
+    old = getattr(jax.config, key)
+    jax.config.update(key, float("inf"))  # (read when JAX decides to write an entry)
+    n = len(_HITS)
+    try:
+        yield lambda: len(_HITS) > n
+    finally:
+        jax.config.update(key, old)
+
+
 def _load_or_compile(path: Path, fn, rebuild, leaves, n_out: int):
     run = _load(path, leaves, n_out) if path.exists() else None
     if run is None:
-        run = _lower(fn, rebuild, leaves).compile()
-        _store(path, run)
+        with _fresh_compiles() as hit:
+            run = _lower(fn, rebuild, leaves).compile()
+        if not hit():
+            _store(path, run)
     return run
 
 
@@ -182,10 +213,11 @@ def prepare(jobs) -> dict:
         todo.append((sig, path, _lower(fn, rebuild, leaves)))
         out["trace"] += time.perf_counter() - t0
     t0 = time.perf_counter()
-    with concurrent.futures.ThreadPoolExecutor(max_workers=max(len(todo), 1)) as pool:
+    with _fresh_compiles() as hit, concurrent.futures.ThreadPoolExecutor(max_workers=max(len(todo), 1)) as pool:
         runs = list(pool.map(lambda job: job[2].compile(), todo))
     for (sig, path, _), run in zip(todo, runs):
-        _store(path, run)
+        if not hit():
+            _store(path, run)
         _LOADED[sig] = run
     out["compile"] = time.perf_counter() - t0 if todo else 0.0
     return out

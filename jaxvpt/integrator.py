@@ -39,10 +39,10 @@ from . import bsdf, derivatives, geometry, light as light_mod, medium as medium_
 from .derivatives import Gathered
 from .inscatter import equiangular_next_event, freeflight_nee_weight
 from .mis import emitter_hit_weight, light_sample_weight
-from .rng import can_stratify, stratified_uniforms, uniforms
+from .rng import can_stratify
 from .sampling import INV_4PI
 from .stage import stage
-from .thinning import scatter_back, thin, thinning_depths
+from .thinning import thinning_depths
 from .vec import V3, dot, where
 
 N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
@@ -250,68 +250,17 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
 
     ``seeds``: uint32 ``(steps, n_dims(scene))``, one row per bounce (from
     the key); ``index``: uint32 per path, the counter the uniforms are hashed
-    from.  With Russian roulette on, the paths it ends are compacted away
-    (:mod:`jaxvpt.wavefront`; with thinning as well, a bounce is skipped once
-    every path of the batch has ended).
-    With ``scene.thin_depth`` set, the bounces after each thinning depth run on
-    a quarter of the lanes (:mod:`jaxvpt.thinning`): deep bounces, which carry
+    from.  With Russian roulette or path thinning (:mod:`jaxvpt.thinning`: after
+    each thinning depth a random quarter of the paths goes on) the ended paths
+    are compacted away (:mod:`jaxvpt.wavefront`), so deep bounces, which carry
     little of the image, cost a quarter, a sixteenth, ... of the first ones.
     """
     if derivatives and (record or scene.medium is None):
         raise ValueError("trace: derivatives need a scene with a medium and record=False")
-    if scene.rr_depth > 0 and scene.thin_depth == 0 and not record:
+    if (scene.rr_depth > 0 or thinning_depths(scene, jnp.shape(index)[0])) and not record:
         from .wavefront import trace_compacted  # (imports this module)
 
         return trace_compacted(scene, origin, direction, seeds, index, derivatives)
+    from .wavefront import trace_scan
+
     return trace_scan(scene, origin, direction, seeds, index, record, derivatives)
-
-
-def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = False, derivatives: bool = False):
-    """:func:`trace` as one fixed-length scan over every lane (ended paths included)."""
-    scatter = scene.max_depth > 0
-    steps = max(scene.max_depth, 1)
-    dtype = jnp.result_type(direction.x)
-
-    def walk(state, lanes, k0, k1):
-        def advance(state, k, seed_row):
-            if stratified(scene) and k0 == 0:  # the first bounce's numbers: a Latin hypercube per pixel
-                pixels = scene.width * scene.height
-                with jax.named_scope("stratified"):
-                    u = jax.lax.cond(k == 0, lambda: stratified_uniforms(seed_row, lanes, pixels, scene.spp),
-                                     lambda: uniforms(seed_row, lanes))
-            else:
-                u = uniforms(seed_row, lanes)
-            return bounce(scene, state, u.astype(dtype), k, scatter)
-
-        def step(state, xs):
-            k, seed_row = xs
-            if scene.rr_depth > 0:
-                state = jax.lax.cond(jnp.any(state.alive), advance, lambda s, *_: s, state, k, seed_row)
-            else:
-                state = advance(state, k, seed_row)
-            return state, (state.gathered.radiance if record else None)
-
-        if scene.checkpoint:  # reverse mode stores only the carry between bounces
-            step = jax.checkpoint(step)
-        return jax.lax.scan(step, state, (jnp.arange(k0, k1), seeds[k0:k1]))
-
-    state = initial_state(origin, direction, derivatives)
-    cuts = () if record else thinning_depths(scene, jnp.shape(index)[0])
-
-    def deeper(state, lanes, level):
-        """What ``state``'s paths gather from bounce ``cuts[level - 1]`` (0 for level 0) on."""
-        k0 = cuts[level - 1] if level else 0
-        k1 = cuts[level] if level < len(cuts) else steps
-        state, per_bounce = walk(state, lanes, k0, k1)
-        if record:
-            return per_bounce
-        if level == len(cuts):
-            return state.gathered
-        with jax.named_scope("thinning"):
-            sub, sub_lanes, pick = thin(state, lanes, seeds[k1, 0])
-        rest = deeper(sub, sub_lanes, level + 1)
-        with jax.named_scope("thinning"):
-            return scatter_back(state.gathered, rest, pick)
-
-    out = deeper(state, index, 0)
-    return out if record or derivatives else out.radiance

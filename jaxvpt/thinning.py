@@ -53,6 +53,23 @@ def thin(state, index, seed, f: int = THIN_FACTOR):
     return sub, take(index), pick
 
 
+def thin_in_place(state, level, seed, f: int = THIN_FACTOR):
+    """:func:`thin` without moving lanes, at thinning depth number ``level``
+    (1, 2, ...; traced): of each group of ``f**level`` consecutive lanes, whose
+    ``f`` sub-groups hold one path each that went on at the previous depth, the
+    one in the sub-group chosen by the same hash goes on with throughput ``f``;
+    the others end, keeping what they gathered.  The paths chosen are those
+    :func:`thin` chooses from the same seed."""
+    n = jnp.shape(state.alive)[0]
+    lane = jnp.arange(n, dtype=jnp.int32)
+    sub = jnp.int32(f) ** (level - 1)
+    group = (lane // (sub * f)).astype(jnp.uint32)
+    pick = jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), group) * f).astype(jnp.int32), f - 1)
+    chosen = (lane // sub) % f == pick
+    w = jnp.where(chosen, jnp.asarray(f, state.throughput.x.dtype), 0.0)
+    return state._replace(alive=state.alive & chosen, throughput=state.throughput * w)
+
+
 def scatter_back(gathered, sub, pick, f: int = THIN_FACTOR):
     """``gathered`` plus ``sub`` (both pytrees of per-lane arrays) at the lanes ``thin`` chose."""
     n = jnp.shape(jax.tree.leaves(gathered)[0])[0]

@@ -1,4 +1,5 @@
-"""The path walk with dead lanes compacted away (Russian roulette that saves time).
+"""The path walks: a fixed-length scan over every lane, and the walk with ended
+paths compacted away (Russian roulette and thinning that save time).
 
 In a fixed-length scan a path that Russian roulette ends still costs a lane
 for every later bounce.  Here, after every bounce the live paths are moved
@@ -21,6 +22,8 @@ import jax.numpy as jnp
 
 from .integrator import bounce, initial_state, stratified
 from .rng import stratified_uniforms, uniforms
+from .thinning import scatter_back, thin, thin_in_place, thinning_depths
+from .vec import V3
 
 
 BLOCK = 1024  # lanes per block (python experiments/bench.py --blocks: the fastest at 64x64)
@@ -46,9 +49,11 @@ def _live_first(alive):
 
 
 def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = False, block: int = BLOCK):
-    """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette: every bounce
-    traces only the blocks of live paths (their lanes gathered, bounced and put
-    back), so ended paths cost nothing."""
+    """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette or path
+    thinning: every bounce traces only the blocks of live paths (their lanes
+    gathered, bounced and put back), so ended paths cost nothing.  Thinning ends
+    paths in place (:func:`jaxvpt.thinning.thin_in_place`), so every depth runs
+    the same compiled bounce."""
     n = jnp.shape(index)[0]
     b = block_size(n, block)
     steps = max(scene.max_depth, 1)
@@ -57,6 +62,7 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     state = initial_state(origin, direction, derivatives)
 
     blocks = jnp.arange(n // b)
+    cuts = jnp.asarray(thinning_depths(scene, n) or (-1,), jnp.int32)  # bounces before which paths are thinned
 
     def one_bounce(carry, k):
         state, order, live = carry
@@ -77,6 +83,11 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
             return jax.lax.cond(j * b < live, run, lambda s: s, state), None
 
         state, _ = jax.lax.scan(one_block, state, blocks)  # blocks past the live ones are skipped
+        if scene.thin_depth > 0:
+            level = jnp.sum(cuts <= k + 1)  # the thinning depths passed after this bounce
+            row = seeds[jnp.minimum(k + 1, steps - 1), 0]
+            with jax.named_scope("thinning"):
+                state = jax.lax.cond(jnp.any(cuts == k + 1), lambda s: thin_in_place(s, level, row), lambda s: s, state)
         return (state,) + _live_first(state.alive), None
 
     if scene.checkpoint:  # reverse mode stores only the carry between bounces
@@ -84,3 +95,56 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     carry = (state,) + _live_first(state.alive)
     (state, _, _), _ = jax.lax.scan(one_bounce, carry, jnp.arange(steps))
     return state.gathered if derivatives else state.gathered.radiance
+
+
+def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = False, derivatives: bool = False):
+    """:func:`jaxvpt.integrator.trace` as fixed-length scans over every lane (ended paths included);
+    with thinning, one scan per depth over a quarter of the previous lanes (the
+    reference the compacted walk is tested against)."""
+    scatter = scene.max_depth > 0
+    steps = max(scene.max_depth, 1)
+    dtype = jnp.result_type(direction.x)
+
+    def walk(state, lanes, k0, k1):
+        def advance(state, k, seed_row):
+            if stratified(scene) and k0 == 0:  # the first bounce's numbers: a Latin hypercube per pixel
+                pixels = scene.width * scene.height
+                with jax.named_scope("stratified"):
+                    u = jax.lax.cond(k == 0, lambda: stratified_uniforms(seed_row, lanes, pixels, scene.spp),
+                                     lambda: uniforms(seed_row, lanes))
+            else:
+                u = uniforms(seed_row, lanes)
+            return bounce(scene, state, u.astype(dtype), k, scatter)
+
+        def step(state, xs):
+            k, seed_row = xs
+            if scene.rr_depth > 0:
+                state = jax.lax.cond(jnp.any(state.alive), advance, lambda s, *_: s, state, k, seed_row)
+            else:
+                state = advance(state, k, seed_row)
+            return state, (state.gathered.radiance if record else None)
+
+        if scene.checkpoint:  # reverse mode stores only the carry between bounces
+            step = jax.checkpoint(step)
+        return jax.lax.scan(step, state, (jnp.arange(k0, k1), seeds[k0:k1]))
+
+    state = initial_state(origin, direction, derivatives)
+    cuts = () if record else thinning_depths(scene, jnp.shape(index)[0])
+
+    def deeper(state, lanes, level):
+        """What ``state``'s paths gather from bounce ``cuts[level - 1]`` (0 for level 0) on."""
+        k0 = cuts[level - 1] if level else 0
+        k1 = cuts[level] if level < len(cuts) else steps
+        state, per_bounce = walk(state, lanes, k0, k1)
+        if record:
+            return per_bounce
+        if level == len(cuts):
+            return state.gathered
+        with jax.named_scope("thinning"):
+            sub, sub_lanes, pick = thin(state, lanes, seeds[k1, 0])
+        rest = deeper(sub, sub_lanes, level + 1)
+        with jax.named_scope("thinning"):
+            return scatter_back(state.gathered, rest, pick)
+
+    out = deeper(state, index, 0)
+    return out if record or derivatives else out.radiance

@@ -10,7 +10,7 @@ import pytest
 
 import jaxvpt
 from helpers import load
-from jaxvpt import integrator, wavefront
+from jaxvpt import wavefront
 from jaxvpt.render import chunk_paths, path_seeds
 
 CASES = {
@@ -87,15 +87,18 @@ def test_derivatives_with_a_frozen_mixture_proposal_and_groups():
         jaxvpt.render_derivatives(load("nofog", width=4, height=4), key=key)
 
 
-@pytest.mark.parametrize("block", [16, 64])
-def test_compacting_walk_takes_the_scans_paths(block):
-    """Russian roulette with ended paths compacted away gathers what the fixed-length
-    scan over every lane gathers, path by path (to float rounding), derivatives
-    included."""
-    scene = load("cornell_fog", width=8, height=8, spp=4, max_depth=12, rr_depth=2, sampler="stratified")
+@pytest.mark.parametrize("rr, thin, block", [(2, 0, 16), (2, 0, 64), (0, 3, 16), (2, 3, 64)],
+                         ids=["roulette-16", "roulette-64", "thinning-16", "both-64"])
+def test_compacting_walk_takes_the_scans_paths(rr, thin, block):
+    """With Russian roulette and/or thinning, the walk that compacts ended paths away
+    gathers what the fixed-length scan over every lane (with thinning: over a quarter
+    of the lanes after each depth) gathers, path by path (to float rounding),
+    derivatives included."""
+    scene = load("cornell_fog", width=8, height=8, spp=4, max_depth=12, rr_depth=rr, thin_depth=thin,
+                 sampler="stratified")
     seeds = path_seeds(scene, jax.random.key(5))
     p, _, _, o, d = chunk_paths(scene, seeds, jnp.uint32(0))
-    a = jax.jit(lambda o, d: integrator.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
+    a = jax.jit(lambda o, d: wavefront.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
     b = jax.jit(lambda o, d: wavefront.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True, block=block))(o, d)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):  # (two programs: rounding differs)
         np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(x)).max())

@@ -42,7 +42,6 @@ from .mis import emitter_hit_weight, light_sample_weight
 from .rng import can_stratify
 from .sampling import INV_4PI
 from .stage import stage
-from .thinning import thinning_depths
 from .vec import V3, dot, where
 
 N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
@@ -250,14 +249,15 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
 
     ``seeds``: uint32 ``(steps, n_dims(scene))``, one row per bounce (from
     the key); ``index``: uint32 per path, the counter the uniforms are hashed
-    from.  With Russian roulette or path thinning (:mod:`jaxvpt.thinning`: after
-    each thinning depth a random quarter of the paths goes on) the ended paths
-    are compacted away (:mod:`jaxvpt.wavefront`), so deep bounces, which carry
-    little of the image, cost a quarter, a sixteenth, ... of the first ones.
+    from.  With Russian roulette the ended paths are compacted away
+    (:mod:`jaxvpt.wavefront`).  With path thinning (:mod:`jaxvpt.thinning`: after
+    each thinning depth a random quarter of the paths goes on) deep bounces,
+    which carry little of the image, cost a quarter, a sixteenth, ... of the
+    first ones.
     """
     if derivatives and (record or scene.medium is None):
         raise ValueError("trace: derivatives need a scene with a medium and record=False")
-    if (scene.rr_depth > 0 or thinning_depths(scene, jnp.shape(index)[0])) and not record:
+    if scene.rr_depth > 0 and not record:
         from .wavefront import trace_compacted  # (imports this module)
 
         return trace_compacted(scene, origin, direction, seeds, index, derivatives)

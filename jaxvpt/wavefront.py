@@ -49,12 +49,15 @@ def _live_first(alive):
 
 
 def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = False, block: int = BLOCK):
-    """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette or path
-    thinning: every bounce traces only the blocks of live paths (their lanes
-    gathered, bounced and put back), so ended paths cost nothing.  Thinning ends
+    """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette: every
+    bounce traces only the blocks of live paths (their lanes gathered, bounced
+    and put back), so ended paths cost nothing.  With thinning as well, it ends
     paths in place (:func:`jaxvpt.thinning.thin_in_place`), so every depth runs
-    the same compiled bounce."""
+    the same compiled bounce.  (Thinning alone runs faster in :func:`trace_scan`'s
+    narrowing scans: there each level is a full-width bounce, at the price of
+    one compiled body per level, experiments/results/fit_settings.md.)"""
     n = jnp.shape(index)[0]
+    cuts = thinning_depths(scene, n)
     b = block_size(n, block)
     steps = max(scene.max_depth, 1)
     scatter = scene.max_depth > 0
@@ -62,7 +65,7 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     state = initial_state(origin, direction, derivatives)
 
     blocks = jnp.arange(n // b)
-    cuts = jnp.asarray(thinning_depths(scene, n) or (-1,), jnp.int32)  # bounces before which paths are thinned
+    cuts = jnp.asarray(cuts or (-1,), jnp.int32)  # the bounces before which paths are thinned
 
     def one_bounce(carry, k):
         state, order, live = carry

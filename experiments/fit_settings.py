@@ -171,7 +171,7 @@ def write(results, a):
              f"truth 0.8e-3, 1e-3), {a.keys} keys per setting, each setting in a fresh process with the compilation "
              "cache off. Times are medians over keys, from the fit's first iteration (solve only); tracing and "
              "compilation are listed apart.", "",
-             f"Command: `python experiments/fit_settings.py` (rows merged with `--merge --configs ...`); "
+             f"Command: `python experiments/fit_settings.py` (`--merge --configs A,B` reruns some rows); "
              f"commit(s) {', '.join(commits)}; {platform.machine()}, {os.cpu_count()} cores, jax "
              f"{importlib.metadata.version('jax')}.", "",
              "| setting | trace+lower s | compile s | s / iteration | " + " | ".join(

@@ -24,6 +24,7 @@ from .camera import Camera
 from .geometry import AABB, Boxes, Quads
 from .light import QuadLights
 from .medium import ESTIMATORS, HomogeneousMedium
+from .validate import SceneError, area, fail, inside_box, integer, number, table, vec3
 
 SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth",
             "thin_depth", "sampler")
@@ -31,10 +32,6 @@ DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freefligh
                 checkpoint=False, mis="balance", rr_depth=0, thin_depth=0, sampler="independent")
 MIS_HEURISTICS = ("balance", "power", "nee")
 SAMPLERS = ("independent", "stratified")
-
-
-class SceneError(ValueError):
-    """A scene file or override is invalid; the message names file and field."""
 
 
 class Scene(eqx.Module):
@@ -85,172 +82,133 @@ class Scene(eqx.Module):
 # ----------------------------------------------------------------------------- validation
 
 
-def _fail(where: str, msg: str):
-    raise SceneError(f"{where}: {msg}")
-
-
-def _number(where, field, v, *, lo=None, hi=None, lo_open=False, hi_open=False):
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        _fail(where, f"{field} = {v!r} must be a number")
-    if not math.isfinite(v):
-        _fail(where, f"{field} = {v!r} must be finite")
-    if lo is not None and (v <= lo if lo_open else v < lo):
-        _fail(where, f"{field} = {v!r} must be {'>' if lo_open else '>='} {lo}")
-    if hi is not None and (v >= hi if hi_open else v > hi):
-        _fail(where, f"{field} = {v!r} must be {'<' if hi_open else '<='} {hi}")
-    return float(v)
-
-
-def _int(where, field, v, lo):
-    if isinstance(v, bool) or not isinstance(v, int):
-        _fail(where, f"{field} = {v!r} must be an integer")
-    if v < lo:
-        _fail(where, f"{field} = {v!r} must be >= {lo}")
-    return int(v)
-
-
-def _vec3(where, field, v, *, lo=None, hi=None):
-    if not isinstance(v, (list, tuple)) or len(v) != 3:
-        _fail(where, f"{field} = {v!r} must be a list of 3 numbers")
-    return np.array([_number(where, f"{field}[{i}]", x, lo=lo, hi=hi) for i, x in enumerate(v)])
-
-
-def _table(where, field, v, allowed, required):
-    if not isinstance(v, dict):
-        _fail(where, f"{field} must be a table")
-    unknown = sorted(set(v) - set(allowed))
-    if unknown:
-        _fail(where, f"unknown key {field}.{unknown[0]} (allowed: {', '.join(allowed)})")
-    for r in required:
-        if r not in v:
-            _fail(where, f"missing key {field}.{r}")
-    return v
-
-
 def _check_settings(where, s):
     out = {}
-    out["width"] = _int(where, "width", s["width"], 1)
-    out["height"] = _int(where, "height", s["height"], 1)
-    out["spp"] = _int(where, "spp", s["spp"], 1)
-    out["max_depth"] = _int(where, "max_depth", s["max_depth"], 0)
-    out["chunk"] = _int(where, "chunk", s["chunk"], 1)
+    out["width"] = integer(where, "width", s["width"], 1)
+    out["height"] = integer(where, "height", s["height"], 1)
+    out["spp"] = integer(where, "spp", s["spp"], 1)
+    out["max_depth"] = integer(where, "max_depth", s["max_depth"], 0)
+    out["chunk"] = integer(where, "chunk", s["chunk"], 1)
     if s["estimator"] not in ESTIMATORS:
-        _fail(where, f"estimator = {s['estimator']!r} must be one of {', '.join(ESTIMATORS)}")
+        fail(where, f"estimator = {s['estimator']!r} must be one of {', '.join(ESTIMATORS)}")
     out["estimator"] = s["estimator"]
     if not isinstance(s["checkpoint"], bool):
-        _fail(where, f"checkpoint = {s['checkpoint']!r} must be true or false")
+        fail(where, f"checkpoint = {s['checkpoint']!r} must be true or false")
     out["checkpoint"] = s["checkpoint"]
     if s["mis"] not in MIS_HEURISTICS:
-        _fail(where, f"mis = {s['mis']!r} must be one of {', '.join(MIS_HEURISTICS)}")
+        fail(where, f"mis = {s['mis']!r} must be one of {', '.join(MIS_HEURISTICS)}")
     out["mis"] = s["mis"]
-    out["rr_depth"] = _int(where, "rr_depth", s["rr_depth"], 0)
-    out["thin_depth"] = _int(where, "thin_depth", s["thin_depth"], 0)
+    out["rr_depth"] = integer(where, "rr_depth", s["rr_depth"], 0)
+    out["thin_depth"] = integer(where, "thin_depth", s["thin_depth"], 0)
     if s["sampler"] not in SAMPLERS:
-        _fail(where, f"sampler = {s['sampler']!r} must be one of {', '.join(SAMPLERS)}")
+        fail(where, f"sampler = {s['sampler']!r} must be one of {', '.join(SAMPLERS)}")
     out["sampler"] = s["sampler"]
     if out["width"] * out["height"] * out["spp"] >= 2**32:
-        _fail(where, "width * height * spp must be below 2**32 (path counter range)")
+        fail(where, "width * height * spp must be below 2**32 (path counter range)")
     return out
-
-
-def _area(e1, e2):
-    return float(np.linalg.norm(np.cross(e1, e2)))
-
-
-def _inside_box(p, center, size, yaw):
-    c, s = math.cos(yaw), math.sin(yaw)
-    q = p - center
-    local = np.array([q[0] * c + q[2] * s, q[1], -q[0] * s + q[2] * c])
-    return bool(np.all(np.abs(local) < 0.5 * size))
 
 
 TOP_KEYS = SETTINGS + ("name", "camera", "quad", "box", "light", "medium")
 
 
-def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
-    """Validate a scene description (the TOML's dict) and build the Scene."""
-    _table(where, "<top>", data, TOP_KEYS, ("camera", "light"))
-    settings = dict(DEFAULTS)
-    settings.update({k: data[k] for k in SETTINGS if k in data})
-    bad = sorted(set(overrides) - set(SETTINGS))
-    if bad:
-        _fail(where, f"unknown override {bad[0]} (allowed: {', '.join(SETTINGS)})")
-    settings.update({k: v for k, v in overrides.items() if v is not None})
-    settings = _check_settings(where, settings)
-
-    cam = _table(where, "camera", data["camera"], ("eye", "look_at", "up", "fov"), ("eye", "look_at", "fov"))
-    eye = _vec3(where, "camera.eye", cam["eye"])
-    look = _vec3(where, "camera.look_at", cam["look_at"])
-    up = _vec3(where, "camera.up", cam.get("up", [0, 1, 0]))
-    fov = _number(where, "camera.fov", cam["fov"], lo=0, hi=180, lo_open=True, hi_open=True)
+def _camera(where, cam):
+    cam = table(where, "camera", cam, ("eye", "look_at", "up", "fov"), ("eye", "look_at", "fov"))
+    eye = vec3(where, "camera.eye", cam["eye"])
+    look = vec3(where, "camera.look_at", cam["look_at"])
+    up = vec3(where, "camera.up", cam.get("up", [0, 1, 0]))
+    fov = number(where, "camera.fov", cam["fov"], lo=0, hi=180, lo_open=True, hi_open=True)
     fwd = look - eye
     if np.linalg.norm(fwd) == 0:
-        _fail(where, "camera.look_at equals camera.eye")
+        fail(where, "camera.look_at equals camera.eye")
     if np.linalg.norm(np.cross(fwd, up)) <= 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(up), 1e-300):
-        _fail(where, "camera.up is parallel to the viewing direction (or zero)")
+        fail(where, "camera.up is parallel to the viewing direction (or zero)")
+    return eye, look, up, fov
 
-    quads = data.get("quad", [])
+
+def _quads(where, quads):
     if not isinstance(quads, list):
-        _fail(where, "quad must be an array of tables ([[quad]])")
+        fail(where, "quad must be an array of tables ([[quad]])")
     qc, q1, q2, qa = [], [], [], []
     for i, q in enumerate(quads):
         f = f"quad[{i}]"
-        _table(where, f, q, ("name", "corner", "edge1", "edge2", "albedo"), ("corner", "edge1", "edge2", "albedo"))
-        e1, e2 = _vec3(where, f + ".edge1", q["edge1"]), _vec3(where, f + ".edge2", q["edge2"])
-        if _area(e1, e2) <= 0:
-            _fail(where, f"{f}: edge1 and edge2 span zero area")
-        qc.append(_vec3(where, f + ".corner", q["corner"]))
+        table(where, f, q, ("name", "corner", "edge1", "edge2", "albedo"), ("corner", "edge1", "edge2", "albedo"))
+        e1, e2 = vec3(where, f + ".edge1", q["edge1"]), vec3(where, f + ".edge2", q["edge2"])
+        if area(e1, e2) <= 0:
+            fail(where, f"{f}: edge1 and edge2 span zero area")
+        qc.append(vec3(where, f + ".corner", q["corner"]))
         q1.append(e1)
         q2.append(e2)
-        qa.append(_vec3(where, f + ".albedo", q["albedo"], lo=0, hi=1))
+        qa.append(vec3(where, f + ".albedo", q["albedo"], lo=0, hi=1))
+    return qc, q1, q2, qa
 
-    boxes = data.get("box", [])
+
+def _boxes(where, boxes, eye):
     if not isinstance(boxes, list):
-        _fail(where, "box must be an array of tables ([[box]])")
+        fail(where, "box must be an array of tables ([[box]])")
     bc, bs, by, ba = [], [], [], []
     for i, b in enumerate(boxes):
         f = f"box[{i}]"
-        _table(where, f, b, ("name", "center", "size", "yaw_deg", "albedo"), ("center", "size", "albedo"))
-        size = _vec3(where, f + ".size", b["size"])
+        table(where, f, b, ("name", "center", "size", "yaw_deg", "albedo"), ("center", "size", "albedo"))
+        size = vec3(where, f + ".size", b["size"])
         if np.any(size <= 0):
-            _fail(where, f"{f}.size = {b['size']!r} must be positive in every component")
-        bc.append(_vec3(where, f + ".center", b["center"]))
+            fail(where, f"{f}.size = {b['size']!r} must be positive in every component")
+        bc.append(vec3(where, f + ".center", b["center"]))
         bs.append(size)
-        by.append(math.radians(_number(where, f + ".yaw_deg", b.get("yaw_deg", 0.0))))
-        ba.append(_vec3(where, f + ".albedo", b["albedo"], lo=0, hi=1))
-        if _inside_box(eye, bc[-1], size, by[-1]):
-            _fail(where, f"camera.eye {eye.tolist()} is inside {f}")
+        by.append(math.radians(number(where, f + ".yaw_deg", b.get("yaw_deg", 0.0))))
+        ba.append(vec3(where, f + ".albedo", b["albedo"], lo=0, hi=1))
+        if inside_box(eye, bc[-1], size, by[-1]):
+            fail(where, f"camera.eye {eye.tolist()} is inside {f}")
+    return bc, bs, by, ba
 
-    lights = data["light"]
+
+def _lights(where, lights):
     if isinstance(lights, dict):
         lights, lname = [lights], (lambda i: "light")
     elif isinstance(lights, list) and lights:
         lname = lambda i: f"light[{i}]"  # noqa: E731
     else:
-        _fail(where, "light must be a table ([light]) or a non-empty array of tables ([[light]])")
+        fail(where, "light must be a table ([light]) or a non-empty array of tables ([[light]])")
     lc, l1, l2, lr = [], [], [], []
     for i, lt in enumerate(lights):
         f = lname(i)
-        _table(where, f, lt, ("name", "corner", "edge1", "edge2", "radiance"), ("corner", "edge1", "edge2", "radiance"))
-        le1, le2 = _vec3(where, f + ".edge1", lt["edge1"]), _vec3(where, f + ".edge2", lt["edge2"])
-        if _area(le1, le2) <= 0:
-            _fail(where, f"{f}: edge1 and edge2 span zero area (a light must have positive area)")
-        lc.append(_vec3(where, f + ".corner", lt["corner"]))
+        table(where, f, lt, ("name", "corner", "edge1", "edge2", "radiance"), ("corner", "edge1", "edge2", "radiance"))
+        le1, le2 = vec3(where, f + ".edge1", lt["edge1"]), vec3(where, f + ".edge2", lt["edge2"])
+        if area(le1, le2) <= 0:
+            fail(where, f"{f}: edge1 and edge2 span zero area (a light must have positive area)")
+        lc.append(vec3(where, f + ".corner", lt["corner"]))
         l1.append(le1)
         l2.append(le2)
-        lr.append(_vec3(where, f + ".radiance", lt["radiance"], lo=0))
+        lr.append(vec3(where, f + ".radiance", lt["radiance"], lo=0))
+    return lc, l1, l2, lr
 
-    medium = None
-    if "medium" in data:
-        m = _table(where, "medium", data["medium"], ("sigma_s", "sigma_t", "box_min", "box_max"), ("sigma_s", "sigma_t", "box_min", "box_max"))
-        st = _number(where, "medium.sigma_t", m["sigma_t"], lo=0)
-        ss = _number(where, "medium.sigma_s", m["sigma_s"], lo=0)
-        if ss > st:
-            _fail(where, f"medium.sigma_s = {ss:g} exceeds medium.sigma_t = {st:g}")
-        lo, hi = _vec3(where, "medium.box_min", m["box_min"]), _vec3(where, "medium.box_max", m["box_max"])
-        if np.any(lo >= hi):
-            _fail(where, f"medium.box_min {lo.tolist()} must be below medium.box_max {hi.tolist()} in every axis")
-        medium = HomogeneousMedium(jnp.float32(ss), jnp.float32(st), AABB(_f32(lo), _f32(hi)))
+
+def _medium(where, medium):
+    m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max"), ("sigma_s", "sigma_t", "box_min", "box_max"))
+    st = number(where, "medium.sigma_t", m["sigma_t"], lo=0)
+    ss = number(where, "medium.sigma_s", m["sigma_s"], lo=0)
+    if ss > st:
+        fail(where, f"medium.sigma_s = {ss:g} exceeds medium.sigma_t = {st:g}")
+    lo, hi = vec3(where, "medium.box_min", m["box_min"]), vec3(where, "medium.box_max", m["box_max"])
+    if np.any(lo >= hi):
+        fail(where, f"medium.box_min {lo.tolist()} must be below medium.box_max {hi.tolist()} in every axis")
+    return HomogeneousMedium(jnp.float32(ss), jnp.float32(st), AABB(_f32(lo), _f32(hi)))
+
+
+def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
+    """Validate a scene description (the TOML's dict) and build the Scene."""
+    table(where, "<top>", data, TOP_KEYS, ("camera", "light"))
+    settings = dict(DEFAULTS)
+    settings.update({k: data[k] for k in SETTINGS if k in data})
+    bad = sorted(set(overrides) - set(SETTINGS))
+    if bad:
+        fail(where, f"unknown override {bad[0]} (allowed: {', '.join(SETTINGS)})")
+    settings.update({k: v for k, v in overrides.items() if v is not None})
+    settings = _check_settings(where, settings)
+    eye, look, up, fov = _camera(where, data["camera"])
+    qc, q1, q2, qa = _quads(where, data.get("quad", []))
+    bc, bs, by, ba = _boxes(where, data.get("box", []), eye)
+    lc, l1, l2, lr = _lights(where, data["light"])
+    medium = _medium(where, data["medium"]) if "medium" in data else None
 
     def stack(rows, shape):
         return _f32(np.array(rows).reshape(shape))

@@ -7,7 +7,7 @@ import pytest
 
 from helpers import load
 from jaxvpt import geometry, io
-from jaxvpt.scene import _inside_box
+from jaxvpt.validate import inside_box
 from jaxvpt.vec import V3
 
 
@@ -23,7 +23,7 @@ def _rays(n, seed):
     o = rng.uniform([-50, -50, -300], [600, 600, 600], size=(2 * n, 3))
     inside = np.zeros(len(o), bool)
     for j in range(sc.boxes.count):
-        inside |= [_inside_box(p, np.asarray(sc.boxes.center[j]), np.asarray(sc.boxes.size[j]),
+        inside |= [inside_box(p, np.asarray(sc.boxes.center[j]), np.asarray(sc.boxes.size[j]),
                                float(sc.boxes.yaw[j])) for p in o]
     o = o[~inside][:n]
     d = rng.normal(size=(n, 3))

@@ -32,6 +32,11 @@ def thinning_depths(scene, n: int) -> tuple:
     return tuple(out)
 
 
+def choice(seed, groups, f: int = THIN_FACTOR):
+    """Which of its ``f`` members each group keeps (uniform, from ``seed`` and the group)."""
+    return jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), groups) * f).astype(jnp.int32), f - 1)
+
+
 def thin(state, index, seed, f: int = THIN_FACTOR):
     """One path of each group of ``f`` consecutive lanes, chosen uniformly at random
     (hash of ``seed`` and the group), goes on with throughput ``f``; what it has
@@ -45,8 +50,7 @@ def thin(state, index, seed, f: int = THIN_FACTOR):
     systematically).
     """
     n = jnp.shape(index)[0]
-    groups = jnp.arange(n // f, dtype=jnp.uint32)
-    pick = jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), groups) * f).astype(jnp.int32), f - 1)
+    pick = choice(seed, jnp.arange(n // f, dtype=jnp.uint32), f)
     take = lambda x: jnp.take_along_axis(x.reshape(n // f, f), pick[:, None], axis=1)[:, 0]  # noqa: E731
     sub = jax.tree.map(take, state)
     sub = sub._replace(throughput=sub.throughput * float(f), gathered=jax.tree.map(jnp.zeros_like, sub.gathered))
@@ -63,8 +67,7 @@ def thin_in_place(state, level, seed, f: int = THIN_FACTOR):
     n = jnp.shape(state.alive)[0]
     lane = jnp.arange(n, dtype=jnp.int32)
     sub = jnp.int32(f) ** (level - 1)
-    group = (lane // (sub * f)).astype(jnp.uint32)
-    pick = jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), group) * f).astype(jnp.int32), f - 1)
+    pick = choice(seed, (lane // (sub * f)).astype(jnp.uint32), f)
     chosen = (lane // sub) % f == pick
     w = jnp.where(chosen, jnp.asarray(f, state.throughput.x.dtype), 0.0)
     return state._replace(alive=state.alive & chosen, throughput=state.throughput * w)

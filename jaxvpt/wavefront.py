@@ -37,6 +37,17 @@ def block_size(n: int, target: int) -> int:
     return b
 
 
+def bounce_uniforms(scene, seed_row, counters, k, may_stratify: bool):
+    """Bounce ``k``'s uniforms for the paths ``counters``; with ``may_stratify`` (static)
+    the first bounce's numbers form a Latin hypercube per pixel."""
+    if not may_stratify:
+        return uniforms(seed_row, counters)
+    px = scene.width * scene.height
+    with jax.named_scope("stratified"):
+        return jax.lax.cond(k == 0, lambda: stratified_uniforms(seed_row, counters, px, scene.spp),
+                            lambda: uniforms(seed_row, counters))
+
+
 def _live_first(alive):
     """Lane indices, live lanes first in order (a stable partition from prefix sums,
     O(n); a sort is far slower on the CPU), and the number of live lanes."""
@@ -74,12 +85,7 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
             def run(state):
                 lanes = jax.lax.dynamic_slice_in_dim(order, j * b, b)  # distinct lanes (live ones first)
                 sub = jax.tree.map(lambda x: x[lanes], state)
-                if stratified(scene):  # the first bounce's numbers: a Latin hypercube per pixel
-                    px = scene.width * scene.height
-                    u = jax.lax.cond(k == 0, lambda: stratified_uniforms(seeds[k], index[lanes], px, scene.spp),
-                                     lambda: uniforms(seeds[k], index[lanes]))
-                else:
-                    u = uniforms(seeds[k], index[lanes])
+                u = bounce_uniforms(scene, seeds[k], index[lanes], k, stratified(scene))
                 new = bounce(scene, sub, u.astype(dtype), k, scatter)
                 return jax.tree.map(lambda x, y: x.at[lanes].set(y, unique_indices=True), state, new)
 
@@ -110,13 +116,7 @@ def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = Fa
 
     def walk(state, lanes, k0, k1):
         def advance(state, k, seed_row):
-            if stratified(scene) and k0 == 0:  # the first bounce's numbers: a Latin hypercube per pixel
-                pixels = scene.width * scene.height
-                with jax.named_scope("stratified"):
-                    u = jax.lax.cond(k == 0, lambda: stratified_uniforms(seed_row, lanes, pixels, scene.spp),
-                                     lambda: uniforms(seed_row, lanes))
-            else:
-                u = uniforms(seed_row, lanes)
+            u = bounce_uniforms(scene, seed_row, lanes, k, stratified(scene) and k0 == 0)
             return bounce(scene, state, u.astype(dtype), k, scatter)
 
         def step(state, xs):

@@ -101,9 +101,10 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
                f"{s.scene.max_depth}; once per size and settings, then cached)")
     state = _init(gn, RESIDUAL, s.y0, s.args, s.options, f_struct)
     y = s.y0
-    name, step, _, out_like = _program(gn, y, s.args, s.options, state)
+    job = _program(gn, y, s.args, s.options, state)
+    name, step, _, out_like = job
     with timer.paused():  # (prepare measures its compile and load in wall seconds)
-        programs = aot.prepare([_program(gn, y, s.args, s.options, state)])
+        programs = aot.prepare([job])
     hist = {k: [] for k in ("loss", "values", "estimates", "time", "pairs", "stderr")}
     interrupted, bar = False, None
     try:

@@ -6,22 +6,23 @@ The target is rendered at ``--target-spp`` with the fit's own max_depth (so
 depth truncation cannot bias anything); with ``--target-per-key`` every key
 gets its own independent target, so that the target's noise is part of the
 spread rather than a shift shared by every fit (the sound test; one shared
-target is the default for speed).  Then ``jaxvpt.fit`` (solver ``gn``)
-starts at the truth with ``--keys`` different keys and runs ``--max-steps``
-iterations.  Printed: each fit's relative error with its reported error
+target is the default for speed).  Then ``jaxvpt.fit`` (the default
+``StochasticGaussNewton`` with ``tol = 0``) starts at the truth with
+``--keys`` different keys and runs ``--max-steps`` iterations.  Printed: each fit's relative error with its reported error
 (``total_stderr``), Monte Carlo error and GN standard error, then the mean
 error over keys with its standard error (an unbiased fit gives a mean within
 about 2 of them of 0) and the spread of the errors next to the mean reported
 error (calibrated error bars: about equal; the RMS of error / reported error
 near 1).
-Writes ``--out/fit_bias.json`` (other scenes: ``fit_bias_SCENE.json``; other
-sizes than 16: ``..._SIZE.json``).
+Writes ``--out/fit_bias.{json,md}`` (other scenes: ``fit_bias_SCENE.*``; other
+sizes than 16: ``..._SIZE.*``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -83,9 +84,32 @@ def main(argv=None):
               f"{s['mean_mc']:.2%}); RMS of error / reported error {s['z_rms']:.2f}")
     a.out.mkdir(parents=True, exist_ok=True)
     name = "fit_bias" + ("" if a.scene == "cornell_fog" else f"_{a.scene}") + ("" if a.size == 16 else f"_{a.size}")
-    name += ".json"
-    (a.out / name).write_text(json.dumps(dict(config={k: str(v) for k, v in vars(a).items()},
-                                                         fits=rows, summary=summary), indent=2) + "\n")
+    (a.out / (name + ".json")).write_text(json.dumps(dict(config={k: str(v) for k, v in vars(a).items()},
+                                                          fits=rows, summary=summary), indent=2) + "\n")
+    (a.out / (name + ".md")).write_text(markdown(a, argv, summary, len(rows)))
+
+
+def markdown(a, argv, summary, keys: int) -> str:
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                            cwd=HERE.parent).stdout.strip()
+    args = " ".join(sys.argv[1:] if argv is None else argv)
+    lines = ["# Is the default fit unbiased, and are its error bars right?", "",
+             f"{a.scene} at {a.size}x{a.size}, max_depth {a.max_depth}; {keys} fits from the truth with different keys, "
+             f"{a.max_steps} iterations each, " + ("each against its own" if a.target_per_key else "all against one")
+             + f" {a.target_spp}-spp target rendered at the fit's depth.", "",
+             f"Command: `python experiments/fit_bias.py {args}`; commit {commit}.", "",
+             "| value | mean error | its standard error | spread of errors | mean reported error "
+             "(its Monte Carlo part) | RMS of error / reported error |", "|---|---|---|---|---|---|"]
+    for q, s in summary.items():
+        lines.append(f"| {q} | {s['mean_err']:+.2%} | {s['se_mean']:.2%} | {s['spread']:.2%} | "
+                     f"{s['mean_reported']:.2%} ({s['mean_mc']:.2%}) | {s['z_rms']:.2f} |")
+    z = {q: s["mean_err"] / s["se_mean"] for q, s in summary.items() if s["se_mean"] > 0}
+    lines += ["", "Conclusion: the mean error is " + ", ".join(f"{v:+.1f} of its standard errors for {q}"
+                                                          for q, v in z.items())
+              + " (an unbiased fit: within about 2); the RMS of error / reported error is "
+              + ", ".join(f"{s['z_rms']:.2f} for {q}" for q, s in summary.items())
+              + " (calibrated error bars: about 1).", ""]
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

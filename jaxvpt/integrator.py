@@ -249,18 +249,22 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
 
     ``seeds``: uint32 ``(steps, n_dims(scene))``, one row per bounce (from
     the key); ``index``: uint32 per path, the counter the uniforms are hashed
-    from.  With Russian roulette the ended paths are compacted away
-    (:mod:`jaxvpt.wavefront`).  With path thinning (:mod:`jaxvpt.thinning`: after
+    from.  With Russian roulette, and for ``derivatives=True``, the ended
+    paths (escaped, or ended by roulette) are compacted away
+    (:mod:`jaxvpt.wavefront`; the derivatives' walk is forward-mode only).  With path thinning (:mod:`jaxvpt.thinning`: after
     each thinning depth a random quarter of the paths goes on) deep bounces,
     which carry little of the image, cost a quarter, a sixteenth, ... of the
     first ones.
     """
     if derivatives and (record or scene.medium is None):
         raise ValueError("trace: derivatives need a scene with a medium and record=False")
-    if scene.rr_depth > 0 and not record:
+    thinning_only = scene.thin_depth > 0 and scene.rr_depth == 0
+    if not record and (scene.rr_depth > 0 or (derivatives and not thinning_only)):
         from .wavefront import trace_compacted  # (imports this module)
 
-        return trace_compacted(scene, origin, direction, seeds, index, derivatives)
+        # the one-pass derivatives are never differentiated again: their walk may use a
+        # loop over the live paths only (forward mode), experiments/results/fit_settings.md
+        return trace_compacted(scene, origin, direction, seeds, index, derivatives, reversible=not derivatives)
     from .wavefront import trace_scan
 
     return trace_scan(scene, origin, direction, seeds, index, record, derivatives)

@@ -7,7 +7,9 @@ to the front of the lane array (a stable partition) and the next bounce runs
 only over the blocks of ``block`` lanes that hold live paths (a scan over
 blocks whose body is skipped past the live ones), so the work follows the
 number of live paths while the program has a single bounce body, and both
-forward and reverse mode differentiate it.
+forward and reverse mode differentiate it.  With ``reversible=False`` (the
+one-pass derivatives, which nothing differentiates again) the loops run
+only as long as paths live (a ``while_loop``: faster, forward mode only).
 
 Every path keeps its counter, so its random numbers, and the image, are
 those of :func:`jaxvpt.integrator.trace` with the same key (to float
@@ -59,7 +61,8 @@ def _live_first(alive):
     return order, live
 
 
-def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = False, block: int = BLOCK):
+def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = False, block: int = BLOCK,
+                    reversible: bool = True):
     """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette: every
     bounce traces only the blocks of live paths (their lanes gathered, bounced
     and put back), so ended paths cost nothing.  With thinning as well, it ends
@@ -81,17 +84,18 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     def one_bounce(carry, k):
         state, order, live = carry
 
-        def one_block(state, j):
-            def run(state):
-                lanes = jax.lax.dynamic_slice_in_dim(order, j * b, b)  # distinct lanes (live ones first)
-                sub = jax.tree.map(lambda x: x[lanes], state)
-                u = bounce_uniforms(scene, seeds[k], index[lanes], k, stratified(scene))
-                new = bounce(scene, sub, u.astype(dtype), k, scatter)
-                return jax.tree.map(lambda x, y: x.at[lanes].set(y, unique_indices=True), state, new)
+        def run(j, state):
+            lanes = jax.lax.dynamic_slice_in_dim(order, j * b, b)  # distinct lanes (live ones first)
+            sub = jax.tree.map(lambda x: x[lanes], state)
+            u = bounce_uniforms(scene, seeds[k], index[lanes], k, stratified(scene))
+            new = bounce(scene, sub, u.astype(dtype), k, scatter)
+            return jax.tree.map(lambda x, y: x.at[lanes].set(y, unique_indices=True), state, new)
 
-            return jax.lax.cond(j * b < live, run, lambda s: s, state), None
-
-        state, _ = jax.lax.scan(one_block, state, blocks)  # blocks past the live ones are skipped
+        if reversible:  # blocks past the live ones are skipped
+            state, _ = jax.lax.scan(lambda s, j: (jax.lax.cond(j * b < live, run, lambda _, s: s, j, s), None),
+                                    state, blocks)
+        else:  # a loop over the live blocks only (forward mode only)
+            state = jax.lax.fori_loop(0, (live + b - 1) // b, run, state)
         if scene.thin_depth > 0:
             level = jnp.sum(cuts <= k + 1)  # the thinning depths passed after this bounce
             row = seeds[jnp.minimum(k + 1, steps - 1), 0]
@@ -102,7 +106,13 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     if scene.checkpoint:  # reverse mode stores only the carry between bounces
         one_bounce = jax.checkpoint(one_bounce)
     carry = (state,) + _live_first(state.alive)
-    (state, _, _), _ = jax.lax.scan(one_bounce, carry, jnp.arange(steps))
+    if reversible:
+        (state, _, _), _ = jax.lax.scan(one_bounce, carry, jnp.arange(steps))
+    else:  # until every path has ended
+        def body(c):
+            return (c[0] + 1,) + one_bounce(c[1:], c[0])[0]
+
+        _, state, _, _ = jax.lax.while_loop(lambda c: (c[0] < steps) & (c[3] > 0), body, (jnp.int32(0),) + carry)
     return state.gathered if derivatives else state.gathered.radiance
 
 

@@ -87,18 +87,21 @@ def test_derivatives_with_a_frozen_mixture_proposal_and_groups():
         jaxvpt.render_derivatives(load("nofog", width=4, height=4), key=key)
 
 
-@pytest.mark.parametrize("rr, thin, block", [(2, 0, 16), (2, 0, 64), (0, 3, 16), (2, 3, 64)],
-                         ids=["roulette-16", "roulette-64", "thinning-16", "both-64"])
-def test_compacting_walk_takes_the_scans_paths(rr, thin, block):
-    """With Russian roulette and/or thinning, the walk that compacts ended paths away
-    gathers what the fixed-length scan over every lane (with thinning: over a quarter
-    of the lanes after each depth) gathers, path by path (to float rounding),
-    derivatives included."""
+@pytest.mark.parametrize("rr, thin, block, reversible",
+                         [(2, 0, 16, True), (2, 0, 64, False), (0, 3, 16, True), (2, 3, 64, False), (0, 0, 64, False)],
+                         ids=["roulette-16", "roulette-64-loop", "thinning-16", "both-64-loop", "escapes-64-loop"])
+def test_compacting_walk_takes_the_scans_paths(rr, thin, block, reversible):
+    """With Russian roulette and/or thinning (or neither: paths that escape), the walk
+    that compacts ended paths away, as scans or as loops over the live paths, gathers
+    what the fixed-length scan over every lane (with thinning: over a quarter of the
+    lanes after each depth) gathers, path by path (to float rounding), derivatives
+    included."""
     scene = load("cornell_fog", width=8, height=8, spp=4, max_depth=12, rr_depth=rr, thin_depth=thin,
                  sampler="stratified")
     seeds = path_seeds(scene, jax.random.key(5))
     p, _, _, o, d = chunk_paths(scene, seeds, jnp.uint32(0))
     a = jax.jit(lambda o, d: wavefront.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
-    b = jax.jit(lambda o, d: wavefront.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True, block=block))(o, d)
+    b = jax.jit(lambda o, d: wavefront.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True, block=block,
+                                                            reversible=reversible))(o, d)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):  # (two programs: rounding differs)
         np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(x)).max())

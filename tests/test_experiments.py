@@ -87,6 +87,7 @@ def test_recovery_and_bias_studies_run_at_a_tiny_size(tmp_path):
     fb.main(["--keys", "2", "--max-steps", "6", "--target-spp", "64"] + small)
     bias = json.loads(next(tmp_path.glob("fit_bias*.json")).read_text())
     assert len(bias["fits"]) == 2 and set(bias["summary"]) == {"sigma_s", "sigma_t"}
+    assert "| sigma_t |" in next(tmp_path.glob("fit_bias*.md")).read_text()
 
 
 def test_fit_settings_report_from_rows(tmp_path):

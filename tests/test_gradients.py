@@ -253,6 +253,7 @@ def _both_modes(scene, reverse: bool = True):
 REVERSE = ("seed", "freeflight", "freeflight+equiangular")
 
 
+@pytest.mark.xdist_group("hard-gradients")  # one worker: the value cases share its compiled programs
 @pytest.mark.parametrize("case", list(HARD), ids=list(HARD))
 def test_gradients_finite_in_hard_cases(hard_base, case):
     kw = dict(HARD[case])

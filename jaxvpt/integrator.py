@@ -251,10 +251,10 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
     the key); ``index``: uint32 per path, the counter the uniforms are hashed
     from.  With Russian roulette, and for ``derivatives=True``, the ended
     paths (escaped, or ended by roulette) are compacted away
-    (:mod:`jaxvpt.wavefront`; the derivatives' walk is forward-mode only).  With path thinning (:mod:`jaxvpt.thinning`: after
-    each thinning depth a random quarter of the paths goes on) deep bounces,
-    which carry little of the image, cost a quarter, a sixteenth, ... of the
-    first ones.
+    (:mod:`jaxvpt.wavefront`; the derivatives' walk is forward-mode only).
+    With path thinning (:mod:`jaxvpt.thinning`: after each thinning depth a
+    random quarter of the paths goes on) deep bounces, which carry little of
+    the image, cost a quarter, a sixteenth, ... of the first ones.
     """
     if derivatives and (record or scene.medium is None):
         raise ValueError("trace: derivatives need a scene with a medium and record=False")
@@ -263,7 +263,7 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
         from .wavefront import trace_compacted  # (imports this module)
 
         # the one-pass derivatives are never differentiated again: their walk may use a
-        # loop over the live paths only (forward mode), experiments/results/fit_settings.md
+        # loop over the live paths only (forward mode), experiments/results/walks.md
         return trace_compacted(scene, origin, direction, seeds, index, derivatives, reversible=not derivatives)
     from .wavefront import trace_scan
 

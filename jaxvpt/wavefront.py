@@ -63,15 +63,16 @@ def _live_first(alive):
 
 def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = False, block: int = BLOCK,
                     reversible: bool = True):
-    """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette: every
-    bounce traces only the blocks of live paths (their lanes gathered, bounced
-    and put back), so ended paths cost nothing.  With thinning as well, it ends
+    """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette, and for the
+    one-pass derivatives: every bounce traces only the blocks of live paths (their
+    lanes gathered, bounced and put back), so ended paths cost nothing.
+    ``reversible=False`` runs the bounces and blocks as loops that stop with the
+    last live path (forward mode only).  With thinning as well, it ends
     paths in place (:func:`jaxvpt.thinning.thin_in_place`), so every depth runs
     the same compiled bounce.  (Thinning alone runs faster in :func:`trace_scan`'s
     narrowing scans: there each level is a full-width bounce, at the price of
     one compiled body per level, experiments/results/fit_settings.md.)"""
     n = jnp.shape(index)[0]
-    cuts = thinning_depths(scene, n)
     b = block_size(n, block)
     steps = max(scene.max_depth, 1)
     scatter = scene.max_depth > 0
@@ -79,7 +80,7 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     state = initial_state(origin, direction, derivatives)
 
     blocks = jnp.arange(n // b)
-    cuts = jnp.asarray(cuts or (-1,), jnp.int32)  # the bounces before which paths are thinned
+    cuts = jnp.asarray(thinning_depths(scene, n) or (-1,), jnp.int32)  # the bounces before which paths are thinned
 
     def one_bounce(carry, k):
         state, order, live = carry

@@ -56,6 +56,9 @@ from jaxvpt.medium import ESTIMATORS  # noqa: E402
 from jaxvpt.progressive import render_progressive  # noqa: E402
 from jaxvpt.render import lower_render, render_depths  # noqa: E402
 
+sys.path.insert(0, str(HERE))
+from provenance import head_commit, stored_commit  # noqa: E402
+
 SCENES = ("cornell_fog", "thin", "dense", "white")
 BLOCK = 16  # spp per render for N >= 16
 SMALL = (1, 2, 4, 8)
@@ -197,7 +200,7 @@ def run(args):
                     ref_depth=args.ref_depth, bias_spp=args.bias_spp, estimators=args.estimators),
         machine=dict(platform=platform.platform(), processor=platform.processor(), jax=jax.__version__,
                      device=str(jax.devices()[0])),
-        scenes={}, compile_s={},
+        scenes={}, compile_s={}, commit=head_commit(),
     )
     compiled = {}
     try:
@@ -294,12 +297,39 @@ def bias_table(results, depths):
     return "\n".join(lines)
 
 
+def conclusion(results, budget: float = 1.0) -> str:
+    """Per scene, the estimator with the lowest error within ``budget`` seconds and its
+    equal-time MSE ratio to free flight."""
+    parts, winners = [], set()
+    for name, entry in results["scenes"].items():
+        best = {}
+        for e in results["config"]["estimators"]:
+            errs = [r["rel_rmse"] for r in entry["runs"]
+                    if r["estimator"] == e and 0 < r["rel_rmse"] and r["seconds"] <= budget]
+            if errs:
+                best[e] = min(errs)
+        if best:
+            e = min(best, key=best.get)
+            winners.add(e)
+            vs = f", {(best['freeflight'] / best[e]) ** 2:.1f}x free flight's efficiency" if "freeflight" in best else ""
+            parts.append(f"{name}: `{e}` ({best[e]:.3f}{vs})")
+    verdict = (f"`{winners.pop()}` wins every scene." if len(winners) == 1 else
+               "No estimator wins every scene: which one to use depends on the fog (tables below).")
+    return (f"Conclusion: the lowest relative RMSE within {budget} s of rendering, per scene: " + "; ".join(parts)
+            + ". " + verdict)
+
+
 def write_report(results, out: Path):
     cfg = results["config"]
     md = [
-        f"# Accuracy vs time ({cfg['size']}x{cfg['size']}, reference {cfg['ref_spp']} spp at max_depth "
-        f"{cfg['ref_depth']})", "",
-        f"Machine: {results['machine']['platform']}, {results['machine']['device']}, jax {results['machine']['jax']}.", "",
+        "# What does accuracy cost in time, per estimator, spp and max_depth?", "",
+        f"Error against render time at {cfg['size']}x{cfg['size']}; reference {cfg['ref_spp']} spp at max_depth "
+        f"{cfg['ref_depth']}.", "",
+        f"Command: `python experiments/accuracy_vs_time.py` (`--report-only` rewrites this file from the JSON); "
+        f"commit {stored_commit(results, out / 'accuracy_vs_time.json')}; {results['machine']['platform']}, "
+        f"{results['machine']['device']}, jax {results['machine']['jax']}.", "",
+        conclusion(results), "",
+        "![error vs time](accuracy_vs_time.png)", "",
         "## Equal time: best relative RMSE within the budget (MSE ratio freeflight / estimator)", "",
         "Over every spp and max_depth measured (the estimator's Pareto front); bias from depth truncation included.", "",
     ]

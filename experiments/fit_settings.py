@@ -9,7 +9,7 @@ sigma_t 3e-3; the truth is 0.8e-3, 1e-3) to ``tol`` 0.005, recording after every
 iteration the time since the fit began, the estimate and its relative Monte Carlo
 error.  For each tolerance (2%, 1%, 0.5%) the table gives the median over keys of
 the time to the first iteration that met it (averaging begun, at least 8
-iterates) and the error of the estimate there, next to the program's trace,
+iterates, the window not drifting: the fit's own stopping rule) and the error of the estimate there, next to the program's trace,
 lower and compile seconds and one iteration's cost.  The target is the cached
 4096-spp, depth-64 render of ``experiments/bench.py``.
 
@@ -46,6 +46,7 @@ CONFIGS = {
     "eq-spp8": dict(estimator="equiangular", spp=8),
     "eq-thin6": dict(estimator="equiangular", thin_depth=6),
     "eq-thin4": dict(estimator="equiangular", thin_depth=4),
+    "eq-strat": dict(estimator="equiangular", sampler="stratified"),
 }
 TOLS = (0.02, 0.01, 0.005)
 TRUTH = {"sigma_s": 0.8e-3, "sigma_t": 1e-3}
@@ -64,13 +65,15 @@ def run_one(name, keys, size, max_steps):
     scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size)
     target = fit_target(scene, size)
     config = FitConfig(**CONFIGS[name])
+    min_average = jaxvpt.StochasticGaussNewton().min_average
     rows = []
     for k in keys:
         trace = []
         t0 = time.perf_counter()
 
         def cb(info, trace=trace, t0=t0):
-            trace.append((time.perf_counter() - t0, info["estimate"], info["stderr"]))
+            stops = not info["drifting"] and info["averaged"] >= min_average  # the fit's own stopping rule
+            trace.append((time.perf_counter() - t0, info["estimate"], info["stderr"] if stops else None))
 
         r = jaxvpt.fit(scene, target, init=START, config=config, key=jax.random.key(k), max_steps=max_steps,
                        callback=cb)

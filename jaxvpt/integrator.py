@@ -55,8 +55,10 @@ def uses_equiangular(scene) -> bool:
 
 def stratified(scene) -> bool:
     """Static: whether the camera jitter and the first bounce use :func:`jaxvpt.rng.stratified_uniforms`
-    (``sampler = "stratified"`` and spp a power of two up to 2^16; otherwise independent numbers)."""
-    return scene.sampler == "stratified" and can_stratify(scene.spp)
+    (``sampler = "stratified"`` and spp, or each of ``scene.strata_groups`` sets of a pixel's
+    samples, a power of two up to 2^16; otherwise independent numbers)."""
+    per, rest = divmod(scene.spp, scene.strata_groups)
+    return scene.sampler == "stratified" and rest == 0 and can_stratify(per)
 
 
 def n_dims(scene) -> int:

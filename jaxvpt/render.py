@@ -9,6 +9,7 @@ the key, never on the chunking.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import NamedTuple, Optional
 
 import equinox as eqx
@@ -60,7 +61,7 @@ def chunk_paths(scene, seeds, start, pixels=None):
     else:
         pixel = pixels[jnp.minimum(p, n_paths(scene, pixels) - 1).astype(jnp.int32)].astype(jnp.int32)
     if stratified(scene):
-        u = stratified_uniforms(seeds[0, :2], p, hw, scene.spp).astype(scene.camera.eye.dtype)
+        u = stratified_uniforms(seeds[0, :2], p, hw, scene.spp, scene.strata_groups).astype(scene.camera.eye.dtype)
     else:
         u = uniforms(seeds[0, :2], p).astype(scene.camera.eye.dtype)
     o, d = generate_rays(scene.camera, pixel, u[0], u[1])
@@ -229,18 +230,16 @@ def render_derivatives(scene, *, key: jax.Array, groups: int = 1) -> Derivatives
     rounding), without tracing a derivative of the bounce.  ``groups > 1``
     splits each pixel's ``spp`` samples into ``groups`` disjoint sets and
     returns one estimate per set (leading axis ``groups``): independent
-    renders in one program, for estimators that pair them.  Needs a scene with
-    a medium, ``spp`` divisible by ``groups`` and, for ``groups > 1``, the
-    independent sampler (a stratified pixel's samples are not independent).
+    renders in one program, for estimators that pair them; with the
+    stratified sampler each set is stratified alone, so the sets stay
+    independent.  Needs a scene with a medium and ``spp`` divisible by
+    ``groups``.
     """
     if scene.medium is None:
         raise ValueError("render_derivatives: the scene has no medium, so there is nothing to differentiate")
     if groups < 1 or scene.spp % groups:
         raise ValueError(f"render_derivatives: spp = {scene.spp} must be a multiple of groups = {groups}")
-    if groups > 1 and scene.sampler != "independent":
-        raise ValueError("render_derivatives: groups > 1 needs sampler = 'independent' "
-                         "(a stratified pixel's samples are not independent)")
-    return _render_derivatives(scene, key, groups)
+    return _render_derivatives(dataclasses.replace(scene, strata_groups=groups), key, groups)
 
 
 @eqx.filter_jit

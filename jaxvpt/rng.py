@@ -62,7 +62,7 @@ def can_stratify(spp: int) -> bool:
 
 
 def stratified_uniforms(seed_row: UInt32[Array, " d"], index: UInt32[Array, "*b"], pixels: int,
-                        spp: int) -> Float[Array, "d *b"]:
+                        spp: int, groups: int = 1) -> Float[Array, "d *b"]:
     """Like :func:`uniforms`, but each pixel's ``spp`` paths (counter ``index``:
     pixel ``index % pixels``, sample ``index // pixels``) are a Latin hypercube
     in every dimension: dimension ``i`` puts sample ``s`` in stratum
@@ -71,18 +71,24 @@ def stratified_uniforms(seed_row: UInt32[Array, " d"], index: UInt32[Array, "*b"
 
     Every path alone is still uniform on the unit cube (its strata are uniform
     and independent across dimensions, its jitter uniform), so every estimator
-    stays unbiased; a pixel's samples cover each axis evenly.  ``spp`` must be
-    a power of two up to 2^16 (:func:`can_stratify`); 24-bit fixed point, so
-    no value reaches 1.
+    stays unbiased; a pixel's samples cover each axis evenly.  ``groups``
+    splits a pixel's samples into that many consecutive sets, each its own
+    Latin hypercube with its own bijections, so the sets are independent
+    estimates.  ``spp / groups`` must be a power of two up to 2^16
+    (:func:`can_stratify`); 24-bit fixed point, so no value reaches 1.
     """
-    m = spp.bit_length() - 1
-    assert spp == 1 << m and m <= MAX_STRATA_BITS, spp
+    per = spp // groups
+    m = per.bit_length() - 1
+    assert per * groups == spp and per == 1 << m and m <= MAX_STRATA_BITS, (spp, groups)
     s = index // jnp.uint32(pixels)
-    pixel = index % jnp.uint32(pixels)
+    cell = index % jnp.uint32(pixels)  # the pixel, and for groups > 1 its set of samples
+    if groups > 1:
+        cell = cell + jnp.uint32(pixels) * (s // jnp.uint32(per))
+        s = s % jnp.uint32(per)
     rows = []
     for i in range(seed_row.shape[0]):
-        h1 = hash_bits(seed_row[i] ^ jnp.uint32(STRATA_STREAM), pixel)
-        h2 = hash_bits(seed_row[i] ^ jnp.uint32(STRATA_STREAM2), pixel)
+        h1 = hash_bits(seed_row[i] ^ jnp.uint32(STRATA_STREAM), cell)
+        h2 = hash_bits(seed_row[i] ^ jnp.uint32(STRATA_STREAM2), cell)
         stratum = _permute(s, h1, h2, m)
         jitter = hash_bits(seed_row[i], index) >> (8 + m)
         bits = (stratum << (24 - m)) | jitter

@@ -54,6 +54,8 @@ class Scene(eqx.Module):
     thin_depth: int = eqx.field(static=True, default=0)
     # "stratified": the camera jitter and the first bounce's numbers are a Latin hypercube per pixel
     sampler: str = eqx.field(static=True, default="independent")
+    # independent sets a pixel's samples form (render_derivatives' groups), each stratified alone
+    strata_groups: int = eqx.field(static=True, default=1)
 
     @property
     def width(self) -> int:

@@ -46,7 +46,7 @@ def bounce_uniforms(scene, seed_row, counters, k, may_stratify: bool):
         return uniforms(seed_row, counters)
     px = scene.width * scene.height
     with jax.named_scope("stratified"):
-        return jax.lax.cond(k == 0, lambda: stratified_uniforms(seed_row, counters, px, scene.spp),
+        return jax.lax.cond(k == 0, lambda: stratified_uniforms(seed_row, counters, px, scene.spp, scene.strata_groups),
                             lambda: uniforms(seed_row, counters))
 
 

@@ -79,8 +79,6 @@ def test_derivatives_with_a_frozen_mixture_proposal_and_groups():
     d2 = jaxvpt.render_derivatives(scene, key=key, groups=2)
     assert d2.image.shape == (2, 8, 8, 3) and not np.allclose(d2.image[0], d2.image[1])
     np.testing.assert_allclose(np.asarray(d2.image).mean(0), np.asarray(d1.image), rtol=1e-5, atol=1e-7)
-    with pytest.raises(ValueError, match="independent"):
-        jaxvpt.render_derivatives(scene.replace(sampler="stratified"), key=key, groups=2)
     with pytest.raises(ValueError, match="multiple"):
         jaxvpt.render_derivatives(scene, key=key, groups=3)
     with pytest.raises(ValueError, match="no medium"):
@@ -105,3 +103,20 @@ def test_compacting_walk_takes_the_scans_paths(rr, thin, block, reversible):
                                                             reversible=reversible))(o, d)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):  # (two programs: rounding differs)
         np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(x)).max())
+
+
+def test_stratified_renders_of_one_pass_are_independent():
+    """With the stratified sampler, ``groups`` stratifies each render's samples alone, so
+    the renders stay independent: over keys, the two renders' pixel values are
+    uncorrelated (stratifying a pixel's 8 samples together would correlate its halves
+    negatively).  Under independence each pixel's correlation over K keys has mean 0 and
+    variance 1 / (K - 1) whatever the distribution, and the pixels are independent."""
+    scene = load("cornell_fog", width=32, height=32, spp=8, max_depth=3, estimator="freeflight", sampler="stratified")
+    keys = 24
+    a = np.stack([np.asarray(jaxvpt.render_derivatives(scene, key=jax.random.key(100 + i), groups=2).image).sum(-1)
+                  for i in range(keys)]).reshape(keys, 2, -1)  # (key, render, pixel)
+    x, y = a[:, 0] - a[:, 0].mean(0), a[:, 1] - a[:, 1].mean(0)
+    ok = (x.std(0) > 0) & (y.std(0) > 0)
+    r = (x * y).sum(0)[ok] / np.sqrt((x**2).sum(0) * (y**2).sum(0))[ok]
+    z = r.mean() * np.sqrt((keys - 1) * ok.sum())
+    assert ok.sum() > 500 and abs(z) < 4, f"the two renders correlate: mean r = {r.mean():+.3f}, z = {z:+.1f}"

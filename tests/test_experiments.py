@@ -26,6 +26,8 @@ def test_accuracy_vs_time_smoke(tmp_path):
     assert all(r["seconds"] > 0 and r["rel_rmse"] >= 0 for r in runs)
     for f in ("accuracy_vs_time.md", "accuracy_vs_time.png", "depth_bias.png"):
         assert (tmp_path / f).stat().st_size > 0
+    md = (tmp_path / "accuracy_vs_time.md").read_text()
+    assert "Command: `python experiments/accuracy_vs_time.py`" in md and "Conclusion:" in md
     assert list((tmp_path / "reference").glob("thin_4x4_*.exr"))
     assert res["scenes"]["thin"]["reference_wall_s"] is not None
     # a second run reuses the cached reference

@@ -42,28 +42,33 @@ def test_hash_uniform_is_uniform_and_independent():
     assert abs(np.corrcoef(u1[:-1], u1[1:])[0, 1]) < 5 / np.sqrt(N)
 
 
-@pytest.mark.parametrize("spp", [1, 2, 16, 64])
-def test_stratified_uniforms_are_latin_hypercubes(spp):
-    """Each pixel's spp paths hit each of spp strata exactly once in every dimension."""
-    pixels = 97
+@pytest.mark.parametrize("spp,groups", [(1, 1), (2, 1), (16, 1), (64, 1), (16, 2), (8, 4)])
+def test_stratified_uniforms_are_latin_hypercubes(spp, groups):
+    """Each pixel's spp paths hit each of spp strata exactly once in every dimension;
+    with ``groups``, each set of spp / groups consecutive samples does, with its own
+    strata order."""
+    pixels, per = 97, spp // groups
     idx = jnp.arange(pixels * spp, dtype=jnp.uint32)
-    u = np.asarray(rng.stratified_uniforms(rng.seeds(jax.random.key(3), (5,)), idx, pixels, spp))
+    u = np.asarray(rng.stratified_uniforms(rng.seeds(jax.random.key(3), (5,)), idx, pixels, spp, groups))
     assert u.min() >= 0 and u.max() < 1
-    strata = np.floor(u * spp).astype(int).reshape(5, spp, pixels)  # (dim, sample, pixel)
-    assert np.all(np.sort(strata, axis=1) == np.arange(spp)[None, :, None])
+    strata = np.floor(u * per).astype(int).reshape(5, groups, per, pixels)  # (dim, set, sample, pixel)
+    assert np.all(np.sort(strata, axis=2) == np.arange(per)[None, None, :, None])
+    if groups > 1:  # the sets' orders differ (are not one permutation repeated)
+        assert np.mean(strata[:, 0] != strata[:, 1]) > 0.5
 
 
 def test_stratified_uniforms_are_uniform_per_path():
     """A single path's numbers are uniform on the cube: for a fixed sample index the
     (dimension 0, dimension 1) pairs over many pixels fill a grid evenly, and each
-    number is uniform inside its stratum (unbiased estimators need exactly this)."""
+    number is uniform inside its stratum (unbiased estimators need exactly this),
+    also where a pixel's samples are stratified in sets."""
     spp, pixels = 16, 20000
-    for s in (0, 5):
+    for s, groups in ((0, 1), (5, 1), (13, 2)):
         idx = (s * pixels + jnp.arange(pixels)).astype(jnp.uint32)
-        u = np.asarray(rng.stratified_uniforms(rng.seeds(jax.random.key(4 + s), (2,)), idx, pixels, spp))
+        u = np.asarray(rng.stratified_uniforms(rng.seeds(jax.random.key(4 + s), (2,)), idx, pixels, spp, groups))
         h, _, _ = np.histogram2d(u[0], u[1], bins=16, range=[[0, 1], [0, 1]])
         _chi2(h, np.ones_like(h))
-        _chi2(np.histogram(np.mod(u[0] * spp, 1.0), bins=20, range=(0, 1))[0], np.ones(20))
+        _chi2(np.histogram(np.mod(u[0] * (spp // groups), 1.0), bins=20, range=(0, 1))[0], np.ones(20))
 
 
 def test_cosine_hemisphere_pdf_integrates_to_one():

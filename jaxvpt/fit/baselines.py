@@ -98,7 +98,8 @@ def _loop(s, opt, fn, args, name, max_steps, callback) -> dict:
             hist["values"].append(vals)
             hist["time"].append(time.perf_counter() - t0)
             if callback is not None:
-                callback(dict(iteration=i + 1, loss=float(loss), values=vals, estimate=vals, stderr=None, pairs=1))
+                callback(dict(iteration=i + 1, loss=float(loss), values=vals, estimate=vals, stderr=None, pairs=1,
+                              drifting=False, averaged=0))
             if bool(done):
                 result = res
                 break

@@ -68,7 +68,9 @@ def fit(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] =
     ``(h, w, 3)`` weights, 0 excludes.  ``max_steps``: iterations at most.
     ``callback(info)`` after every iteration, with ``iteration``, ``loss``,
     ``values`` (the iterate), ``estimate``, ``stderr`` (its Monte Carlo error,
-    None before averaging) and ``pairs``; ``status(message)`` when a phase
+    None before averaging), ``pairs``, ``drifting`` (the averaging window
+    still moves, so the fit goes on whatever ``stderr``) and ``averaged`` (the
+    iterates in the window); ``status(message)`` when a phase
     begins (compiling, fitting); ``progress``: a progress bar.  Ctrl-C stops
     the fit and returns the estimate so far with ``interrupted=True``.
     """
@@ -111,7 +113,8 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
         for i in range(max_steps):
             pairs = int(state.pairs)
             y, state, done, sig, est = aot.compiled(name, step, (gn, RESIDUAL, y, s.args, s.options, state), out_like)
-            loss, sig, est, se = jax.device_get((state.loss, sig, est, state.mc_stderr))
+            loss, sig, est, se, drifting, lo = jax.device_get((state.loss, sig, est, state.mc_stderr, state.drifting,
+                                                                state.window))
             if i == 0:
                 report.check_brightness(s, np.asarray(state.last_residual))
                 if status:
@@ -131,7 +134,7 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
                 bar.set_postfix_str(report.progress_text(s.coordinates.params, estimate, stderr), refresh=False)
             if callback is not None:
                 callback(dict(iteration=i + 1, loss=float(loss), values=vals, estimate=estimate, stderr=stderr,
-                              pairs=pairs))
+                              pairs=pairs, drifting=bool(drifting), averaged=i + 1 - int(lo) if stderr else 0))
             if bool(done):
                 break
     except KeyboardInterrupt:

@@ -25,6 +25,9 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+from provenance import head_commit  # noqa: E402
+
 CONFIGS = [("cornell_fog", "freeflight"), ("cornell_fog", "seed"), ("cornell_fog", "transmittance-branch"),
            ("cornell_fog", "equiangular"), ("cornell_fog", "freeflight+equiangular"),
            ("nofog", "freeflight"), ("nofog", "seed")]
@@ -180,9 +183,8 @@ def end_to_end_rows(a):
 
 
 def end_to_end_lines(rows):
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
     lines = ["# What a user waits for: `jaxvpt render` and `jaxvpt fit` from process start", "",
-             f"Command: `python experiments/bench.py --e2e-only`; commit {commit.strip() or 'unknown'}; "
+             f"Command: `python experiments/bench.py --e2e-only`; commit {head_commit()}; "
              f"{platform.machine()}, {os.cpu_count()} cores, jax {importlib.metadata.version('jax')}.", "",
              "End to end, each in a fresh process (wall from process start to output written; compilation cache "
              "empty for 'cold', filled by the run before for 'warm'):", "",
@@ -290,6 +292,8 @@ def main():
         print(f"  {sc:12s} {est:22s} {r['mpaths_s']:.3f} M paths/s", file=sys.stderr)
     ff = {r["scene"]: r for r in rows if r["estimator"] == "freeflight"}
     lines = [
+        "# How fast does jaxvpt render, per scene, estimator, walk and derivative?", "",
+        f"Command: `python experiments/bench.py {' '.join(sys.argv[1:])}`".rstrip() + f"; commit {head_commit()}.", "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {rows[0]['device']}; "
         f"{a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, chunk {rows[0]['chunk']} paths, "
         f"median of {a.repeats}.",
@@ -342,6 +346,14 @@ def main():
               "", f"Peak RSS of the two processes (compilation included): {g[0]['peak_rss_mb']:.0f} and "
               f"{g[1]['peak_rss_mb']:.0f} MB."]
     rows += g
+    fastest = max((r for r in rows[:len(CONFIGS)] if r["scene"] == "cornell_fog"), key=lambda r: r["mpaths_s"])
+    deep = max(rr_rows, key=lambda r: r["mpaths_s"])
+    lines += ["", f"Conclusion: on cornell_fog `{fastest['estimator']}` traces the most paths per second "
+              f"({fastest['mpaths_s']:.2f} M/s; the estimators differ in variance too, see accuracy_vs_time.md); "
+              f"at depth 64, rr_depth {deep['rr_depth'] or 'off'} with thin_depth {deep['thin_depth'] or 'off'} is "
+              f"{deep['mpaths_s'] / rr_rows[0]['mpaths_s']:.1f}x as fast as neither; a forward-mode Jacobian costs "
+              f"{g[0]['jacfwd_s'] / g[0]['render_s']:.1f}x a render and a reverse-mode gradient "
+              f"{g[0]['grad_s'] / g[0]['render_s']:.1f}x ({g[1]['grad_s'] / g[0]['render_s']:.1f}x with checkpointing)."]
     if not a.skip_e2e:
         lines += [""] + write_e2e(a)
     table = "\n".join(lines)

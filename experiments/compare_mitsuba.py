@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import glob
+import json
 import math
 import os
 import statistics
@@ -41,6 +42,8 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(HERE))
+from provenance import head_commit, stored_commit  # noqa: E402
 
 
 def libllvm_candidates():
@@ -170,11 +173,16 @@ def parse_args(argv=None):
     p.add_argument("--ref-spp", type=int, default=4096)
     p.add_argument("--j-repeats", type=int, default=5, help="jaxvpt renders timed (median; the first is compared)")
     p.add_argument("--out", type=Path, default=HERE / "results")
+    p.add_argument("--report-only", action="store_true", help="rewrite the markdown from --out's JSON (no Mitsuba needed)")
     return p.parse_args(argv)
 
 
 def main(argv=None):
     args = parse_args(argv)
+    if args.report_only:
+        path = args.out / f"{result_stem(args.scene, args.estimator)}.json"
+        print(write_report(json.loads(path.read_text()), path))
+        return
     try:
         mi, variant, note = pick_variant(args.variant)
     except ImportError:
@@ -233,43 +241,65 @@ def main(argv=None):
         return float(np.sqrt(max(np.mean((img - rm) ** 2) - rvar, 0.0)) / rm.mean())
 
     e_j, e_m = rel_rmse(jm), rel_rmse(mm)
-    # at equal time T: error scales as 1/sqrt(time) (variance-dominated at this spp)
-    eff_j, eff_m = 1 / (e_j**2 * t_j), 1 / (e_m**2 * t_m)
-    rows = [
-        ("renderer", "jaxvpt " + args.estimator, f"Mitsuba 3 {variant} volpath"),
-        ("paths/s (M)", f"{paths / t_j / 1e6:.3f}", f"{paths / t_m / 1e6:.3f}"),
-        ("render time (s)", f"{t_j:.2f} (median of {args.j_repeats})", f"{t_m:.2f} (sum of {args.mi_passes} passes)"),
-        ("relative RMSE at this spp", f"{e_j:.4f}", f"{e_m:.4f}"),
-        ("relative RMSE at equal time (jaxvpt's time)", f"{e_j:.4f}", f"{e_m * math.sqrt(t_m / t_j):.4f}"),
-        ("efficiency 1/(MSE t), relative", f"{eff_j / eff_m:.2f}", "1.00"),
-    ]
-    md = [f"# jaxvpt vs Mitsuba 3: {args.scene}, {args.size}x{args.size}, {args.spp} spp, max_depth {args.max_depth}", ""]
-    if note:
-        md += [f"Note: {note}.", ""]
-    md += ["| | " + rows[0][1] + " | " + rows[0][2] + " |", "|---|---|---|"]
-    md += [f"| {a} | {b} | {c} |" for a, b, c in rows[1:]]
-    md += ["", f"Per-pixel z-test over {n} pixel channels: worst |z| = {np.abs(z).max():.2f}, "
-           f"min p = {p.min():.2e} (Sidak threshold {sidak:.2e} at familywise 1e-3): "
-           f"{'AGREE' if p.min() >= sidak else 'DISAGREE'}; mean z = {z.mean():+.3f}.",
-           f"Image means: jaxvpt {jm.mean():.5f}, Mitsuba {mm.mean():.5f}, reference {rm.mean():.5f}.",
-           f"Machine: {os.cpu_count()} CPU threads; jax {jax.__version__}, mitsuba {mi.__version__}."]
-    text = "\n".join(md) + "\n"
-    print(text)
+    data = dict(scene=args.scene, variant=variant, note=note, paths=paths, jaxvpt_s=t_j, jaxvpt_times=j_times,
+                mitsuba_s=t_m, rel_rmse_jaxvpt=e_j, rel_rmse_mitsuba=e_m, worst_abs_z=float(np.abs(z).max()),
+                min_p=float(p.min()), sidak=sidak, mean_z=float(z.mean()), size=args.size, spp=args.spp,
+                max_depth=args.max_depth, estimator=args.estimator, n_channels=n, mi_passes=args.mi_passes,
+                j_repeats=args.j_repeats, means=[float(jm.mean()), float(mm.mean()), float(rm.mean())],
+                threads=os.cpu_count(), jax=jax.__version__, mitsuba=mi.__version__, commit=head_commit())
     args.out.mkdir(parents=True, exist_ok=True)
-    stem = f"compare_mitsuba_{args.scene}"
-    if args.estimator != "freeflight+equiangular":
-        stem += "_" + args.estimator.replace("+", "_")
-    with io.atomic_path(args.out / f"{stem}.md") as f:
-        Path(f).write_text(text)
-    io.write_json(args.out / f"{stem}.json", dict(variant=variant, note=note, paths=paths, jaxvpt_s=t_j, jaxvpt_times=j_times, mitsuba_s=t_m,
-                                                  rel_rmse_jaxvpt=e_j, rel_rmse_mitsuba=e_m, worst_abs_z=float(np.abs(z).max()),
-                                                  min_p=float(p.min()), sidak=sidak, mean_z=float(z.mean()),
-                                                  size=args.size, spp=args.spp, max_depth=args.max_depth,
-                                                  estimator=args.estimator))
+    stem = result_stem(args.scene, args.estimator)
+    io.write_json(args.out / f"{stem}.json", data)
+    text = write_report(data, args.out / f"{stem}.json")
+    print(text)
     try:
         io.write_png(args.out / f"{stem}.png", np.concatenate([jm, mm], axis=1))
     except Exception:  # pragma: no cover - preview only
         pass
+
+
+def result_stem(scene: str, estimator: str) -> str:
+    stem = f"compare_mitsuba_{scene}"
+    return stem if estimator == "freeflight+equiangular" else stem + "_" + estimator.replace("+", "_")
+
+
+def report(d: dict, path: Path) -> str:
+    """The study's markdown from its JSON ``d`` (stored at ``path``)."""
+    t_j, t_m, e_j, e_m = d["jaxvpt_s"], d["mitsuba_s"], d["rel_rmse_jaxvpt"], d["rel_rmse_mitsuba"]
+    eff = (e_m**2 * t_m) / (e_j**2 * t_j)  # efficiency 1 / (MSE t), jaxvpt relative to Mitsuba
+    agree = d["min_p"] >= d["sidak"]
+    cmd = f"python experiments/compare_mitsuba.py --scene {d.get('scene', 'cornell_fog')} --size {d['size']} " \
+          f"--spp {d['spp']} --max-depth {d['max_depth']} --estimator {d['estimator']}"
+    md = [f"# Does jaxvpt render what Mitsuba 3 renders, and how efficiently? "
+          f"({d.get('scene', 'cornell_fog')}, {d['size']}x{d['size']}, {d['spp']} spp, max_depth {d['max_depth']})", "",
+          f"Command: `{cmd}` (`--report-only` rewrites this file from the JSON); commit {stored_commit(d, path)}; "
+          f"{d.get('threads', '?')} CPU threads; jax {d.get('jax', '?')}, mitsuba {d.get('mitsuba', '?')}.", ""]
+    if d.get("note"):
+        md += [f"Note: {d['note']}.", ""]
+    md += [f"| | jaxvpt {d['estimator']} | Mitsuba 3 {d['variant']} volpath |", "|---|---|---|",
+           f"| paths/s (M) | {d['paths'] / t_j / 1e6:.3f} | {d['paths'] / t_m / 1e6:.3f} |",
+           f"| render time (s) | {t_j:.2f} (median of {d.get('j_repeats', len(d['jaxvpt_times']))}) | {t_m:.2f} "
+           f"(sum of {d.get('mi_passes', '?')} passes) |",
+           f"| relative RMSE at this spp | {e_j:.4f} | {e_m:.4f} |",
+           f"| relative RMSE at equal time (jaxvpt's time) | {e_j:.4f} | {e_m * math.sqrt(t_m / t_j):.4f} |",
+           f"| efficiency 1/(MSE t), relative | {eff:.2f} | 1.00 |", "",
+           f"Per-pixel z-test over {d.get('n_channels', 'all')} pixel channels: worst |z| = {d['worst_abs_z']:.2f}, "
+           f"min p = {d['min_p']:.2e} (Sidak threshold {d['sidak']:.2e} at familywise 1e-3): "
+           f"{'AGREE' if agree else 'DISAGREE'}; mean z = {d['mean_z']:+.3f}."]
+    if d.get("means"):
+        md.append(f"Image means: jaxvpt {d['means'][0]:.5f}, Mitsuba {d['means'][1]:.5f}, reference {d['means'][2]:.5f}.")
+    md += ["", f"Conclusion: the two renderers {'agree' if agree else 'DISAGREE'} pixel by pixel at this spp, and "
+           f"jaxvpt's {d['estimator']} is {eff:.2f}x as efficient as Mitsuba's volpath (error at equal time)."]
+    return "\n".join(md) + "\n"
+
+
+def write_report(d: dict, json_path: Path) -> str:
+    from jaxvpt import io
+
+    text = report(d, json_path)
+    with io.atomic_path(json_path.with_suffix(".md")) as f:
+        Path(f).write_text(text)
+    return text
 
 
 if __name__ == "__main__":

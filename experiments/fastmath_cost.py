@@ -3,19 +3,27 @@
     python experiments/fastmath_cost.py          # 2^20 elements, best of 20 calls each
 
 Prints a markdown table (ns per element) and the largest difference of each
-fastmath function from the XLA one on the same inputs.
+fastmath function from the XLA one on the same inputs, and writes it to
+``--out/fastmath_cost.md``.
 """
 
 from __future__ import annotations
 
 import argparse
+import platform
+import sys
 import time
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxvpt import fastmath
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from provenance import head_commit  # noqa: E402
 
 
 def per_element_ns(f, *args, repeats=20):
@@ -32,6 +40,7 @@ def per_element_ns(f, *args, repeats=20):
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--n", type=int, default=1 << 20)
+    p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     u = jax.random.uniform(jax.random.key(0), (a.n,))
     v = jax.random.uniform(jax.random.key(1), (a.n,)) - 0.5
@@ -43,17 +52,27 @@ def main(argv=None):
         ("tan(x), x in [0, 1.5]", lambda x, y: jnp.tan(1.5 * x) + y, lambda x, y: fastmath.tan(1.5 * x) + y),
         ("atan2(y, x)", lambda x, y: jnp.arctan2(y, x) + y, lambda x, y: fastmath.atan2(y, x) + y),
     ]
-    print(f"{a.n} float32 elements, best of 20 calls, {jax.devices()[0]}\n")
-    print("| function | XLA ns/element | fastmath ns/element | speed-up | max difference |")
-    print("|---|---|---|---|---|")
+    lines = ["# Is jaxvpt.fastmath's trigonometry worth having over XLA's on the CPU?", "",
+             f"{a.n} float32 elements, best of 20 calls each, on the same inputs.", "",
+             f"Command: `python experiments/fastmath_cost.py`; commit {head_commit()}; {platform.machine()}, "
+             f"{jax.devices()[0]}, jax {jax.__version__}.", "",
+             "| function | XLA ns/element | fastmath ns/element | speed-up | max difference |", "|---|---|---|---|---|"]
+    gains = []
     for name, ref, fast in rows:
         t_ref = per_element_ns(ref, u, v)
         if fast is None:
-            print(f"| {name} | {t_ref:.2f} | | | |")
+            lines.append(f"| {name} | {t_ref:.2f} | | | |")
             continue
         t_fast = per_element_ns(fast, u, v)
         diff = float(jnp.max(jnp.abs(jax.jit(ref)(u, v) - jax.jit(fast)(u, v))))
-        print(f"| {name} | {t_ref:.2f} | {t_fast:.2f} | {t_ref / t_fast:.1f}x | {diff:.1e} |")
+        lines.append(f"| {name} | {t_ref:.2f} | {t_fast:.2f} | {t_ref / t_fast:.1f}x | {diff:.1e} |")
+        gains.append((t_ref / t_fast, diff))
+    lines += ["", f"Conclusion: fastmath is {min(g for g, _ in gains):.1f}x to {max(g for g, _ in gains):.1f}x as fast "
+              f"as XLA's functions here, differing by at most {max(d for _, d in gains):.1e}."]
+    text = "\n".join(lines) + "\n"
+    print(text)
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "fastmath_cost.md").write_text(text)
 
 
 if __name__ == "__main__":

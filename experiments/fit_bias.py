@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -31,6 +30,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+from provenance import head_commit  # noqa: E402
 
 import jaxvpt  # noqa: E402
 from jaxvpt.fit import FitConfig, image_solver  # noqa: E402
@@ -48,6 +49,9 @@ def main(argv=None):
     p.add_argument("--target-per-key", action="store_true",
                    help="render an independent target for every key (then the target's own noise is part of "
                         "the spread, not a bias shared by every key)")
+    p.add_argument("--first-key", type=int, default=0, help="the first key's index (more keys for a stored run)")
+    p.add_argument("--merge", action="store_true",
+                   help="add these fits to the stored ones of the same settings (use a new --first-key)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     scene = jaxvpt.load_scene(HERE.parent / "scenes" / f"{a.scene}.toml", width=a.size, height=a.size,
@@ -58,8 +62,10 @@ def main(argv=None):
 
     config = FitConfig(**{k: v for k, v in (("spp", a.spp), ("max_depth", a.max_depth)) if v is not None})
     target = make_target(0)
-    rows = []
-    for k in range(a.keys):
+    name = "fit_bias" + ("" if a.scene == "cornell_fog" else f"_{a.scene}") + ("" if a.size == 16 else f"_{a.size}")
+    stored = json.loads((a.out / (name + ".json")).read_text()) if a.merge else None
+    rows = list(stored["fits"]) if stored else []
+    for k in range(a.first_key, a.first_key + a.keys):
         if a.target_per_key and k:
             target = make_target(k)
         r = jaxvpt.fit(scene, target, init=truth, solver=image_solver(tol=0.0), config=config, max_steps=a.max_steps,
@@ -67,7 +73,7 @@ def main(argv=None):
         row = {q: dict(err=r.values[q] / truth[q] - 1, mc=r.mc_stderr[q] / truth[q], gn=r.stderr[q] / truth[q],
                        total=r.total_stderr[q] / truth[q])
                for q in r.params}
-        rows.append(row)
+        rows.append(dict(row, key=k))
         print(f"key {k}: " + "  ".join(f"{q} {v['err']:+.2%} (total {v['total']:.2%}; MC {v['mc']:.2%}, "
                                       f"GN {v['gn']:.2%})" for q, v in row.items()), flush=True)
     summary = {}
@@ -83,21 +89,21 @@ def main(argv=None):
               f"{s['spread']:.2%} against a mean reported error of {s['mean_reported']:.2%} (its Monte Carlo part "
               f"{s['mean_mc']:.2%}); RMS of error / reported error {s['z_rms']:.2f}")
     a.out.mkdir(parents=True, exist_ok=True)
-    name = "fit_bias" + ("" if a.scene == "cornell_fog" else f"_{a.scene}") + ("" if a.size == 16 else f"_{a.size}")
+    runs = (stored.get("runs") or [dict(command=stored.get("command", "?"), commit=stored.get("commit", "?"))]) \
+        if stored else []
+    runs.append(dict(command="python experiments/fit_bias.py " + " ".join(sys.argv[1:] if argv is None else argv),
+                     commit=head_commit()))
     (a.out / (name + ".json")).write_text(json.dumps(dict(config={k: str(v) for k, v in vars(a).items()},
-                                                          fits=rows, summary=summary), indent=2) + "\n")
-    (a.out / (name + ".md")).write_text(markdown(a, argv, summary, len(rows)))
+                                                          fits=rows, summary=summary, runs=runs), indent=2) + "\n")
+    (a.out / (name + ".md")).write_text(markdown(a, runs, summary, len(rows)))
 
 
-def markdown(a, argv, summary, keys: int) -> str:
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                            cwd=HERE.parent).stdout.strip()
-    args = " ".join(sys.argv[1:] if argv is None else argv)
+def markdown(a, runs, summary, keys: int) -> str:
     lines = ["# Is the default fit unbiased, and are its error bars right?", "",
              f"{a.scene} at {a.size}x{a.size}, max_depth {a.max_depth}; {keys} fits from the truth with different keys, "
              f"{a.max_steps} iterations each, " + ("each against its own" if a.target_per_key else "all against one")
              + f" {a.target_spp}-spp target rendered at the fit's depth.", "",
-             f"Command: `python experiments/fit_bias.py {args}`; commit {commit}.", "",
+             "Command: " + "; then ".join(f"`{r['command'].strip()}` (commit {r['commit']})" for r in runs) + ".", "",
              "| value | mean error | its standard error | spread of errors | mean reported error "
              "(its Monte Carlo part) | RMS of error / reported error |", "|---|---|---|---|---|---|"]
     for q, s in summary.items():

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import json
 import sys
 from pathlib import Path
 
@@ -41,6 +42,9 @@ import jaxvpt  # noqa: E402
 from jaxvpt import io  # noqa: E402
 from jaxvpt.fit import FitConfig, image_solver  # noqa: E402
 from jaxvpt.fit.driver import SOLVERS  # noqa: E402
+
+sys.path.insert(0, str(HERE))
+from provenance import head_commit, stored_commit  # noqa: E402
 
 TRUTHS = ("thin", "cornell_fog", "dense", "white")
 STARTS = {"5x-dense": 5.0, "5x-thin": 0.2}
@@ -65,6 +69,7 @@ def parse_args(argv=None):
     p.add_argument("--sweep-depths", default="4,8,24")
     p.add_argument("--sweep-keys", type=int, default=3)
     p.add_argument("--out", type=Path, default=HERE / "results")
+    p.add_argument("--report-only", action="store_true", help="rewrite the markdown and plot from --out's JSON")
     a = p.parse_args(argv)
     a.truths, a.starts, a.solvers = a.truths.split(","), a.starts.split(","), a.solvers.split(",")
     for s in a.starts:
@@ -151,7 +156,7 @@ def recovery(args):
             print(f"{name:12s} {start:9s} {solver:5s} sigma_s {row['err_s']:+7.1%} sigma_t {row['err_t']:+7.1%} "
                   f"(z {row['z_s']:+.1f} {row['z_t']:+.1f}) {r.iterations:3d} it {row['wall_s']:6.1f} s  1%: {it1}",
                   flush=True)
-            io.write_json(args.out / "fit_fog_recovery.json", dict(config=vars_of(args), rows=rows))
+            io.write_json(args.out / "fit_fog_recovery.json", dict(config=vars_of(args), rows=rows, commit=head_commit()))
     return rows
 
 
@@ -184,12 +189,20 @@ def sweep(args):
             rows.append(row)
             print(f"{size:3d}px {spp:4d} spp depth {depth:2d}: sigma_s rms {row['rms_err_s']:6.1%} "
                   f"sigma_t rms {row['rms_err_t']:6.1%} {row['wall_s']:6.1f} s", flush=True)
-            io.write_json(args.out / "fit_fog_sweep.json", dict(config=vars_of(args), rows=rows))
+            io.write_json(args.out / "fit_fog_sweep.json", dict(config=vars_of(args), rows=rows, commit=head_commit()))
     return rows
 
 
-def report_recovery(rows, args):
-    md = [f"# Fit recovery ({args.size}x{args.size}; targets {args.target_spp} spp at max_depth {args.target_depth})", "",
+def provenance(args, data: dict, part: str) -> str:
+    size = "" if args.size == 32 else f" --size {args.size}"
+    return (f"Command: `python experiments/fit_fog.py --part {part}{size}` (`--report-only` rewrites this file "
+            f"from the JSON); commit {stored_commit(data, Path(args.out) / f'fit_fog_{part}.json')}.")
+
+
+def report_recovery(rows, args, data: dict) -> str:
+    md = ["# Does each solver recover sigma_s and sigma_t from 5x-off starts, within its error bars?", "",
+          f"{args.size}x{args.size} targets rendered at {args.target_spp} spp, max_depth {args.target_depth}; "
+          "starts with both coefficients 5x too large or too small.", "", provenance(args, data, "recovery"), "",
           "| truth | start | solver | sigma_s error | sigma_t error | error / reported error | iterations | renders | "
           "solve s | compile s | first within 1% (iter / s) | settled |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -197,17 +210,35 @@ def report_recovery(rows, args):
         md.append(f"| {r['truth']} | {r['start']} | {r['solver']} | {r['err_s']:+.2%} | {r['err_t']:+.2%} | "
                   f"{r['z_s']:+.1f} / {r['z_t']:+.1f} | {r['iterations']} | {r['renders']} | {r['wall_s']:.1f} | "
                   f"{r['compile_s']:.1f} | {first} | {'yes' if r['settled_1pct'] else 'no'} |")
+    parts = []
+    for solver in dict.fromkeys(r["solver"] for r in rows):
+        rs = [r for r in rows if r["solver"] == solver]
+        close = sum(max(abs(r["err_s"]), abs(r["err_t"])) <= 0.02 for r in rs)
+        part = f"`{solver}` ends within 2% in {close} of {len(rs)} fits"
+        if solver == "gn":  # the baselines' error bars are not calibrated
+            within = sum(max(abs(r["z_s"]), abs(r["z_t"])) <= 3 for r in rs)
+            part += f", within 3 of its reported errors in {within}"
+        parts.append(part)
+    md += ["", "Conclusion: " + "; ".join(parts) + "."]
     return "\n".join(md) + "\n"
 
 
-def report_sweep(rows, args):
-    md = [f"# Fit error vs settings (cornell_fog, {args.solvers[0]}, start 5x too dense, {args.sweep_keys} keys, "
-          f"at most {args.max_steps} steps)", "",
+def report_sweep(rows, args, data: dict) -> str:
+    md = ["# How do the fit's image size, spp and max_depth trade error against time?", "",
+          f"cornell_fog, {args.solvers[0]}, start 5x too dense, {args.sweep_keys} keys, at most {args.max_steps} steps.",
+          "", provenance(args, data, "sweep"), "",
           "| size | spp | max_depth | RMS error sigma_s | RMS error sigma_t | mean error sigma_s | mean error sigma_t | wall s |",
           "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         md.append(f"| {r['size']} | {r['spp']} | {r['max_depth']} | {r['rms_err_s']:.1%} | {r['rms_err_t']:.1%} | "
                   f"{r['mean_err_s']:+.1%} | {r['mean_err_t']:+.1%} | {r['wall_s']:.1f} |")
+    good = [r for r in rows if max(r["rms_err_s"], r["rms_err_t"]) <= 0.01]
+    if good:
+        r = min(good, key=lambda r: r["wall_s"])
+        md += ["", f"Conclusion: the quickest setting with both RMS errors within 1% is {r['size']}x{r['size']}, "
+               f"{r['spp']} spp, max_depth {r['max_depth']} ({r['wall_s']:.1f} s)."]
+    else:
+        md += ["", "Conclusion: no setting has both RMS errors within 1%."]
     return "\n".join(md) + "\n"
 
 
@@ -251,8 +282,14 @@ def plot(rows, args, part):
 def main(argv=None):
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    rows = recovery(args) if args.part == "recovery" else sweep(args)
-    text = (report_recovery if args.part == "recovery" else report_sweep)(rows, args)
+    if args.report_only:
+        data = json.loads((args.out / f"fit_fog_{args.part}.json").read_text())
+        rows = data["rows"]
+        args = argparse.Namespace(**{**data["config"], "out": args.out, "part": args.part})
+    else:
+        rows = recovery(args) if args.part == "recovery" else sweep(args)
+        data = dict(commit=head_commit())
+    text = (report_recovery if args.part == "recovery" else report_sweep)(rows, args, data)
     with io.atomic_path(args.out / f"fit_fog_{args.part}.md") as p:
         Path(p).write_text(text)
     plot(rows, args, args.part)

@@ -12,7 +12,7 @@ its pixel's mean over the renders; over all these ratios it reports:
   variance estimated from one image (or a few) is usually too small;
 * the share of the image carried by the largest 0.01% and 0.1% of paths.
 
-Prints a markdown table and writes ``--out/path_tails.json``.
+Prints a markdown table and writes ``--out/path_tails.{md,json}``.
 """
 
 from __future__ import annotations
@@ -27,6 +27,8 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+from provenance import head_commit  # noqa: E402
 
 import jaxvpt  # noqa: E402
 
@@ -55,9 +57,6 @@ def main(argv=None):
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     rows = []
-    print("| scene | size | estimator | tail index, top " + " / ".join(f"{f:.2%}" for f in FRACTIONS)
-          + " | share of the top 0.01% / 0.1% |")
-    print("|---|---|---|---|---|")
     for spec in a.specs:
         name, size, *est = spec.split(":")
         scene = jaxvpt.load_scene(HERE.parent / "scenes" / f"{name}.toml", width=int(size), height=int(size),
@@ -65,13 +64,36 @@ def main(argv=None):
         estimator = est[0] if est else scene.estimator
         one = jax.jit(lambda k: jaxvpt.render(scene, key=k, spp=1, estimator=estimator))  # noqa: B023
         values = np.stack([np.asarray(one(jax.random.key(i))).sum(-1) for i in range(a.renders)])
-        row = dict(scene=name, size=int(size), estimator=estimator, renders=a.renders, **tails(values))
-        rows.append(row)
-        print(f"| {name} | {size} | {estimator} | " + " / ".join(f"{v:.2f}" for v in row["tail_index"].values())
-              + " | " + " / ".join(f"{v:.1%}" for v in row["top_share"].values()) + " |", flush=True)
+        rows.append(dict(scene=name, size=int(size), estimator=estimator, renders=a.renders, **tails(values)))
+        print(rows[-1], flush=True)
+    data = dict(config=vars(a) | {"out": str(a.out)}, rows=rows, commit=head_commit(),
+                command="python experiments/path_tails.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    text = report(data)
+    print(text)
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "path_tails.json").write_text(json.dumps(dict(config=vars(a) | {"out": str(a.out)}, rows=rows),
-                                                      indent=1, default=str) + "\n")
+    (a.out / "path_tails.json").write_text(json.dumps(data, indent=1, default=str) + "\n")
+    (a.out / "path_tails.md").write_text(text)
+
+
+def report(d: dict) -> str:
+    lines = ["# How heavy-tailed is one path's contribution?", "",
+             f"One path per pixel, {d['rows'][0]['renders']} renders per scene at max_depth 24; each path's value "
+             "over its pixel's mean. A tail index below 2 means the variance is carried by rare paths.", "",
+             f"Command: `{d['command'].strip()}`; commit {d['commit']}.", "",
+             "| scene | size | estimator | tail index, top " + " / ".join(f"{f:.2%}" for f in FRACTIONS)
+             + " | share of the top 0.01% / 0.1% |", "|---|---|---|---|---|"]
+    heavy = []
+    for r in d["rows"]:
+        lines.append(f"| {r['scene']} | {r['size']} | {r['estimator']} | "
+                     + " / ".join(f"{v:.2f}" for v in r["tail_index"].values()) + " | "
+                     + " / ".join(f"{v:.1%}" for v in r["top_share"].values()) + " |")
+        if min(r["tail_index"].values()) < 2:
+            heavy.append(f"{r['scene']} ({r['estimator']})")
+    lines += ["", "Conclusion: " + (f"the tail index falls below 2 in {', '.join(heavy)}: there a pixel's variance "
+                                    "estimated from a few renders is usually too small."
+                                    if heavy else "every tail index is 2 or more: the variance is finite and "
+                                    "estimable from a few renders.")]
+    return "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

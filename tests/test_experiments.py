@@ -84,7 +84,8 @@ def test_recovery_and_bias_studies_run_at_a_tiny_size(tmp_path):
              "--target-spp", "64", "--target-depth", str(FIT_CONFIG.max_depth), "--max-steps", "6"] + small)
     rec = json.loads((tmp_path / "fit_fog_recovery.json").read_text())
     assert len(rec["rows"]) == 1 and rec["rows"][0]["iterations"] == 6
-    assert (tmp_path / "fit_fog_recovery.md").stat().st_size > 0
+    md = (tmp_path / "fit_fog_recovery.md").read_text()
+    assert "Command: `python experiments/fit_fog.py --part recovery" in md and "Conclusion: `gn`" in md
     fb = _module("fit_bias")
     fb.main(["--keys", "2", "--max-steps", "6", "--target-spp", "64"] + small)
     bias = json.loads(next(tmp_path.glob("fit_bias*.json")).read_text())
@@ -103,3 +104,24 @@ def test_fit_settings_report_from_rows(tmp_path):
     fs.write({"eq": [row]}, a)
     md = (tmp_path / "fit_settings.md").read_text()
     assert "| eq | 1.50 | 5.00 | 0.100 | 1.0 (1/1)" in md and (tmp_path / "fit_settings.png").stat().st_size > 0
+
+
+def test_compare_mitsuba_report_rewrites_from_its_json(tmp_path):
+    """--report-only rebuilds the Mitsuba comparison's markdown from the stored JSON
+    (no Mitsuba needed): question, command, commit, table and conclusion."""
+    import shutil
+
+    shutil.copy(ROOT / "experiments" / "results" / "compare_mitsuba_cornell_fog.json", tmp_path)
+    _module("compare_mitsuba").main(["--report-only", "--out", str(tmp_path)])
+    md = (tmp_path / "compare_mitsuba_cornell_fog.md").read_text()
+    assert md.startswith("# Does jaxvpt render what Mitsuba 3 renders")
+    assert "Command: `python experiments/compare_mitsuba.py" in md and "Conclusion: the two renderers agree" in md
+
+
+def test_fastmath_and_path_tails_studies_run_at_a_tiny_size(tmp_path):
+    _module("fastmath_cost").main(["--n", "4096", "--out", str(tmp_path)])
+    md = (tmp_path / "fastmath_cost.md").read_text()
+    assert "| atan2(y, x) |" in md and "Conclusion: fastmath is" in md
+    _module("path_tails").main(["--specs", "cornell_fog:4", "--renders", "32", "--out", str(tmp_path)])
+    md = (tmp_path / "path_tails.md").read_text()
+    assert "| cornell_fog | 4 | freeflight |" in md and "Conclusion:" in md

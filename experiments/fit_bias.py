@@ -114,8 +114,18 @@ def markdown(a, runs, summary, keys: int) -> str:
                                                           for q, v in z.items())
               + " (an unbiased fit: within about 2); the RMS of error / reported error is "
               + ", ".join(f"{s['z_rms']:.2f} for {q}" for q, s in summary.items())
-              + " (calibrated error bars: about 1).", ""]
+              + " (calibrated error bars: about 1). " + verdict(summary, z), ""]
     return "\n".join(lines)
+
+
+def verdict(summary, z) -> str:
+    worst = max((abs(v) for v in z.values()), default=0.0)
+    size = ", ".join(f"{summary[q]['mean_err'] / summary[q]['mean_reported']:+.1f} for {q}" for q in z)
+    if worst > 3:
+        return f"So the fit is biased: its mean error is this many of one fit's reported errors: {size}."
+    if worst > 2:
+        return f"A bias is possible (mean error over one fit's reported error: {size}); more keys would tell."
+    return "No bias is detectable at this number of keys."
 
 
 if __name__ == "__main__":

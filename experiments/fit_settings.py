@@ -161,9 +161,14 @@ def conclusion(results) -> list[str]:
                 return float("inf")
             return s[f"time_{t}"] + (s["trace"] + s["compile"] if cold else 0.0)
 
+        def ties(best, c):  # settings within 5% of the best (one run: closer than that is noise)
+            near = [n for n in results if n != best and total(n, c) <= 1.05 * total(best, c)]
+            return f", tied within 5% with {', '.join(f'`{n}`' for n in near)}" if near else ""
+
         cold, warm = (min(results, key=lambda n: total(n, c)) for c in (True, False))
         lines.append(f"- to {t:.1%}: soonest from a cold start `{cold}` ({total(cold, True):.1f} s of tracing, "
-                     f"compiling and solving); with the step compiled already `{warm}` ({total(warm, False):.1f} s)")
+                     f"compiling and solving{ties(cold, True)}); with the step compiled already `{warm}` "
+                     f"({total(warm, False):.1f} s{ties(warm, False)})")
     return lines
 
 

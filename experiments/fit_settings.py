@@ -32,6 +32,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(HERE))
+from provenance import head_commit  # noqa: E402
 
 CONFIGS = {
     "ff": dict(estimator="freeflight"),
@@ -59,8 +61,7 @@ def run_one(name, keys, size, max_steps):
     import jaxvpt
     from jaxvpt.fit import FitConfig
 
-    sys.path.insert(0, str(HERE))
-    from bench import fit_target  # noqa: E402
+    from bench import fit_target
 
     scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size)
     target = fit_target(scene, size)
@@ -111,7 +112,7 @@ def main(argv=None):
         env = {**os.environ, "JAXVPT_CACHE_DIR": "off"}
         out = subprocess.run([sys.executable, __file__, "--one", name, "--keys", str(a.keys), "--size", str(a.size),
                               "--max-steps", str(a.max_steps)], capture_output=True, text=True, env=env, check=True)
-        results[name] = [dict(r, commit=commit()) for r in json.loads(out.stdout.strip().splitlines()[-1])]
+        results[name] = [dict(r, commit=head_commit()) for r in json.loads(out.stdout.strip().splitlines()[-1])]
         print(summary_line(name, results[name]), flush=True)
     write(results, a)
 
@@ -144,11 +145,6 @@ def summary_line(name, rows):
 
 def fmt(x, f):
     return "-" if x is None else format(x, f)
-
-
-def commit() -> str:
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    return out.stdout.strip() or "unknown"
 
 
 def conclusion(results) -> list[str]:

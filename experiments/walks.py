@@ -21,7 +21,6 @@ import importlib.metadata
 import json
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -29,6 +28,8 @@ from pathlib import Path
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(HERE))
+from provenance import head_commit  # noqa: E402
 
 WALKS = ("scan", "compacted-scans", "compacted-loops")
 
@@ -98,7 +99,7 @@ def main():
                 rows.append(r)
                 print(f"{walk:16s} rr_depth {rr}  max_depth {depth:3d}: compile {r['compile_s']:5.1f} s, "
                       f"run {r['run_s']:.3f} s", flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip()
+    commit = head_commit()
     meta = dict(command="python experiments/walks.py " + " ".join(sys.argv[1:]), commit=commit,
                 machine=f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
                 jax=importlib.metadata.version("jax"), size=a.size, spp=a.spp)

@@ -66,7 +66,7 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette, and for the
     one-pass derivatives: every bounce traces only the blocks of live paths (their
     lanes gathered, bounced and put back), so ended paths cost nothing.
-    ``reversible=False`` runs the bounces and blocks as loops that stop with the
+    ``reversible=False`` runs the bounces and blocks as loops that end with the
     last live path (forward mode only).  With thinning as well, it ends
     paths in place (:func:`jaxvpt.thinning.thin_in_place`), so every depth runs
     the same compiled bounce.  (Thinning alone runs faster in :func:`trace_scan`'s

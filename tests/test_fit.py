@@ -205,3 +205,26 @@ def test_fit_config_is_immutable():
     with pytest.raises(Exception):
         c.spp = 3
     assert c.replace(spp=2).spp == 2 and c.spp == FitConfig().spp
+
+
+def test_weights_leave_out_the_pixels_own_target():
+    """A pixel's weight comes from its neighbours only, so it is independent of its own target
+    noise (a weight that saw the pixel would bias the fit); masked pixels never leak in."""
+    from jaxvpt.fit.checks import relative_weights
+
+    rng = np.random.default_rng(0)
+    t = rng.uniform(0.5, 1.5, (6, 7, 3))
+    mask = np.ones_like(t)
+    mask[0, 3] = 0.0
+    w, _ = relative_weights(t, mask, 0.0)  # (the floor's mean target sees every pixel, 1/N each)
+    t2 = t.copy()
+    t2[2, 4] *= 5.0
+    w2, _ = relative_weights(t2, mask, 0.0)
+    changed = np.abs(w2 - w).max(-1) > 0
+    assert not changed[2, 4] and changed[1:4, 3:6].sum() == 8 and changed.sum() == 8
+    t3 = t.copy()
+    t3[0, 3] = 1e6  # masked: neither its value nor its mean counts
+    w3, _ = relative_weights(t3, mask, 0.0)
+    assert np.allclose(w3, w) and w3[0, 3].sum() == 0
+    flat, _ = relative_weights(np.full((4, 4, 3), 2.0), np.ones((4, 4, 3)), 0.1)
+    assert np.allclose(flat, 1.0 / 2.2)

@@ -89,17 +89,24 @@ def check_init(init, scene, params):
 
 def relative_weights(target, mask, floor: float):
     """``mask / (local target + floor * mean target)``: residuals relative to the local
-    brightness (a 3x3 box mean of the masked target, normalised by the mask so
-    masked pixels do not leak into their neighbours)."""
-    t_mean = float((target * mask).sum() / mask.sum())
-    local = _blur(target * mask) / np.maximum(_blur(mask), 1e-12)
+    brightness, the masked mean of a pixel's (up to) 8 neighbours.  The pixel itself is
+    left out, so its weight is independent of its own target noise and the weighted
+    residual's mean is still 0 at the truth (a weight that includes the pixel is lower
+    where the noise made it bright, and biases the fit: experiments/results/fit_bias_32.md).
+    A pixel whose neighbours are all masked takes the mean target."""
+    m = np.asarray(mask, np.float64)
+    t = np.asarray(target, np.float64) * m
+    t_mean = float(t.sum() / m.sum())
+    num, den = _box(t) - t, _box(m) - m
+    local = np.where(den > 0, num / np.where(den > 0, den, 1.0), t_mean)
     return (mask / (local + floor * t_mean)).astype(np.float32), t_mean
 
 
-def _blur(img, r: int = 1):
-    p = np.pad(img, ((r, r), (r, r), (0, 0)), mode="edge")
+def _box(img, r: int = 1):
+    """Sum over the ``(2r+1)^2`` box about each pixel (outside the image: 0)."""
+    p = np.pad(img, ((r, r), (r, r), (0, 0)))
     out = np.zeros_like(img, dtype=np.float64)
     for dy in range(2 * r + 1):
         for dx in range(2 * r + 1):
             out += p[dy:dy + img.shape[0], dx:dx + img.shape[1]]
-    return out / (2 * r + 1) ** 2
+    return out

@@ -73,7 +73,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     than this in the noise coordinates (``Coordinates.noise``; measured from
     ``pairs_after`` steps with the window's Jacobian on), later steps average
     more pairs, at most ``max_pairs``: the mean of noisy iterates leans where
-    the image is curved, by about their variance times the curvature.
+    the image is curved, by about their variance times the curvature (in
+    cornell_fog about 2.5 times the relative variance of one iterate, so 0.02
+    keeps the lean near 0.1%: ``experiments/results/fit_bias_32.md``).
     """
 
     rtol: float = 0.0
@@ -92,7 +94,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     noise_shrink: float = 2.0
     jacobian_smoothing: Optional[Callable] = None
     min_shrink: float = 0.25
-    step_noise: float = 0.06
+    step_noise: float = 0.02
     max_pairs: int = 8
     pairs_after: int = 4
 

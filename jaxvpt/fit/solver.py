@@ -73,9 +73,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     than this in the noise coordinates (``Coordinates.noise``; measured from
     ``pairs_after`` steps with the window's Jacobian on), later steps average
     more pairs, at most ``max_pairs``: the mean of noisy iterates leans where
-    the image is curved, by about their variance times the curvature (in
-    cornell_fog about 2.5 times the relative variance of one iterate, so 0.02
-    keeps the lean near 0.1%: ``experiments/results/fit_bias_32.md``).
+    the image is curved, by about their variance times the curvature
+    (``experiments/results/fit_bias_32.md``).
     """
 
     rtol: float = 0.0

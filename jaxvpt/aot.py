@@ -33,6 +33,7 @@ from . import cache
 _SOURCE: str | None = None
 _LOADED: dict = {}
 _SIGNATURES: dict = {}
+_CALLS: dict = {}  # (name, argument treedef) -> _Call
 
 
 def _source_hash() -> str:
@@ -115,15 +116,51 @@ def compiled(name: str, fn: Callable, args: tuple, out_like):
     used without tracing ``fn``).
     """
     d = cache.current()
-    leaves, rebuild, structure = _split(args)
     if d is None:
+        leaves, rebuild, _ = _split(args)
         return fn(*rebuild(leaves))
+    flat, treedef = jax.tree.flatten(args)
+    call = _CALLS.get((name, treedef))
+    if call is not None and call.matches(flat):
+        return call(flat)
+    leaves, rebuild, structure = _split(args)
     sig = _signature(name, leaves, structure)
     run = _LOADED.get(sig)
     if run is None:
         run = _load_or_compile(d / f"{name}-{sig}.xla", fn, rebuild, leaves, len(_leaves_of(out_like)))
         _LOADED[sig] = run
+    _CALLS[(name, treedef)] = _Call(flat, run, out_like)
     return _rebuild_like(out_like, list(run(*leaves)))
+
+
+def _kind(x) -> int:
+    """How :func:`_split` treats a leaf: 0 static, 1 array, 2 PRNG key, 3 Python float."""
+    if type(x) is float:
+        return 3
+    if _dynamic(x):
+        return 2 if _is_key(x) else 1
+    return 0
+
+
+class _Call:
+    """A later call with arguments of the same structure: the executable's arrays picked
+    from the flat leaves directly (the general split and rebuild take ~10 ms a call)."""
+
+    def __init__(self, flat, run, out_like):
+        self.kinds = tuple(map(_kind, flat))
+        self.static = [x for x, k in zip(flat, self.kinds) if k == 0]
+        self.run, self.out_like = run, out_like
+
+    def matches(self, flat) -> bool:
+        if tuple(map(_kind, flat)) != self.kinds:
+            return False
+        static = (x for x, k in zip(flat, self.kinds) if k == 0)
+        return all(a is b or (type(a) is type(b) and a == b) for a, b in zip(static, self.static))
+
+    def __call__(self, flat):
+        conv = (None, lambda x: x, jax.random.key_data, lambda x: jnp.asarray(x, jnp.float32))
+        leaves = [conv[k](x) for x, k in zip(flat, self.kinds) if k]
+        return _rebuild_like(self.out_like, list(self.run(*leaves)))
 
 
 def _leaves_of(like):

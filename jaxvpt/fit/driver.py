@@ -2,9 +2,10 @@
 
 The default solver (``"gn"``) is :class:`.solver.StochasticGaussNewton`
 driven step by step from the host, so every iteration can report progress,
-call ``callback`` and be interrupted; each step is one compiled program
-(render pair, derivatives, statistics), compiled once per image size and
-settings and cached on disk (:mod:`jaxvpt.cache`).
+call ``callback`` and be interrupted; each step runs two compiled programs,
+the renders (render pair and derivatives) and the update (statistics, step),
+compiled concurrently once per image size and settings and cached on disk
+(:mod:`jaxvpt.cache`).
 """
 
 from __future__ import annotations
@@ -34,19 +35,31 @@ def _init(solver, fn, y, args, options, f_struct):
 
 
 @eqx.filter_jit
-def _step(solver, fn, y, args, options, state):
-    """One step, its stopping test, and the coefficients of the iterate and estimate."""
-    y, state, _ = solver.step(fn, y, args, options, state, frozenset())
+def _render(solver, fn, y, args, options, step, pairs, shape):
+    """The step's renders (the first half of ``solver.step``)."""
+    return solver.render(fn, y, args, options, step, pairs, shape)
+
+
+@eqx.filter_jit
+def _update(solver, fn, y, args, options, state, renders):
+    """The rest of the step, its stopping test, and the coefficients of the iterate and estimate."""
+    y, state, _ = solver.update(fn, y, args, options, state, renders)
     done, _ = solver.terminate(fn, y, args, options, state, frozenset())
     coords = options["coordinates"]
     return y, state, done, coords.sigma(y), coords.sigma(state.estimate)
 
 
-def _program(solver, y, args, options, state):
-    """The step as a :mod:`jaxvpt.aot` job (compiled the first time, loaded from disk later)."""
+def _programs(solver, y, args, options, state):
+    """The step as two :mod:`jaxvpt.aot` jobs, renders and update (compiled concurrently
+    the first time, on two cores in about the renders' time; loaded from disk later)."""
+    shape = tuple(state.residual.shape)
+    p, dt = y.shape[0], state.residual.dtype
+    renders = (jax.ShapeDtypeStruct((2,) + shape, dt), jax.ShapeDtypeStruct((2, p) + shape, dt))
     sigma = jax.ShapeDtypeStruct((2,), y.dtype)
-    return ("fit-step", _step, (solver, RESIDUAL, y, args, options, state),
-            (y, state, jax.ShapeDtypeStruct((), bool), sigma, sigma))
+    render = ("fit-render", _render, (solver, RESIDUAL, y, args, options, state.step, state.pairs, shape), renders)
+    update = ("fit-update", _update, (solver, RESIDUAL, y, args, options, state, renders),
+              (y, state, jax.ShapeDtypeStruct((), bool), sigma, sigma))
+    return render, update
 
 
 def fit(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] = None, solver="gn",
@@ -103,16 +116,18 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
                f"{s.scene.max_depth}; once per size and settings, then cached)")
     state = _init(gn, RESIDUAL, s.y0, s.args, s.options, f_struct)
     y = s.y0
-    job = _program(gn, y, s.args, s.options, state)
-    name, step, _, out_like = job
+    render, update = _programs(gn, y, s.args, s.options, state)
     with timer.paused():  # (prepare measures its compile and load in wall seconds)
-        programs = aot.prepare([job])
+        programs = aot.prepare([render, update])
     hist = {k: [] for k in ("loss", "values", "estimates", "time", "pairs", "stderr")}
     interrupted, bar = False, None
     try:
         for i in range(max_steps):
             pairs = int(state.pairs)
-            y, state, done, sig, est = aot.compiled(name, step, (gn, RESIDUAL, y, s.args, s.options, state), out_like)
+            renders = aot.compiled(render[0], render[1], (gn, RESIDUAL, y, s.args, s.options, state.step,
+                                                          state.pairs, render[2][-1]), render[3])
+            y, state, done, sig, est = aot.compiled(update[0], update[1], (gn, RESIDUAL, y, s.args, s.options, state,
+                                                                           renders), update[3])
             loss, sig, est, se, drifting, lo = jax.device_get((state.loss, sig, est, state.mc_stderr, state.drifting,
                                                                 state.window))
             if i == 0:

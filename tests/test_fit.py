@@ -110,6 +110,15 @@ def test_fit_one_parameter(scene, target):
     assert abs(r.values["sigma_t"] - TRUTH["sigma_t"]) < 4 * r.total_stderr["sigma_t"] + 0.02 * TRUTH["sigma_t"]
 
 
+def test_a_step_too_noisy_at_the_most_pairs_is_reported(scene, target):
+    """Where even the most render pairs leave one step noisier than ``step_noise``, the fit
+    says so, naming where the solver measures it (same programs as the other fits)."""
+    r = jaxvpt.fit(scene, target, init=TRUTH, config=FIT_CONFIG, key=jax.random.key(4), max_steps=16,
+                   solver=image_solver(step_noise=1e-6))
+    assert r.pairs == image_solver().max_pairs and set(r.step_sd) == {"log sigma_t", "log albedo"}
+    assert any("still noisy at 8 render pairs" in w and "log " in w for w in r.warnings), r.warnings
+
+
 def test_mask_excludes_pixels(scene, target):
     """A corrupted region is ignored when masked out (same keys: the same iterates)."""
     bad = np.asarray(target).copy()

@@ -108,7 +108,7 @@ def fit(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] =
 
 
 def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
-    """The host loop: one compiled step per iteration, histories, Ctrl-C."""
+    """The host loop: the two compiled halves of a step per iteration, histories, Ctrl-C."""
     h, w = s.target.shape[:2]
     f_struct = jax.ShapeDtypeStruct((2, h, w, 3), s.y0.dtype)
     if status:

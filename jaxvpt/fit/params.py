@@ -78,6 +78,12 @@ class FogCoordinates(Coordinates):
             return jnp.stack([log_t, log_a])
         return jnp.stack([log_t if self.params == ("sigma_t",) else log_a])
 
+    def noise_names(self) -> tuple:
+        """The names of :meth:`noise`'s coordinates, for messages."""
+        if self.params == PARAMS:
+            return ("log sigma_t", "log albedo")
+        return ("log sigma_t",) if self.params == ("sigma_t",) else ("log albedo",)
+
     def step_box(self, theta, max_step: float):
         lo, hi = -jnp.full_like(theta, max_step), jnp.full_like(theta, max_step)
         j = self.logit_index()

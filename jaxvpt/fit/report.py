@@ -69,7 +69,7 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     step_sd = None
     if int(state.step_vars):
         sd = np.sqrt(np.asarray(state.step_var) / int(state.step_vars) / int(state.pairs))
-        step_sd = dict(zip(params, map(float, sd)))
+        step_sd = dict(zip(s.coordinates.noise_names(), map(float, sd)))
     warnings = _warnings(gn, s, state, run, est, dict(zip(params, se)), singular, step_sd, len(hist["loss"]))
     timings = timer.report()
     for k, v in run["programs"].items():  # (wall seconds of the step's programs, compiled concurrently)
@@ -97,8 +97,8 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
         out.append("the Jacobian is singular at the estimate: the image does not determine these coefficients")
     if step_sd and int(state.pairs) >= gn.max_pairs and max(step_sd.values()) > gn.step_noise:
         worst = max(step_sd, key=step_sd.get)
-        out.append(f"one iteration's step is still noisy at {int(state.pairs)} render pairs ({worst}: {step_sd[worst]:.1%} "
-                   "per pair): the estimate may lean by more than its error bars; a larger image or more spp helps")
+        out.append(f"one iteration's step is still noisy at {int(state.pairs)} render pairs (sd {step_sd[worst]:.1%} in "
+                   f"{worst}): the estimate may lean by more than its error bars; a larger image or more spp helps")
     if not run["converged"] and not run["interrupted"]:
         if bool(state.drifting) or int(state.start) >= gn.history:
             out.append(f"the estimate was still moving when the fit stopped after {iterations} iterations: it has "

@@ -19,8 +19,8 @@ class FitResult:
     baselines the Gauss-Newton covariance ``stderr``.  ``correlation``: p x p in
     ``params`` order.  ``renders``: images rendered (each with its derivative
     images); ``pairs``: render pairs per iteration at the end, ``pairs_history``
-    per iteration; ``step_sd``: the relative standard deviation of one pair's
-    step per coefficient; ``averaged``: iterates in the final averaging window.
+    per iteration; ``step_sd``: the standard deviation of one step at the final
+    pair count, in log sigma_t and log albedo (where the solver measures it); ``averaged``: iterates in the final averaging window.
     ``result``: "successful" when the tolerance was met.
     ``value_history``: the iterates; ``estimate_history``: the estimate after
     each iteration (``gn``: the window's mean once averaging has begun);

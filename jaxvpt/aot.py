@@ -149,10 +149,15 @@ class _Call:
     def __init__(self, flat, run, out_like):
         self.kinds = tuple(map(_kind, flat))
         self.static = [x for x, k in zip(flat, self.kinds) if k == 0]
+        self.specs = self._specs(flat)
         self.run, self.out_like = run, out_like
 
+    def _specs(self, flat):
+        return [(x.shape, x.dtype) for x, k in zip(flat, self.kinds) if k in (1, 2)]
+
     def matches(self, flat) -> bool:
-        if tuple(map(_kind, flat)) != self.kinds:
+        """Same kinds of leaves, equal static ones, and arrays of the same shapes and dtypes."""
+        if tuple(map(_kind, flat)) != self.kinds or self._specs(flat) != self.specs:
             return False
         static = (x for x, k in zip(flat, self.kinds) if k == 0)
         return all(a is b or (type(a) is type(b) and a == b) for a, b in zip(static, self.static))

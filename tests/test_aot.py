@@ -38,3 +38,27 @@ def test_stored_executable_loads_in_a_later_process(tmp_path):
     stored[0].unlink()
     assert _run(tmp_path) == first
     assert _run(tmp_path) == first and len(list(tmp_path.glob("aot-test-*.xla"))) == 1
+
+
+REPEAT = """
+import json
+import jax, jax.numpy as jnp
+from jaxvpt import aot
+
+def fn(x, c, flag):
+    return (x * c).sum() + (1.0 if flag else 0.0)
+
+like = jax.ShapeDtypeStruct((), jnp.float32)
+calls = [(jnp.ones(3), 2.0, False), (jnp.ones(3), 3.0, False), (jnp.ones(5), 2.0, False), (jnp.ones(3), 2.0, True)]
+print(json.dumps([float(aot.compiled("aot-repeat", fn, args, like)) for args in calls]))
+"""
+
+
+def test_repeated_calls_follow_new_values_shapes_and_static_arguments(tmp_path):
+    """Later calls of the same program take their arrays and floats anew; a new shape or
+    static argument is another program."""
+    env = os.environ | {"JAXVPT_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", REPEAT], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [6.0, 9.0, 10.0, 7.0]
+    assert len(list(tmp_path.glob("aot-repeat-*.xla"))) == 3

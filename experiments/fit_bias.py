@@ -49,6 +49,9 @@ def main(argv=None):
     p.add_argument("--target-per-key", action="store_true",
                    help="render an independent target for every key (then the target's own noise is part of "
                         "the spread, not a bias shared by every key)")
+    p.add_argument("--target-estimator", default=None,
+                   help="the targets' estimator (default: the scene's); the fit's own, e.g. equiangular, tells a "
+                        "bias of the solver from a disagreement of two estimators")
     p.add_argument("--first-key", type=int, default=0, help="the first key's index (more keys for a stored run)")
     p.add_argument("--merge", action="store_true",
                    help="add these fits to the stored ones of the same settings (use a new --first-key)")
@@ -58,11 +61,13 @@ def main(argv=None):
                               max_depth=a.max_depth)
     truth = {"sigma_s": float(scene.medium.sigma_s), "sigma_t": float(scene.medium.sigma_t)}
     def make_target(k):
-        return np.asarray(jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=a.target_spp))
+        return np.asarray(jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=a.target_spp,
+                                        estimator=a.target_estimator))
 
     config = FitConfig(**{k: v for k, v in (("spp", a.spp), ("max_depth", a.max_depth)) if v is not None})
     target = make_target(0)
-    name = "fit_bias" + ("" if a.scene == "cornell_fog" else f"_{a.scene}") + ("" if a.size == 16 else f"_{a.size}")
+    name = "fit_bias" + ("" if a.scene == "cornell_fog" else f"_{a.scene}") + ("" if a.size == 16 else f"_{a.size}") \
+        + ("" if a.target_estimator is None else f"_target_{a.target_estimator}")
     stored = json.loads((a.out / (name + ".json")).read_text()) if a.merge else None
     rows = list(stored["fits"]) if stored else []
     for k in range(a.first_key, a.first_key + a.keys):
@@ -102,7 +107,8 @@ def markdown(a, runs, summary, keys: int) -> str:
     lines = ["# Is the default fit unbiased, and are its error bars right?", "",
              f"{a.scene} at {a.size}x{a.size}, max_depth {a.max_depth}; {keys} fits from the truth with different keys, "
              f"{a.max_steps} iterations each, " + ("each against its own" if a.target_per_key else "all against one")
-             + f" {a.target_spp}-spp target rendered at the fit's depth.", "",
+             + f" {a.target_spp}-spp target rendered at the fit's depth"
+             + ("" if a.target_estimator is None else f" with the {a.target_estimator} estimator") + ".", "",
              "Command: " + "; then ".join(f"`{r['command'].strip()}` (commit {r['commit']})" for r in runs) + ".", "",
              "| value | mean error | its standard error | spread of errors | mean reported error "
              "(its Monte Carlo part) | RMS of error / reported error |", "|---|---|---|---|---|---|"]

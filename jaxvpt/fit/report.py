@@ -95,7 +95,7 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
     out = []
     if singular:
         out.append("the Jacobian is singular at the estimate: the image does not determine these coefficients")
-    if step_sd and int(state.pairs) >= gn.max_pairs and max(step_sd.values()) > gn.step_noise:
+    if step_sd and int(state.pairs) >= gn.max_pairs and max(step_sd.values()) > float(gn.noisy_step()):
         worst = max(step_sd, key=step_sd.get)
         out.append(f"one iteration's step is still noisy at {int(state.pairs)} render pairs (sd {step_sd[worst]:.1%} in "
                    f"{worst}): the estimate may lean by more than its error bars; a larger image or more spp helps")

@@ -73,7 +73,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     than this in the noise coordinates (``Coordinates.noise``; measured from
     ``pairs_after`` steps with the window's Jacobian on), later steps average
     more pairs, at most ``max_pairs``: the mean of noisy iterates leans where
-    the image is curved, by about their variance times the curvature
+    the image is curved, by about their variance times the curvature.  None
+    (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
+    tol), so the lean stays a fixed fraction of ``tol``
     (``experiments/results/fit_bias_32.md``).
     """
 
@@ -93,7 +95,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     noise_shrink: float = 2.0
     jacobian_smoothing: Optional[Callable] = None
     min_shrink: float = 0.25
-    step_noise: float = 0.02
+    step_noise: Optional[float] = None
     max_pairs: int = 8
     pairs_after: int = 4
 
@@ -149,6 +151,12 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         state, y_next = self._raise_pairs(state, i, y_step)
         state = self._window(state, i, coords)
         return y_next, eqx.tree_at(lambda s: (s.step, s.loss), state, (i + 1, m.loss)), None
+
+    def noisy_step(self):
+        """The step sd above which later steps average more pairs (see ``step_noise``)."""
+        if self.step_noise is not None:
+            return self.step_noise
+        return jnp.clip(0.28 * jnp.sqrt(jnp.maximum(self.tol, 0.0)), 0.02, 0.06)
 
     def terminate(self, fn, y, args, options, state: GNState, tags):
         full = state.step >= self.history
@@ -239,7 +247,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         starts from their mean."""
         dt = y_step.dtype
         var = state.step_var / jnp.maximum(state.step_vars, 1).astype(dt)
-        need = jnp.clip(jnp.ceil(jnp.max(var) / self.step_noise**2), 1, self.max_pairs).astype(jnp.int32)
+        need = jnp.clip(jnp.ceil(jnp.max(var) / self.noisy_step() ** 2), 1, self.max_pairs).astype(jnp.int32)
         room = i + 1 + 2 * self.min_average <= self.history
         up = (state.start <= i) & (state.step_vars >= self.pairs_after) & (state.pairs < self.max_pairs) & room
         up = up & (need > state.pairs)

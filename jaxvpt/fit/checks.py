@@ -92,8 +92,8 @@ def relative_weights(target, mask, floor: float):
     brightness, the masked mean of a pixel's (up to) 8 neighbours.  The pixel itself is
     left out, so its weight is independent of its own target noise and the weighted
     residual's mean is still 0 at the truth (a weight that includes the pixel is lower
-    where the noise made it bright, and biases the fit: experiments/results/fit_bias_32.md).
-    A pixel whose neighbours are all masked takes the mean target."""
+    where the noise made it bright).  A pixel whose neighbours are all masked takes the
+    mean target."""
     m = np.asarray(mask, np.float64)
     t = np.asarray(target, np.float64) * m
     t_mean = float(t.sum() / m.sum())

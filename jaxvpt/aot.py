@@ -32,7 +32,6 @@ from . import cache
 
 _SOURCE: str | None = None
 _LOADED: dict = {}
-_SIGNATURES: dict = {}
 _CALLS: dict = {}  # (name, argument treedef) -> _Call
 
 
@@ -81,23 +80,6 @@ class _KeyData(eqx.Module):
 
 
 def _signature(name: str, leaves, structure) -> str:
-    """The file name's hash; memoised on the structure itself where it is hashable (the
-    repr below takes tens of ms, once per step of a fit otherwise)."""
-    treedef, static = structure
-    try:
-        memo = (name, treedef, jax.tree.structure(static), tuple((type(x), x) for x in jax.tree.leaves(static)),
-                tuple((x.shape, x.dtype) for x in leaves))
-        sig = _SIGNATURES.get(memo)
-    except TypeError:  # an unhashable static part: no memo
-        memo = sig = None
-    if sig is None:
-        sig = _signature_of(name, leaves, structure)
-        if memo is not None:
-            _SIGNATURES[memo] = sig
-    return sig
-
-
-def _signature_of(name: str, leaves, structure) -> str:
     h = hashlib.sha256()
     text = re.sub(r" at 0x[0-9a-f]+", "", repr(structure))  # (function reprs carry addresses)
     for part in (name, text, jax.__version__, _source_hash(), jax.default_backend()):

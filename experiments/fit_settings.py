@@ -47,6 +47,9 @@ CONFIGS = {
     "eq-spp2": dict(estimator="equiangular", spp=2),
     "eq-spp8": dict(estimator="equiangular", spp=8),
     "eq-thin6": dict(estimator="equiangular", thin_depth=6),
+    "eq-thin6-1": dict(estimator="equiangular", thin_depth=6, thin_levels=1),
+    "eq-thin4-1": dict(estimator="equiangular", thin_depth=4, thin_levels=1),
+    "eq-thin8-1": dict(estimator="equiangular", thin_depth=8, thin_levels=1),
     "eq-thin4": dict(estimator="equiangular", thin_depth=4),
     "eq-strat": dict(estimator="equiangular", sampler="stratified"),
 }

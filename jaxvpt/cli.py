@@ -39,7 +39,7 @@ def _render(args) -> None:
     scene = load_scene(
         args.scene, width=args.width, height=args.height, spp=args.spp, max_depth=args.max_depth,
         estimator=args.estimator, chunk=args.chunk, mis=args.mis, rr_depth=args.rr_depth,
-        thin_depth=args.thin_depth, sampler=args.sampler,
+        thin_depth=args.thin_depth, thin_levels=args.thin_levels, sampler=args.sampler,
     )
     out = Path(args.output)
     if out.suffix.lower() != ".exr":
@@ -142,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--rr-depth", type=int, help="Russian roulette after this many scattering events (0: off)")
     r.add_argument("--thin-depth", type=int,
                    help="path thinning: every this many bounces a random quarter of the paths goes on (0: off)")
+    r.add_argument("--thin-levels", type=int, help="thin at most this many times (0: down to max_depth)")
     r.add_argument("--sampler", choices=SAMPLERS,
                    help="stratified: each pixel's camera jitter and first bounce are a Latin hypercube")
     r.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

@@ -42,6 +42,7 @@ from .mis import emitter_hit_weight, light_sample_weight
 from .rng import can_stratify
 from .sampling import INV_4PI
 from .stage import stage
+from .thinning import thinning_depths
 from .vec import V3, dot, where
 
 N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
@@ -256,11 +257,17 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
     (:mod:`jaxvpt.wavefront`; the derivatives' walk is forward-mode only).
     With path thinning (:mod:`jaxvpt.thinning`: after each thinning depth a
     random quarter of the paths goes on) deep bounces, which carry little of
-    the image, cost a quarter, a sixteenth, ... of the first ones.
+    the image, cost a quarter, a sixteenth, ... of the first ones; with one
+    thinning depth the derivatives' walk is one scan of one compiled bounce
+    over a quarter of the lanes (:func:`jaxvpt.wavefront.trace_batched`).
     """
     if derivatives and (record or scene.medium is None):
         raise ValueError("trace: derivatives need a scene with a medium and record=False")
     thinning_only = scene.thin_depth > 0 and scene.rr_depth == 0
+    if derivatives and thinning_only and len(thinning_depths(scene, jnp.shape(index)[0])) == 1:
+        from .wavefront import trace_batched
+
+        return trace_batched(scene, origin, direction, seeds, index, derivatives)
     if not record and (scene.rr_depth > 0 or (derivatives and not thinning_only)):
         from .wavefront import trace_compacted  # (imports this module)
 

@@ -27,9 +27,10 @@ from .medium import ESTIMATORS, HomogeneousMedium
 from .validate import SceneError, area, fail, inside_box, integer, number, table, vec3
 
 SETTINGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth",
-            "thin_depth", "sampler")
+            "thin_depth", "thin_levels", "sampler")
 DEFAULTS = dict(width=256, height=256, spp=64, max_depth=8, estimator="freeflight", chunk=1 << 16,
-                checkpoint=False, mis="balance", rr_depth=0, thin_depth=0, sampler="independent")
+                checkpoint=False, mis="balance", rr_depth=0, thin_depth=0, thin_levels=0,
+                sampler="independent")
 MIS_HEURISTICS = ("balance", "power", "nee")
 SAMPLERS = ("independent", "stratified")
 
@@ -52,6 +53,8 @@ class Scene(eqx.Module):
     rr_depth: int = eqx.field(static=True, default=0)
     # path thinning: every thin_depth bounces, a random quarter of the paths goes on (weight 4); 0: off
     thin_depth: int = eqx.field(static=True, default=0)
+    # at most this many thinning depths (0: every thin_depth bounces down to max_depth)
+    thin_levels: int = eqx.field(static=True, default=0)
     # "stratified": the camera jitter and the first bounce's numbers are a Latin hypercube per pixel
     sampler: str = eqx.field(static=True, default="independent")
     # independent sets a pixel's samples form (render_derivatives' groups), each stratified alone
@@ -76,8 +79,7 @@ class Scene(eqx.Module):
         cam = dataclasses.replace(self.camera, width=merged["width"], height=merged["height"])
         s = dataclasses.replace(self, camera=cam)
         return dataclasses.replace(
-            s, **{k: merged[k] for k in ("spp", "max_depth", "estimator", "chunk", "checkpoint", "mis", "rr_depth",
-                                            "thin_depth", "sampler")}
+            s, **{k: merged[k] for k in SETTINGS if k not in ("width", "height")}
         )
 
 
@@ -102,6 +104,7 @@ def _check_settings(where, s):
     out["mis"] = s["mis"]
     out["rr_depth"] = integer(where, "rr_depth", s["rr_depth"], 0)
     out["thin_depth"] = integer(where, "thin_depth", s["thin_depth"], 0)
+    out["thin_levels"] = integer(where, "thin_levels", s["thin_levels"], 0)
     if s["sampler"] not in SAMPLERS:
         fail(where, f"sampler = {s['sampler']!r} must be one of {', '.join(SAMPLERS)}")
     out["sampler"] = s["sampler"]
@@ -229,6 +232,7 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         mis=settings["mis"],
         rr_depth=settings["rr_depth"],
         thin_depth=settings["thin_depth"],
+        thin_levels=settings["thin_levels"],
         sampler=settings["sampler"],
     )
 

@@ -19,13 +19,14 @@ THIN_STREAM = 0x7A3C91E5  # mixed into a bounce's seed for the thinning choice
 
 def thinning_depths(scene, n: int) -> tuple:
     """Static: the bounce indices at which ``trace`` thins ``n`` lanes (``scene.thin_depth``,
-    ``2 * thin_depth``, ... below max_depth, while the lane count divides by THIN_FACTOR)."""
+    ``2 * thin_depth``, ... below max_depth, at most ``scene.thin_levels`` of them (0: no
+    limit), while the lane count divides by THIN_FACTOR)."""
     d = scene.thin_depth
     if d <= 0 or scene.max_depth <= d:
         return ()
     out, lanes = [], n
     for k in range(d, scene.max_depth, d):
-        if lanes % THIN_FACTOR:
+        if lanes % THIN_FACTOR or len(out) == scene.thin_levels > 0:
             break
         out.append(k)
         lanes //= THIN_FACTOR

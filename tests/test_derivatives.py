@@ -10,7 +10,8 @@ import pytest
 
 import jaxvpt
 from helpers import load
-from jaxvpt import wavefront
+from jaxvpt import integrator, wavefront
+from jaxvpt.thinning import thinning_depths
 from jaxvpt.render import chunk_paths, path_seeds
 
 CASES = {
@@ -103,6 +104,26 @@ def test_compacting_walk_takes_the_scans_paths(rr, thin, block, reversible):
                                                             reversible=reversible))(o, d)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):  # (two programs: rounding differs)
         np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(x)).max())
+
+
+
+def test_batched_walk_takes_the_narrowing_scans_paths():
+    """With one thinning depth, the single-body walk (batches of a quarter of the lanes,
+    then the survivors) gathers what the narrowing scans gather, path by path, and
+    ``trace`` uses it for the derivatives."""
+    scene = load("cornell_fog", width=8, height=8, spp=4, max_depth=9, thin_depth=3, thin_levels=1,
+                 estimator="equiangular", sampler="stratified")
+    seeds = path_seeds(scene, jax.random.key(6))
+    p, _, _, o, d = chunk_paths(scene, seeds, jnp.uint32(0))
+    assert thinning_depths(scene, p.shape[0]) == (3,)
+    a = jax.jit(lambda o, d: wavefront.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
+    b = jax.jit(lambda o, d: integrator.trace(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
+    walk = str(jax.make_jaxpr(lambda o, d: integrator.trace(scene, o, d, seeds[1:], p, derivatives=True))(o, d))
+    assert "length=18" in walk  # one scan: 4 batches x 3 bounces, then 6 bounces of the survivors
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(x)).max())
+    c = jax.jit(lambda o, d: wavefront.trace_batched(scene, o, d, seeds[1:], p, derivatives=False))(o, d)
+    np.testing.assert_allclose(np.asarray(c.x), np.asarray(a.radiance.x), rtol=1e-5, atol=1e-6)
 
 
 def test_stratified_renders_of_one_pass_are_independent():

@@ -82,7 +82,8 @@ def setup(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict]
     if estimator == "auto":
         estimator = "freeflight" if st0 * fog_length >= config.dense_depth else "equiangular"
     fit_scene = scene.replace(width=w, height=h, spp=2 * config.spp, max_depth=config.max_depth,
-                              estimator=estimator, thin_depth=config.thin_depth, sampler=config.sampler,
+                              estimator=estimator, thin_depth=config.thin_depth, thin_levels=config.thin_levels,
+                              sampler=config.sampler,
                               chunk=config.chunk, rr_depth=config.rr_depth)
     dtype = scene.medium.sigma_t.dtype
     coords = FogCoordinates(jnp.asarray([ss0, st0], dtype), params)

@@ -151,9 +151,12 @@ def test_estimators_agree_with_freeflight(small_fog, freeflight_reference, case)
 
 
 def test_thinning_depths_are_static():
-    """Thinning happens at multiples of thin_depth below max_depth, while the lanes divide by 4."""
+    """Thinning happens at multiples of thin_depth below max_depth, at most thin_levels times,
+    while the lanes divide by 4."""
     s = load("cornell_fog", width=4, height=4, spp=1, max_depth=8)
     assert thinning.thinning_depths(s.replace(thin_depth=3), 4096) == (3, 6)
+    assert thinning.thinning_depths(s.replace(thin_depth=3, thin_levels=1), 4096) == (3,)  # at most thin_levels
+    assert thinning.thinning_depths(s.replace(thin_depth=2, thin_levels=2), 4096) == (2, 4)
     assert thinning.thinning_depths(s.replace(thin_depth=3), 8) == (3,)  # 8 -> 2 lanes, 2 % 4 != 0
     assert thinning.thinning_depths(s.replace(thin_depth=3), 6) == ()
     assert thinning.thinning_depths(s.replace(thin_depth=8), 4096) == ()  # nothing below max_depth

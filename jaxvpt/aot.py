@@ -6,7 +6,7 @@ the XLA compilation, not the tracing and lowering that compute its key (about
 the first time (in this process, or when its file is missing), stores the
 serialized executable in the cache directory and later loads it, untraced.
 The file name hashes the static structure of the arguments, their shapes and
-dtypes, jaxvpt's source, the JAX version and the backend, so a change of any
+dtypes, jaxvpt's source, the JAX version, the backend and its device count, so a change of any
 of them compiles anew.  Without a cache directory the function is simply
 called (and compiled by JAX as usual).  A serialized executable is code:
 the files are the user's alone, in the cache's private directory.
@@ -82,20 +82,23 @@ class _KeyData(eqx.Module):
 def _signature(name: str, leaves, structure) -> str:
     h = hashlib.sha256()
     text = re.sub(r" at 0x[0-9a-f]+", "", repr(structure))  # (function reprs carry addresses)
-    for part in (name, text, jax.__version__, _source_hash(), jax.default_backend()):
+    for part in (name, text, jax.__version__, _source_hash(), jax.default_backend(), jax.local_device_count()):
         h.update(str(part).encode())
     for x in leaves:
         h.update(f"{x.shape}{x.dtype}".encode())
     return h.hexdigest()[:32]
 
 
-def compiled(name: str, fn: Callable, args: tuple, out_like):
+def compiled(name: str, fn: Callable, args: tuple, out_like, sharding=None):
     """``fn(*args)``, its executable taken from disk when it was compiled before.
 
     ``fn`` must be a pure function of pytrees whose non-array parts are hashable
     structure (they are fixed in the program); ``out_like``: a pytree with the
     structure, shapes and dtypes of its outputs (so that a stored executable is
-    used without tracing ``fn``).
+    used without tracing ``fn``).  ``sharding``: where the program takes its
+    arguments (default: the first device; a program spread over several devices,
+    :mod:`jaxvpt.devices`, takes them replicated on all of them), and they are
+    moved there.
     """
     d = cache.current()
     if d is None:
@@ -109,7 +112,7 @@ def compiled(name: str, fn: Callable, args: tuple, out_like):
     sig = _signature(name, leaves, structure)
     run = _LOADED.get(sig)
     if run is None:
-        run = _load_or_compile(d / f"{name}-{sig}.xla", fn, rebuild, leaves, len(_leaves_of(out_like)))
+        run = _load_or_compile(d / f"{name}-{sig}.xla", fn, rebuild, leaves, len(_leaves_of(out_like)), sharding)
         _LOADED[sig] = run
     _CALLS[(name, treedef)] = _Call(flat, run, out_like)
     return _rebuild_like(out_like, list(run(*leaves)))
@@ -164,19 +167,37 @@ def _rebuild_like(like, arrays):
     return eqx.combine(jax.tree.unflatten(treedef, arrays), static)
 
 
-def _load(path: Path, leaves, n_out: int):
+def _load(path: Path, leaves, n_out: int, sharding=None):
     from jax.experimental import serialize_executable
 
+    sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    devices = list(sharding.mesh.devices.flat) if hasattr(sharding, "mesh") else list(sharding.device_set)
     try:
-        return serialize_executable.deserialize_and_load(path.read_bytes(), jax.tree.structure((tuple(leaves), {})),
-                                                         jax.tree.structure([0] * n_out))
+        run = serialize_executable.deserialize_and_load(path.read_bytes(), jax.tree.structure((tuple(leaves), {})),
+                                                        jax.tree.structure([0] * n_out), execution_devices=devices)
     except Exception:  # (an executable of another build: compile anew)
         return None
+    return _placed(run)
 
 
-def _lower(fn, rebuild, leaves):
+def _placed(run):
+    """``run`` with its arguments first moved where its program takes them: a program
+    spread over several devices (:mod:`jaxvpt.devices`) takes them on all, and a
+    loaded executable does not move them itself."""
+    shardings = list(run.input_shardings[0])
+    spread = [s for s in shardings if s is not None and len(s.device_set) > 1]
+    if not spread:
+        return run
+    shardings = [spread[0] if s is None else s for s in shardings]  # (unset: replicated as well)
+    return lambda *a: run(*jax.device_put(list(a), shardings))
+
+
+def _lower(fn, rebuild, leaves, sharding=None):
+    """Lowered for inputs placed by ``sharding`` (default: the first device; explicit,
+    so that a stored executable runs there in a process with several devices)."""
+    sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
     flat = jax.jit(lambda *a: _split(fn(*rebuild(list(a))))[0])
-    return flat.lower(*[jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves])
+    return flat.lower(*[jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding) for x in leaves])
 
 
 def _store(path: Path, run) -> None:
@@ -217,18 +238,19 @@ def _fresh_compiles():
         jax.config.update(key, old)
 
 
-def _load_or_compile(path: Path, fn, rebuild, leaves, n_out: int):
-    run = _load(path, leaves, n_out) if path.exists() else None
+def _load_or_compile(path: Path, fn, rebuild, leaves, n_out: int, sharding=None):
+    run = _load(path, leaves, n_out, sharding) if path.exists() else None
     if run is None:
         with _fresh_compiles() as hit:
-            run = _lower(fn, rebuild, leaves).compile()
+            run = _lower(fn, rebuild, leaves, sharding).compile()
         if not hit():
             _store(path, run)
+        run = _placed(run)
     return run
 
 
 def prepare(jobs) -> dict:
-    """Have the executables of ``jobs`` (``(name, fn, args, out_like)`` as for
+    """Have the executables of ``jobs`` (``(name, fn, args, out_like[, sharding])`` as for
     :func:`compiled`; ``ShapeDtypeStruct``s may stand for arrays) ready: loaded from
     disk, or traced one after the other and compiled concurrently (XLA compiles
     outside Python's lock, so two programs take about the longer one's time on two
@@ -239,20 +261,20 @@ def prepare(jobs) -> dict:
     if d is None:
         return out
     todo = []
-    for name, fn, args, out_like in jobs:
+    for name, fn, args, out_like, *sharding in jobs:
         leaves, rebuild, structure = _split(args)
         sig = _signature(name, leaves, structure)
         if sig in _LOADED:
             continue
         path, n_out = d / f"{name}-{sig}.xla", len(_leaves_of(out_like))
         t0 = time.perf_counter()
-        run = _load(path, leaves, n_out) if path.exists() else None
+        run = _load(path, leaves, n_out, *sharding) if path.exists() else None
         if run is not None:
             _LOADED[sig] = run
             out["cache_load"] += time.perf_counter() - t0
             continue
         t0 = time.perf_counter()
-        todo.append((sig, path, _lower(fn, rebuild, leaves)))
+        todo.append((sig, path, _lower(fn, rebuild, leaves, *sharding)))
         out["trace"] += time.perf_counter() - t0
     t0 = time.perf_counter()
     with _fresh_compiles() as hit, concurrent.futures.ThreadPoolExecutor(max_workers=max(len(todo), 1)) as pool:
@@ -260,6 +282,6 @@ def prepare(jobs) -> dict:
     for (sig, path, _), run in zip(todo, runs):
         if not hit():
             _store(path, run)
-        _LOADED[sig] = run
+        _LOADED[sig] = _placed(run)
     out["compile"] = time.perf_counter() - t0 if todo else 0.0
     return out

@@ -15,10 +15,11 @@ from .scene import MIS_HEURISTICS, SAMPLERS
 def use_all_cpu_cores() -> None:
     """Expose each CPU core as a JAX CPU device (before JAX's backends start).
 
-    Not used by the CLI any more: one XLA program already runs its large loop
-    fusions on both cores here, and splitting chunk groups over two devices
-    made ``render_progressive`` slower (``python experiments/bench.py``
-    prints both).  Kept for experiments.  It only affects the CPU platform
+    ``fit`` calls it: one XLA program keeps about one core busy, and the fit's
+    renders spread their paths over the devices in one program
+    (:mod:`jaxvpt.devices`).  ``render`` does not: splitting its chunk groups
+    over two devices made ``render_progressive`` slower (``python
+    experiments/bench.py`` prints both).  It only affects the CPU platform
     and does nothing once a backend is running.
     """
     import jax
@@ -77,6 +78,7 @@ def _fit(args) -> None:
     t0 = time.perf_counter()
     say = lambda msg: print(f"[{time.perf_counter() - t0:5.1f} s] {msg}", flush=True)  # noqa: E731
     say(f"loading {args.scene} and {args.target}")
+    use_all_cpu_cores()  # the fit's renders spread over the cores (jaxvpt.devices)
     import jax
 
     from . import io

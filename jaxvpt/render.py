@@ -18,9 +18,11 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .camera import generate_rays
+from .devices import path_devices, spread
 from . import derivatives as derivatives_mod
 from .integrator import n_dims, stratified, trace
 from .rng import seeds as make_seeds, stratified_uniforms, uniforms
+from .thinning import thinning_depths
 
 
 class RenderStats(NamedTuple):
@@ -222,7 +224,7 @@ class Derivatives(NamedTuple):
     d_log_sigma_s: Float[Array, "*g h w 3"]  # sigma_s dI / dsigma_s (= dI / dlog sigma_s)
 
 
-def render_derivatives(scene, *, key: jax.Array, groups: int = 1) -> Derivatives:
+def render_derivatives(scene, *, key: jax.Array, groups: int = 1, devices=None) -> Derivatives:
     """The image and its derivatives with respect to ``scene.medium``'s sigma_t and
     log sigma_s in one pass, at about the cost of :func:`render`.
 
@@ -233,29 +235,44 @@ def render_derivatives(scene, *, key: jax.Array, groups: int = 1) -> Derivatives
     renders in one program, for estimators that pair them; with the
     stratified sampler each set is stratified alone, so the sets stay
     independent.  Needs a scene with a medium and ``spp`` divisible by
-    ``groups``.
+    ``groups``.  ``devices`` (default: the local devices) share the paths
+    (:mod:`jaxvpt.devices`; the same image to float rounding).
     """
     if scene.medium is None:
         raise ValueError("render_derivatives: the scene has no medium, so there is nothing to differentiate")
     if groups < 1 or scene.spp % groups:
         raise ValueError(f"render_derivatives: spp = {scene.spp} must be a multiple of groups = {groups}")
-    return _render_derivatives(dataclasses.replace(scene, strata_groups=groups), key, groups)
+    return _render_derivatives(dataclasses.replace(scene, strata_groups=groups), key, groups,
+                               spread_devices(scene, devices))
+
+
+def spread_devices(scene, devices=None) -> tuple:
+    """The devices :func:`render_derivatives` spreads ``scene``'s paths over (each
+    gets whole groups of thinned lanes)."""
+    return path_devices(n_paths(scene), devices, multiple=4 ** len(thinning_depths(scene, n_paths(scene))))
 
 
 @eqx.filter_jit
-def _render_derivatives(scene, key, groups: int):
-    seeds = path_seeds(scene, key)
+def _render_derivatives(scene, key, groups: int, devices: tuple):
     hw = scene.width * scene.height
     per_group = scene.spp // groups
 
-    def body(i, acc):
-        p, valid, pixel, o, d = chunk_paths(scene, seeds, (i * chunk_size(scene)).astype(jnp.uint32))
-        g = derivatives_mod.stack(trace(scene, o, d, seeds[1:], p, derivatives=True))
-        seg = pixel + hw * (p // jnp.uint32(hw) // jnp.uint32(per_group)).astype(jnp.int32)
-        return acc + jax.ops.segment_sum(jnp.where(valid[:, None], g, 0.0), seg, num_segments=groups * hw)
+    def sums(start, count, scene, key):
+        seeds = path_seeds(scene, key)
+        local = dataclasses.replace(scene, chunk=min(scene.chunk, count))  # chunks of this range
+        start = jnp.asarray(start).astype(jnp.uint32)
 
-    zero = jnp.zeros((groups * hw, 9), scene.camera.eye.dtype)
-    s = jax.lax.fori_loop(0, n_chunks(scene), body, zero) / per_group
+        def body(i, acc):
+            p, valid, pixel, o, d = chunk_paths(local, seeds, start + (i * local.chunk).astype(jnp.uint32))
+            g = derivatives_mod.stack(trace(local, o, d, seeds[1:], p, derivatives=True))
+            seg = pixel + hw * (p // jnp.uint32(hw) // jnp.uint32(per_group)).astype(jnp.int32)
+            valid = valid & (p < start + jnp.uint32(count))
+            return acc + jax.ops.segment_sum(jnp.where(valid[:, None], g, 0.0), seg, num_segments=groups * hw)
+
+        zero = jnp.zeros((groups * hw, 9), scene.camera.eye.dtype)
+        return jax.lax.fori_loop(0, -(-count // local.chunk), body, zero)
+
+    s = spread(sums, devices, n_paths(scene), scene, key) / per_group
     s = s.reshape(groups, scene.height, scene.width, 3, 3)
     out = Derivatives(s[..., 0, :], s[..., 1, :], s[..., 2, :])  # (quantity, channel) per pixel
     return jax.tree.map(lambda x: x[0], out) if groups == 1 else out

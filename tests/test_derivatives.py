@@ -141,3 +141,30 @@ def test_stratified_renders_of_one_pass_are_independent():
     r = (x * y).sum(0)[ok] / np.sqrt((x**2).sum(0) * (y**2).sum(0))[ok]
     z = r.mean() * np.sqrt((keys - 1) * ok.sum())
     assert ok.sum() > 500 and abs(z) < 4, f"the two renders correlate: mean r = {r.mean():+.3f}, z = {z:+.1f}"
+
+
+SPREAD = """
+import jax, numpy as np
+jax.config.update("jax_num_cpu_devices", 2)
+import jaxvpt
+from jaxvpt.render import spread_devices
+scene = jaxvpt.load_scene("scenes/cornell_fog.toml", width=8, height=8, spp=8, max_depth=3, estimator="equiangular")
+assert len(spread_devices(scene)) == 2
+two = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2)
+one = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2, devices=jax.devices()[:1])
+for a, b in zip(two, one):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(b)).max())
+print("same")
+"""
+
+
+def test_paths_spread_over_two_devices_give_the_one_device_image():
+    """With two CPU devices the one-pass render splits its paths between them in one
+    program; the image and derivatives are the one-device ones (to float rounding)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    out = subprocess.run([sys.executable, "-c", SPREAD], capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0 and out.stdout.strip().endswith("same"), out.stderr[-2000:]

@@ -18,6 +18,8 @@ import jax
 import numpy as np
 
 from .. import aot
+from ..devices import replicated
+from ..render import spread_devices
 from ..timing import CompileTimer
 from . import report
 from .config import FitConfig
@@ -56,7 +58,9 @@ def _programs(solver, y, args, options, state):
     p, dt = y.shape[0], state.residual.dtype
     renders = (jax.ShapeDtypeStruct((2,) + shape, dt), jax.ShapeDtypeStruct((2, p) + shape, dt))
     sigma = jax.ShapeDtypeStruct((2,), y.dtype)
-    render = ("fit-render", _render, (solver, RESIDUAL, y, args, options, state.step, state.pairs, shape), renders)
+    spread = replicated(spread_devices(args[1].scene))  # (the renders' devices take the arguments whole)
+    render = ("fit-render", _render, (solver, RESIDUAL, y, args, options, state.step, state.pairs, shape), renders,
+              spread)
     update = ("fit-update", _update, (solver, RESIDUAL, y, args, options, state, renders),
               (y, state, jax.ShapeDtypeStruct((), bool), sigma, sigma))
     return render, update
@@ -120,12 +124,14 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
     with timer.paused():  # (prepare measures its compile and load in wall seconds)
         programs = aot.prepare([render, update])
     hist = {k: [] for k in ("loss", "values", "estimates", "time", "pairs", "stderr")}
+    home = jax.sharding.SingleDeviceSharding(jax.devices()[0])  # where the update runs
     interrupted, bar = False, None
     try:
         for i in range(max_steps):
             pairs = int(state.pairs)
             renders = aot.compiled(render[0], render[1], (gn, RESIDUAL, y, s.args, s.options, state.step,
-                                                          state.pairs, render[2][-1]), render[3])
+                                                          state.pairs, render[2][-1]), render[3], render[4])
+            renders = jax.device_put(renders, home)  # (spread over the devices: jaxvpt.devices)
             y, state, done, sig, est = aot.compiled(update[0], update[1], (gn, RESIDUAL, y, s.args, s.options, state,
                                                                            renders), update[3])
             loss, sig, est, se, drifting, lo = jax.device_get((state.loss, sig, est, state.mc_stderr, state.drifting,

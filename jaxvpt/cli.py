@@ -20,10 +20,12 @@ def use_all_cpu_cores() -> None:
     (:mod:`jaxvpt.devices`).  ``render`` does not: splitting its chunk groups
     over two devices made ``render_progressive`` slower (``python
     experiments/bench.py`` prints both).  It only affects the CPU platform
-    and does nothing once a backend is running.
+    and does nothing once a backend is running, or where ``JAX_NUM_CPU_DEVICES`` is set.
     """
     import jax
 
+    if "JAX_NUM_CPU_DEVICES" in os.environ:  # the user's choice (e.g. 1: one device)
+        return
     try:
         jax.config.update("jax_num_cpu_devices", os.cpu_count() or 1)
     except RuntimeError:  # backends already initialised (e.g. called from a notebook)

@@ -8,7 +8,9 @@ The fit renders its image and the image's sigma derivatives in one pass
 proposal).  Three walks trace the same paths with the same key
 (``jaxvpt.wavefront``): the fixed-length scan over every lane, the compacting
 walk as scans (which reverse mode can differentiate) and the compacting walk
-as loops over the live paths (forward mode only, what the derivatives use).
+as loops over the live paths (forward mode only, what the derivatives use);
+and with one thinning depth (``--thin``), the narrowing scans (one compiled
+bounce per level) and the single-body batched walk (``trace_batched``).
 Each row: one program, compiled once, then the median of ``--repeats`` runs
 of the walk over all of the render's paths, in this process (same run, so
 the ratios compare).  Writes ``--out/walks.{json,md}``.
@@ -32,6 +34,7 @@ sys.path.insert(0, str(HERE))
 from provenance import head_commit  # noqa: E402
 
 WALKS = ("scan", "compacted-scans", "compacted-loops")
+THINNED = ("thinned-narrowing", "thinned-batched")  # one thinning depth (--thin), without roulette
 
 
 def _walk_fn(scene, walk: str):
@@ -44,8 +47,10 @@ def _walk_fn(scene, walk: str):
     def run(key):
         seeds = path_seeds(scene, key)
         p, _, _, o, d = chunk_paths(scene, seeds, jnp.uint32(0))
-        if walk == "scan":
+        if walk in ("scan", "thinned-narrowing"):
             g = wavefront.trace_scan(scene, o, d, seeds[1:], p, derivatives=True)
+        elif walk == "thinned-batched":
+            g = wavefront.trace_batched(scene, o, d, seeds[1:], p, derivatives=True)
         else:
             g = wavefront.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True,
                                           reversible=walk == "compacted-scans")
@@ -54,10 +59,10 @@ def _walk_fn(scene, walk: str):
     return jax.jit(run)
 
 
-def row(base, walk, rr, depth, repeats):
+def row(base, walk, rr, depth, repeats, thin=0):
     import jax
 
-    scene = base.replace(max_depth=depth, rr_depth=rr)
+    scene = base.replace(max_depth=depth, rr_depth=rr, thin_depth=thin, thin_levels=1 if thin else 0)
     t0 = time.perf_counter()
     exe = _walk_fn(scene, walk).lower(jax.random.key(0)).compile()
     compile_s = time.perf_counter() - t0
@@ -67,7 +72,8 @@ def row(base, walk, rr, depth, repeats):
         t0 = time.perf_counter()
         jax.block_until_ready(exe(jax.random.key(2 + i)))
         times.append(time.perf_counter() - t0)
-    return dict(walk=walk, rr_depth=rr, max_depth=depth, compile_s=compile_s, run_s=statistics.median(times))
+    return dict(walk=walk, rr_depth=rr, max_depth=depth, thin_depth=thin, compile_s=compile_s,
+                run_s=statistics.median(times))
 
 
 def main():
@@ -76,6 +82,7 @@ def main():
     ap.add_argument("--spp", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--depths", default="24,64")
+    ap.add_argument("--thin", type=int, default=6, help="the thinned walks' one thinning depth")
     ap.add_argument("--out", default=str(HERE / "results"))
     a = ap.parse_args()
 
@@ -93,12 +100,11 @@ def main():
                        is_leaf=lambda x: x is None)
     rows = []
     for depth in (int(x) for x in a.depths.split(",")):
-        for rr in (0, 4):
-            for walk in WALKS:
-                r = row(base, walk, rr, depth, a.repeats)
-                rows.append(r)
-                print(f"{walk:16s} rr_depth {rr}  max_depth {depth:3d}: compile {r['compile_s']:5.1f} s, "
-                      f"run {r['run_s']:.3f} s", flush=True)
+        for rr, walk, thin in [(rr, w, 0) for rr in (0, 4) for w in WALKS] + [(0, w, a.thin) for w in THINNED]:
+            r = row(base, walk, rr, depth, a.repeats, thin)
+            rows.append(r)
+            print(f"{walk:17s} rr_depth {rr}  thin_depth {thin}  max_depth {depth:3d}: compile {r['compile_s']:5.1f} s, "
+                  f"run {r['run_s']:.3f} s", flush=True)
     commit = head_commit()
     meta = dict(command="python experiments/walks.py " + " ".join(sys.argv[1:]), commit=commit,
                 machine=f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
@@ -116,10 +122,12 @@ def markdown(meta, rows) -> str:
              f"One fit step's renders: cornell_fog at {meta['size']}x{meta['size']}, {meta['spp']} spp, equiangular "
              "NEE with the fit's frozen proposal, image and sigma derivatives in one pass, all paths in one chunk.", "",
              f"Command: `{meta['command'].strip()}`; commit {meta['commit']}; {meta['machine']}, jax {meta['jax']}.", "",
-             "| walk | rr_depth | max_depth | compile s | run s | run / scan's |", "|---|---|---|---|---|---|"]
+             "| walk | rr_depth | thin_depth (once) | max_depth | compile s | run s | run / scan's |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
         ratio = r["run_s"] / scan[(r["rr_depth"], r["max_depth"])]
-        lines.append(f"| {r['walk']} | {r['rr_depth']} | {r['max_depth']} | {r['compile_s']:.1f} | {r['run_s']:.3f} "
+        lines.append(f"| {r['walk']} | {r['rr_depth']} | {r.get('thin_depth', 0)} | {r['max_depth']} | {r['compile_s']:.1f} "
+                     f"| {r['run_s']:.3f} "
                      f"| {ratio:.2f} |")
     best = min(rows, key=lambda r: r["run_s"])
     lines += ["", "Conclusion: the fastest row is "

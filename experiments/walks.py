@@ -11,9 +11,9 @@ walk as scans (which reverse mode can differentiate) and the compacting walk
 as loops over the live paths (forward mode only, what the derivatives use);
 and with one thinning depth (``--thin``), the narrowing scans (one compiled
 bounce per level) and the single-body batched walk (``trace_batched``).
-Each row: one program, compiled once, then the median of ``--repeats`` runs
-of the walk over all of the render's paths, in this process (same run, so
-the ratios compare).  Writes ``--out/walks.{json,md}``.
+Each row: one program, compiled once; then, per depth, ``--repeats`` rounds
+that run every row's walk over all of the render's paths once (interleaved,
+so the ratios compare); the median per row.  Writes ``--out/walks.{json,md}``.
 """
 
 from __future__ import annotations
@@ -59,7 +59,8 @@ def _walk_fn(scene, walk: str):
     return jax.jit(run)
 
 
-def row(base, walk, rr, depth, repeats, thin=0):
+def compiled_row(base, walk, rr, depth, thin=0):
+    """One row's program, compiled (and run once), with its compile seconds."""
     import jax
 
     scene = base.replace(max_depth=depth, rr_depth=rr, thin_depth=thin, thin_levels=1 if thin else 0)
@@ -67,20 +68,28 @@ def row(base, walk, rr, depth, repeats, thin=0):
     exe = _walk_fn(scene, walk).lower(jax.random.key(0)).compile()
     compile_s = time.perf_counter() - t0
     jax.block_until_ready(exe(jax.random.key(1)))
-    times = []
+    return exe, dict(walk=walk, rr_depth=rr, max_depth=depth, thin_depth=thin, compile_s=compile_s)
+
+
+def timed_rounds(exes, repeats):
+    """Median seconds per program over ``repeats`` rounds that run every program once
+    (interleaved, so a change of the machine's speed hits every row alike)."""
+    import jax
+
+    times = [[] for _ in exes]
     for i in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(exe(jax.random.key(2 + i)))
-        times.append(time.perf_counter() - t0)
-    return dict(walk=walk, rr_depth=rr, max_depth=depth, thin_depth=thin, compile_s=compile_s,
-                run_s=statistics.median(times))
+        for t, exe in zip(times, exes):
+            t0 = time.perf_counter()
+            jax.block_until_ready(exe(jax.random.key(2 + i)))
+            t.append(time.perf_counter() - t0)
+    return [statistics.median(t) for t in times]
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--size", type=int, default=64)
     ap.add_argument("--spp", type=int, default=8)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--depths", default="24,64")
     ap.add_argument("--thin", type=int, default=6, help="the thinned walks' one thinning depth")
     ap.add_argument("--out", default=str(HERE / "results"))
@@ -100,11 +109,16 @@ def main():
                        is_leaf=lambda x: x is None)
     rows = []
     for depth in (int(x) for x in a.depths.split(",")):
+        exes, part = [], []
         for rr, walk, thin in [(rr, w, 0) for rr in (0, 4) for w in WALKS] + [(0, w, a.thin) for w in THINNED]:
-            r = row(base, walk, rr, depth, a.repeats, thin)
-            rows.append(r)
-            print(f"{walk:17s} rr_depth {rr}  thin_depth {thin}  max_depth {depth:3d}: compile {r['compile_s']:5.1f} s, "
-                  f"run {r['run_s']:.3f} s", flush=True)
+            exe, r = compiled_row(base, walk, rr, depth, thin)
+            exes.append(exe)
+            part.append(r)
+        for r, run_s in zip(part, timed_rounds(exes, a.repeats)):
+            r["run_s"] = run_s
+            print(f"{r['walk']:17s} rr_depth {r['rr_depth']}  thin_depth {r['thin_depth']}  max_depth {depth:3d}: "
+                  f"compile {r['compile_s']:5.1f} s, run {run_s:.3f} s", flush=True)
+        rows += part
     commit = head_commit()
     meta = dict(command="python experiments/walks.py " + " ".join(sys.argv[1:]), commit=commit,
                 machine=f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",

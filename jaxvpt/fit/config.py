@@ -25,7 +25,8 @@ class FitConfig:
     ``docs/rendering.md``), ``"auto"``: ``equiangular``, or ``freeflight``
     where the start's optical depth along the camera's central ray is at least
     ``dense_depth`` (there the equiangular sample along the ray carries less);
-    ``thin_depth``, ``thin_levels``: path thinning (see ``docs/rendering.md``); ``sampler``: ``"stratified"`` makes each
+    ``thin_depth``, ``thin_levels``: path thinning (``docs/rendering.md``);
+    ``sampler``: ``"stratified"`` makes each
     render's samples of a pixel a Latin hypercube (the two renders of a step
     stay independent), ``"independent"``; ``chunk``: paths
     per chunk (None: the scene's).  ``rr_depth``: Russian roulette after this many

@@ -181,15 +181,22 @@ def _load(path: Path, leaves, n_out: int, sharding=None):
 
 
 def _placed(run):
-    """``run`` with its arguments first moved where its program takes them: a program
-    spread over several devices (:mod:`jaxvpt.devices`) takes them on all, and a
-    loaded executable does not move them itself."""
+    """``run`` with its arguments first moved where its program takes them (an executable
+    does not move them itself): a program spread over several devices
+    (:mod:`jaxvpt.devices`) takes them on all, a one-device program on its device."""
     shardings = list(run.input_shardings[0])
     spread = [s for s in shardings if s is not None and len(s.device_set) > 1]
-    if not spread:
+    if spread:
+        shardings = [spread[0] if s is None else s for s in shardings]  # (unset: replicated as well)
+        return lambda *a: run(*jax.device_put(list(a), shardings))
+    home = next((s for s in shardings if s is not None), None)
+    if home is None:
         return run
-    shardings = [spread[0] if s is None else s for s in shardings]  # (unset: replicated as well)
-    return lambda *a: run(*jax.device_put(list(a), shardings))
+
+    def call(*a):  # only the arguments that live on several devices move (outputs of a spread program)
+        return run(*[jax.device_put(x, home) if len(getattr(x, "sharding", home).device_set) > 1 else x for x in a])
+
+    return call
 
 
 def _lower(fn, rebuild, leaves, sharding=None):

@@ -62,3 +62,36 @@ def test_repeated_calls_follow_new_values_shapes_and_static_arguments(tmp_path):
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout.strip().splitlines()[-1]) == [6.0, 9.0, 10.0, 7.0]
     assert len(list(tmp_path.glob("aot-repeat-*.xla"))) == 3
+
+
+SPREAD = """
+import json
+import jax, jax.numpy as jnp
+jax.config.update("jax_num_cpu_devices", 2)
+from jaxvpt import aot, devices
+
+devs = tuple(jax.devices())
+
+def spread(x):  # one program on both devices: each adds its half of the range
+    return devices.spread(lambda start, count, x: x * count + 0.0 * start, devs, 4, x)
+
+def plain(x):
+    return x.sum() * 2.0
+
+like = jax.ShapeDtypeStruct((3,), jnp.float32)
+a = aot.compiled("aot-spread", spread, (jnp.arange(3.0),), like, devices.replicated(devs))
+b = aot.compiled("aot-plain", plain, (a,), jax.ShapeDtypeStruct((), jnp.float32))
+print(json.dumps([a.tolist(), float(b)]))
+"""
+
+
+def test_programs_on_two_devices_store_and_load(tmp_path):
+    """In a process with two devices, a program spread over both and a one-device program
+    that takes its output compile, store, and load in a later process (each on the devices
+    it was compiled for, its arguments moved there)."""
+    env = os.environ | {"JAXVPT_CACHE_DIR": str(tmp_path)}
+    runs = [subprocess.run([sys.executable, "-c", SPREAD], env=env, capture_output=True, text=True) for _ in range(2)]
+    for out in runs:
+        assert out.returncode == 0, out.stderr[-2000:]
+    assert [json.loads(o.stdout.strip().splitlines()[-1]) for o in runs] == [[[0.0, 4.0, 8.0], 24.0]] * 2
+    assert len(list(tmp_path.glob("aot-*.xla"))) == 2

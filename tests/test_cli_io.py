@@ -110,3 +110,14 @@ def test_atomic_write_gives_an_ordinary_file_mode(tmp_path):
         assert (tmp_path / "r.json").stat().st_mode & 0o777 == 0o644
     finally:
         os.umask(umask)
+
+
+def test_the_cli_leaves_a_set_device_count_alone():
+    """``JAX_NUM_CPU_DEVICES`` in the environment is the user's device count, not replaced by the cores."""
+    import subprocess
+    import sys
+
+    code = "import jaxvpt.cli as c; c.use_all_cpu_cores(); import jax; print(len(jax.local_devices()))"
+    env = os.environ | {"JAX_NUM_CPU_DEVICES": "1"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    assert int(out.stdout.strip().splitlines()[-1]) == 1

@@ -38,11 +38,12 @@ def choice(seed, groups, f: int = THIN_FACTOR):
     return jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), groups) * f).astype(jnp.int32), f - 1)
 
 
-def thin(state, index, seed, f: int = THIN_FACTOR):
+def thin(state, index, seed, f: int = THIN_FACTOR, first_group=0):
     """One path of each group of ``f`` consecutive lanes, chosen uniformly at random
     (hash of ``seed`` and the group), goes on with throughput ``f``; what it has
     gathered restarts at 0.  Returns the thinned state, its path counters and the
-    choice.
+    choice.  ``first_group``: the number of the first group (a batch of a longer
+    lane array hashes the groups' numbers in that array).
 
     Each path goes on with probability ``1/f`` independently of its own random
     numbers, so adding ``f`` times what the chosen paths gather later to what
@@ -51,7 +52,7 @@ def thin(state, index, seed, f: int = THIN_FACTOR):
     systematically).
     """
     n = jnp.shape(index)[0]
-    pick = choice(seed, jnp.arange(n // f, dtype=jnp.uint32), f)
+    pick = choice(seed, first_group + jnp.arange(n // f, dtype=jnp.uint32), f)
     take = lambda x: jnp.take_along_axis(x.reshape(n // f, f), pick[:, None], axis=1)[:, 0]  # noqa: E731
     sub = jax.tree.map(take, state)
     sub = sub._replace(throughput=sub.throughput * float(f), gathered=jax.tree.map(jnp.zeros_like, sub.gathered))

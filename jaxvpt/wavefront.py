@@ -164,7 +164,6 @@ def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = Fa
     return out if record or derivatives else out.radiance
 
 
-
 def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = False):
     """:func:`trace_scan`'s walk with one thinning depth ``d`` as a single scan of one
     compiled bounce over ``n / THIN_FACTOR`` lanes.
@@ -200,13 +199,9 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
         def thin_batch(c):
             state, counters, buf, buf_counters, bank = c
             bank = jax.tree.map(lambda x, g: put(x, g, q, b), bank, state.gathered)
-            groups = q.astype(jnp.uint32) * jnp.uint32(b // f) + jnp.arange(b // f, dtype=jnp.uint32)
-            pick = choice(seeds[d, 0], groups)
-            take = lambda x: jnp.take_along_axis(x.reshape(b // f, f), pick[:, None], axis=1)[:, 0]  # noqa: E731
-            sub = jax.tree.map(take, state)
-            sub = sub._replace(throughput=sub.throughput * float(f), gathered=jax.tree.map(jnp.zeros_like, sub.gathered))
+            sub, sub_counters, _ = thin(state, counters, seeds[d, 0], f, first_group=q.astype(jnp.uint32) * (b // f))
             buf = jax.tree.map(lambda x, y: put(x, y, q, b // f), buf, sub)
-            return state, counters, buf, put(buf_counters, take(counters), q, b // f), bank
+            return state, counters, buf, put(buf_counters, sub_counters, q, b // f), bank
 
         c = jax.lax.cond(first & (k == d - 1), thin_batch, lambda c: c, (state, counters, buf, buf_counters, bank))
         return c, None

@@ -36,7 +36,8 @@ SETS = {  # name -> environment (XLA's flags; JAX's own optimization settings)
     "O0": {"XLA_FLAGS": "--xla_backend_optimization_level=0"},
     "no-expensive-passes": {"XLA_FLAGS": "--xla_llvm_disable_expensive_passes=true"},
     "O1+no-expensive": {"XLA_FLAGS": "--xla_backend_optimization_level=1 --xla_llvm_disable_expensive_passes=true"},
-    "no-unroll": {"XLA_FLAGS": "--xla_cpu_disable_loop_unrolling=true"},
+    "no-fusion-emitters": {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=false"},
+    "codegen-split-8": {"XLA_FLAGS": "--xla_cpu_parallel_codegen_split_count=8"},
     "jax-O1": {"JAX_OPTIMIZATION_LEVEL": "O1"},
     "effort-1": {"JAX_EXEC_TIME_OPTIMIZATION_EFFORT": "-1"},
 }
@@ -102,7 +103,7 @@ def summary(runs) -> dict:
 def lines(med, runs, rounds) -> list[str]:
     base = med["default"]
     out = ["# XLA's CPU compiler options, end to end", "",
-           f"Command: `python experiments/compile_options.py --rounds {rounds}`; commit {head_commit()}; "
+           f"Command: `python experiments/compile_options.py --rounds {rounds} --sets {','.join(med)}`; commit {head_commit()}; "
            f"{platform.machine()}, {os.cpu_count()} cores.  Each cell: median over {rounds} rounds, the sets "
            "interleaved; every run in a fresh process with an empty compilation cache.", "",
            "Fit: `jaxvpt fit` of the 64x64 bench target from the bench's start (its own timings).  Render: "
@@ -152,6 +153,11 @@ def main():
         ap.error(f"unknown option sets {unknown}; choose from {', '.join(SETS)}")
     if "default" not in names:
         names = ["default"] + names
+    if not TARGET.exists():  # (bench.py's fit target: rendered once, then kept)
+        import jaxvpt
+        from bench import fit_target
+
+        fit_target(jaxvpt.load_scene(SCENE, width=64, height=64), 64)
     runs = measure(names, a.rounds)
     med = summary(runs)
     text = lines(med, runs, a.rounds)

@@ -34,16 +34,24 @@ def thinning_depths(scene, n: int) -> tuple:
 
 
 def choice(seed, groups, f: int = THIN_FACTOR):
-    """Which of its ``f`` members each group keeps (uniform, from ``seed`` and the group)."""
+    """Which of its ``f`` members each group keeps (uniform, from ``seed`` and the group's number)."""
     return jnp.minimum((hash_uniform(seed ^ jnp.uint32(THIN_STREAM), groups) * f).astype(jnp.int32), f - 1)
 
 
-def thin(state, index, seed, f: int = THIN_FACTOR, first_group=0):
+def group_number(counter, level, f: int = THIN_FACTOR):
+    """The number of a path's group at thinning depth number ``level`` (1, 2, ...):
+    its counter divided by ``f**level``.  Numbered by path counters, not lanes, the
+    choice is the same however the paths are split into chunks or over devices
+    (their first counters are multiples of ``f**level``)."""
+    return counter.astype(jnp.uint32) // jnp.power(jnp.uint32(f), jnp.asarray(level, jnp.uint32))
+
+
+def thin(state, index, seed, level: int = 1, f: int = THIN_FACTOR):
     """One path of each group of ``f`` consecutive lanes, chosen uniformly at random
-    (hash of ``seed`` and the group), goes on with throughput ``f``; what it has
-    gathered restarts at 0.  Returns the thinned state, its path counters and the
-    choice.  ``first_group``: the number of the first group (a batch of a longer
-    lane array hashes the groups' numbers in that array).
+    (hash of ``seed`` and the group's number, :func:`group_number`), goes on with
+    throughput ``f``; what it has gathered restarts at 0.  ``index``: the lanes'
+    path counters; ``level``: which thinning depth this is (1 for the first).
+    Returns the thinned state, its path counters and the choice.
 
     Each path goes on with probability ``1/f`` independently of its own random
     numbers, so adding ``f`` times what the chosen paths gather later to what
@@ -52,25 +60,22 @@ def thin(state, index, seed, f: int = THIN_FACTOR, first_group=0):
     systematically).
     """
     n = jnp.shape(index)[0]
-    pick = choice(seed, first_group + jnp.arange(n // f, dtype=jnp.uint32), f)
+    pick = choice(seed, group_number(index.reshape(n // f, f)[:, 0], level, f), f)
     take = lambda x: jnp.take_along_axis(x.reshape(n // f, f), pick[:, None], axis=1)[:, 0]  # noqa: E731
     sub = jax.tree.map(take, state)
     sub = sub._replace(throughput=sub.throughput * float(f), gathered=jax.tree.map(jnp.zeros_like, sub.gathered))
     return sub, take(index), pick
 
 
-def thin_in_place(state, level, seed, f: int = THIN_FACTOR):
+def thin_in_place(state, index, level, seed, f: int = THIN_FACTOR):
     """:func:`thin` without moving lanes, at thinning depth number ``level``
-    (1, 2, ...; traced): of each group of ``f**level`` consecutive lanes, whose
+    (1, 2, ...; traced): of each group of paths (:func:`group_number`), whose
     ``f`` sub-groups hold one path each that went on at the previous depth, the
     one in the sub-group chosen by the same hash goes on with throughput ``f``;
-    the others end, keeping what they gathered.  The paths chosen are those
-    :func:`thin` chooses from the same seed."""
-    n = jnp.shape(state.alive)[0]
-    lane = jnp.arange(n, dtype=jnp.int32)
-    sub = jnp.int32(f) ** (level - 1)
-    pick = choice(seed, (lane // (sub * f)).astype(jnp.uint32), f)
-    chosen = (lane // sub) % f == pick
+    the others end, keeping what they gathered.  ``index``: the lanes' path
+    counters.  The paths chosen are those :func:`thin` chooses from the same seed."""
+    pick = choice(seed, group_number(index, level, f), f)
+    chosen = (group_number(index, level - 1, f) % jnp.uint32(f)).astype(jnp.int32) == pick
     w = jnp.where(chosen, jnp.asarray(f, state.throughput.x.dtype), 0.0)
     return state._replace(alive=state.alive & chosen, throughput=state.throughput * w)
 

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 
 from .integrator import bounce, initial_state, stratified
 from .rng import stratified_uniforms, uniforms
-from .thinning import THIN_FACTOR, choice, scatter_back, thin, thin_in_place, thinning_depths
+from .thinning import THIN_FACTOR, choice, group_number, scatter_back, thin, thin_in_place, thinning_depths
 from .vec import V3
 
 
@@ -101,7 +101,8 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
             level = jnp.sum(cuts <= k + 1)  # the thinning depths passed after this bounce
             row = seeds[jnp.minimum(k + 1, steps - 1), 0]
             with jax.named_scope("thinning"):
-                state = jax.lax.cond(jnp.any(cuts == k + 1), lambda s: thin_in_place(s, level, row), lambda s: s, state)
+                state = jax.lax.cond(jnp.any(cuts == k + 1), lambda s: thin_in_place(s, index, level, row),
+                                     lambda s: s, state)
         return (state,) + _live_first(state.alive), None
 
     if scene.checkpoint:  # reverse mode stores only the carry between bounces
@@ -155,7 +156,7 @@ def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = Fa
         if level == len(cuts):
             return state.gathered
         with jax.named_scope("thinning"):
-            sub, sub_lanes, pick = thin(state, lanes, seeds[k1, 0])
+            sub, sub_lanes, pick = thin(state, lanes, seeds[k1, 0], level + 1)
         rest = deeper(sub, sub_lanes, level + 1)
         with jax.named_scope("thinning"):
             return scatter_back(state.gathered, rest, pick)
@@ -199,7 +200,7 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
         def thin_batch(c):
             state, counters, buf, buf_counters, bank = c
             bank = jax.tree.map(lambda x, g: put(x, g, q, b), bank, state.gathered)
-            sub, sub_counters, _ = thin(state, counters, seeds[d, 0], f, first_group=q.astype(jnp.uint32) * (b // f))
+            sub, sub_counters, _ = thin(state, counters, seeds[d, 0], 1, f)
             buf = jax.tree.map(lambda x, y: put(x, y, q, b // f), buf, sub)
             return state, counters, buf, put(buf_counters, sub_counters, q, b // f), bank
 
@@ -211,6 +212,6 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
     c = (empty, index[:b], empty, index[:b], bank)
     (state, _, _, _, bank), _ = jax.lax.scan(step, c, jnp.arange(t0 + steps - d))
     # the survivors' lanes: lane i of the buffer is group i's chosen path
-    home = f * jnp.arange(b) + choice(seeds[d, 0], jnp.arange(b, dtype=jnp.uint32))
+    home = f * jnp.arange(b) + choice(seeds[d, 0], group_number(index[::f], 1, f))
     out = jax.tree.map(lambda x, g: x.at[home].add(g), bank, state.gathered)
     return out if derivatives else out.radiance

@@ -126,6 +126,16 @@ def test_batched_walk_takes_the_narrowing_scans_paths():
     np.testing.assert_allclose(np.asarray(c.x), np.asarray(a.radiance.x), rtol=1e-5, atol=1e-6)
 
 
+def test_thinned_images_do_not_depend_on_the_chunk_size():
+    """Thinning numbers its groups by path counters, so the paths it keeps, and the
+    image, are the same however the paths are split into chunks."""
+    scene = load("cornell_fog", width=8, height=8, spp=16, max_depth=6, thin_depth=2, estimator="freeflight")
+    assert thinning_depths(scene.replace(chunk=64), 64) == (2, 4)
+    key = jax.random.key(8)
+    a, b = (np.asarray(jaxvpt.render(scene.replace(chunk=c), key=key)) for c in (64, 1024))
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6 * np.abs(b).max())
+
+
 def test_stratified_renders_of_one_pass_are_independent():
     """With the stratified sampler, ``groups`` stratifies each render's samples alone, so
     the renders stay independent: over keys, the two renders' pixel values are
@@ -148,19 +158,22 @@ import jax, numpy as np
 jax.config.update("jax_num_cpu_devices", 2)
 import jaxvpt
 from jaxvpt.render import spread_devices
-scene = jaxvpt.load_scene("scenes/cornell_fog.toml", width=8, height=8, spp=8, max_depth=3, estimator="equiangular")
-assert len(spread_devices(scene)) == 2
-two = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2)
-one = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2, devices=jax.devices()[:1])
-for a, b in zip(two, one):
-    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(b)).max())
+for thin in (0, 2):  # (thinned: each device's groups numbered by their paths, as on one device)
+    scene = jaxvpt.load_scene("scenes/cornell_fog.toml", width=8, height=8, spp=8, max_depth=3 + 2 * thin,
+                              thin_depth=thin, estimator="equiangular")
+    assert len(spread_devices(scene)) == 2
+    two = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2)
+    one = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2, devices=jax.devices()[:1])
+    for a, b in zip(two, one):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(b)).max())
 print("same")
 """
 
 
 def test_paths_spread_over_two_devices_give_the_one_device_image():
     """With two CPU devices the one-pass render splits its paths between them in one
-    program; the image and derivatives are the one-device ones (to float rounding)."""
+    program; the image and derivatives are the one-device ones (to float rounding),
+    with path thinning too."""
     import subprocess
     import sys
     from pathlib import Path

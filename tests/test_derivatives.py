@@ -158,8 +158,8 @@ import jax, numpy as np
 jax.config.update("jax_num_cpu_devices", 2)
 import jaxvpt
 from jaxvpt.render import spread_devices
-for thin in (0, 2):  # (thinned: each device's groups numbered by their paths, as on one device)
-    scene = jaxvpt.load_scene("scenes/cornell_fog.toml", width=8, height=8, spp=8, max_depth=3 + 2 * thin,
+for thin, depth in ((0, 3), (2, 4)):  # (thinned once: each device numbers its groups by their paths)
+    scene = jaxvpt.load_scene("scenes/cornell_fog.toml", width=8, height=8, spp=8, max_depth=depth,
                               thin_depth=thin, estimator="equiangular")
     assert len(spread_devices(scene)) == 2
     two = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2)

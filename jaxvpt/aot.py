@@ -101,9 +101,10 @@ def compiled(name: str, fn: Callable, args: tuple, out_like, sharding=None):
     moved there.
     """
     d = cache.current()
-    if d is None:
+    if d is None:  # (the arguments moved as for a stored executable: a spread program takes them on all its devices)
         leaves, rebuild, _ = _split(args)
-        return fn(*rebuild(leaves))
+        home = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
+        return fn(*rebuild(jax.device_put(leaves, home)))
     flat, treedef = jax.tree.flatten(args)
     call = _CALLS.get((name, treedef))
     if call is not None and call.matches(flat):

@@ -7,9 +7,10 @@ the first time (in this process, or when its file is missing), stores the
 serialized executable in the cache directory and later loads it, untraced.
 The file name hashes the static structure of the arguments, their shapes and
 dtypes, jaxvpt's source, the JAX version, the backend and its device count, so a change of any
-of them compiles anew.  Without a cache directory the function is simply
-called (and compiled by JAX as usual).  A serialized executable is code:
-the files are the user's alone, in the cache's private directory.
+of them compiles anew.  Without a cache directory (``JAXVPT_CACHE_DIR=off``)
+the executables are compiled the same way and kept in memory only.  A
+serialized executable is code: the files are the user's alone, in the cache's
+private directory.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import os
 import re
 import time
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Optional
 
 import equinox as eqx
 import jax
@@ -100,11 +101,6 @@ def compiled(name: str, fn: Callable, args: tuple, out_like, sharding=None):
     :mod:`jaxvpt.devices`, takes them replicated on all of them), and they are
     moved there.
     """
-    d = cache.current()
-    if d is None:  # (the arguments moved as for a stored executable: a spread program takes them on all its devices)
-        leaves, rebuild, _ = _split(args)
-        home = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
-        return fn(*rebuild(jax.device_put(leaves, home)))
     flat, treedef = jax.tree.flatten(args)
     call = _CALLS.get((name, treedef))
     if call is not None and call.matches(flat):
@@ -113,7 +109,7 @@ def compiled(name: str, fn: Callable, args: tuple, out_like, sharding=None):
     sig = _signature(name, leaves, structure)
     run = _LOADED.get(sig)
     if run is None:
-        run = _load_or_compile(d / f"{name}-{sig}.xla", fn, rebuild, leaves, len(_leaves_of(out_like)), sharding)
+        run = _load_or_compile(_path(name, sig), fn, rebuild, leaves, len(_leaves_of(out_like)), sharding)
         _LOADED[sig] = run
     _CALLS[(name, treedef)] = _Call(flat, run, out_like)
     return _rebuild_like(out_like, list(run(*leaves)))
@@ -246,12 +242,18 @@ def _fresh_compiles():
         jax.config.update(key, old)
 
 
-def _load_or_compile(path: Path, fn, rebuild, leaves, n_out: int, sharding=None):
-    run = _load(path, leaves, n_out, sharding) if path.exists() else None
+def _path(name: str, sig: str) -> Optional[Path]:
+    """Where the executable is stored (None: the cache is off, it stays in memory)."""
+    d = cache.current()
+    return None if d is None else d / f"{name}-{sig}.xla"
+
+
+def _load_or_compile(path: Optional[Path], fn, rebuild, leaves, n_out: int, sharding=None):
+    run = _load(path, leaves, n_out, sharding) if path is not None and path.exists() else None
     if run is None:
         with _fresh_compiles() as hit:
             run = _lower(fn, rebuild, leaves, sharding).compile()
-        if not hit():
+        if path is not None and not hit():
             _store(path, run)
         run = _placed(run)
     return run
@@ -265,18 +267,15 @@ def prepare(jobs) -> dict:
     cores).  Returns wall seconds: ``trace`` (tracing and lowering), ``compile``,
     ``cache_load``."""
     out = dict(trace=0.0, compile=0.0, cache_load=0.0)
-    d = cache.current()
-    if d is None:
-        return out
     todo = []
     for name, fn, args, out_like, *sharding in jobs:
         leaves, rebuild, structure = _split(args)
         sig = _signature(name, leaves, structure)
         if sig in _LOADED:
             continue
-        path, n_out = d / f"{name}-{sig}.xla", len(_leaves_of(out_like))
+        path, n_out = _path(name, sig), len(_leaves_of(out_like))
         t0 = time.perf_counter()
-        run = _load(path, leaves, n_out, *sharding) if path.exists() else None
+        run = _load(path, leaves, n_out, *sharding) if path is not None and path.exists() else None
         if run is not None:
             _LOADED[sig] = run
             out["cache_load"] += time.perf_counter() - t0
@@ -288,7 +287,7 @@ def prepare(jobs) -> dict:
     with _fresh_compiles() as hit, concurrent.futures.ThreadPoolExecutor(max_workers=max(len(todo), 1)) as pool:
         runs = list(pool.map(lambda job: job[2].compile(), todo))
     for (sig, path, _), run in zip(todo, runs):
-        if not hit():
+        if path is not None and not hit():
             _store(path, run)
         _LOADED[sig] = _placed(run)
     out["compile"] = time.perf_counter() - t0 if todo else 0.0

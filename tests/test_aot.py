@@ -80,24 +80,29 @@ def plain(x):
 
 like = jax.ShapeDtypeStruct((3,), jnp.float32)
 x = jax.device_put(jnp.arange(3.0), devs[0])  # (an argument on one device, as a fit's state is)
+t = aot.prepare([("aot-spread", spread, (x,), like, devices.replicated(devs))])
 a = aot.compiled("aot-spread", spread, (x,), like, devices.replicated(devs))
 b = aot.compiled("aot-plain", plain, (a,), jax.ShapeDtypeStruct((), jnp.float32))
-print(json.dumps([a.tolist(), float(b)]))
+print(json.dumps([a.tolist(), float(b), t["compile"] > 0]))
 """
 
 
 def test_programs_on_two_devices_store_and_load(tmp_path):
     """In a process with two devices, a program spread over both and a one-device program
     that takes its output compile, store, and load in a later process (each on the devices
-    it was compiled for, its arguments moved there), and run with the cache off."""
+    it was compiled for, its arguments moved there), and with the cache off compile the same
+way and store nothing."""
     env = os.environ | {"JAXVPT_CACHE_DIR": str(tmp_path)}
     runs = [subprocess.run([sys.executable, "-c", SPREAD], env=env, capture_output=True, text=True) for _ in range(2)]
     for out in runs:
         assert out.returncode == 0, out.stderr[-2000:]
-    assert [json.loads(o.stdout.strip().splitlines()[-1]) for o in runs] == [[[0.0, 4.0, 8.0], 24.0]] * 2
+    # the first process compiles (prepare), the second loads
+    assert [json.loads(o.stdout.strip().splitlines()[-1]) for o in runs] == [[[0.0, 4.0, 8.0], 24.0, True],
+                                                                             [[0.0, 4.0, 8.0], 24.0, False]]
     assert len(list(tmp_path.glob("aot-*.xla"))) == 2
-    # with the cache off the programs are plain calls, their arguments moved the same way
+    # with the cache off the same executables are compiled and kept in memory, their arguments moved the same way
     off = subprocess.run([sys.executable, "-c", SPREAD], env=os.environ | {"JAXVPT_CACHE_DIR": "off"},
-                         capture_output=True, text=True)
+                         capture_output=True, text=True, cwd=tmp_path)
     assert off.returncode == 0, off.stderr[-2000:]
-    assert json.loads(off.stdout.strip().splitlines()[-1]) == [[0.0, 4.0, 8.0], 24.0]
+    assert json.loads(off.stdout.strip().splitlines()[-1]) == [[0.0, 4.0, 8.0], 24.0, True]
+    assert len(list(tmp_path.glob("aot-*.xla"))) == 2

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from . import geometry, light as light_mod, medium as medium_mod, phase, sampling
 from .mis import mis_weight
 from .stage import stage
-from .vec import V3
+from .vec import V3, dot
 
 
 def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True, with_length: bool = False):
@@ -51,7 +51,8 @@ def _equiangular_factor(scene, o, d, a, length, u, lp, with_length):
     else:  # MIS weight / pdf
         p_ff = medium_mod.freeflight_pdf(med, t - a)
         inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
-    factor = jnp.where(ok, med.sigma_s * phase.eval_phase(t) * geom * tr * inv_pdf, 0.0)
+    cos_phase = t if med.g is None else dot(d, wi)  # (isotropic: any array of the batch shape)
+    factor = jnp.where(ok, med.sigma_s * phase.eval_phase(med, cos_phase) * geom * tr * inv_pdf, 0.0)
     return (factor, (t - a) + shadow) if with_length else factor
 
 

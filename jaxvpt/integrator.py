@@ -40,7 +40,6 @@ from .derivatives import Gathered
 from .inscatter import equiangular_next_event, freeflight_nee_weight
 from .mis import emitter_hit_weight, light_sample_weight
 from .rng import can_stratify
-from .sampling import INV_4PI
 from .stage import stage
 from .thinning import thinning_depths
 from .vec import V3, dot, where
@@ -100,22 +99,25 @@ def initial_state(origin: V3, direction: V3, derivatives_on: bool = False) -> Pa
     )
 
 
-def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off, go=True, with_length: bool = False):
+def next_event(scene, x: V3, d: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off, go=True,
+               with_length: bool = False):
     """Radiance per unit throughput arriving at ``x`` straight from a light.
 
     Surface vertices weigh it by the Lambertian BRDF and cosine; medium
     vertices by the phase function (sigma_s is already in the throughput).
     The light sample is weighted by MIS against sampling the BSDF/phase
     function toward it (:func:`jaxvpt.mis.light_sample_weight`), except where
-    ``mis_off`` (weight 1).  Everything but the colours (albedo, light
+    ``mis_off`` (weight 1); ``d`` is the direction the path arrived in (for an
+    anisotropic phase function).  Everything but the colours (albedo, light
     radiance) is one grey factor, computed as one stage (:mod:`jaxvpt.stage`)
     so that the shadow ray is traced once for the three channels.  Returns
     the radiance and the light point, and with ``with_length`` the shadow
     ray's length inside the medium.
     """
     lp = light_mod.sample_light_point(scene.lights, u1, u2)
+    d = d if anisotropic(scene) else None  # (isotropic scenes' programs do not take it)
     out = stage(go, lambda *args: _next_event_factor(scene, *args, with_length),
-                x, hit.normal, hit.prim, in_medium, mis_off, lp)
+                x, d, hit.normal, hit.prim, in_medium, mis_off, lp)
     grey, shadow = out if with_length else (out, None)
     albedo = hit.albedo
     if scene.medium is not None:
@@ -123,14 +125,20 @@ def next_event(scene, x: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off, go=T
     return albedo * (grey * lp.radiance), lp, shadow
 
 
-def _next_event_factor(scene, x, normal, prim, in_medium, mis_off, lp, with_length):
+def anisotropic(scene) -> bool:
+    """Static: the scene's medium has a Henyey-Greenstein phase function."""
+    return scene.medium is not None and scene.medium.g is not None
+
+
+def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_length):
     """``f G V T w / pdf`` of NEE at ``x`` without the albedo and radiance
     (and the shadow ray's medium length, with ``with_length``)."""
     wi, dist, geom = light_mod.connect(x, lp)
     f = bsdf.lambert_cosine(normal, wi)
     exclude = prim
+    cos_phase = dot(d, wi) if d is not None else dist  # (isotropic: any array of the batch shape)
     if scene.medium is not None:
-        f = jnp.where(in_medium, phase.eval_phase(dist), f)
+        f = jnp.where(in_medium, phase.eval_phase(scene.medium, cos_phase), f)
         exclude = jnp.where(in_medium, geometry.MISS, prim)
     blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, exclude, lp.pick)
     g = jnp.where(blocked, 0.0, geom)
@@ -141,7 +149,7 @@ def _next_event_factor(scene, x, normal, prim, in_medium, mis_off, lp, with_leng
     # MIS against sampling the BSDF / phase function toward the light (off where mis_off)
     p_scatter = sampling.pdf_cosine_hemisphere(dot(normal, wi))
     if scene.medium is not None:
-        p_scatter = jnp.where(in_medium, INV_4PI, p_scatter)
+        p_scatter = jnp.where(in_medium, phase.phase_pdf(scene.medium, cos_phase), p_scatter)
     p_scatter = jnp.where(mis_off, 0.0, p_scatter)
     factor = f * (g * light_sample_weight(scene.mis, geom, p_scatter))
     return (factor, shadow) if with_length else factor
@@ -205,7 +213,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     mis_off = jnp.broadcast_to(depth + 1 >= scene.max_depth, jnp.shape(alive))  # no continuation traced
     if uses_equiangular(scene):  # medium vertices: free flight against equiangular instead
         mis_off = mis_off | in_medium
-    nee, lp, shadow = next_event(scene, x, hit, in_medium, u[2], u[3], mis_off, go, with_length=derivs)
+    nee, lp, shadow = next_event(scene, x, d, hit, in_medium, u[2], u[3], mis_off, go, with_length=derivs)
     if derivs:
         ell_v, n_v = ell + travelled, n_sc + in_medium.astype(ell.dtype)  # at the vertex
     if uses_equiangular(scene):
@@ -223,10 +231,10 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
     pdf_wo = sampling.pdf_cosine_hemisphere(dot(hit.normal, wo))
     if scene.medium is not None:
-        wo_m, w_m = phase.sample_phase(u[4], u[5])
+        wo_m, w_m, pdf_m = phase.sample_phase(scene.medium, d, u[4], u[5])
         wo, w = where(in_medium, wo_m, wo), where(in_medium, w_m, w)
         # equiangular estimators: a medium vertex's emitter hits are already in its two estimates
-        pdf_m = 0.0 if uses_equiangular(scene) else INV_4PI
+        pdf_m = 0.0 if uses_equiangular(scene) else pdf_m
         pdf_wo = jnp.where(in_medium, pdf_m, pdf_wo)
     beta = where(vertex, beta * w, 0.0)
     if scene.rr_depth > 0:  # after the rr_depth-th vertex, paths may end

@@ -188,7 +188,8 @@ def _lights(where, lights):
 
 
 def _medium(where, medium):
-    m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max"), ("sigma_s", "sigma_t", "box_min", "box_max"))
+    m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max", "g"),
+              ("sigma_s", "sigma_t", "box_min", "box_max"))
     st = number(where, "medium.sigma_t", m["sigma_t"], lo=0)
     ss = number(where, "medium.sigma_s", m["sigma_s"], lo=0)
     if ss > st:
@@ -196,7 +197,10 @@ def _medium(where, medium):
     lo, hi = vec3(where, "medium.box_min", m["box_min"]), vec3(where, "medium.box_max", m["box_max"])
     if np.any(lo >= hi):
         fail(where, f"medium.box_min {lo.tolist()} must be below medium.box_max {hi.tolist()} in every axis")
-    return HomogeneousMedium(jnp.float32(ss), jnp.float32(st), AABB(_f32(lo), _f32(hi)))
+    g = number(where, "medium.g", m.get("g", 0.0), lo=-1, hi=1, lo_open=True, hi_open=True)
+    # g = 0 (or absent) compiles the isotropic phase function
+    return HomogeneousMedium(jnp.float32(ss), jnp.float32(st), AABB(_f32(lo), _f32(hi)),
+                             g=None if g == 0 else jnp.float32(g))
 
 
 def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:

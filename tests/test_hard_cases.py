@@ -70,3 +70,11 @@ def test_grazing_and_camera_placement(base, eye, look_at):
     s = with_values(base, eye=eye, look_at=look_at)
     for est in ESTIMATORS:
         _ok(jaxvpt.render(s, key=jax.random.key(4), estimator=est))
+
+
+@pytest.mark.parametrize("estimator", ["freeflight", "freeflight+equiangular"])
+def test_nearly_degenerate_phase_functions(base, estimator):
+    """Henyey-Greenstein with g = +-0.99 (nearly a delta forward or back)."""
+    for g in (0.99, -0.99):
+        s = eqx.tree_at(lambda s: s.medium.g, base, jnp.float32(g), is_leaf=lambda x: x is None)
+        _ok(jaxvpt.render(s, key=jax.random.key(5), estimator=estimator))

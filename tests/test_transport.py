@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 import jaxvpt
-from helpers import assert_agree, load, render_mod, stats, trace_ray, with_values
+from helpers import assert_agree, load, render_mod, scene_dict, stats, trace_ray, with_values
 from jaxvpt import integrator, thinning
 from jaxvpt.medium import ESTIMATORS
 
@@ -21,21 +21,23 @@ LIGHT_Y, FOG_TOP, ST, SS = 100.0, 80.0, 4e-3, 3e-3
 LE = np.array([2.0, 1.0, 0.5])
 
 
-def _single_scatter_scene(estimator):
+def _single_scatter_scene(estimator, g=0.0):
     d = dict(
         width=1, height=1, spp=1, max_depth=1, estimator=estimator,
         camera=dict(eye=[0.0, 0.0, -300.0], look_at=[0.0, 0.0, 0.0], fov=10.0),
         light=dict(corner=[-50.0, LIGHT_Y, -50.0], edge1=[100.0, 0.0, 0.0], edge2=[0.0, 0.0, 100.0],
                    radiance=LE.tolist()),
-        medium=dict(sigma_t=ST, sigma_s=SS, box_min=[-200.0, -200.0, -200.0], box_max=[200.0, FOG_TOP, 200.0]),
+        medium=dict(sigma_t=ST, sigma_s=SS, box_min=[-200.0, -200.0, -200.0], box_max=[200.0, FOG_TOP, 200.0], g=g),
     )
     return jaxvpt.scene_from_dict(d, "single_scatter")
 
 
-def _single_scatter_reference():
+def _single_scatter_reference(g=0.0):
     """L along the ray (0,0,-300) + t (0,0,1) by Gauss-Legendre quadrature.
 
-    L = int_a^b T(t - a) sigma_s / (4 pi) int_light Le cos_l / r^2 T_shadow dA dt,
+    L = int_a^b T(t - a) sigma_s p(cos) int_light Le cos_l / r^2 T_shadow dA dt,
+    p the Henyey-Greenstein phase function of the angle between the ray and the
+    direction to the light point (isotropic, 1 / (4 pi), for g = 0),
     with the fog on z in [-200, 200] (t in [100, 500]) and the shadow ray in
     fog for the fraction FOG_TOP / LIGHT_Y of its length (the ray starts at y = 0).
     """
@@ -53,7 +55,9 @@ def _single_scatter_reference():
     cos_l = LIGHT_Y / r
     t_shadow = np.exp(-ST * r * FOG_TOP / LIGHT_Y)
     t_cam = np.exp(-ST * (t - 100))[None, :, None, None]
-    val = np.sum(W * t_cam * SS / (4 * np.pi) * cos_l / r2 * t_shadow)
+    cos = (LZ - Z) / r
+    p = (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * cos) ** 1.5)
+    val = np.sum(W * t_cam * SS * p * cos_l / r2 * t_shadow)
     return val * LE
 
 
@@ -66,6 +70,19 @@ def test_single_scattering_matches_quadrature(estimator):
     z = (m - ref) / se
     assert np.all(np.abs(z) < 4.0), (m, ref, z)
     assert np.all(se < 0.02 * ref)  # the test has power: 2% resolution
+
+
+@pytest.mark.parametrize("estimator,g", [("freeflight", 0.6), ("equiangular", 0.6), ("freeflight+equiangular", 0.6),
+                                         ("seed", -0.7), ("transmittance-branch", -0.7)])
+def test_single_scattering_with_hg_matches_quadrature(estimator, g):
+    """The same, with forward (g = 0.6) or backward (g = -0.7) Henyey-Greenstein scattering."""
+    scene = _single_scatter_scene(estimator, g)
+    m, se = trace_ray(scene, (0.0, 0.0, -300.0), (0.0, 0.0, 1.0), 1 << 18, jax.random.key(12))
+    ref = _single_scatter_reference(g)
+    z = (m - ref) / se
+    assert np.all(np.abs(z) < 4.0), (m, ref, z)
+    assert np.all(se < 0.03 * ref)
+    assert abs(ref[0] / _single_scatter_reference()[0] - 1) > 0.1  # the phase function matters here
 
 
 # ----------------------------------------------------------------------------- furnace
@@ -148,6 +165,37 @@ def test_estimators_agree_with_freeflight(small_fog, freeflight_reference, case)
     m2, s2 = freeflight_reference
     assert_agree(m1, s1, m2, s2, alpha=1e-3, what=f"{case} vs freeflight")
     assert m1.mean() > 0.01  # not trivially black
+
+
+@pytest.fixture(scope="module")
+def hg_fog():
+    """small_fog with forward Henyey-Greenstein scattering (g = 0.6)."""
+    d = scene_dict()
+    d["medium"]["g"] = 0.6
+    return jaxvpt.scene_from_dict(d, "hg", width=12, height=12, spp=512, max_depth=8)
+
+
+@pytest.fixture(scope="module")
+def hg_reference(hg_fog):
+    return stats(hg_fog, seed=2, estimator="freeflight")
+
+
+@pytest.mark.parametrize("estimator", ["seed", "transmittance-branch", "equiangular", "freeflight+equiangular"])
+def test_estimators_agree_with_freeflight_under_hg(hg_fog, hg_reference, estimator):
+    """Every estimator renders freeflight's image with a Henyey-Greenstein medium
+    (phase sampling, phase NEE and their MIS weights), per pixel."""
+    m1, s1 = stats(hg_fog, seed=1, estimator=estimator)
+    assert_agree(m1, s1, *hg_reference, alpha=1e-3, what=f"{estimator} vs freeflight, g = 0.6")
+
+
+def test_hg_tends_to_the_isotropic_image(hg_fog, hg_reference, small_fog, freeflight_reference):
+    """g -> 0 in the Henyey-Greenstein program (both of its branches) renders the
+    isotropic program's image; g = 0.6 does not."""
+    for g in (0.0, 2e-3):
+        scene = eqx.tree_at(lambda s: s.medium.g, hg_fog, jnp.float32(g))
+        assert_agree(*stats(scene, seed=4), *freeflight_reference, alpha=1e-3, what=f"g = {g} vs isotropic")
+    z = (hg_reference[0] - freeflight_reference[0]) / np.hypot(hg_reference[1], freeflight_reference[1])
+    assert np.abs(z.mean()) * np.sqrt(z.size) > 5  # (the test could tell)
 
 
 def test_thinning_depths_are_static():

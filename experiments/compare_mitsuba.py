@@ -6,7 +6,8 @@
 
 Builds the jaxvpt scene in Mitsuba (``volpath``): walls and blocks two-sided
 diffuse, the light a one-sided ``area`` emitter on a black rectangle, the fog
-a ``homogeneous`` isotropic medium attached as interior and exterior of every
+a ``homogeneous`` medium (isotropic phase, or ``hg`` with the scene's ``g``:
+Mitsuba's ``g > 0`` also scatters forward) attached as interior and exterior of every
 shape and as the sensor's medium, bounded by a null-BSDF box around the fog
 region (0.5 units outside the walls, so that its faces never coincide with a
 wall).  jaxvpt's max_depth D (scattering events) is Mitsuba's max_depth D + 1;
@@ -108,7 +109,8 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
     if med is not None:
         st, ss = float(med.sigma_t), float(med.sigma_s)
         d["fog"] = {"type": "homogeneous", "sigma_t": st, "albedo": {"type": "rgb", "value": [ss / st if st > 0 else 0.0] * 3},
-                    "phase": {"type": "isotropic"}, "scale": 1.0}
+                    "phase": {"type": "isotropic"} if med.g is None else {"type": "hg", "g": float(med.g)},
+                    "scale": 1.0}
         medium_ref = {"type": "ref", "id": "fog"}
         lo, hi = np.asarray(med.bounds.lo, np.float64) - pad, np.asarray(med.bounds.hi, np.float64) + pad
         m = np.eye(4)

@@ -20,12 +20,16 @@ import platform
 import re
 import statistics
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+from provenance import head_commit  # noqa: E402
+
 TARGET = HERE / "results" / "fit_targets" / "cornell_fog_64x64_spp4096_d64.exr"
 SCENE = ROOT / "scenes" / "cornell_fog.toml"
 START = "sigma_s=1.5e-3,sigma_t=3e-3"
@@ -45,11 +49,6 @@ SETS = {  # name -> environment (XLA's flags; JAX's own optimization settings)
 
 def _env_text(env: dict) -> str:
     return " ".join(f"{k}={v!r}" if " " in v else f"{k}={v}" for k, v in env.items()) or "(none)"
-
-
-def head_commit() -> str:
-    out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=ROOT)
-    return out.stdout.strip() or "unknown"
 
 
 def _run(cmd, flags: dict, cache: Path):

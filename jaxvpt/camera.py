@@ -9,6 +9,8 @@ ray parameters are distances in scene units.
 
 from __future__ import annotations
 
+from typing import Optional
+
 import equinox as eqx
 import jax.numpy as jnp
 from jaxtyping import Array, Float
@@ -23,6 +25,8 @@ class Camera(eqx.Module):
     fov: Float[Array, ""]  # degrees, vertical
     width: int = eqx.field(static=True)
     height: int = eqx.field(static=True)
+    # linear factor on the image (on every light's radiance); None: 1, with no multiply traced
+    exposure: Optional[Float[Array, ""]] = None
 
 
 def generate_rays(camera: Camera, pixel, u1, u2) -> tuple[V3, V3]:

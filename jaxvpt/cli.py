@@ -66,7 +66,7 @@ def _parse_init(text):
     for item in filter(None, (text or "").split(",")):
         name, sep, value = item.partition("=")
         if not sep:
-            raise ValueError(f"--init {text!r}: expected name=value pairs, e.g. sigma_s=1e-3,sigma_t=2e-3")
+            raise ValueError(f"--init {text!r}: expected name=value pairs, e.g. sigma_s=1e-3,sigma_t=2e-3,g=0.5")
         try:
             out[name.strip()] = float(value)
         except ValueError:
@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scene", help="scene TOML file")
     r.add_argument("-o", "--output", required=True, help="output .exr (linear RGB, float32)")
     r.add_argument("--png", help="also write a tone-mapped sRGB preview")
-    r.add_argument("--exposure", type=float, default=1.0, help="PNG exposure multiplier (default 1)")
+    r.add_argument("--exposure", type=float, default=1.0, help="PNG display multiplier (default 1; the EXR is not scaled, the scene's camera.exposure scales both)")
     r.add_argument("--spp", type=int)
     r.add_argument("--max-depth", type=int)
     r.add_argument("--estimator", choices=ESTIMATORS)
@@ -156,14 +156,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=_render)
 
-    f = sub.add_parser("fit", help="fit sigma_s, sigma_t of a scene to a target EXR")
+    f = sub.add_parser("fit", help="fit sigma_s, sigma_t (and g, exposure) of a scene to a target EXR")
     f.add_argument("target", help="target image (.exr, linear RGB); the fit renders at its size")
     f.add_argument("--scene", required=True, help="scene TOML (its medium values are the default start)")
     f.add_argument("--width", type=int, help="camera width (only its aspect with --height matters: the target's "
                                              "size is used)")
     f.add_argument("--height", type=int, help="camera height (see --width)")
-    f.add_argument("--params", default="sigma_s,sigma_t", help="comma list (default sigma_s,sigma_t)")
-    f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3")
+    f.add_argument("--params", default="sigma_s,sigma_t",
+                   help="comma list of sigma_s, sigma_t, g, exposure (default sigma_s,sigma_t)")
+    f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3,g=0.3,exposure=1.5")
     f.add_argument("--spp", type=int, help="samples per pixel of one render (default 4; each iteration renders 2)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
     f.add_argument("--estimator", choices=ESTIMATORS,

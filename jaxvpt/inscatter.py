@@ -26,12 +26,13 @@ def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True, with_leng
     The distance pdf does not depend on sigma, so nothing here needs a
     detached sample.  The grey factor is one stage (:mod:`jaxvpt.stage`).
     With ``with_length``, also returns the medium length behind the estimate,
-    ``(t - a) + shadow length`` (:mod:`jaxvpt.derivatives`).
+    ``(t - a) + shadow length``, and its phase score (None when isotropic;
+    :mod:`jaxvpt.derivatives`).
     """
     lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
     out = stage(go, lambda *args: _equiangular_factor(scene, *args, with_length), o, d, a, length, u[2], lp)
     if with_length:
-        return lp.radiance * out[0], out[1]
+        return lp.radiance * out[0], out[1], out[2]
     return lp.radiance * out
 
 
@@ -53,7 +54,10 @@ def _equiangular_factor(scene, o, d, a, length, u, lp, with_length):
         inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
     cos_phase = t if med.g is None else dot(d, wi)  # (isotropic: any array of the batch shape)
     factor = jnp.where(ok, med.sigma_s * phase.eval_phase(med, cos_phase) * geom * tr * inv_pdf, 0.0)
-    return (factor, (t - a) + shadow) if with_length else factor
+    if not with_length:
+        return factor
+    score = None if med.g is None else jnp.where(ok, phase.hg_score(med.g, cos_phase), 0.0)
+    return factor, (t - a) + shadow, score
 
 
 def freeflight_nee_weight(scene, o, d, a, length, t, lp):

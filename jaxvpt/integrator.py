@@ -84,17 +84,20 @@ class PathState(NamedTuple):
     alive: Bool[Array, " n"]
     prim: Int[Array, " n"]  # primitive the ray leaves from (MISS: none)
     pdf: Float[Array, " n"]  # solid-angle pdf of the direction (0: its emitter hits count nothing)
-    # with derivatives (:mod:`jaxvpt.derivatives`): medium length travelled and medium scatterings so far
+    # with derivatives (:mod:`jaxvpt.derivatives`): medium length travelled and medium scatterings so far,
+    # and with a Henyey-Greenstein medium the phase score of the sampled directions
     length: Optional[Float[Array, " n"]] = None
     scatters: Optional[Float[Array, " n"]] = None
+    score: Optional[Float[Array, " n"]] = None
 
 
-def initial_state(origin: V3, direction: V3, derivatives_on: bool = False) -> PathState:
+def initial_state(origin: V3, direction: V3, derivatives_on: bool = False, phase_on: bool = False) -> PathState:
+    """Paths at the camera; ``phase_on`` (with ``derivatives_on``): also ``dI / dg``."""
     n = jnp.shape(direction.x)
     one, zero = jnp.ones_like(direction.x), jnp.zeros_like(direction.x)
-    extra = (zero, zero) if derivatives_on else (None, None)
+    extra = (zero, zero, zero if phase_on else None) if derivatives_on else (None, None, None)
     return PathState(
-        origin, direction, V3(one, one, one), derivatives.empty(zero, derivatives_on),
+        origin, direction, V3(one, one, one), derivatives.empty(zero, derivatives_on, phase_on),
         jnp.ones(n, bool), jnp.full(n, geometry.MISS, jnp.int32), zero, *extra,
     )
 
@@ -112,17 +115,19 @@ def next_event(scene, x: V3, d: V3, hit: geometry.Hit, in_medium, u1, u2, mis_of
     radiance) is one grey factor, computed as one stage (:mod:`jaxvpt.stage`)
     so that the shadow ray is traced once for the three channels.  Returns
     the radiance and the light point, and with ``with_length`` the shadow
-    ray's length inside the medium.
+    ray's length inside the medium and (Henyey-Greenstein media) the phase score
+    of the connection (:func:`jaxvpt.phase.hg_score`, 0 at surfaces).
     """
     lp = light_mod.sample_light_point(scene.lights, u1, u2)
     d = d if anisotropic(scene) else None  # (isotropic scenes' programs do not take it)
     out = stage(go, lambda *args: _next_event_factor(scene, *args, with_length),
                 x, d, hit.normal, hit.prim, in_medium, mis_off, lp)
-    grey, shadow = out if with_length else (out, None)
+    grey, shadow, score = out if with_length else (out, None, None)
     albedo = hit.albedo
     if scene.medium is not None:
         albedo = where(in_medium, 1.0, albedo)  # the phase function is grey
-    return albedo * (grey * lp.radiance), lp, shadow
+    nee = albedo * (grey * lp.radiance)
+    return (nee, lp, shadow, score) if with_length else (nee, lp, None)
 
 
 def anisotropic(scene) -> bool:
@@ -132,7 +137,7 @@ def anisotropic(scene) -> bool:
 
 def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_length):
     """``f G V T w / pdf`` of NEE at ``x`` without the albedo and radiance
-    (and the shadow ray's medium length, with ``with_length``)."""
+    (and the shadow ray's medium length and the phase score, with ``with_length``)."""
     wi, dist, geom = light_mod.connect(x, lp)
     f = bsdf.lambert_cosine(normal, wi)
     exclude = prim
@@ -152,7 +157,10 @@ def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_l
         p_scatter = jnp.where(in_medium, phase.phase_pdf(scene.medium, cos_phase), p_scatter)
     p_scatter = jnp.where(mis_off, 0.0, p_scatter)
     factor = f * (g * light_sample_weight(scene.mis, geom, p_scatter))
-    return (factor, shadow) if with_length else factor
+    if not with_length:
+        return factor
+    score = None if d is None else jnp.where(in_medium, phase.hg_score(scene.medium.g, cos_phase), 0.0)
+    return factor, shadow, score
 
 
 def russian_roulette(beta: V3, u):
@@ -177,9 +185,10 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     ``depth`` (traced int) is the index of the segment, 0 for the camera
     segment, the only one whose directly hit emitters are counted.
     ``scatter`` (static) is False only for ``max_depth = 0``.  A state with
-    ``length`` set also gathers the sigma derivatives (:mod:`jaxvpt.derivatives`).
+    ``length`` set also gathers the sigma derivatives (and with ``score`` set the
+    g derivative: :mod:`jaxvpt.derivatives`).
     """
-    o, d, beta, acc, alive, prim, pdf_dir, ell, n_sc = state
+    o, d, beta, acc, alive, prim, pdf_dir, ell, n_sc, score = state
     derivs = ell is not None
     first = depth == 0
     go = depth >= 0
@@ -203,7 +212,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     w_hit = emitter_hit_weight(scene.mis, scene.lights, scene.quads.count, hit, d, pdf_dir)
     w_hit = jnp.where(first, 1.0, w_hit)
     emitted = beta * hit.emitted * w_hit
-    acc = derivatives.add(acc, at_surface & hit.is_light, emitted, *((ell + length, n_sc) if derivs else ()))
+    acc = derivatives.add(acc, at_surface & hit.is_light, emitted, *((ell + length, n_sc, score) if derivs else ()))
 
     if not scatter:
         return state._replace(throughput=beta, gathered=acc, alive=jnp.zeros_like(alive))
@@ -213,7 +222,9 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     mis_off = jnp.broadcast_to(depth + 1 >= scene.max_depth, jnp.shape(alive))  # no continuation traced
     if uses_equiangular(scene):  # medium vertices: free flight against equiangular instead
         mis_off = mis_off | in_medium
-    nee, lp, shadow = next_event(scene, x, d, hit, in_medium, u[2], u[3], mis_off, go, with_length=derivs)
+    nee, lp, shadow, *nee_score = next_event(scene, x, d, hit, in_medium, u[2], u[3], mis_off, go,
+                                             with_length=derivs)
+    nee_score = _plus(score, nee_score[0] if nee_score else None)
     if derivs:
         ell_v, n_v = ell + travelled, n_sc + in_medium.astype(ell.dtype)  # at the vertex
     if uses_equiangular(scene):
@@ -223,15 +234,17 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
             w = stage(go, lambda *args: freeflight_nee_weight(scene, *args), o, d, a, length, t_safe, lp)
             nee = where(in_medium, nee * w, nee)
             eq = equiangular_next_event(scene, o, d, a, length, u[6:9], go, with_length=derivs)
-            eq, eq_len = eq if derivs else (eq, None)
+            eq, eq_len, eq_score = eq if derivs else (eq, None, None)
             acc = derivatives.add(acc, alive & (length > 0), beta_segment * eq,
-                                  *((ell + eq_len, n_sc + 1.0) if derivs else ()))
-    acc = derivatives.add(acc, vertex, beta * nee, *((ell_v + shadow, n_v) if derivs else ()))
+                                  *((ell + eq_len, n_sc + 1.0, _plus(score, eq_score)) if derivs else ()))
+    acc = derivatives.add(acc, vertex, beta * nee, *((ell_v + shadow, n_v, nee_score) if derivs else ()))
 
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
     pdf_wo = sampling.pdf_cosine_hemisphere(dot(hit.normal, wo))
     if scene.medium is not None:
-        wo_m, w_m, pdf_m = phase.sample_phase(scene.medium, d, u[4], u[5])
+        wo_m, w_m, pdf_m, score_m = phase.sample_phase(scene.medium, d, u[4], u[5], with_score=True)
+        if score is not None:  # the continuation's phase score, for what the path gathers later
+            score = score + jnp.where(in_medium, score_m, 0.0)
         wo, w = where(in_medium, wo_m, wo), where(in_medium, w_m, w)
         # equiangular estimators: a medium vertex's emitter hits are already in its two estimates
         pdf_m = 0.0 if uses_equiangular(scene) else pdf_m
@@ -245,7 +258,12 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         vertex = vertex & (keep | ~roulette)
     new_prim = jnp.where(in_medium, geometry.MISS, hit.prim)
     new = PathState(x, wo, beta, acc, vertex, new_prim, pdf_wo)
-    return new._replace(length=ell_v, scatters=n_v) if derivs else new
+    return new._replace(length=ell_v, scatters=n_v, score=score) if derivs else new
+
+
+def _plus(a, b):
+    """``a + b`` where both exist (phase scores: None when isotropic)."""
+    return None if a is None or b is None else a + b
 
 
 def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, derivatives: bool = False):
@@ -256,7 +274,9 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
     to the scene's, from the same paths (without thinning).
     ``derivatives=True`` returns a :class:`jaxvpt.derivatives.Gathered`: the
     radiance and its exact derivatives with respect to the medium's sigma_t
-    and log sigma_s, from the same paths (the scene must have a medium).
+    and log sigma_s (and g, with a Henyey-Greenstein phase function), from the
+    same paths (the scene must have a medium).  The camera's exposure scales
+    the lights (:func:`jaxvpt.light.exposed`).
 
     ``seeds``: uint32 ``(steps, n_dims(scene))``, one row per bounce (from
     the key); ``index``: uint32 per path, the counter the uniforms are hashed
@@ -271,6 +291,7 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
     """
     if derivatives and (record or scene.medium is None):
         raise ValueError("trace: derivatives need a scene with a medium and record=False")
+    scene = light_mod.exposed(scene)
     thinning_only = scene.thin_depth > 0 and scene.rr_depth == 0
     if derivatives and thinning_only and len(thinning_depths(scene, jnp.shape(index)[0])) == 1:
         from .wavefront import trace_batched

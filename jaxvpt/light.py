@@ -32,6 +32,15 @@ class QuadLights(eqx.Module):
         return V3.of(n / jnp.sqrt(jnp.sum(n * n)))
 
 
+def exposed(scene):
+    """``scene`` with every light's radiance times the camera's exposure (a camera
+    without one, the default, leaves the scene as it is: no multiply is traced)."""
+    exposure = scene.camera.exposure
+    if exposure is None:
+        return scene
+    return eqx.tree_at(lambda s: s.lights.radiance, scene, scene.lights.radiance * exposure)
+
+
 class LightPoint(NamedTuple):
     """A point sampled on the lights, independent of any shading point."""
 

@@ -26,6 +26,13 @@ def henyey_greenstein(g, cos_theta):
     return INV_4PI * (1.0 - g * g) / (denom * jnp.sqrt(denom))
 
 
+def hg_score(g, cos_theta):
+    """``d log p_g(cos_theta) / dg`` of the Henyey-Greenstein phase function: the one-pass
+    derivative with respect to ``g`` of a contribution that evaluates it
+    (:mod:`jaxvpt.derivatives`)."""
+    return -2.0 * g / (1.0 - g * g) + 3.0 * (cos_theta - g) / (1.0 + g * g - 2.0 * g * cos_theta)
+
+
 def eval_phase(medium, cos_theta):
     """The medium's phase function per steradian at ``cos_theta``."""
     if medium is None or medium.g is None:
@@ -61,16 +68,19 @@ def hg_sample_pdf(g, cos_theta):
     return jnp.where(_nearly_isotropic(g), INV_4PI, henyey_greenstein(g, cos_theta))
 
 
-def sample_phase(medium, d: V3, u1, u2):
+def sample_phase(medium, d: V3, u1, u2, with_score: bool = False):
     """A new direction after scattering the unit direction ``d``, its weight
-    ``p / pdf`` (1 in value) and its pdf (detached, for MIS)."""
+    ``p / pdf`` (1 in value) and its pdf (detached, for MIS); with ``with_score``
+    also :func:`hg_score` of the sampled cosine (None when isotropic)."""
     if medium.g is None:
         wo, _ = sample_uniform_sphere(u1, u2)
-        return wo, jnp.ones_like(u1), jnp.full_like(u1, INV_4PI)
+        out = wo, jnp.ones_like(u1), jnp.full_like(u1, INV_4PI)
+        return out + (None,) if with_score else out
     g0 = jax.lax.stop_gradient(medium.g)
     cos = jax.lax.stop_gradient(sample_hg_cos(g0, u1))
     sin = jnp.sqrt(jnp.maximum(1.0 - cos * cos, 0.0))
     phi = 2.0 * jnp.pi * u2
     wo = to_world(V3(sin * jnp.cos(phi), sin * jnp.sin(phi), cos), d)
     pdf = hg_sample_pdf(g0, cos)
-    return wo, henyey_greenstein(medium.g, cos) / pdf, pdf
+    out = wo, henyey_greenstein(medium.g, cos) / pdf, pdf
+    return out + (hg_score(medium.g, cos),) if with_score else out

@@ -20,7 +20,7 @@ from jaxtyping import Array, Float
 from .camera import generate_rays
 from .devices import path_devices, spread
 from . import derivatives as derivatives_mod
-from .integrator import n_dims, stratified, trace
+from .integrator import anisotropic, n_dims, stratified, trace
 from .rng import seeds as make_seeds, stratified_uniforms, uniforms
 from .thinning import thinning_depths
 
@@ -222,11 +222,13 @@ class Derivatives(NamedTuple):
     image: Float[Array, "*g h w 3"]
     d_sigma_t: Float[Array, "*g h w 3"]  # dI / dsigma_t
     d_log_sigma_s: Float[Array, "*g h w 3"]  # sigma_s dI / dsigma_s (= dI / dlog sigma_s)
+    d_g: Optional[Float[Array, "*g h w 3"]] = None  # dI / dg (Henyey-Greenstein media; None: isotropic)
 
 
 def render_derivatives(scene, *, key: jax.Array, groups: int = 1, devices=None) -> Derivatives:
     """The image and its derivatives with respect to ``scene.medium``'s sigma_t and
-    log sigma_s in one pass, at about the cost of :func:`render`.
+    log sigma_s (and ``g``, if the medium has a Henyey-Greenstein phase function)
+    in one pass, at about the cost of :func:`render`.
 
     They equal ``jax.jacfwd`` of :func:`render` with the same key (to float
     rounding), without tracing a derivative of the bounce.  ``groups > 1``
@@ -256,6 +258,7 @@ def spread_devices(scene, devices=None) -> tuple:
 def _render_derivatives(scene, key, groups: int, devices: tuple):
     hw = scene.width * scene.height
     per_group = scene.spp // groups
+    quantities = 4 if anisotropic(scene) else 3  # image, dI/dsigma_t, dI/dlog sigma_s (, dI/dg)
 
     def sums(start, count, scene, key):
         seeds = path_seeds(scene, key)
@@ -269,10 +272,10 @@ def _render_derivatives(scene, key, groups: int, devices: tuple):
             valid = valid & (p < start + jnp.uint32(count))
             return acc + jax.ops.segment_sum(jnp.where(valid[:, None], g, 0.0), seg, num_segments=groups * hw)
 
-        zero = jnp.zeros((groups * hw, 9), scene.camera.eye.dtype)
+        zero = jnp.zeros((groups * hw, 3 * quantities), scene.camera.eye.dtype)
         return jax.lax.fori_loop(0, -(-count // local.chunk), body, zero)
 
     s = spread(sums, devices, n_paths(scene), scene, key) / per_group
-    s = s.reshape(groups, scene.height, scene.width, 3, 3)
-    out = Derivatives(s[..., 0, :], s[..., 1, :], s[..., 2, :])  # (quantity, channel) per pixel
+    s = s.reshape(groups, scene.height, scene.width, quantities, 3)
+    out = Derivatives(*(s[..., q, :] for q in range(quantities)))  # (quantity, channel) per pixel
     return jax.tree.map(lambda x: x[0], out) if groups == 1 else out

@@ -117,7 +117,7 @@ TOP_KEYS = SETTINGS + ("name", "camera", "quad", "box", "light", "medium")
 
 
 def _camera(where, cam):
-    cam = table(where, "camera", cam, ("eye", "look_at", "up", "fov"), ("eye", "look_at", "fov"))
+    cam = table(where, "camera", cam, ("eye", "look_at", "up", "fov", "exposure"), ("eye", "look_at", "fov"))
     eye = vec3(where, "camera.eye", cam["eye"])
     look = vec3(where, "camera.look_at", cam["look_at"])
     up = vec3(where, "camera.up", cam.get("up", [0, 1, 0]))
@@ -127,7 +127,10 @@ def _camera(where, cam):
         fail(where, "camera.look_at equals camera.eye")
     if np.linalg.norm(np.cross(fwd, up)) <= 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(up), 1e-300):
         fail(where, "camera.up is parallel to the viewing direction (or zero)")
-    return eye, look, up, fov
+    exposure = None
+    if "exposure" in cam:  # (absent: no exposure in the program; present, even 1: a traced factor)
+        exposure = jnp.float32(number(where, "camera.exposure", cam["exposure"], lo=0, lo_open=True))
+    return eye, look, up, fov, exposure
 
 
 def _quads(where, quads):
@@ -213,7 +216,7 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         fail(where, f"unknown override {bad[0]} (allowed: {', '.join(SETTINGS)})")
     settings.update({k: v for k, v in overrides.items() if v is not None})
     settings = _check_settings(where, settings)
-    eye, look, up, fov = _camera(where, data["camera"])
+    eye, look, up, fov, exposure = _camera(where, data["camera"])
     qc, q1, q2, qa = _quads(where, data.get("quad", []))
     bc, bs, by, ba = _boxes(where, data.get("box", []), eye)
     lc, l1, l2, lr = _lights(where, data["light"])
@@ -223,7 +226,8 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
         return _f32(np.array(rows).reshape(shape))
 
     return Scene(
-        camera=Camera(_f32(eye), _f32(look), _f32(up), jnp.float32(fov), settings["width"], settings["height"]),
+        camera=Camera(_f32(eye), _f32(look), _f32(up), jnp.float32(fov), settings["width"], settings["height"],
+                      exposure),
         quads=Quads(stack(qc, (-1, 3)), stack(q1, (-1, 3)), stack(q2, (-1, 3)), stack(qa, (-1, 3))),
         boxes=Boxes(stack(bc, (-1, 3)), stack(bs, (-1, 3)), _f32(np.array(by)), stack(ba, (-1, 3))),
         lights=QuadLights(stack(lc, (-1, 3)), stack(l1, (-1, 3)), stack(l2, (-1, 3)), stack(lr, (-1, 3))),

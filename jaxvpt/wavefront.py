@@ -22,7 +22,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .integrator import bounce, initial_state, stratified
+from .integrator import anisotropic, bounce, initial_state, stratified
 from .rng import stratified_uniforms, uniforms
 from .thinning import THIN_FACTOR, choice, group_number, scatter_back, thin, thin_in_place, thinning_depths
 from .vec import V3
@@ -77,7 +77,7 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     steps = max(scene.max_depth, 1)
     scatter = scene.max_depth > 0
     dtype = jnp.result_type(direction.x)
-    state = initial_state(origin, direction, derivatives)
+    state = initial_state(origin, direction, derivatives, derivatives and anisotropic(scene))
 
     blocks = jnp.arange(n // b)
     cuts = jnp.asarray(thinning_depths(scene, n) or (-1,), jnp.int32)  # the bounces before which paths are thinned
@@ -143,7 +143,7 @@ def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = Fa
             step = jax.checkpoint(step)
         return jax.lax.scan(step, state, (jnp.arange(k0, k1), seeds[k0:k1]))
 
-    state = initial_state(origin, direction, derivatives)
+    state = initial_state(origin, direction, derivatives, derivatives and anisotropic(scene))
     cuts = () if record else thinning_depths(scene, jnp.shape(index)[0])
 
     def deeper(state, lanes, level):
@@ -191,7 +191,7 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
         first = t < t0
         q, k = jnp.minimum(t // d, f - 1), jnp.where(first, t % d, t - t0 + d)
         fresh = initial_state(jax.tree.map(lambda x: cut(x, q, b), origin), jax.tree.map(lambda x: cut(x, q, b), direction),
-                              derivatives)
+                              derivatives, derivatives and anisotropic(scene))
         state = choose(first & (k == 0), fresh, choose(t == t0, buf, state))
         counters = jnp.where(first & (k == 0), cut(index, q, b), jnp.where(t == t0, buf_counters, counters))
         u = bounce_uniforms(scene, seeds[k], counters, k, stratified(scene))
@@ -207,7 +207,8 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
         c = jax.lax.cond(first & (k == d - 1), thin_batch, lambda c: c, (state, counters, buf, buf_counters, bank))
         return c, None
 
-    empty = initial_state(jax.tree.map(lambda x: x[:b], origin), jax.tree.map(lambda x: x[:b], direction), derivatives)
+    empty = initial_state(jax.tree.map(lambda x: x[:b], origin), jax.tree.map(lambda x: x[:b], direction), derivatives,
+                          derivatives and anisotropic(scene))
     bank = jax.tree.map(lambda x: jnp.zeros((n,), x.dtype), empty.gathered)
     c = (empty, index[:b], empty, index[:b], bank)
     (state, _, _, _, bank), _ = jax.lax.scan(step, c, jnp.arange(t0 + steps - d))

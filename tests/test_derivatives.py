@@ -181,3 +181,39 @@ def test_paths_spread_over_two_devices_give_the_one_device_image():
     out = subprocess.run([sys.executable, "-c", SPREAD], capture_output=True, text=True,
                          cwd=Path(__file__).resolve().parents[1])
     assert out.returncode == 0 and out.stdout.strip().endswith("same"), out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("estimator", ["freeflight+equiangular", "seed"])
+def test_g_derivative_is_forward_mode_ad_with_the_same_key(estimator):
+    """With Henyey-Greenstein fog the one-pass ``dI / dg`` (phase scores of the sampled
+    directions and of the NEE / equiangular connections) is AD's, per pixel; an
+    isotropic scene has none."""
+    scene = eqx.tree_at(lambda s: s.medium.g, _scene(estimator=estimator), jnp.float32(0.6),
+                        is_leaf=lambda x: x is None)
+    key = jax.random.key(3)
+
+    def image(g):
+        return jaxvpt.render(eqx.tree_at(lambda s: s.medium.g, scene, g), key=key)
+
+    jvp = np.asarray(jax.jit(lambda g: jax.jvp(image, (g,), (jnp.float32(1.0),))[1])(jnp.float32(0.6)))
+    d = jaxvpt.render_derivatives(scene, key=key)
+    np.testing.assert_allclose(np.asarray(d.d_g), jvp, atol=3e-6 * np.abs(jvp).max())
+    assert np.abs(jvp).max() > 0
+    assert jaxvpt.render_derivatives(_scene(estimator=estimator), key=key).d_g is None
+
+
+def test_exposure_scales_the_image_and_its_derivatives():
+    """A camera exposure multiplies the image and its sigma derivatives (same key), and
+    AD's derivative with respect to it is the image over the exposure."""
+    scene = _scene(estimator="freeflight")
+    exposed = eqx.tree_at(lambda s: s.camera.exposure, scene, jnp.float32(2.5), is_leaf=lambda x: x is None)
+    key = jax.random.key(7)
+    a, b = jaxvpt.render_derivatives(scene, key=key), jaxvpt.render_derivatives(exposed, key=key)
+    for x, y in zip(a[:3], b[:3]):
+        np.testing.assert_allclose(np.asarray(y), 2.5 * np.asarray(x), rtol=1e-5, atol=1e-7)
+
+    def image(e):
+        return jaxvpt.render(eqx.tree_at(lambda s: s.camera.exposure, exposed, e), key=key)
+
+    img, jvp = jax.jit(lambda e: jax.jvp(image, (e,), (jnp.float32(1.0),)))(jnp.float32(2.5))
+    np.testing.assert_allclose(np.asarray(jvp), np.asarray(img) / 2.5, rtol=1e-5, atol=1e-7)

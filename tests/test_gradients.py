@@ -161,6 +161,28 @@ def test_freeflight_gradient_matches_fd_of_mean_image(grad_scene, freeflight_jac
         assert_agree(m_ad[..., i], se_ad[..., i], m_fd, se_fd, what=f"d image / d sigma[{i}]: AD vs FD")
 
 
+def test_g_gradient_matches_fd_of_mean_image(grad_scene):
+    """Henyey-Greenstein fog (g = 0.6, depth 3): the mean one-pass ``dI / dg`` (AD's, same
+    key: test_derivatives) against central differences of the mean image.  Directions
+    follow g, so the renders at g +- h differ in their paths; each is unbiased for its
+    mean image, and sharing a key only lowers the difference's variance."""
+    g0, h = 0.6, 0.05
+    s = eqx.tree_at(lambda s: s.medium.g, grad_scene.replace(estimator="freeflight"), jnp.float32(g0),
+                    is_leaf=lambda x: x is None)
+    img = jax.jit(lambda g, k: jaxvpt.render(eqx.tree_at(lambda s: s.medium.g, s, g), key=k))
+    keys = jax.random.split(jax.random.key(15), 48)
+    d_g = np.stack([np.asarray(jaxvpt.render_derivatives(s, key=k).d_g, np.float64) for k in keys])
+    fd = np.stack([(np.asarray(img(jnp.float32(g0 + h), k), np.float64)
+                    - np.asarray(img(jnp.float32(g0 - h), k), np.float64)) / (2 * h) for k in keys])
+    (m_ad, se_ad), (m_fd, se_fd) = _mean_se(d_g), _mean_se(fd)
+    assert_agree(m_ad, se_ad, m_fd, se_fd, what="d image / d g: one-pass vs FD")
+    # the image's total has the power per-pixel tests lack here: without the continuation
+    # directions' scores (single scattering's only) it is 1.4 +- 0.2 against FD's 4.3 +- 0.6
+    (m_ad, se_ad), (m_fd, se_fd) = _mean_se(d_g.sum(axis=(1, 2, 3))), _mean_se(fd.sum(axis=(1, 2, 3)))
+    assert_agree(m_ad, se_ad, m_fd, se_fd, what="d total / d g: one-pass vs FD")
+    assert abs(m_ad) > 5 * se_ad  # g matters to this image
+
+
 # ----------------------------------------------------------------------------- against an analytic answer
 
 
@@ -211,6 +233,47 @@ def test_single_scattering_gradient_matches_quadrature(estimator):
     m = acc / n
     se = np.sqrt((acc2 / n - m * m) / (n - 1))
     assert_agree(m, se, ref, np.zeros_like(ref), what="single-scattering gradient vs quadrature")
+
+
+@pytest.mark.parametrize("estimator,g", [("freeflight", 0.6), ("freeflight+equiangular", 0.6), ("seed", -0.7)])
+def test_single_scattering_g_gradient_matches_quadrature(estimator, g):
+    """d L / d g of the single-scattering ray of test_transport (Henyey-Greenstein fog)
+    against a central difference of its quadrature in float64: the derivative AD takes
+    through the phase function of NEE and of the equiangular sample."""
+    from test_transport import _single_scatter_reference, _single_scatter_scene
+
+    h = 1e-4
+    ref = (_single_scatter_reference(g + h) - _single_scatter_reference(g - h)) / (2 * h)
+    m, se = _ray_jacobian(_single_scatter_scene(estimator, g), lambda s: s.medium.g, jnp.float32(g), 1 << 18)
+    assert_agree(m, se, ref, np.zeros_like(ref), what="single-scattering d/dg vs quadrature")
+    assert np.all(np.abs(ref) > 6 * se)  # the test has power: the sign and size of d/dg matter
+
+
+def _ray_jacobian(scene, where, value, n: int, chunk: int = 1 << 15):
+    """Mean and standard error of AD's derivative of the radiance along the ray
+    ``(0, 0, -300) + t (0, 0, 1)`` with respect to the leaf ``where(scene)``."""
+    from helpers import render_mod
+    from jaxvpt import integrator
+    from jaxvpt.vec import V3
+
+    @jax.jit
+    def jac(p, start, key):
+        seeds = render_mod.path_seeds(scene, key)
+        idx = start + jnp.arange(chunk, dtype=jnp.uint32)
+        o = V3(*(jnp.full(chunk, c, jnp.float32) for c in (0.0, 0.0, -300.0)))
+        d = V3(*(jnp.full(chunk, c, jnp.float32) for c in (0.0, 0.0, 1.0)))
+
+        def L(p):
+            return integrator.trace(eqx.tree_at(where, scene, p), o, d, seeds[1:], idx).stack(axis=-1)
+
+        return jax.jacfwd(L)(p)  # (chunk, 3)
+
+    acc, acc2 = 0.0, 0.0
+    for i in range(n // chunk):
+        j = np.asarray(jac(value, jnp.uint32(i * chunk), jax.random.key(5)), np.float64)
+        acc, acc2 = acc + j.sum(0), acc2 + (j * j).sum(0)
+    m = acc / n
+    return m, np.sqrt((acc2 / n - m * m) / (n - 1))
 
 
 # ----------------------------------------------------------------------------- hard cases

@@ -78,3 +78,15 @@ def test_nearly_degenerate_phase_functions(base, estimator):
     for g in (0.99, -0.99):
         s = eqx.tree_at(lambda s: s.medium.g, base, jnp.float32(g), is_leaf=lambda x: x is None)
         _ok(jaxvpt.render(s, key=jax.random.key(5), estimator=estimator))
+
+
+def test_g_derivative_finite_when_nearly_degenerate(base):
+    """The one-pass derivatives (the fit's renders), ``dI / dg`` included, stay finite at
+    g = +-0.99 and at the fit's bound 0.999."""
+    s = base.replace(estimator="freeflight+equiangular")
+    for g in (0.99, -0.99, 0.999):
+        s = eqx.tree_at(lambda s: s.medium.g, s, jnp.float32(g), is_leaf=lambda x: x is None)
+        d = jaxvpt.render_derivatives(s, key=jax.random.key(6))
+        _ok(d.image)
+        for part in (d.d_sigma_t, d.d_log_sigma_s, d.d_g):
+            assert np.all(np.isfinite(np.asarray(part))), f"g = {g}: non-finite derivative"

@@ -9,7 +9,7 @@ The method is described in ``docs/fitting.md``.
 from .config import FitConfig
 from .coordinates import Coordinates
 from .driver import SOLVERS, fit
-from .params import PARAMS, FitError, FogCoordinates
+from .params import PARAMS, SIGMA, FitError, FogCoordinates
 from .problem import BoxBlur, FogProblem, Proposal, camera_fog_length, fog_residual
 from .result import FitResult
 from .setup import FitSetup, image_solver, setup
@@ -17,6 +17,6 @@ from .solver import GNState, StochasticGaussNewton
 
 __all__ = [
     "BoxBlur", "Coordinates", "FitConfig", "FitError", "FitResult", "FitSetup", "FogCoordinates", "FogProblem",
-    "GNState", "PARAMS", "Proposal", "SOLVERS", "StochasticGaussNewton", "camera_fog_length", "fit",
+    "GNState", "PARAMS", "Proposal", "SIGMA", "SOLVERS", "StochasticGaussNewton", "camera_fog_length", "fit",
     "fog_residual", "image_solver", "setup",
 ]

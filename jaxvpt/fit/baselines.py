@@ -21,7 +21,7 @@ import numpy as np
 import optimistix as optx
 
 from . import uncertainty
-from .params import PARAMS, FitError
+from .params import FitError, named
 from .problem import fog_residual
 from .result import FitResult
 from .setup import WithNoAux, dof
@@ -63,7 +63,7 @@ def _advance(solver, fn, y, args, state):
     y, state, _ = solver.step(fn, y, args, {}, state, frozenset())
     done, result = solver.terminate(fn, y, args, {}, state, frozenset())
     loss, _ = _Loss()(y, args)
-    return y, state, done, result, loss, args[1].coordinates.sigma(y)
+    return y, state, done, result, loss, args[1].coordinates.values(y)
 
 
 def _fixed_problem(s):
@@ -93,7 +93,7 @@ def _loop(s, opt, fn, args, name, max_steps, callback) -> dict:
     try:
         for i in range(max_steps):
             y, state, done, res, loss, sig = _advance(opt, fn, y, args, state)
-            vals = dict(zip(PARAMS, map(float, jax.device_get(sig))))
+            vals = named(s.coordinates, jax.device_get(sig))
             hist["loss"].append(float(loss))
             hist["values"].append(vals)
             hist["time"].append(time.perf_counter() - t0)
@@ -121,7 +121,7 @@ def finish(s, run, timer, t0) -> FitResult:
     if not hist["loss"]:
         raise KeyboardInterrupt
     best = int(np.argmin(hist["loss"]))
-    y = jnp.asarray(s.coordinates.theta(hist["values"][best]["sigma_s"], hist["values"][best]["sigma_t"]))
+    y = jnp.asarray(s.coordinates.theta(hist["values"][best]))
     r, J = (np.asarray(a, np.float64) for a in _linearise(y, run["args"]))
     cov, singular = uncertainty.gauss_newton_covariance(J, r, dof(s.mask))
     se = {p: float(e) for p, e in zip(params, np.sqrt(np.diag(cov)))}

@@ -65,9 +65,12 @@ def check_mask(mask, shape):
     return m
 
 
-def check_init(init, scene, params):
-    """``(sigma_s, sigma_t)`` to start from: the scene's, with ``init`` applied."""
-    ss, st = float(scene.medium.sigma_s), float(scene.medium.sigma_t)
+def check_init(init, scene, params) -> dict:
+    """``sigma_s``, ``sigma_t``, ``g`` and ``exposure`` to start from: the scene's (g 0 and
+    exposure 1 where it has none), with ``init`` applied."""
+    med, exposure = scene.medium, scene.camera.exposure
+    start = dict(sigma_s=float(med.sigma_s), sigma_t=float(med.sigma_t), g=0.0 if med.g is None else float(med.g),
+                 exposure=1.0 if exposure is None else float(exposure))
     init = dict(init or {})
     unknown = set(init) - set(PARAMS)
     if unknown:
@@ -75,16 +78,21 @@ def check_init(init, scene, params):
     for k, v in init.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             raise FitError(f"init {k} = {v!r} must be a finite number")
-    ss, st = float(init.get("sigma_s", ss)), float(init.get("sigma_t", st))
+    start.update({k: float(v) for k, v in init.items()})
+    ss, st = start["sigma_s"], start["sigma_t"]
     if st <= 0:
         raise FitError(f"init sigma_t = {st:g} must be > 0 (the fit works with log sigma_t)")
     if ss < 0:
         raise FitError(f"init sigma_s = {ss:g} must be >= 0")
     if ss > st:
         raise FitError(f"init sigma_s = {ss:g} exceeds sigma_t = {st:g} (need sigma_s <= sigma_t)")
-    if params == ("sigma_t",) and st <= ss:
-        raise FitError(f"fitting sigma_t alone needs init sigma_t > sigma_s = {ss:g}")
-    return ss, st
+    if "sigma_t" in params and "sigma_s" not in params and st <= ss:
+        raise FitError(f"fitting sigma_t without sigma_s needs init sigma_t > sigma_s = {ss:g}")
+    if not -1.0 < start["g"] < 1.0:
+        raise FitError(f"init g = {start['g']:g} must be between -1 and 1 (exclusive)")
+    if start["exposure"] <= 0:
+        raise FitError(f"init exposure = {start['exposure']:g} must be > 0 (the fit works with log exposure)")
+    return start
 
 
 def relative_weights(target, mask, floor: float):

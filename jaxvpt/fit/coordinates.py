@@ -14,6 +14,8 @@ relative errors, averages Jacobians and bounds its steps through a
   default the log of the physical values.
 * ``step_box(y, max_step)``: the box ``(lo, hi)`` one step from ``y`` must
   stay in.
+* ``scale(y)``: what the stopping tolerance is relative to (by default
+  ``|physical(y)|``; 1 makes it absolute for a value that may be 0).
 """
 
 from __future__ import annotations
@@ -29,6 +31,9 @@ class Coordinates(eqx.Module):
 
     def physical(self, y: Float[Array, " p"]) -> Float[Array, " p"]:
         return y
+
+    def scale(self, y: Float[Array, " p"]) -> Float[Array, " p"]:
+        return jnp.abs(self.physical(y))
 
     def noise(self, y: Float[Array, " p"]) -> Float[Array, " p"]:
         return jnp.log(jnp.abs(self.physical(y)))

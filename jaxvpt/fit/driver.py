@@ -1,4 +1,4 @@
-"""``fit``: recover sigma_s and sigma_t from a target image.
+"""``fit``: recover sigma_s, sigma_t, g and the exposure (any subset) from a target image.
 
 The default solver (``"gn"``) is :class:`.solver.StochasticGaussNewton`
 driven step by step from the host, so every iteration can report progress,
@@ -23,7 +23,7 @@ from ..render import spread_devices
 from ..timing import CompileTimer
 from . import report
 from .config import FitConfig
-from .params import PARAMS, FitError
+from .params import SIGMA, FitError, named
 from .result import FitResult
 from .setup import RESIDUAL, image_solver, setup
 from .solver import StochasticGaussNewton
@@ -44,11 +44,11 @@ def _render(solver, fn, y, args, options, step, pairs, shape):
 
 @eqx.filter_jit
 def _update(solver, fn, y, args, options, state, renders):
-    """The rest of the step, its stopping test, and the coefficients of the iterate and estimate."""
+    """The rest of the step, its stopping test, and the values of the iterate and estimate."""
     y, state, _ = solver.update(fn, y, args, options, state, renders)
     done, _ = solver.terminate(fn, y, args, options, state, frozenset())
     coords = options["coordinates"]
-    return y, state, done, coords.sigma(y), coords.sigma(state.estimate)
+    return y, state, done, coords.values(y), coords.values(state.estimate)
 
 
 def _programs(solver, y, args, options, state):
@@ -57,7 +57,7 @@ def _programs(solver, y, args, options, state):
     shape = tuple(state.residual.shape)
     p, dt = y.shape[0], state.residual.dtype
     renders = (jax.ShapeDtypeStruct((2,) + shape, dt), jax.ShapeDtypeStruct((2, p) + shape, dt))
-    sigma = jax.ShapeDtypeStruct((2,), y.dtype)
+    sigma = jax.ShapeDtypeStruct((4,), y.dtype)
     spread = replicated(spread_devices(args[1].scene))  # (the renders' devices take the arguments whole)
     render = ("fit-render", _render, (solver, RESIDUAL, y, args, options, state.step, state.pairs, shape), renders,
               spread)
@@ -66,16 +66,18 @@ def _programs(solver, y, args, options, state):
     return render, update
 
 
-def fit(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] = None, solver="gn",
+def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = None, solver="gn",
         config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None, max_steps: int = 128,
         callback: Optional[Callable[[dict], None]] = None, status: Optional[Callable[[str], None]] = None,
         progress: bool = False) -> FitResult:
-    """Fit the fog coefficients of ``scene`` so that its render matches ``target``.
+    """Fit the fog of ``scene`` so that its render matches ``target``.
 
     ``target``: ``(h, w, 3)`` linear radiance or an EXR path; the fit renders
     at its size, which must have the scene camera's aspect.  ``params``: the
-    coefficients to fit, ``sigma_s`` and/or ``sigma_t`` (the other is held at
-    its start).  ``init``: start values in scene units (default: the scene's).
+    values to fit, any of ``sigma_s``, ``sigma_t``, ``g`` (Henyey-Greenstein
+    asymmetry) and ``exposure`` (the others are held at their start).
+    ``init``: start values in scene units (default: the scene's; ``g`` 0 and
+    ``exposure`` 1 where it has none).
     ``solver``: ``"gn"`` (default, :func:`.setup.image_solver`), a
     :class:`StochasticGaussNewton` with other settings, or a fixed-key
     baseline: ``"lm"``, ``"bfgs"``, ``"adam"`` or any optimistix least-squares
@@ -144,8 +146,7 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
                     from tqdm.auto import tqdm
 
                     bar = tqdm(total=max_steps, unit="it", leave=False)
-            vals = dict(zip(PARAMS, map(float, sig)))
-            estimate = dict(zip(PARAMS, map(float, est)))
+            vals, estimate = named(s.coordinates, sig), named(s.coordinates, est)
             stderr = dict(zip(s.coordinates.params, map(float, se))) if np.all(np.isfinite(se)) else None
             for k, v in (("loss", float(loss)), ("values", vals), ("estimates", estimate),
                          ("time", time.perf_counter() - t0), ("pairs", pairs), ("stderr", stderr)):

@@ -85,31 +85,45 @@ class FogProblem(eqx.Module):
     frozen_sigma_t: Optional[Float[Array, ""]] = None
 
 
-def _with_sigma(scene, sigma, proposal):
-    return eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t, s.medium.sigma_sample), scene,
-                       (sigma[0], sigma[1], proposal), is_leaf=lambda x: x is None)
+def _with_values(scene, v, proposal):
+    """The scene at ``v = (sigma_s, sigma_t, g, exposure)``; ``g`` and ``exposure`` only
+    where the scene has them (the fit's scene has them when they are fitted)."""
+    scene = eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t, s.medium.sigma_sample), scene,
+                        (v[0], v[1], proposal), is_leaf=lambda x: x is None)
+    if scene.medium.g is not None:
+        scene = eqx.tree_at(lambda s: s.medium.g, scene, v[2])
+    if scene.camera.exposure is not None:
+        scene = eqx.tree_at(lambda s: s.camera.exposure, scene, v[3])
+    return scene
 
 
 @jax.custom_jvp
-def fog_images(sigma, problem: FogProblem, key):
-    """``problem.groups`` independent renders ``(groups, h, w, 3)`` at ``sigma = (sigma_s, sigma_t)``."""
-    return _derivatives(sigma, problem, key).image
+def fog_images(v, problem: FogProblem, key):
+    """``problem.groups`` independent renders ``(groups, h, w, 3)`` at
+    ``v = (sigma_s, sigma_t, g, exposure)``."""
+    return _derivatives(v, problem, key).image
 
 
-def _derivatives(sigma, problem, key):
-    st = sigma[1] if problem.frozen_sigma_t is None else problem.frozen_sigma_t
+def _derivatives(v, problem, key):
+    st = v[1] if problem.frozen_sigma_t is None else problem.frozen_sigma_t
     prop = problem.proposal(st, problem.fog_length)
-    d = render_derivatives(_with_sigma(problem.scene, sigma, prop), key=key, groups=problem.groups)
+    d = render_derivatives(_with_values(problem.scene, v, prop), key=key, groups=problem.groups)
     return d if problem.groups > 1 else jax.tree.map(lambda x: x[None], d)
 
 
 @fog_images.defjvp
 def _fog_images_jvp(primals, tangents):
-    sigma, problem, key = primals
-    d = _derivatives(sigma, problem, key)
-    ss = sigma[0]
+    v, problem, key = primals
+    (dv,) = tangents[:1]
+    d = _derivatives(v, problem, key)
+    ss = v[0]
     ds = jnp.where(ss > 0, d.d_log_sigma_s / jnp.where(ss > 0, ss, 1.0), 0.0)  # dI / dsigma_s
-    return d.image, ds * tangents[0][0] + d.d_sigma_t * tangents[0][1]
+    out = ds * dv[0] + d.d_sigma_t * dv[1]
+    if d.d_g is not None:
+        out = out + d.d_g * dv[2]
+    if problem.scene.camera.exposure is not None:  # the image is linear in the exposure
+        out = out + d.image * (dv[3] / v[3])
+    return d.image, out
 
 
 def fog_residual(theta, args):
@@ -119,8 +133,8 @@ def fog_residual(theta, args):
     ``args = (key, problem)``; the solver folds its step into the key.
     """
     key, problem = args
-    sigma = problem.coordinates.sigma(theta)
-    return (fog_images(sigma, problem, key) - problem.target[None]) * problem.weight[None]
+    v = problem.coordinates.values(theta)
+    return (fog_images(v, problem, key) - problem.target[None]) * problem.weight[None]
 
 
 def camera_fog_length(scene) -> float:

@@ -35,7 +35,24 @@ def check_brightness(s, residual) -> None:
 def progress_text(params, estimate, stderr) -> str:
     if stderr is None:
         return " ".join(f"{p} {estimate[p]:.4g}" for p in params) + " (burn-in)"
-    return " ".join(f"{p} {estimate[p]:.4g}±{stderr[p] / abs(estimate[p]):.1%}" for p in params)
+    err = lambda p: f"{stderr[p]:.2g}" if p == "g" else f"{stderr[p] / abs(estimate[p]):.1%}"  # noqa: E731
+    return " ".join(f"{p} {estimate[p]:.4g}±{err(p)}" for p in params)
+
+
+STRONG_CORRELATION = 0.95  # above this |r| the fit says that two values are poorly separated
+
+
+def correlation_warnings(params, correlation) -> list:
+    """A warning per pair of fitted values whose errors are strongly correlated."""
+    out = []
+    for i in range(len(params)):
+        for j in range(i + 1, len(params)):
+            r = float(correlation[i][j])
+            if abs(r) > STRONG_CORRELATION:
+                out.append(f"{params[i]} and {params[j]} are strongly correlated (r = {r:+.3f}): the image "
+                           "determines a combination of them far better than each; their error bars are large, "
+                           "and holding one of them (a known value, left out of params) pins down the other")
+    return out
 
 
 def _errors(gn, s, state):
@@ -70,7 +87,9 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     if int(state.step_vars):
         sd = np.sqrt(np.asarray(state.step_var) / int(state.step_vars) / int(state.pairs))
         step_sd = dict(zip(s.coordinates.noise_names(), map(float, sd)))
+    correlation = uncertainty.correlation(cov).tolist()
     warnings = _warnings(gn, s, state, run, est, dict(zip(params, se)), singular, step_sd, len(hist["loss"]))
+    warnings += [] if singular else correlation_warnings(params, correlation)
     timings = timer.report()
     for k, v in run["programs"].items():  # (wall seconds of the step's programs, compiled concurrently)
         timings[k] = timings.get(k, 0.0) + v
@@ -81,7 +100,7 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     scene = s.scene
     return FitResult(
         params=params, values={p: est[p] for p in params}, stderr={p: float(e) for p, e in zip(params, se)},
-        total_stderr=total, correlation=uncertainty.correlation(cov).tolist(), iterations=len(hist["loss"]),
+        total_stderr=total, correlation=correlation, iterations=len(hist["loss"]),
         renders=2 * sum(hist["pairs"]), result="successful" if run["converged"] else "max_steps reached",
         solver="gn", spp=scene.spp, max_depth=scene.max_depth, estimator=scene.estimator, width=scene.width,
         height=scene.height, timings=timings, loss_history=hist["loss"], value_history=hist["values"],
@@ -97,7 +116,8 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
         out.append("the Jacobian is singular at the estimate: the image does not determine these coefficients")
     if step_sd and int(state.pairs) >= gn.max_pairs and max(step_sd.values()) > float(gn.noisy_step()):
         worst = max(step_sd, key=step_sd.get)
-        out.append(f"one iteration's step is still noisy at {int(state.pairs)} render pairs (sd {step_sd[worst]:.1%} in "
+        sd = f"{step_sd[worst]:.3g}" if worst == "g" else f"{step_sd[worst]:.1%}"  # (g: absolute, the others: logs)
+        out.append(f"one iteration's step is still noisy at {int(state.pairs)} render pairs (sd {sd} in "
                    f"{worst}): the estimate may lean by more than its error bars; a larger image or more spp helps")
     if not run["converged"] and not run["interrupted"]:
         if bool(state.drifting) or int(state.start) >= gn.history:

@@ -73,13 +73,17 @@ class FitResult:
                 + ("  MC error" if self.mc_stderr else "")]
         for p in self.params:
             v, e = self.values[p], self.total_stderr[p]
-            rel = e / abs(v) if v else float("inf")
-            line = f"{p:<8} {v:12.5g} {e:11.3g} {rel:7.2%} {self.stderr[p]:11.3g}"
+            rel = "" if p == "g" else f"{e / abs(v):7.2%}" if v else "    inf"  # (g: the error is absolute)
+            line = f"{p:<8} {v:12.5g} {e:11.3g} {rel:>7} {self.stderr[p]:11.3g}"
             if self.mc_stderr:
                 line += f"  {self.mc_stderr[p]:8.3g}"
             rows.append(line)
         if len(self.params) == 2:
             rows.append(f"correlation {self.correlation[0][1]:+.3f}")
+        elif len(self.params) > 2:
+            rows.append("correlation " + ", ".join(
+                f"{self.params[i]}/{self.params[j]} {self.correlation[i][j]:+.3f}"
+                for i in range(len(self.params)) for j in range(i + 1, len(self.params))))
         t = self.timings
         rows.append(
             f"{self.solver}: {self.iterations} iterations, {self.renders} renders"

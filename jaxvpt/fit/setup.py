@@ -12,7 +12,7 @@ import numpy as np
 
 from .checks import check_init, check_mask, load_target, relative_weights
 from .config import FitConfig
-from .params import PARAMS, FitError, FogCoordinates, check_params
+from .params import PARAMS, SIGMA, FitError, FogCoordinates, check_params
 from .problem import BoxBlur, FogProblem, camera_fog_length, fog_residual
 from .solver import StochasticGaussNewton
 
@@ -32,7 +32,8 @@ RESIDUAL = WithNoAux(fog_residual)
 class FitSetup(NamedTuple):
     """A fog fit ready for a solver: ``optx.least_squares(fog_residual, solver, y0, args,
     options)`` (with :func:`image_solver` or any optimistix least-squares solver on one
-    fixed key).  ``coordinates.sigma(y)`` gives ``(sigma_s, sigma_t)`` of a solution."""
+    fixed key).  ``coordinates.values(y)`` gives ``(sigma_s, sigma_t, g, exposure)`` of a
+    solution."""
 
     y0: jax.Array
     args: tuple  # (key, FogProblem)
@@ -42,7 +43,7 @@ class FitSetup(NamedTuple):
     mask: np.ndarray
     where: str
     target_mean: float
-    start: tuple  # (sigma_s, sigma_t) of the start
+    start: dict  # sigma_s, sigma_t, g and exposure of the start
     scene: Any  # the fit's render settings (spp: one render's)
     config: FitConfig
 
@@ -58,7 +59,7 @@ def image_solver(**settings) -> StochasticGaussNewton:
     return StochasticGaussNewton(**settings)
 
 
-def setup(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict] = None,
+def setup(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = None,
           config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None) -> FitSetup:
     """Check the inputs and build the fit's problem (no rendering, no compilation).
 
@@ -72,7 +73,8 @@ def setup(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict]
     tgt, where = load_target(target, scene)
     h, w = tgt.shape[:2]
     m = check_mask(mask, tgt.shape)
-    ss0, st0 = check_init(init, scene, params)
+    start = check_init(init, scene, params)
+    st0 = start["sigma_t"]
     if float((tgt * m).sum()) <= 0.0:
         raise FitError(f"{where}: the target is black where the mask selects pixels: check its units/exposure "
                        "and the scene's light")
@@ -86,10 +88,11 @@ def setup(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict]
                               sampler=config.sampler,
                               chunk=config.chunk, rr_depth=config.rr_depth)
     dtype = scene.medium.sigma_t.dtype
-    coords = FogCoordinates(jnp.asarray([ss0, st0], dtype), params)
+    fit_scene = _with_fitted_effects(fit_scene, params, start, dtype)
+    coords = FogCoordinates(jnp.asarray([start[p] for p in PARAMS], dtype), params)
     problem = FogProblem(scene=fit_scene, target=jnp.asarray(tgt), weight=jnp.asarray(weight), coordinates=coords,
                          fog_length=jnp.asarray(fog_length, dtype), proposal=config.proposal)
-    y0 = coords.theta(ss0, st0, config.albedo_clip)
+    y0 = coords.theta(start, config.albedo_clip)
     options: dict = {"coordinates": coords}
     if config.presearch and "sigma_t" in params:
         cands = [y0.copy() for _ in config.presearch]
@@ -97,8 +100,19 @@ def setup(scene, target, *, params: Sequence[str] = PARAMS, init: Optional[dict]
             c[0] += math.log(scale)
         options["presearch"] = jnp.asarray(np.stack(cands + [y0]))
     key = jax.random.key(0x5EED) if key is None else key
-    return FitSetup(jnp.asarray(y0), (key, problem), options, coords, tgt, m, where, t_mean, (ss0, st0),
+    return FitSetup(jnp.asarray(y0), (key, problem), options, coords, tgt, m, where, t_mean, start,
                     fit_scene.replace(spp=config.spp), config)
+
+
+def _with_fitted_effects(scene, params, start, dtype):
+    """A fitted ``g`` needs the Henyey-Greenstein program and a fitted ``exposure`` a traced
+    exposure, even where the scene has neither (isotropic, exposure 1)."""
+    if "g" in params and scene.medium.g is None:
+        scene = eqx.tree_at(lambda s: s.medium.g, scene, jnp.asarray(start["g"], dtype), is_leaf=lambda x: x is None)
+    if "exposure" in params and scene.camera.exposure is None:
+        scene = eqx.tree_at(lambda s: s.camera.exposure, scene, jnp.asarray(start["exposure"], dtype),
+                            is_leaf=lambda x: x is None)
+    return scene
 
 
 def dof(mask) -> int:

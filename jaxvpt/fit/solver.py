@@ -53,7 +53,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     """Stochastic Gauss-Newton with iterate averaging (see the module docstring).
 
     ``tol``: stop once the Monte Carlo error of the estimate is below ``tol``
-    relative to each physical value (after at least ``min_average`` averaged
+    relative to each physical value (``Coordinates.scale``) (after at least ``min_average`` averaged
     iterates and no drift).  ``max_step``: the step box per coordinate.
     ``history``: iterates kept (the fit stops when it is full).  Burn-in ends
     when every coordinate's step has changed sign, when the step is within
@@ -271,6 +271,5 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         current = state.history[jnp.minimum(i, self.history - 1)]
         est = jnp.where(averaging_on & (hi > lo), averaging.window_mean(state.history, lo, hi), current)
         se = jnp.where(averaging_on, jnp.where(drift, se_late, se), jnp.inf)
-        x = coords.physical(est)
-        ok = averaging_on & ~drift & (hi - lo >= self.min_average) & jnp.all(se <= self.tol * jnp.abs(x))
+        ok = averaging_on & ~drift & (hi - lo >= self.min_average) & jnp.all(se <= self.tol * coords.scale(est))
         return eqx.tree_at(lambda s: (s.estimate, s.mc_stderr, s.drifting, s.converged), state, (est, se, drift, ok))

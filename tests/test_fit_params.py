@@ -1,0 +1,87 @@
+"""Fitting g and the exposure: recovery within the reported errors, the coordinates,
+the strong-correlation warning, clear errors."""
+
+import math
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvpt
+from helpers import FIT_CONFIG
+from jaxvpt.fit import PARAMS, FitError, FogCoordinates, setup
+from jaxvpt.fit.params import named
+from jaxvpt.fit.report import correlation_warnings
+
+TRUTH = {"sigma_s": 0.8e-3, "sigma_t": 1e-3}
+
+
+@pytest.mark.parametrize("params", [("g",), ("exposure",), ("sigma_s", "g"), ("sigma_t", "exposure"),
+                                    ("sigma_s", "sigma_t", "g", "exposure")])
+def test_coordinates_map_back_to_the_start(params):
+    """theta of a start gives the start back; held values stay at the start."""
+    start = {"sigma_s": 0.7e-3, "sigma_t": 1.2e-3, "g": -0.4, "exposure": 2.5}
+    c = FogCoordinates(jnp.asarray([start[p] for p in PARAMS], jnp.float32), params)
+    theta = c.theta(start)
+    back = named(c, c.values(jnp.asarray(theta)))
+    for p in ("sigma_s", "sigma_t") + tuple(p for p in params if p not in ("sigma_s", "sigma_t")):
+        assert math.isclose(back[p], start[p], rel_tol=1e-5), (p, back[p], start[p])
+    assert len(theta) == len(params)
+    scale = dict(zip(params, np.asarray(c.scale(jnp.asarray(theta)), np.float64)))
+    for p, v in scale.items():  # the tolerance is relative, but absolute for g (which may be 0)
+        assert math.isclose(v, 1.0 if p == "g" else start[p], rel_tol=1e-5)
+
+
+def test_g_stays_inside_minus_one_one_for_any_theta():
+    c = FogCoordinates(jnp.asarray([0.8e-3, 1e-3, 0.0, 1.0], jnp.float32), ("g",))
+    for t in (-1e6, -5.0, 0.0, 5.0, 1e6):
+        g = float(c.values(jnp.asarray([t], jnp.float32))[2])
+        assert -1 < g < 1 and math.isfinite(g)
+
+
+@pytest.fixture(scope="module")
+def hg_target(scene):
+    """cornell_fog with g = 0.6 at the fit tests' size and depth, 512 spp (key 98)."""
+    hg = eqx.tree_at(lambda s: s.medium.g, scene, jnp.float32(0.6), is_leaf=lambda x: x is None)
+    return np.asarray(jaxvpt.render(hg, key=jax.random.key(98), spp=512, max_depth=FIT_CONFIG.max_depth))
+
+
+def test_fit_recovers_g(scene, hg_target):
+    """From g = 0.2 in an isotropic scene file (sigma known): the fit renders with the
+    Henyey-Greenstein program and lands within 4 reported errors of 0.6."""
+    r = jaxvpt.fit(scene, hg_target, params=("g",), init={"g": 0.2}, config=FIT_CONFIG, key=jax.random.key(2),
+                   max_steps=48)
+    assert r.params == ("g",) and set(r.values) == {"g"}
+    err = r.total_stderr["g"]
+    assert abs(r.values["g"] - 0.6) < 4 * err and err < 0.05, r.table()
+    assert "g" in r.table() and set(r.estimate_history[-1]) == {"sigma_s", "sigma_t", "g"}
+
+
+def test_fit_recovers_exposure_and_sigma_t_and_says_they_are_correlated(scene, target):
+    """A target 1.7x as bright: sigma_t and the exposure come back within 4 errors, and
+    the fit says that the two are strongly correlated here."""
+    r = jaxvpt.fit(scene, 1.7 * np.asarray(target), params=("sigma_t", "exposure"), init={"sigma_t": 2e-3},
+                   config=FIT_CONFIG, key=jax.random.key(2), max_steps=48)
+    truth = {"sigma_t": TRUTH["sigma_t"], "exposure": 1.7}
+    for p, v in truth.items():
+        assert abs(r.values[p] - v) < 4 * r.total_stderr[p], r.table()
+    assert abs(r.values["exposure"] - 1.0) > 4 * r.total_stderr["exposure"]  # the start (1) is ruled out
+    assert any("strongly correlated" in w for w in r.warnings) == (abs(r.correlation[0][1]) > 0.95)
+
+
+def test_correlation_warning_names_the_pair():
+    w = correlation_warnings(("sigma_s", "sigma_t", "exposure"), [[1, 0.2, 0.97], [0.2, 1, -0.5], [0.97, -0.5, 1]])
+    assert len(w) == 1 and "sigma_s and exposure" in w[0] and "+0.970" in w[0]
+
+
+def test_bad_g_and_exposure_get_clear_errors(scene, target):
+    with pytest.raises(FitError, match="init g = 1 must be between -1 and 1"):
+        setup(scene, target, params=("g",), init={"g": 1.0})
+    with pytest.raises(FitError, match="init exposure = 0 must be > 0"):
+        setup(scene, target, params=("exposure",), init={"exposure": 0.0})
+    with pytest.raises(FitError, match="choose any of sigma_s, sigma_t, g, exposure"):
+        setup(scene, target, params=("g", "g"))
+    with pytest.raises(FitError, match="unknown key"):
+        setup(scene, target, init={"albedo": 0.5})

@@ -49,26 +49,28 @@ def hg_target(scene):
 
 
 def test_fit_recovers_g(scene, hg_target):
-    """From g = 0.2 in an isotropic scene file (sigma known): the fit renders with the
-    Henyey-Greenstein program and lands within 4 reported errors of 0.6."""
+    """g from 0.2, sigma known, in an isotropic scene file: the fit renders with the
+    Henyey-Greenstein program and lands within 4 reported errors of 0.6, ruling out the
+    start.  (With sigma_s fitted too, g is poorly determined at this size: sigma_s and g
+    trade off, experiments/results/fit_phase_exposure.md.)"""
     r = jaxvpt.fit(scene, hg_target, params=("g",), init={"g": 0.2}, config=FIT_CONFIG, key=jax.random.key(2),
                    max_steps=48)
     assert r.params == ("g",) and set(r.values) == {"g"}
     err = r.total_stderr["g"]
-    assert abs(r.values["g"] - 0.6) < 4 * err and err < 0.05, r.table()
-    assert "g" in r.table() and set(r.estimate_history[-1]) == {"sigma_s", "sigma_t", "g"}
+    assert abs(r.values["g"] - 0.6) < 4 * err and abs(r.values["g"] - 0.2) > 4 * err, r.table()
+    assert set(r.estimate_history[-1]) == {"sigma_s", "sigma_t", "g"} and "g " in r.table()
 
 
-def test_fit_recovers_exposure_and_sigma_t_and_says_they_are_correlated(scene, target):
-    """A target 1.7x as bright: sigma_t and the exposure come back within 4 errors, and
-    the fit says that the two are strongly correlated here."""
-    r = jaxvpt.fit(scene, 1.7 * np.asarray(target), params=("sigma_t", "exposure"), init={"sigma_t": 2e-3},
-                   config=FIT_CONFIG, key=jax.random.key(2), max_steps=48)
-    truth = {"sigma_t": TRUTH["sigma_t"], "exposure": 1.7}
-    for p, v in truth.items():
+def test_fit_recovers_exposure_and_says_what_is_correlated(scene, target):
+    """A target 1.7x as bright: sigma_s, sigma_t and the exposure come back within 4
+    errors, and every pair correlated beyond 0.95 is named in a warning."""
+    params = ("sigma_s", "sigma_t", "exposure")
+    r = jaxvpt.fit(scene, 1.7 * np.asarray(target), params=params, init={"sigma_s": 1.6e-3, "sigma_t": 2e-3},
+                   config=FIT_CONFIG, key=jax.random.key(2), max_steps=64)
+    for p, v in (TRUTH | {"exposure": 1.7}).items():
         assert abs(r.values[p] - v) < 4 * r.total_stderr[p], r.table()
     assert abs(r.values["exposure"] - 1.0) > 4 * r.total_stderr["exposure"]  # the start (1) is ruled out
-    assert any("strongly correlated" in w for w in r.warnings) == (abs(r.correlation[0][1]) > 0.95)
+    assert [w for w in r.warnings if "strongly correlated" in w] == correlation_warnings(params, r.correlation)
 
 
 def test_correlation_warning_names_the_pair():

@@ -1,9 +1,11 @@
 """Homogeneous participating medium: transmittance and distance sampling.
 
-The medium fills an axis-aligned box with constant, grey (equal in R, G, B)
-coefficients in inverse scene units: ``sigma_t`` (extinction) and
-``sigma_s <= sigma_t`` (scattering); ``sigma_a = sigma_t - sigma_s``.  It does
-not emit.  The phase function lives in :mod:`jaxvpt.phase`.
+The medium fills an axis-aligned box with constant coefficients in inverse
+scene units: ``sigma_t`` (extinction) and ``sigma_s <= sigma_t``
+(scattering); ``sigma_a = sigma_t - sigma_s``.  They are grey (one value,
+shape ``()``) or chromatic (one per channel, shape ``(3,)``: a static choice;
+transmittances and weights are then per channel, :class:`jaxvpt.vec.V3`).  It
+does not emit.  The phase function lives in :mod:`jaxvpt.phase`.
 
 A ray segment ``[0, t_surface]`` meets the medium on ``[a, b]``
 (:func:`medium_segment`).  The surface event is always the geometric hit:
@@ -27,11 +29,15 @@ weight of that choice, i.e. (transport term) / (probability of the choice):
   ``f / stop_gradient(pdf)``, so the same code gives unbiased gradients.
   With ``sigma_sample`` set the pdf uses that value instead and the weights
   become ``(sigma_s/sigma_0) exp(-(sigma_t - sigma_0) s)`` and
-  ``exp(-(sigma_t - sigma_0) l)``.
+  ``exp(-(sigma_t - sigma_0) l)``.  A chromatic medium samples by spectral MIS:
+  a channel picked uniformly (by the branch number), its exponential
+  distance, and per channel ``f_c / mean_c(pdf_c)`` (detached), unbiased for
+  every channel with weights at most 3.
 * ``transmittance-branch``: the seed's rejected variant.  The surface with
   probability ``T(l)`` (weight 1), else a medium distance uniform on
   ``[a, b]`` with weight ``l sigma_s T(s) / (1 - T(l))``.  The branch
-  probability is detached, so gradients stay unbiased.
+  probability is detached, so gradients stay unbiased (chromatic: the mean of
+  the channels' ``T(l)``).
 * ``equiangular`` and ``freeflight+equiangular`` use free flight for this
   choice (the path's continuation) and add an equiangular estimate of the
   light scattered in along the segment (:mod:`jaxvpt.integrator`).
@@ -48,6 +54,7 @@ from jaxtyping import Array, Bool, Float
 
 from .geometry import AABB, slab
 from .sampling import sample_exponential, sample_transmittance_branch, sample_uniform_segment
+from .vec import V3, where
 
 ESTIMATORS = ("seed", "freeflight", "transmittance-branch", "equiangular", "freeflight+equiangular")
 # estimators that add the equiangular estimate of in-scattered light
@@ -76,10 +83,30 @@ class HomogeneousMedium(eqx.Module):
     g: Optional[Float[Array, ""]] = None  # Henyey-Greenstein asymmetry (None: isotropic, :mod:`jaxvpt.phase`)
 
 
+def chromatic(medium) -> bool:
+    """Static: the coefficients are given per channel (shape ``(3,)``)."""
+    return medium is not None and jnp.ndim(medium.sigma_t) == 1
+
+
+def spectrum(x):
+    """A coefficient as the renderer multiplies it: the array (grey) or a :class:`V3`
+    of its channels (chromatic)."""
+    return V3.of(x) if jnp.ndim(x) == 1 else x
+
+
+def _exp(x):
+    return x.map(jnp.exp) if isinstance(x, V3) else jnp.exp(x)
+
+
+def _mean(x):
+    """The mean over channels of a :class:`V3` (an array stays itself)."""
+    return (x.x + x.y + x.z) / 3.0 if isinstance(x, V3) else x
+
+
 class Event(NamedTuple):
     in_medium: Bool[Array, "*b"]  # medium event (else: the surface at the end)
     t: Float[Array, "*b"]  # distance of a medium event (undefined otherwise)
-    weight: Float[Array, "*b"]  # transport / probability of the choice
+    weight: Float[Array, "*b"] | V3  # transport / probability of the choice (per channel: chromatic)
 
 
 def medium_segment(medium: HomogeneousMedium, o, d, t_end):
@@ -91,8 +118,9 @@ def medium_segment(medium: HomogeneousMedium, o, d, t_end):
 
 
 def transmittance(medium: HomogeneousMedium, length):
-    """exp(-sigma_t * length) for a path length inside the medium."""
-    return jnp.exp(-medium.sigma_t * length)
+    """exp(-sigma_t * length) for a path length inside the medium (per channel:
+    chromatic)."""
+    return _exp(-spectrum(medium.sigma_t) * length)
 
 
 def shadow_length(medium: HomogeneousMedium, o, d, dist):
@@ -108,8 +136,30 @@ def seed_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
     s = sample_uniform_segment(length, u_dist)
     two = jnp.where(has, 2.0, 1.0).astype(length.dtype)
     w_surface = two * transmittance(medium, length)
-    w_medium = 2.0 * length * medium.sigma_s * transmittance(medium, s)
-    return Event(in_medium, a + s, jnp.where(in_medium, w_medium, w_surface))
+    w_medium = 2.0 * length * spectrum(medium.sigma_s) * transmittance(medium, s)
+    return Event(in_medium, a + s, select(in_medium, w_medium, w_surface))
+
+
+def select(cond, a, b):
+    """``jnp.where`` for arrays or :class:`V3` spectra."""
+    return where(cond, a, b) if isinstance(a, V3) or isinstance(b, V3) else jnp.where(cond, a, b)
+
+
+def spectral_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
+    """Free flight in a chromatic medium by spectral MIS: the channel ``floor(3 u_branch)``
+    samples the distance, and each channel's weight divides by the channels' mean
+    density (detached)."""
+    st0 = jax.lax.stop_gradient(spectrum(medium.sigma_t))
+    pick = jnp.minimum((u_branch * 3.0).astype(jnp.int32), 2)
+    sig = jnp.where(pick == 0, st0.x, jnp.where(pick == 1, st0.y, st0.z))
+    s = jax.lax.stop_gradient(sample_exponential(sig, u_dist))
+    in_medium = s < length
+    s_safe = jnp.where(in_medium, s, 0.0)
+    pdf = _mean(st0 * _exp(st0 * (-s_safe)))
+    survive = _mean(_exp(st0 * (-length)))
+    w_medium = spectrum(medium.sigma_s) * transmittance(medium, s_safe) / jnp.where(in_medium, pdf, 1.0)
+    w_surface = transmittance(medium, length) / jnp.where(survive > 0, survive, 1.0)
+    return Event(in_medium, a + s_safe, where(in_medium, w_medium, w_surface))
 
 
 def freeflight_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
@@ -153,19 +203,24 @@ def mixture_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Eve
 
 def transmittance_branch_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
     T = transmittance(medium, length)
-    T0 = jax.lax.stop_gradient(T)
+    T0 = jax.lax.stop_gradient(_mean(T))
     in_medium, s = sample_transmittance_branch(length, T0, u_branch, u_dist)
-    one_minus = jax.lax.stop_gradient(-jnp.expm1(-medium.sigma_t * length))
+    st = spectrum(medium.sigma_t)
+    expm1 = st.map(lambda c: jnp.expm1(-c * length)) if isinstance(st, V3) else jnp.expm1(-st * length)
+    one_minus = jax.lax.stop_gradient(-_mean(expm1))
     safe = jnp.where(one_minus > 0, one_minus, 1.0)
-    w_medium = jnp.where(one_minus > 0, length * medium.sigma_s * transmittance(medium, s) / safe, 0.0)
+    w_medium = select(one_minus > 0, length * spectrum(medium.sigma_s) * transmittance(medium, s) / safe, 0.0)
     w_surface = T / jnp.where(T0 > 0, T0, 1.0)
-    return Event(in_medium, a + s, jnp.where(in_medium, w_medium, w_surface))
+    return Event(in_medium, a + s, select(in_medium, w_medium, w_surface))
 
 
 def freeflight_pdf(medium: HomogeneousMedium, s):
     """Density (per unit length, detached) of free flight's medium event at
     distance ``s`` past the medium entry, for the proposal ``freeflight`` uses."""
     ss = medium.sigma_sample
+    if chromatic(medium):  # spectral MIS: the channels' mean density
+        st0 = jax.lax.stop_gradient(spectrum(medium.sigma_t))
+        return _mean(st0 * _exp(st0 * (-s)))
     if is_mixture(medium):
         sa, sb, eps = _mixture(medium)
         return eps * sa * jnp.exp(-sa * s) + (1 - eps) * sb * jnp.exp(-sb * s)
@@ -180,6 +235,10 @@ def sample_event(estimator: str, medium, a, length, u_branch, u_dist) -> Event:
     if estimator == "transmittance-branch":
         return transmittance_branch_event(medium, a, length, u_branch, u_dist)
     if estimator in ("freeflight",) + EQUIANGULAR:
+        if chromatic(medium):
+            if medium.sigma_sample is not None:
+                raise ValueError("a chromatic medium samples distances by spectral MIS; it takes no sigma_sample")
+            return spectral_event(medium, a, length, u_branch, u_dist)
         if is_mixture(medium):
             return mixture_event(medium, a, length, u_branch, u_dist)
         return freeflight_event(medium, a, length, u_branch, u_dist)

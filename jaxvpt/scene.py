@@ -193,17 +193,27 @@ def _lights(where, lights):
 def _medium(where, medium):
     m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max", "g"),
               ("sigma_s", "sigma_t", "box_min", "box_max"))
-    st = number(where, "medium.sigma_t", m["sigma_t"], lo=0)
-    ss = number(where, "medium.sigma_s", m["sigma_s"], lo=0)
-    if ss > st:
-        fail(where, f"medium.sigma_s = {ss:g} exceeds medium.sigma_t = {st:g}")
+    st, ss = _coefficient(where, "medium.sigma_t", m["sigma_t"]), _coefficient(where, "medium.sigma_s", m["sigma_s"])
+    if np.ndim(st) != np.ndim(ss):  # one chromatic, one grey: the grey one holds for every channel
+        st, ss = np.broadcast_to(st, (3,)), np.broadcast_to(ss, (3,))
+    for c, (s_c, t_c) in enumerate(zip(np.atleast_1d(ss), np.atleast_1d(st))):
+        channel = f"[{c}]" if np.ndim(st) else ""
+        if s_c > t_c:
+            fail(where, f"medium.sigma_s{channel} = {s_c:g} exceeds medium.sigma_t{channel} = {t_c:g}")
     lo, hi = vec3(where, "medium.box_min", m["box_min"]), vec3(where, "medium.box_max", m["box_max"])
     if np.any(lo >= hi):
         fail(where, f"medium.box_min {lo.tolist()} must be below medium.box_max {hi.tolist()} in every axis")
     g = number(where, "medium.g", m.get("g", 0.0), lo=-1, hi=1, lo_open=True, hi_open=True)
     # g = 0 (or absent) compiles the isotropic phase function
-    return HomogeneousMedium(jnp.float32(ss), jnp.float32(st), AABB(_f32(lo), _f32(hi)),
+    return HomogeneousMedium(_f32(ss), _f32(st), AABB(_f32(lo), _f32(hi)),
                              g=None if g == 0 else jnp.float32(g))
+
+
+def _coefficient(where, field, v):
+    """A number (grey) or ``[r, g, b]`` (chromatic: a static choice), each >= 0."""
+    if isinstance(v, (list, tuple)):
+        return vec3(where, field, v, lo=0)
+    return np.float64(number(where, field, v, lo=0))
 
 
 def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:

@@ -32,12 +32,13 @@ def _single_scatter_scene(estimator, g=0.0):
     return jaxvpt.scene_from_dict(d, "single_scatter")
 
 
-def _single_scatter_reference(g=0.0):
+def _single_scatter_reference(g=0.0, ss=SS, st=ST):
     """L along the ray (0,0,-300) + t (0,0,1) by Gauss-Legendre quadrature.
 
     L = int_a^b T(t - a) sigma_s p(cos) int_light Le cos_l / r^2 T_shadow dA dt,
     p the Henyey-Greenstein phase function of the angle between the ray and the
-    direction to the light point (isotropic, 1 / (4 pi), for g = 0),
+    direction to the light point (isotropic, 1 / (4 pi), for g = 0), and the
+    coefficients ``ss``, ``st`` (default SS, ST),
     with the fog on z in [-200, 200] (t in [100, 500]) and the shadow ray in
     fog for the fraction FOG_TOP / LIGHT_Y of its length (the ray starts at y = 0).
     """
@@ -53,11 +54,11 @@ def _single_scatter_reference(g=0.0):
     r2 = (LX - X) ** 2 + LIGHT_Y**2 + (LZ - Z) ** 2
     r = np.sqrt(r2)
     cos_l = LIGHT_Y / r
-    t_shadow = np.exp(-ST * r * FOG_TOP / LIGHT_Y)
-    t_cam = np.exp(-ST * (t - 100))[None, :, None, None]
+    t_shadow = np.exp(-st * r * FOG_TOP / LIGHT_Y)
+    t_cam = np.exp(-st * (t - 100))[None, :, None, None]
     cos = (LZ - Z) / r
     p = (1 - g * g) / (4 * np.pi * (1 + g * g - 2 * g * cos) ** 1.5)
-    val = np.sum(W * t_cam * SS * p * cos_l / r2 * t_shadow)
+    val = np.sum(W * t_cam * ss * p * cos_l / r2 * t_shadow)
     return val * LE
 
 

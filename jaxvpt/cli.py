@@ -61,16 +61,18 @@ def _render(args) -> None:
     )
 
 
-def _parse_init(text):
+def parse_init(text):
+    """``--init`` text to start values: ``name=value`` pairs, a value ``r/g/b`` per channel."""
     out = {}
     for item in filter(None, (text or "").split(",")):
         name, sep, value = item.partition("=")
         if not sep:
             raise ValueError(f"--init {text!r}: expected name=value pairs, e.g. sigma_s=1e-3,sigma_t=2e-3,g=0.5")
-        try:
-            out[name.strip()] = float(value)
+        try:  # a/b/c: one value per channel (r/g/b) of a chromatic medium
+            vals = [float(v) for v in value.split("/")]
         except ValueError:
-            raise ValueError(f"--init: {name.strip()} = {value!r} is not a number") from None
+            raise ValueError(f"--init: {name.strip()} = {value!r} is not a number (or r/g/b numbers)") from None
+        out[name.strip()] = vals[0] if len(vals) == 1 else vals
     return out
 
 
@@ -94,16 +96,20 @@ def _fit(args) -> None:
     solver = image_solver(tol=args.tol) if args.solver == "gn" else args.solver
     json_path = Path(args.json) if args.json else None
 
+    def fmt(x, spec):  # a value, or r/g/b of a chromatic coefficient
+        return "/".join(format(a, spec) for a in x) if isinstance(x, list) else format(x, spec)
+
     def progress(info):
         if args.verbose:
             v, e, se = info["values"], info["estimate"], info["stderr"]
-            print(f"iter {info['iteration']:3d}  loss {info['loss']:.6g}  " + "  ".join(f"{p} {v[p]:.6g}" for p in params)
-                  + "  estimate " + " ".join(f"{e[p]:.6g}" + (f"±{se[p]:.2g}" if se else "") for p in params)
+            print(f"iter {info['iteration']:3d}  loss {info['loss']:.6g}  " + "  ".join(f"{p} {fmt(v[p], '.6g')}"
+                                                                                   for p in params)
+                  + "  estimate " + " ".join(fmt(e[p], ".6g") + (f"±{fmt(se[p], '.2g')}" if se else "") for p in params)
                   + (f"  ({info['pairs']} render pairs)" if info.get("pairs", 1) > 1 else ""), flush=True)
         if json_path is not None:
             io.write_json(json_path, {"status": "running", **info})
 
-    result = fit(scene, args.target, params=params, init=_parse_init(args.init), solver=solver, config=config,
+    result = fit(scene, args.target, params=params, init=parse_init(args.init), solver=solver, config=config,
                  key=jax.random.key(args.seed), max_steps=args.max_steps, callback=progress, status=say,
                  progress=not (args.no_progress or args.verbose))
     say("done")
@@ -164,7 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--height", type=int, help="camera height (see --width)")
     f.add_argument("--params", default="sigma_s,sigma_t",
                    help="comma list of sigma_s, sigma_t, g, exposure (default sigma_s,sigma_t)")
-    f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3,g=0.3,exposure=1.5")
+    f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3,g=0.3,exposure=1.5; per channel "
+                                  "of a coloured medium sigma_t=9e-4/1.3e-3/1.8e-3")
     f.add_argument("--spp", type=int, help="samples per pixel of one render (default 4; each iteration renders 2)")
     f.add_argument("--max-depth", type=int, help="path depth (default 24)")
     f.add_argument("--estimator", choices=ESTIMATORS,

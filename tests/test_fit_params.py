@@ -87,3 +87,51 @@ def test_bad_g_and_exposure_get_clear_errors(scene, target):
         setup(scene, target, params=("g", "g"))
     with pytest.raises(FitError, match="unknown key"):
         setup(scene, target, init={"albedo": 0.5})
+
+
+RGB_TRUTH = {"sigma_s": [0.8e-3, 1.0e-3, 0.5e-3], "sigma_t": [1e-3, 1.6e-3, 0.6e-3]}
+
+
+def _coloured(scene_values):
+    from helpers import scene_dict
+
+    d = scene_dict()
+    d["medium"].update(scene_values)
+    return jaxvpt.scene_from_dict(d, "coloured", width=16, height=16)
+
+
+def test_fit_recovers_coloured_fog_per_channel():
+    """A medium with coefficients per channel: the six values come back within 4 reported
+    errors each, as lists, from a grey start 2x too dense (spectral MIS renders)."""
+    target = np.asarray(jaxvpt.render(_coloured(RGB_TRUTH), key=jax.random.key(97), spp=512,
+                                      max_depth=FIT_CONFIG.max_depth))
+    start = _coloured({"sigma_s": [1.6e-3] * 3, "sigma_t": [2e-3] * 3})
+    r = jaxvpt.fit(start, target, config=FIT_CONFIG, key=jax.random.key(2), max_steps=64)
+    assert r.labels == [f"{p}[{c}]" for p in ("sigma_s", "sigma_t") for c in "rgb"]
+    assert np.asarray(r.correlation).shape == (6, 6)
+    for p, truth in RGB_TRUTH.items():
+        v, e = np.asarray(r.values[p]), np.asarray(r.total_stderr[p])
+        assert v.shape == (3,) and np.all(np.abs(v - truth) < 4 * e) and np.all(e < 0.1 * np.asarray(truth)), r.table()
+    assert "sigma_t[b]" in r.table()
+
+
+def test_coloured_init_takes_a_number_or_three():
+    scene = _coloured({"sigma_s": [0.8e-3, 1e-3, 0.5e-3], "sigma_t": [1e-3, 1.6e-3, 0.6e-3]})
+    target = np.full((16, 16, 3), 0.1, np.float32)
+    s = setup(scene, target, init={"sigma_t": 2e-3, "sigma_s": [1e-3, 1.2e-3, 0.4e-3]})
+    np.testing.assert_allclose(s.start["sigma_t"], [2e-3] * 3)
+    assert s.coordinates.channels == 3 and s.y0.shape == (6,)
+    with pytest.raises(FitError, match=r"init sigma_s\[1\] = 0.003 exceeds sigma_t\[1\]"):
+        setup(scene, target, init={"sigma_s": [1e-4, 3e-3, 1e-4]})
+    with pytest.raises(FitError, match="a number or 3 numbers"):
+        setup(scene, target, init={"sigma_t": [1e-3, 2e-3]})
+    with pytest.raises(FitError, match="grey media only"):
+        jaxvpt.fit(scene, target, solver="lm")
+
+
+def test_cli_init_reads_per_channel_values():
+    from jaxvpt.cli import parse_init
+
+    assert parse_init("sigma_t=9e-4/1.3e-3/1.8e-3,g=0.3") == {"sigma_t": [9e-4, 1.3e-3, 1.8e-3], "g": 0.3}
+    with pytest.raises(ValueError, match="r/g/b"):
+        parse_init("sigma_t=1e-3/x")

@@ -5,6 +5,8 @@ Gaussian noise, and a Jacobian with noise of its own (``custom_jvp``), so the
 fixed point, the iterates' spread and the Monte Carlo error are known.
 """
 
+import itertools
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -118,6 +120,32 @@ def test_bounded_step_is_the_minimum_of_the_model_over_the_box():
             grid = np.stack([a.ravel() for a in axes], -1)
             qs = grid @ g + 0.5 * np.einsum("ni,ij,nj->n", grid, H, grid)
             assert g @ s + 0.5 * s @ H @ s <= min(qs.min(), 0.0) + 1e-3 * (1 + abs(qs.min()))
+
+
+def test_bounded_step_in_six_coordinates_is_the_box_minimum():
+    """p = 6 (a coloured medium's sigma_s and sigma_t): the batched faces give the box
+    minimum of a float64 reference that solves every face by least squares, and no
+    random point of the box has a lower model value."""
+    rng = np.random.default_rng(1)
+    for _ in range(5):
+        A = rng.normal(size=(6, 6))
+        H = A @ A.T + 1e-3 * np.eye(6)
+        g = rng.normal(size=6) * 5
+        lo, hi = -rng.uniform(0.1, 1, 6), rng.uniform(0.1, 1, 6)
+        s = np.asarray(gauss_newton.bounded_step(*(jnp.asarray(x, jnp.float32) for x in (H, g, lo, hi))), np.float64)
+        q = lambda x: x @ g + 0.5 * np.einsum("...i,ij,...j->...", x, H, x)  # noqa: E731
+        best = 0.0
+        for faces in itertools.product((None, 0, 1), repeat=6):
+            x = np.array([0.0 if f is None else (lo, hi)[f][j] for j, f in enumerate(faces)])
+            fr = [j for j, f in enumerate(faces) if f is None]
+            if fr:
+                fx = [j for j in range(6) if j not in fr]
+                x[fr] = np.linalg.lstsq(H[np.ix_(fr, fr)], -(g[fr] + H[np.ix_(fr, fx)] @ x[fx]), rcond=None)[0]
+            best = min(best, q(np.clip(x, lo, hi)))
+        assert np.all(s >= lo - 1e-6) and np.all(s <= hi + 1e-6)
+        assert q(s) <= best + 1e-4 * (1 + abs(best))
+        pts = rng.uniform(lo, hi, size=(100_000, 6))
+        assert q(s) <= q(pts).min() + 1e-4 * (1 + abs(best))
 
 
 def test_saturated_albedo_does_not_freeze_the_other_coordinate():

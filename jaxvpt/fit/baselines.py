@@ -74,6 +74,9 @@ def _fixed_problem(s):
 
 
 def run(s, solver, max_steps, callback, status) -> dict:
+    if s.coordinates.channels > 1:
+        raise FitError("the fixed-key baselines (lm, bfgs, adam) fit grey media only; use the default solver (gn) "
+                       "for a medium with coefficients per channel")
     opt = make_solver(solver)
     name = solver if isinstance(solver, str) else type(opt).__name__
     fn = _Loss() if isinstance(opt, optx.AbstractMinimiser) else WithNoAux(fog_residual)

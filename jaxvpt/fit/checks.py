@@ -65,29 +65,49 @@ def check_mask(mask, shape):
     return m
 
 
-def check_init(init, scene, params) -> dict:
+def _number(k, v):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise FitError(f"init {k} = {v!r} must be a finite number")
+    return float(v)
+
+
+def _coefficient(k, v, channels):
+    """A coefficient's start: one number (every channel), or one per channel of a chromatic
+    medium."""
+    if isinstance(v, (list, tuple, np.ndarray)):
+        v = list(v)
+        if channels == 1 or len(v) != 3:
+            what = "a single number (the medium is grey)" if channels == 1 else "a number or 3 numbers (r, g, b)"
+            raise FitError(f"init {k} = {v!r}: expected {what}")
+        return [_number(f"{k}[{c}]", x) for c, x in enumerate(v)]
+    x = _number(k, v)
+    return x if channels == 1 else [x] * 3
+
+
+def check_init(init, scene, params, channels: int = 1) -> dict:
     """``sigma_s``, ``sigma_t``, ``g`` and ``exposure`` to start from: the scene's (g 0 and
-    exposure 1 where it has none), with ``init`` applied."""
+    exposure 1 where it has none), with ``init`` applied; a chromatic medium's coefficients
+    as lists of ``channels``."""
     med, exposure = scene.medium, scene.camera.exposure
-    start = dict(sigma_s=float(med.sigma_s), sigma_t=float(med.sigma_t), g=0.0 if med.g is None else float(med.g),
+    as_host = lambda x: float(x) if channels == 1 else [float(a) for a in np.asarray(x)]  # noqa: E731
+    start = dict(sigma_s=as_host(med.sigma_s), sigma_t=as_host(med.sigma_t), g=0.0 if med.g is None else float(med.g),
                  exposure=1.0 if exposure is None else float(exposure))
     init = dict(init or {})
     unknown = set(init) - set(PARAMS)
     if unknown:
         raise FitError(f"init has unknown key(s) {sorted(unknown)}; expected {', '.join(PARAMS)}")
     for k, v in init.items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise FitError(f"init {k} = {v!r} must be a finite number")
-    start.update({k: float(v) for k, v in init.items()})
-    ss, st = start["sigma_s"], start["sigma_t"]
-    if st <= 0:
-        raise FitError(f"init sigma_t = {st:g} must be > 0 (the fit works with log sigma_t)")
-    if ss < 0:
-        raise FitError(f"init sigma_s = {ss:g} must be >= 0")
-    if ss > st:
-        raise FitError(f"init sigma_s = {ss:g} exceeds sigma_t = {st:g} (need sigma_s <= sigma_t)")
-    if "sigma_t" in params and "sigma_s" not in params and st <= ss:
-        raise FitError(f"fitting sigma_t without sigma_s needs init sigma_t > sigma_s = {ss:g}")
+        start[k] = _coefficient(k, v, channels) if k in ("sigma_s", "sigma_t") else _number(k, v)
+    for c, (ss, st) in enumerate(zip(np.atleast_1d(start["sigma_s"]), np.atleast_1d(start["sigma_t"]))):
+        ch = f"[{c}]" if channels > 1 else ""
+        if st <= 0:
+            raise FitError(f"init sigma_t{ch} = {st:g} must be > 0 (the fit works with log sigma_t)")
+        if ss < 0:
+            raise FitError(f"init sigma_s{ch} = {ss:g} must be >= 0")
+        if ss > st:
+            raise FitError(f"init sigma_s{ch} = {ss:g} exceeds sigma_t{ch} = {st:g} (need sigma_s <= sigma_t)")
+        if "sigma_t" in params and "sigma_s" not in params and st <= ss:
+            raise FitError(f"fitting sigma_t without sigma_s needs init sigma_t{ch} > sigma_s{ch} = {ss:g}")
     if not -1.0 < start["g"] < 1.0:
         raise FitError(f"init g = {start['g']:g} must be between -1 and 1 (exclusive)")
     if start["exposure"] <= 0:

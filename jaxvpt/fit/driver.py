@@ -57,7 +57,7 @@ def _programs(solver, y, args, options, state):
     shape = tuple(state.residual.shape)
     p, dt = y.shape[0], state.residual.dtype
     renders = (jax.ShapeDtypeStruct((2,) + shape, dt), jax.ShapeDtypeStruct((2, p) + shape, dt))
-    sigma = jax.ShapeDtypeStruct((4,), y.dtype)
+    sigma = jax.ShapeDtypeStruct(options["coordinates"].fixed.shape, y.dtype)
     spread = replicated(spread_devices(args[1].scene))  # (the renders' devices take the arguments whole)
     render = ("fit-render", _render, (solver, RESIDUAL, y, args, options, state.step, state.pairs, shape), renders,
               spread)
@@ -147,7 +147,7 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
 
                     bar = tqdm(total=max_steps, unit="it", leave=False)
             vals, estimate = named(s.coordinates, sig), named(s.coordinates, est)
-            stderr = dict(zip(s.coordinates.params, map(float, se))) if np.all(np.isfinite(se)) else None
+            stderr = s.coordinates.group(se) if np.all(np.isfinite(se)) else None
             for k, v in (("loss", float(loss)), ("values", vals), ("estimates", estimate),
                          ("time", time.perf_counter() - t0), ("pairs", pairs), ("stderr", stderr)):
                 hist[k].append(v)

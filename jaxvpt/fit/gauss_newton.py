@@ -15,6 +15,7 @@ from __future__ import annotations
 import itertools
 
 import jax.numpy as jnp
+import numpy as np
 
 
 def solve_small(A, b):
@@ -69,6 +70,8 @@ def bounded_step(H, g, lo, hi):
     p = g.shape[0]
     if p == 2:
         return _bounded_step_2(H, g, lo, hi)
+    if p >= 3:
+        return _bounded_step_batched(H, g, lo, hi)
     best, best_q = jnp.zeros_like(g), jnp.zeros((), g.dtype)
     for faces in itertools.product((None, 0, 1), repeat=p):
         free = [j for j, f in enumerate(faces) if f is None]
@@ -85,6 +88,27 @@ def bounded_step(H, g, lo, hi):
         better = jnp.isfinite(q) & (q < best_q)
         best, best_q = jnp.where(better, s, best), jnp.where(better, q, best_q)
     return best
+
+
+def _bounded_step_batched(H, g, lo, hi):
+    """:func:`bounded_step` for ``p >= 3``: the ``3^p`` faces as one batch (one
+    eigendecomposition per face, a pseudo-inverse of the free block, instead of a
+    program that grows with ``3^p``: 729 unrolled solves at ``p = 6`` did not compile
+    in 24 GB)."""
+    p = g.shape[0]
+    faces = np.array(list(itertools.product((0, 1, 2), repeat=p)))  # 0: free, 1: at lo, 2: at hi
+    free = jnp.asarray(faces == 0, g.dtype)
+    s_fixed = jnp.where(faces == 1, lo[None], jnp.where(faces == 2, hi[None], 0.0))
+    b = free * (g[None] + s_fixed @ H)  # the free rows of g + H s_fixed (H symmetric)
+    w, V = jnp.linalg.eigh(free[:, :, None] * H[None] * free[:, None, :])  # fixed rows and columns: 0
+    cut = jnp.max(jnp.abs(w), axis=-1, keepdims=True) * (10 * p * jnp.finfo(g.dtype).eps)  # (pinv's rtol)
+    keep = jnp.abs(w) > cut
+    inv_w = jnp.where(keep, 1.0 / jnp.where(keep, w, 1.0), 0.0)
+    s = jnp.clip(s_fixed - jnp.einsum("kij,kj,klj,kl->ki", V, inv_w, V, b), lo[None], hi[None])
+    q = s @ g + 0.5 * jnp.einsum("ki,ij,kj->k", s, H, s)
+    q = jnp.where(jnp.isfinite(q), q, jnp.inf)
+    k = jnp.argmin(q)
+    return jnp.where(q[k] < 0, s[k], jnp.zeros_like(g))
 
 
 def _bounded_step_2(H, g, lo, hi):

@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from ..medium import chromatic
 from ..render import render_derivatives
 from .params import FogCoordinates
 
@@ -85,15 +86,24 @@ class FogProblem(eqx.Module):
     frozen_sigma_t: Optional[Float[Array, ""]] = None
 
 
+def _channels(scene) -> int:
+    return 3 if chromatic(scene.medium) else 1
+
+
 def _with_values(scene, v, proposal):
-    """The scene at ``v = (sigma_s, sigma_t, g, exposure)``; ``g`` and ``exposure`` only
-    where the scene has them (the fit's scene has them when they are fitted)."""
-    scene = eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t, s.medium.sigma_sample), scene,
-                        (v[0], v[1], proposal), is_leaf=lambda x: x is None)
+    """The scene at ``v = (sigma_s, sigma_t, g, exposure)`` (flat, a coefficient per channel
+    of a chromatic medium); ``g`` and ``exposure`` only where the scene has them (the
+    fit's scene has them when they are fitted).  A chromatic medium samples by spectral
+    MIS at the (detached) current coefficients instead of the grey proposal."""
+    c = _channels(scene)
+    ss, st = (v[0], v[1]) if c == 1 else (v[:c], v[c:2 * c])
+    if c == 1:
+        scene = eqx.tree_at(lambda s: s.medium.sigma_sample, scene, proposal, is_leaf=lambda x: x is None)
+    scene = eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t), scene, (ss, st))
     if scene.medium.g is not None:
-        scene = eqx.tree_at(lambda s: s.medium.g, scene, v[2])
+        scene = eqx.tree_at(lambda s: s.medium.g, scene, v[2 * c])
     if scene.camera.exposure is not None:
-        scene = eqx.tree_at(lambda s: s.camera.exposure, scene, v[3])
+        scene = eqx.tree_at(lambda s: s.camera.exposure, scene, v[2 * c + 1])
     return scene
 
 
@@ -106,7 +116,7 @@ def fog_images(v, problem: FogProblem, key):
 
 def _derivatives(v, problem, key):
     st = v[1] if problem.frozen_sigma_t is None else problem.frozen_sigma_t
-    prop = problem.proposal(st, problem.fog_length)
+    prop = problem.proposal(st, problem.fog_length) if _channels(problem.scene) == 1 else None
     d = render_derivatives(_with_values(problem.scene, v, prop), key=key, groups=problem.groups)
     return d if problem.groups > 1 else jax.tree.map(lambda x: x[None], d)
 
@@ -116,13 +126,18 @@ def _fog_images_jvp(primals, tangents):
     v, problem, key = primals
     (dv,) = tangents[:1]
     d = _derivatives(v, problem, key)
-    ss = v[0]
+    c = _channels(problem.scene)
+    per_channel = lambda x: x[:c] if c == 1 else x[:c].reshape((1,) * (d.image.ndim - 1) + (c,))  # noqa: E731
+    ss, dss, dst = per_channel(v), per_channel(dv), per_channel(dv[c:])
+    if c == 1:
+        ss, dss, dst = ss[0], dss[0], dst[0]
+    # a chromatic channel's image depends on its own coefficients only (the sampling is detached)
     ds = jnp.where(ss > 0, d.d_log_sigma_s / jnp.where(ss > 0, ss, 1.0), 0.0)  # dI / dsigma_s
-    out = ds * dv[0] + d.d_sigma_t * dv[1]
+    out = ds * dss + d.d_sigma_t * dst
     if d.d_g is not None:
-        out = out + d.d_g * dv[2]
+        out = out + d.d_g * dv[2 * c]
     if problem.scene.camera.exposure is not None:  # the image is linear in the exposure
-        out = out + d.image * (dv[3] / v[3])
+        out = out + d.image * (dv[2 * c + 1] / v[2 * c + 1])
     return d.image, out
 
 

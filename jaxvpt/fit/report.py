@@ -3,7 +3,6 @@ warnings in the user's terms, timings."""
 
 from __future__ import annotations
 
-import math
 import time
 
 import equinox as eqx
@@ -33,10 +32,20 @@ def check_brightness(s, residual) -> None:
 
 
 def progress_text(params, estimate, stderr) -> str:
+    """``sigma_t 0.001±0.5% ...`` (a chromatic coefficient ``r/g/b``; g's error absolute)."""
+    fmt = lambda x, f: "/".join(f(a) for a in x) if isinstance(x, list) else f(x)  # noqa: E731
     if stderr is None:
-        return " ".join(f"{p} {estimate[p]:.4g}" for p in params) + " (burn-in)"
-    err = lambda p: f"{stderr[p]:.2g}" if p == "g" else f"{stderr[p] / abs(estimate[p]):.1%}"  # noqa: E731
-    return " ".join(f"{p} {estimate[p]:.4g}±{err(p)}" for p in params)
+        return " ".join(f"{p} {fmt(estimate[p], lambda a: f'{a:.4g}')}" for p in params) + " (burn-in)"
+
+    def one(p):
+        v, e = estimate[p], stderr[p]
+        if p == "g":
+            return f"g {v:.4g}±{e:.2g}"
+        if isinstance(v, list):
+            return f"{p} " + "/".join(f"{a:.4g}±{b / abs(a):.1%}" for a, b in zip(v, e))
+        return f"{p} {v:.4g}±{e / abs(v):.1%}"
+
+    return " ".join(one(p) for p in params)
 
 
 STRONG_CORRELATION = 0.95  # above this |r| the fit says that two values are poorly separated
@@ -76,20 +85,19 @@ def _errors(gn, s, state):
 def finish(gn, s, run, timer, t0) -> FitResult:
     state, hist = run["state"], run["history"]
     cov, singular, target, params = _errors(gn, s, state)
-    se = np.sqrt(np.diag(cov))
+    coords = s.coordinates
+    se = np.sqrt(np.diag(cov))  # (flat, in coords.labels() order)
     est = hist["estimates"][-1]
-    mc = hist["stderr"][-1]
-    if mc is not None and target is not None:
-        total = {p: math.sqrt(mc[p] ** 2 + c) for p, c in zip(params, target)}
-    else:
-        total = {p: float(e) for p, e in zip(params, se)}
+    mc_flat = np.asarray(state.mc_stderr, np.float64) if hist["stderr"][-1] is not None else None
+    total_flat = np.sqrt(mc_flat**2 + target) if mc_flat is not None and target is not None else se
+    mc, total = (None if mc_flat is None else coords.group(mc_flat)), coords.group(total_flat)
     step_sd = None
     if int(state.step_vars):
         sd = np.sqrt(np.asarray(state.step_var) / int(state.step_vars) / int(state.pairs))
         step_sd = dict(zip(s.coordinates.noise_names(), map(float, sd)))
     correlation = uncertainty.correlation(cov).tolist()
-    warnings = _warnings(gn, s, state, run, est, dict(zip(params, se)), singular, step_sd, len(hist["loss"]))
-    warnings += [] if singular else correlation_warnings(params, correlation)
+    warnings = _warnings(gn, s, state, run, est, coords.group(se), singular, step_sd, len(hist["loss"]))
+    warnings += [] if singular else correlation_warnings(coords.labels(), correlation)
     timings = timer.report()
     for k, v in run["programs"].items():  # (wall seconds of the step's programs, compiled concurrently)
         timings[k] = timings.get(k, 0.0) + v
@@ -99,8 +107,8 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     timings.pop("run", None)
     scene = s.scene
     return FitResult(
-        params=params, values={p: est[p] for p in params}, stderr={p: float(e) for p, e in zip(params, se)},
-        total_stderr=total, correlation=correlation, iterations=len(hist["loss"]),
+        params=params, values={p: est[p] for p in params}, stderr=coords.group(se),
+        total_stderr=total, correlation=correlation, labels=list(coords.labels()), iterations=len(hist["loss"]),
         renders=2 * sum(hist["pairs"]), result="successful" if run["converged"] else "max_steps reached",
         solver="gn", spp=scene.spp, max_depth=scene.max_depth, estimator=scene.estimator, width=scene.width,
         height=scene.height, timings=timings, loss_history=hist["loss"], value_history=hist["values"],
@@ -128,9 +136,11 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
                        "bars are valid, raise max_steps for smaller ones")
     bounds = s.args[1].scene.medium.bounds
     extent = float(np.linalg.norm(np.asarray(bounds.hi) - np.asarray(bounds.lo)))
-    depth = est["sigma_t"] * extent
-    no_fog = depth < s.config.no_fog_depth or ("sigma_t" in se and se["sigma_t"] > est["sigma_t"])
+    st = float(np.max(est["sigma_t"]))  # (chromatic: the densest channel)
+    depth = st * extent
+    no_fog = depth < s.config.no_fog_depth or ("sigma_t" in se and np.all(np.asarray(se["sigma_t"]) >
+                                                                          np.asarray(est["sigma_t"])))
     if no_fog:
-        out.append(f"the target shows little or no fog: sigma_t = {est['sigma_t']:.3g} gives optical depth {depth:.2g} "
+        out.append(f"the target shows little or no fog: sigma_t = {st:.3g} gives optical depth {depth:.2g} "
                    "across the fog box; the coefficients are near 0 and poorly determined")
     return out

@@ -11,14 +11,16 @@ class FitResult:
     """Fitted coefficients with their uncertainty and the history of the fit.
 
     ``values``, ``stderr``, ``mc_stderr``, ``total_stderr``: scene units, one
-    entry per fitted coefficient.  ``total_stderr`` is the error to quote: for
+    entry per fitted value (a list ``[r, g, b]`` for a chromatic medium's
+    coefficient).  ``total_stderr`` is the error to quote: for
     ``gn`` the Monte Carlo error of the averaged estimate (``mc_stderr``, from
     the spread of the iterates) combined with the target's own noise and any
     model mismatch (a sandwich covariance of the averaged residual,
     :func:`jaxvpt.fit.uncertainty.target_covariance`); for the fixed-key
     baselines the Gauss-Newton covariance ``stderr``.  ``correlation``: p x p in
     ``params`` order.  ``renders``: images rendered (each with its derivative
-    images); ``pairs``: render pairs per iteration at the end, ``pairs_history``
+    images); ``labels``: the names of ``correlation``'s rows (``sigma_t[r]`` ... for a
+    chromatic coefficient); ``pairs``: render pairs per iteration at the end, ``pairs_history``
     per iteration; ``step_sd``: the standard deviation of one step at the final
     pair count, in log sigma_t and log albedo (where the solver measures it); ``averaged``: iterates in the final averaging window.
     ``result``: "successful" when the tolerance was met.
@@ -44,6 +46,7 @@ class FitResult:
     width: int
     height: int
     timings: dict
+    labels: list = dataclasses.field(default_factory=list)
     loss_history: list = dataclasses.field(default_factory=list)
     value_history: list = dataclasses.field(default_factory=list)
     estimate_history: list = dataclasses.field(default_factory=list)
@@ -69,21 +72,25 @@ class FitResult:
         return dataclasses.asdict(self) | {"success": self.success}
 
     def table(self) -> str:
-        rows = [f"{'param':<8} {'value':>12} {'error':>11} {'rel':>7} {'GN stderr':>11}"
+        rows = [f"{'param':<11} {'value':>12} {'error':>11} {'rel':>7} {'GN stderr':>11}"
                 + ("  MC error" if self.mc_stderr else "")]
-        for p in self.params:
-            v, e = self.values[p], self.total_stderr[p]
-            rel = "" if p == "g" else f"{e / abs(v):7.2%}" if v else "    inf"  # (g: the error is absolute)
-            line = f"{p:<8} {v:12.5g} {e:11.3g} {rel:>7} {self.stderr[p]:11.3g}"
-            if self.mc_stderr:
-                line += f"  {self.mc_stderr[p]:8.3g}"
+        flat = lambda d: [x for p in self.params for x in (d[p] if isinstance(d[p], list) else [d[p]])]  # noqa: E731
+        labels = self.labels or list(self.params)
+        mc = flat(self.mc_stderr) if self.mc_stderr else None
+        for i, (lab, v, e, gn) in enumerate(zip(labels, flat(self.values), flat(self.total_stderr), flat(self.stderr))):
+            rel = "" if lab == "g" else f"{e / abs(v):7.2%}" if v else "    inf"  # (g: the error is absolute)
+            line = f"{lab:<11} {v:12.5g} {e:11.3g} {rel:>7} {gn:11.3g}"
+            if mc:
+                line += f"  {mc[i]:8.3g}"
             rows.append(line)
-        if len(self.params) == 2:
+        if len(labels) == 2:
             rows.append(f"correlation {self.correlation[0][1]:+.3f}")
-        elif len(self.params) > 2:
-            rows.append("correlation " + ", ".join(
-                f"{self.params[i]}/{self.params[j]} {self.correlation[i][j]:+.3f}"
-                for i in range(len(self.params)) for j in range(i + 1, len(self.params))))
+        elif len(labels) > 2:
+            c, n = self.correlation, len(labels)
+            big = 0.0 if n <= 4 else 0.9  # (many values: only the strong pairs)
+            pairs = [(i, j) for i in range(n) for j in range(i + 1, n) if abs(c[i][j]) > big]
+            rows.append("correlation " + (", ".join(f"{labels[i]}/{labels[j]} {c[i][j]:+.3f}" for i, j in pairs)
+                                          if pairs else f"every |r| <= {big}"))
         t = self.timings
         rows.append(
             f"{self.solver}: {self.iterations} iterations, {self.renders} renders"

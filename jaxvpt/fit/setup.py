@@ -12,7 +12,8 @@ import numpy as np
 
 from .checks import check_init, check_mask, load_target, relative_weights
 from .config import FitConfig
-from .params import PARAMS, SIGMA, FitError, FogCoordinates, check_params
+from ..medium import chromatic
+from .params import SIGMA, FitError, FogCoordinates, check_params
 from .problem import BoxBlur, FogProblem, camera_fog_length, fog_residual
 from .solver import StochasticGaussNewton
 
@@ -73,8 +74,9 @@ def setup(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] 
     tgt, where = load_target(target, scene)
     h, w = tgt.shape[:2]
     m = check_mask(mask, tgt.shape)
-    start = check_init(init, scene, params)
-    st0 = start["sigma_t"]
+    channels = 3 if chromatic(scene.medium) else 1
+    start = check_init(init, scene, params, channels)
+    st0 = float(np.max(start["sigma_t"]))
     if float((tgt * m).sum()) <= 0.0:
         raise FitError(f"{where}: the target is black where the mask selects pixels: check its units/exposure "
                        "and the scene's light")
@@ -89,7 +91,8 @@ def setup(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] 
                               chunk=config.chunk, rr_depth=config.rr_depth)
     dtype = scene.medium.sigma_t.dtype
     fit_scene = _with_fitted_effects(fit_scene, params, start, dtype)
-    coords = FogCoordinates(jnp.asarray([start[p] for p in PARAMS], dtype), params)
+    coords = FogCoordinates(jnp.zeros((0,), dtype), params, channels)
+    coords = eqx.tree_at(lambda c: c.fixed, coords, jnp.asarray(coords.flat(start), dtype))
     problem = FogProblem(scene=fit_scene, target=jnp.asarray(tgt), weight=jnp.asarray(weight), coordinates=coords,
                          fog_length=jnp.asarray(fog_length, dtype), proposal=config.proposal)
     y0 = coords.theta(start, config.albedo_clip)
@@ -97,7 +100,7 @@ def setup(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] 
     if config.presearch and "sigma_t" in params:
         cands = [y0.copy() for _ in config.presearch]
         for c, scale in zip(cands, config.presearch):
-            c[0] += math.log(scale)
+            c[:channels] += math.log(scale)  # (log sigma_t or log sigma_a of every channel)
         options["presearch"] = jnp.asarray(np.stack(cands + [y0]))
     key = jax.random.key(0x5EED) if key is None else key
     return FitSetup(jnp.asarray(y0), (key, problem), options, coords, tgt, m, where, t_mean, start,

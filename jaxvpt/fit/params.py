@@ -86,8 +86,9 @@ class FogCoordinates(Coordinates):
             i += n
         return out
 
-    def sigma(self, theta) -> Float[Array, "2 c"]:
-        """``(sigma_s, sigma_t)`` from theta (traced), each of ``channels`` entries."""
+    def sigma(self, theta) -> Float[Array, "2 *c"]:
+        """``(sigma_s, sigma_t)`` from theta (traced): shape ``(2,)`` for a grey medium,
+        ``(2, 3)`` for a chromatic one."""
         c = self.channels
         clip = lambda x: jnp.exp(jnp.clip(x, LOG_SIGMA_T_MIN, LOG_SIGMA_T_MAX))  # noqa: E731
         b, ss, st = self._split(theta), self.fixed[:c], self.fixed[c:2 * c]
@@ -98,7 +99,8 @@ class FogCoordinates(Coordinates):
             st = ss + clip(b["log sigma_a"])
         elif "logit" in b:
             ss = st * jax.nn.sigmoid(b["logit"])
-        return jnp.stack([ss, st])
+        out = jnp.stack([ss, st])
+        return out[:, 0] if c == 1 else out
 
     def values(self, theta) -> Float[Array, " n"]:
         """``(sigma_s, sigma_t, g, exposure)`` from theta (traced), flat like ``fixed``."""
@@ -174,9 +176,10 @@ class FogCoordinates(Coordinates):
         c = self.channels
         ss, st = (np.broadcast_to(np.asarray(start[p], np.float64), (c,)) for p in SIGMA)
         a = np.clip(ss / st, albedo_clip, 1 - albedo_clip)
-        block = {"log sigma_t": np.log(st), "logit": np.log(a / (1 - a)), "log sigma_a": np.log(st - ss),
-                 "g": [math.atanh(min(max(start["g"], -0.999), 0.999))], "exposure": [math.log(start["exposure"])]}
-        out = [np.asarray(block[name], np.float64) for name, _ in self._blocks()]
+        block = {"log sigma_t": lambda: np.log(st), "logit": lambda: np.log(a / (1 - a)),
+                 "log sigma_a": lambda: np.log(st - ss), "g": lambda: [math.atanh(min(max(start["g"], -0.999), 0.999))],
+                 "exposure": lambda: [math.log(start["exposure"])]}
+        out = [np.asarray(block[name](), np.float64) for name, _ in self._blocks()]
         return np.concatenate(out).astype(np.float32) if out else np.zeros((0,), np.float32)
 
     def flat(self, start: dict) -> np.ndarray:

@@ -73,4 +73,6 @@ def test_readme_shell_and_python_run(workdir, monkeypatch):
         exec(compile(block, "README.md", "exec"), namespace)
     assert namespace["image"].shape == (FIT_SIZE, FIT_SIZE, 3) and namespace["J"].shape == (FIT_SIZE, FIT_SIZE, 3, 2)
     assert set(namespace["result"].values) == {"sigma_s", "sigma_t"}
+    assert set(namespace["hg"].values) == {"sigma_s", "sigma_t", "g"}
+    assert set(namespace["photo"].values) == {"sigma_s", "sigma_t", "exposure"}
     assert float(namespace["sigma_t"]) > 0

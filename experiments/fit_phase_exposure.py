@@ -125,8 +125,12 @@ def report(data, args) -> str:
         close = sum(all(abs(r["err"][p]) <= CLOSE[p] for p in r["params"]) for r in rs)
         within = sum(all(abs(r["z"][p]) <= 3 for p in r["params"]) for r in rs)
         warned = sum(any("strongly correlated" in w for w in r["warnings"]) for r in rs)
+        mean = ", ".join(f"{p} {np.mean([r['err'][p] for r in rs]):+.3f}" if p == "g" else
+                         f"{p} {np.mean([r['err'][p] for r in rs]):+.2%}" for p in CASES[case])
         md.append(f"- `{case}`: {close} of {len(rs)} fits within 2% (g within 0.01) in every value, {within} within 3 "
-                  f"reported errors; {warned} warned of a strong correlation.")
+                  f"reported errors; {warned} warned of a strong correlation; mean error {mean}.")
+    md += ["", "The fits of a case share one target, so that target's noise moves them together: their mean error "
+           "is one draw of it, not a bias measured over targets."]
     return "\n".join(md) + "\n"
 
 

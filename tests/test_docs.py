@@ -75,4 +75,5 @@ def test_readme_shell_and_python_run(workdir, monkeypatch):
     assert set(namespace["result"].values) == {"sigma_s", "sigma_t"}
     assert set(namespace["hg"].values) == {"sigma_s", "sigma_t", "g"}
     assert set(namespace["photo"].values) == {"sigma_s", "sigma_t", "exposure"}
+    assert len(namespace["rgb"].values["sigma_t"]) == 3
     assert float(namespace["sigma_t"]) > 0

@@ -107,8 +107,11 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
     d = {"type": "scene"}
     medium_ref = None
     if med is not None:
-        st, ss = float(med.sigma_t), float(med.sigma_s)
-        d["fog"] = {"type": "homogeneous", "sigma_t": st, "albedo": {"type": "rgb", "value": [ss / st if st > 0 else 0.0] * 3},
+        # grey or per channel (coloured fog: Mitsuba's RGB sigma_t and albedo)
+        st, ss = (np.broadcast_to(np.asarray(x, np.float64), (3,)) for x in (med.sigma_t, med.sigma_s))
+        albedo = [float(s / t) if t > 0 else 0.0 for s, t in zip(ss, st)]
+        sigma_t = float(st[0]) if np.ndim(med.sigma_t) == 0 else {"type": "rgb", "value": st.tolist()}
+        d["fog"] = {"type": "homogeneous", "sigma_t": sigma_t, "albedo": {"type": "rgb", "value": albedo},
                     "phase": {"type": "isotropic"} if med.g is None else {"type": "hg", "g": float(med.g)},
                     "scale": 1.0}
         medium_ref = {"type": "ref", "id": "fog"}

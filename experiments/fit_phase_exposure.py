@@ -52,6 +52,9 @@ def parse_args(argv=None):
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--target-spp", type=int, default=4096)
     p.add_argument("--keys", type=int, default=2)
+    p.add_argument("--max-steps", type=int, default=128)
+    p.add_argument("--spp", type=int, default=None, help="fit spp (default: jaxvpt.fit's)")
+    p.add_argument("--max-depth", type=int, default=None, help="fit max_depth (default: jaxvpt.fit's)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     p.add_argument("--report-only", action="store_true")
     return p.parse_args(argv)
@@ -76,6 +79,12 @@ def target(case, args):
     return img * TRUE["exposure"] if case == "exposure" else img
 
 
+def config(args):
+    """The fit's settings: its defaults, with what the command line names."""
+    changes = {k: v for k, v in (("spp", args.spp), ("max_depth", args.max_depth)) if v is not None}
+    return jaxvpt.FitConfig(**changes)
+
+
 def run(args) -> list:
     rows = []
     for case, params in CASES.items():
@@ -84,7 +93,8 @@ def run(args) -> list:
             init = {"sigma_s": f * TRUE["sigma_s"], "sigma_t": f * TRUE["sigma_t"]}
             init.update({"g": 0.3} if case == "hg" else {"exposure": 1.0})
             for k in range(args.keys):
-                r = jaxvpt.fit(scene(args.size), tgt, params=params, init=init, key=jax.random.key(100 + k))
+                r = jaxvpt.fit(scene(args.size), tgt, params=params, init=init, key=jax.random.key(100 + k),
+                               config=config(args), max_steps=args.max_steps)
                 rows.append(row(case, start, k, r))
                 print(case, start, k, {p: f"{rows[-1]['err'][p]:+.4f}" for p in params},
                       f"{r.iterations} it {r.wall_s:.1f} s", flush=True)

@@ -125,3 +125,19 @@ def test_fastmath_and_path_tails_studies_run_at_a_tiny_size(tmp_path):
     _module("path_tails").main(["--specs", "cornell_fog:4", "--renders", "32", "--out", str(tmp_path)])
     md = (tmp_path / "path_tails.md").read_text()
     assert "| cornell_fog | 4 | freeflight |" in md and "Conclusion:" in md
+
+
+def test_phase_exposure_study_runs_at_a_tiny_size(tmp_path):
+    """fit_phase_exposure.py end to end at the fit tests' size and settings (two steps per
+    fit): targets, fits, JSON, table and plot."""
+    from helpers import FIT_CONFIG, FIT_SIZE
+
+    _module("fit_phase_exposure").main(["--size", str(FIT_SIZE), "--target-spp", "16", "--keys", "1", "--max-steps", "2",
+                                        "--spp", str(FIT_CONFIG.spp), "--max-depth", str(FIT_CONFIG.max_depth),
+                                        "--out", str(tmp_path)])
+    rows = json.loads((tmp_path / "fit_phase_exposure.json").read_text())["rows"]
+    assert {r["case"] for r in rows} == {"hg", "exposure"} and len(rows) == 4
+    assert set(rows[0]["err"]) == {"sigma_s", "sigma_t", "g"} and set(rows[-1]["err"]) == {"sigma_s", "sigma_t", "exposure"}
+    md = (tmp_path / "fit_phase_exposure.md").read_text()
+    assert "Command: `python experiments/fit_phase_exposure.py`" in md and "| hg | 2.5x-dense | 0 |" in md
+    assert (tmp_path / "fit_phase_exposure.png").stat().st_size > 0

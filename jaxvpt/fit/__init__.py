@@ -1,4 +1,5 @@
-"""Inverse rendering: recover sigma_s and sigma_t from a target image.
+"""Inverse rendering: recover sigma_s, sigma_t (per channel for coloured fog), g and the
+exposure from a target image.
 
 ``fit`` drives :class:`StochasticGaussNewton` (an optimistix least-squares
 solver) over the residual :func:`fog_residual`; :func:`setup` builds what

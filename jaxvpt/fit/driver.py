@@ -75,7 +75,9 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
     ``target``: ``(h, w, 3)`` linear radiance or an EXR path; the fit renders
     at its size, which must have the scene camera's aspect.  ``params``: the
     values to fit, any of ``sigma_s``, ``sigma_t``, ``g`` (Henyey-Greenstein
-    asymmetry) and ``exposure`` (the others are held at their start).
+    asymmetry) and ``exposure`` (the others are held at their start); a
+    coloured medium's coefficients are fitted per channel (lists ``[r, g, b]``
+    in the result).
     ``init``: start values in scene units (default: the scene's; ``g`` 0 and
     ``exposure`` 1 where it has none).
     ``solver``: ``"gn"`` (default, :func:`.setup.image_solver`), a

@@ -164,7 +164,7 @@ for thin, depth in ((0, 3), (2, 4)):  # (thinned once: each device numbers its g
     assert len(spread_devices(scene)) == 2
     two = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2)
     one = jaxvpt.render_derivatives(scene, key=jax.random.key(4), groups=2, devices=jax.devices()[:1])
-    for a, b in zip(two, one):
+    for a, b in zip(jax.tree.leaves(two), jax.tree.leaves(one)):  # (isotropic: no d_g)
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(b)).max())
 print("same")
 """

@@ -106,3 +106,27 @@ way and store nothing."""
     assert off.returncode == 0, off.stderr[-2000:]
     assert json.loads(off.stdout.strip().splitlines()[-1]) == [[0.0, 4.0, 8.0], 24.0, True]
     assert len(list(tmp_path.glob("aot-*.xla"))) == 2
+
+
+LAPACK = """
+import json
+import jax, jax.numpy as jnp
+from jaxvpt import aot
+
+def fn(x):  # LAPACK calls on the CPU, as the solver's update has for three or more values
+    a = x @ x.T + jnp.eye(3)
+    return jnp.linalg.eigh(a)[0].sum() + jnp.linalg.inv(a).sum()
+
+x = jnp.arange(9.0, dtype=jnp.float32).reshape(3, 3) / 10
+print(json.dumps(float(aot.compiled("aot-lapack", fn, (x,), jax.ShapeDtypeStruct((), jnp.float32)))))
+"""
+
+
+def test_stored_executable_with_lapack_calls_runs_in_a_later_process(tmp_path):
+    """A process that only loads an executable calling LAPACK runs it (JAX sets its LAPACK
+    kernels up when it lowers such an op; without that the loaded program crashed)."""
+    env = os.environ | {"JAXVPT_CACHE_DIR": str(tmp_path)}
+    runs = [subprocess.run([sys.executable, "-c", LAPACK], env=env, capture_output=True, text=True) for _ in range(2)]
+    assert [r.returncode for r in runs] == [0, 0], runs[-1].stderr[-2000:]
+    assert len(list(tmp_path.glob("aot-lapack-*.xla"))) == 1
+    assert runs[0].stdout.strip().splitlines()[-1] == runs[1].stdout.strip().splitlines()[-1]

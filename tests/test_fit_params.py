@@ -63,7 +63,7 @@ def test_fit_recovers_g(scene, hg_target):
 
 def test_fit_recovers_exposure_and_says_what_is_correlated(scene, target):
     """A target 1.7x as bright: sigma_s, sigma_t and the exposure come back within 4
-    errors, and every pair correlated beyond 0.95 is named in a warning."""
+    errors, and every pair correlated beyond 0.99 is named in a warning."""
     params = ("sigma_s", "sigma_t", "exposure")
     r = jaxvpt.fit(scene, 1.7 * np.asarray(target), params=params, init={"sigma_s": 1.6e-3, "sigma_t": 2e-3},
                    config=FIT_CONFIG, key=jax.random.key(2), max_steps=64)
@@ -74,8 +74,8 @@ def test_fit_recovers_exposure_and_says_what_is_correlated(scene, target):
 
 
 def test_correlation_warning_names_the_pair():
-    w = correlation_warnings(("sigma_s", "sigma_t", "exposure"), [[1, 0.2, 0.97], [0.2, 1, -0.5], [0.97, -0.5, 1]])
-    assert len(w) == 1 and "sigma_s and exposure" in w[0] and "+0.970" in w[0]
+    w = correlation_warnings(("sigma_s", "sigma_t", "exposure"), [[1, 0.2, 0.995], [0.2, 1, -0.98], [0.995, -0.98, 1]])
+    assert len(w) == 1 and "sigma_s and exposure" in w[0] and "+0.995" in w[0]
 
 
 def test_bad_g_and_exposure_get_clear_errors(scene, target):

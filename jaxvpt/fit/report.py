@@ -48,7 +48,7 @@ def progress_text(params, estimate, stderr) -> str:
     return " ".join(one(p) for p in params)
 
 
-STRONG_CORRELATION = 0.95  # above this |r| the fit says that two values are poorly separated
+STRONG_CORRELATION = 0.99  # above this |r| the fit says two values are poorly separated (sigma_s/sigma_t: ~0.96 in a good fit)
 
 
 def correlation_warnings(params, correlation) -> list:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import concurrent.futures
 import contextlib
-import functools
 import hashlib
 import os
 import re
@@ -165,20 +164,10 @@ def _rebuild_like(like, arrays):
     return eqx.combine(jax.tree.unflatten(treedef, arrays), static)
 
 
-@functools.cache
-def _lapack_ready() -> None:
-    """JAX sets up its CPU LAPACK kernels when it first lowers an op that calls one (the
-    solver's small eigen and inverse solves, p >= 3); a process that only loads a stored
-    executable never lowers one, and running it then crashes.  Lowering a tiny eigh once
-    sets them up."""
-    if jax.default_backend() == "cpu":
-        jax.jit(jnp.linalg.eigh).lower(jnp.eye(2, dtype=jnp.float32))
-
-
 def _load(path: Path, leaves, n_out: int, sharding=None):
     from jax.experimental import serialize_executable
 
-    _lapack_ready()
+    cache.lapack_ready()
     sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
     devices = list(sharding.mesh.devices.flat) if hasattr(sharding, "mesh") else list(sharding.device_set)
     try:

@@ -15,6 +15,7 @@ a cache directory between users.
 
 from __future__ import annotations
 
+import functools
 import os
 import stat
 import warnings
@@ -84,3 +85,16 @@ def enable() -> Optional[Path]:
 def current() -> Optional[Path]:
     """The cache directory in use (None: off)."""
     return _enabled
+
+
+@functools.cache
+def lapack_ready() -> None:
+    """JAX sets up its CPU LAPACK kernels when it first lowers an op that calls one (the
+    solver's small eigen and inverse solves, p >= 3); a process that only loads a stored
+    executable never lowers one, and running it then crashes.  Lowering a tiny eigh once
+    sets them up."""
+    import jax
+    import jax.numpy as jnp
+
+    if jax.default_backend() == "cpu":
+        jax.jit(jnp.linalg.eigh).lower(jnp.eye(2, dtype=jnp.float32))

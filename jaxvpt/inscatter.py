@@ -52,12 +52,12 @@ def _equiangular_factor(scene, o, d, a, length, u, lp, with_length):
     else:  # MIS weight / pdf
         p_ff = medium_mod.freeflight_pdf(med, t - a)
         inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
-    cos_phase = t if med.g is None else dot(d, wi)  # (isotropic: any array of the batch shape)
+    cos_phase = dot(d, wi) if phase.anisotropic(med) else t  # (isotropic: any array of the batch shape)
     factor = medium_mod.select(ok, medium_mod.spectrum(med.sigma_s) * phase.eval_phase(med, cos_phase) * geom * tr
                                * inv_pdf, 0.0)  # (per channel: chromatic)
     if not with_length:
         return factor
-    score = None if med.g is None else jnp.where(ok, phase.hg_score(med.g, cos_phase), 0.0)
+    score = jnp.where(ok, phase.hg_score(med.g, cos_phase), 0.0) if phase.anisotropic(med) else None
     return factor, (t - a) + shadow, score
 
 

@@ -132,7 +132,7 @@ def next_event(scene, x: V3, d: V3, hit: geometry.Hit, in_medium, u1, u2, mis_of
 
 def anisotropic(scene) -> bool:
     """Static: the scene's medium has a Henyey-Greenstein phase function."""
-    return scene.medium is not None and scene.medium.g is not None
+    return phase.anisotropic(scene.medium)
 
 
 def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_length):
@@ -161,16 +161,6 @@ def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_l
         return factor
     score = None if d is None else jnp.where(in_medium, phase.hg_score(scene.medium.g, cos_phase), 0.0)
     return factor, shadow, score
-
-
-def russian_roulette(beta: V3, u):
-    """Keep a path with probability q = min(1, max component of its throughput)
-    (detached) and divide by q; returns ``(beta, survived)``."""
-    m = jax.lax.stop_gradient(jnp.maximum(jnp.maximum(beta.x, beta.y), beta.z))
-    q = jnp.minimum(m, 1.0)
-    keep = u < q
-    inv = jnp.where(keep, 1.0 / jnp.where(keep, q, 1.0), 0.0)
-    return beta * inv, keep
 
 
 def _segment_event(scene, o, d, t_surface, u_branch, u_dist):
@@ -252,7 +242,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     beta = where(vertex, beta * w, 0.0)
     if scene.rr_depth > 0:  # after the rr_depth-th vertex, paths may end
         with jax.named_scope("roulette"):
-            beta_rr, keep = russian_roulette(beta, u[-1])
+            beta_rr, keep = sampling.russian_roulette(beta, u[-1])
         roulette = depth + 1 >= scene.rr_depth
         beta = where(roulette, beta_rr, beta)
         vertex = vertex & (keep | ~roulette)

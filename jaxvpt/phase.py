@@ -20,6 +20,11 @@ from .sampling import INV_4PI, sample_uniform_sphere
 from .vec import V3, to_world
 
 
+def anisotropic(medium) -> bool:
+    """Static: the medium has a Henyey-Greenstein phase function (else isotropic)."""
+    return medium is not None and medium.g is not None
+
+
 def henyey_greenstein(g, cos_theta):
     """Henyey-Greenstein phase function per steradian."""
     denom = 1.0 + g * g - 2.0 * g * cos_theta
@@ -35,14 +40,14 @@ def hg_score(g, cos_theta):
 
 def eval_phase(medium, cos_theta):
     """The medium's phase function per steradian at ``cos_theta``."""
-    if medium is None or medium.g is None:
+    if not anisotropic(medium):
         return jnp.full_like(cos_theta, INV_4PI)
     return henyey_greenstein(medium.g, cos_theta)
 
 
 def phase_pdf(medium, cos_theta):
     """The pdf (per steradian, detached) of :func:`sample_phase`'s directions, for MIS."""
-    if medium is None or medium.g is None:
+    if not anisotropic(medium):
         return jnp.full_like(cos_theta, INV_4PI)
     return hg_sample_pdf(jax.lax.stop_gradient(medium.g), cos_theta)
 
@@ -72,7 +77,7 @@ def sample_phase(medium, d: V3, u1, u2, with_score: bool = False):
     """A new direction after scattering the unit direction ``d``, its weight
     ``p / pdf`` (1 in value) and its pdf (detached, for MIS); with ``with_score``
     also :func:`hg_score` of the sampled cosine (None when isotropic)."""
-    if medium.g is None:
+    if not anisotropic(medium):
         wo, _ = sample_uniform_sphere(u1, u2)
         out = wo, jnp.ones_like(u1), jnp.full_like(u1, INV_4PI)
         return out + (None,) if with_score else out

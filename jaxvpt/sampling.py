@@ -7,6 +7,7 @@ test can integrate it and a chi-square test can compare the two.
 
 from __future__ import annotations
 
+import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
@@ -129,3 +130,13 @@ def pdf_equiangular(o: V3, d: V3, y: V3, a, b, t):
     delta, D, _, dtheta = _equiangular_frame(o, d, y, a, b)
     inside = (t >= a) & (t <= b)
     return jnp.where(inside, _equiangular_density(delta, D, dtheta, t), 0.0)
+
+
+def russian_roulette(beta: V3, u):
+    """Keep a path with probability q = min(1, max component of its throughput)
+    (detached) and divide by q; returns ``(beta, survived)``."""
+    m = jax.lax.stop_gradient(jnp.maximum(jnp.maximum(beta.x, beta.y), beta.z))
+    q = jnp.minimum(m, 1.0)
+    keep = u < q
+    inv = jnp.where(keep, 1.0 / jnp.where(keep, q, 1.0), 0.0)
+    return beta * inv, keep

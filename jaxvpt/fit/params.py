@@ -182,12 +182,6 @@ class FogCoordinates(Coordinates):
         out = [np.asarray(block[name](), np.float64) for name, _ in self._blocks()]
         return np.concatenate(out).astype(np.float32) if out else np.zeros((0,), np.float32)
 
-    def flat(self, start: dict) -> np.ndarray:
-        """``fixed`` for the values ``start`` (by name)."""
-        c = self.channels
-        parts = [np.broadcast_to(np.asarray(start[p], np.float64), (c,)) for p in SIGMA]
-        return np.concatenate(parts + [[start["g"]], [start["exposure"]]])
-
     def group(self, x) -> dict:
         """Flat entries in ``params`` order (``physical``'s layout) by name: a float, or a
         list per channel for a chromatic coefficient."""
@@ -197,6 +191,12 @@ class FogCoordinates(Coordinates):
             out[p] = float(x[i]) if n == 1 else [float(v) for v in x[i:i + n]]
             i += n
         return out
+
+
+def flat_values(start: dict, channels: int) -> np.ndarray:
+    """:class:`FogCoordinates`' ``fixed`` for the values ``start`` (by name)."""
+    parts = [np.broadcast_to(np.asarray(start[p], np.float64), (channels,)) for p in SIGMA]
+    return np.concatenate(parts + [[start["g"]], [start["exposure"]]])
 
 
 def named(coords: FogCoordinates, v) -> dict:

@@ -13,7 +13,7 @@ import numpy as np
 from .checks import check_init, check_mask, load_target, relative_weights
 from .config import FitConfig
 from ..medium import chromatic
-from .params import SIGMA, FitError, FogCoordinates, check_params
+from .params import SIGMA, FitError, FogCoordinates, check_params, flat_values
 from .problem import BoxBlur, FogProblem, camera_fog_length, fog_residual
 from .solver import StochasticGaussNewton
 
@@ -91,8 +91,7 @@ def setup(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] 
                               chunk=config.chunk, rr_depth=config.rr_depth)
     dtype = scene.medium.sigma_t.dtype
     fit_scene = _with_fitted_effects(fit_scene, params, start, dtype)
-    coords = FogCoordinates(jnp.zeros((0,), dtype), params, channels)
-    coords = eqx.tree_at(lambda c: c.fixed, coords, jnp.asarray(coords.flat(start), dtype))
+    coords = FogCoordinates(jnp.asarray(flat_values(start, channels), dtype), params, channels)
     problem = FogProblem(scene=fit_scene, target=jnp.asarray(tgt), weight=jnp.asarray(weight), coordinates=coords,
                          fog_length=jnp.asarray(fog_length, dtype), proposal=config.proposal)
     y0 = coords.theta(start, config.albedo_clip)

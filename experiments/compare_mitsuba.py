@@ -172,7 +172,7 @@ def parse_args(argv=None):
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--spp", type=int, default=256)
     p.add_argument("--max-depth", type=int, default=8)
-    p.add_argument("--mi-passes", type=int, default=8, help="independent Mitsuba passes (for its per-pixel stderr)")
+    p.add_argument("--mi-passes", type=int, default=32, help="independent Mitsuba passes (for its per-pixel stderr)")
     p.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb (falls back to scalar_rgb) or scalar_rgb")
     p.add_argument("--estimator", default="freeflight+equiangular", help="jaxvpt estimator")
     p.add_argument("--ref-spp", type=int, default=4096)
@@ -234,6 +234,9 @@ def main(argv=None):
 
     p = special.erfc(np.abs(z) / np.sqrt(2))
     n = int(ok.sum())
+    # the image total per channel: catches a small bias spread over every pixel
+    m_tot = np.sum(imgs, axis=(1, 2))  # (passes, 3)
+    z_total = (jm.sum((0, 1)) - m_tot.mean(0)) / np.sqrt((jse**2).sum((0, 1)) + m_tot.var(0, ddof=1) / len(imgs))
     sidak = 1 - (1 - 1e-3) ** (1 / max(n, 1))
 
     # equal-time error against a converged jaxvpt reference
@@ -248,7 +251,7 @@ def main(argv=None):
     e_j, e_m = rel_rmse(jm), rel_rmse(mm)
     data = dict(scene=args.scene, variant=variant, note=note, paths=paths, jaxvpt_s=t_j, jaxvpt_times=j_times,
                 mitsuba_s=t_m, rel_rmse_jaxvpt=e_j, rel_rmse_mitsuba=e_m, worst_abs_z=float(np.abs(z).max()),
-                min_p=float(p.min()), sidak=sidak, mean_z=float(z.mean()), size=args.size, spp=args.spp,
+                min_p=float(p.min()), sidak=sidak, mean_z=float(z.mean()), total_z=z_total.tolist(), size=args.size, spp=args.spp,
                 max_depth=args.max_depth, estimator=args.estimator, n_channels=n, mi_passes=args.mi_passes,
                 j_repeats=args.j_repeats, means=[float(jm.mean()), float(mm.mean()), float(rm.mean())],
                 threads=os.cpu_count(), jax=jax.__version__, mitsuba=mi.__version__, commit=head_commit())
@@ -272,7 +275,9 @@ def report(d: dict, path: Path) -> str:
     """The study's markdown from its JSON ``d`` (stored at ``path``)."""
     t_j, t_m, e_j, e_m = d["jaxvpt_s"], d["mitsuba_s"], d["rel_rmse_jaxvpt"], d["rel_rmse_mitsuba"]
     eff = (e_m**2 * t_m) / (e_j**2 * t_j)  # efficiency 1 / (MSE t), jaxvpt relative to Mitsuba
-    agree = d["min_p"] >= d["sidak"]
+    # pixels and image totals, each family at familywise 1e-3 (Sidak)
+    total_ok = all(math.erfc(abs(z) / math.sqrt(2)) >= 1 - (1 - 1e-3) ** (1 / 3) for z in d.get("total_z", []))
+    agree = d["min_p"] >= d["sidak"] and total_ok
     cmd = f"python experiments/compare_mitsuba.py --scene {d.get('scene', 'cornell_fog')} --size {d['size']} " \
           f"--spp {d['spp']} --max-depth {d['max_depth']} --estimator {d['estimator']}"
     md = [f"# Does jaxvpt render what Mitsuba 3 renders, and how efficiently? "
@@ -290,7 +295,12 @@ def report(d: dict, path: Path) -> str:
            f"| efficiency 1/(MSE t), relative | {eff:.2f} | 1.00 |", "",
            f"Per-pixel z-test over {d.get('n_channels', 'all')} pixel channels: worst |z| = {d['worst_abs_z']:.2f}, "
            f"min p = {d['min_p']:.2e} (Sidak threshold {d['sidak']:.2e} at familywise 1e-3): "
-           f"{'AGREE' if agree else 'DISAGREE'}; mean z = {d['mean_z']:+.3f}."]
+           f"{'AGREE' if d['min_p'] >= d['sidak'] else 'DISAGREE'}; mean z = {d['mean_z']:+.3f} (not a bias test: a pixel's "
+           "mean and its estimated error grow together at low spp, which leans the mean z positive; the image total "
+           "below is the bias test)."]
+    if d.get("total_z"):
+        md.append("Image total per channel (r, g, b): z = " + ", ".join(f"{z:+.2f}" for z in d["total_z"])
+                  + f" ({'agree' if total_ok else 'DISAGREE'} at familywise 1e-3 over the 3 channels).")
     if d.get("means"):
         md.append(f"Image means: jaxvpt {d['means'][0]:.5f}, Mitsuba {d['means'][1]:.5f}, reference {d['means'][2]:.5f}.")
     md += ["", f"Conclusion: the two renderers {'agree' if agree else 'DISAGREE'} pixel by pixel at this spp, and "

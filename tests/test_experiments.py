@@ -3,6 +3,8 @@
 import importlib.util
 import json
 
+import pytest
+
 from helpers import ROOT
 
 
@@ -127,17 +129,26 @@ def test_fastmath_and_path_tails_studies_run_at_a_tiny_size(tmp_path):
     assert "| cornell_fog | 4 | freeflight |" in md and "Conclusion:" in md
 
 
-def test_phase_exposure_study_runs_at_a_tiny_size(tmp_path):
-    """fit_phase_exposure.py end to end at the fit tests' size and settings (two steps per
-    fit): targets, fits, JSON, table and plot."""
+def test_real_fog_study_runs_at_a_tiny_size(tmp_path):
+    """fit_real_fog.py end to end at the fit tests' size and settings (two steps per fit):
+    targets, fits of every case, JSON, table and plot; a second run of one case keeps
+    the other cases' rows."""
     from helpers import FIT_CONFIG, FIT_SIZE
 
-    _module("fit_phase_exposure").main(["--size", str(FIT_SIZE), "--target-spp", "16", "--keys", "1", "--max-steps", "2",
-                                        "--spp", str(FIT_CONFIG.spp), "--max-depth", str(FIT_CONFIG.max_depth),
-                                        "--out", str(tmp_path)])
-    rows = json.loads((tmp_path / "fit_phase_exposure.json").read_text())["rows"]
-    assert {r["case"] for r in rows} == {"hg", "exposure"} and len(rows) == 4
-    assert set(rows[0]["err"]) == {"sigma_s", "sigma_t", "g"} and set(rows[-1]["err"]) == {"sigma_s", "sigma_t", "exposure"}
-    md = (tmp_path / "fit_phase_exposure.md").read_text()
-    assert "Command: `python experiments/fit_phase_exposure.py`" in md and "| hg | 2.5x-dense | 0 |" in md
-    assert (tmp_path / "fit_phase_exposure.png").stat().st_size > 0
+    common = ["--size", str(FIT_SIZE), "--target-spp", "16", "--targets", "1", "--max-steps", "2",
+              "--spp", str(FIT_CONFIG.spp), "--max-depth", str(FIT_CONFIG.max_depth), "--out", str(tmp_path)]
+    study = _module("fit_real_fog")
+    study.main(common)
+    rows = json.loads((tmp_path / "fit_real_fog.json").read_text())["rows"]
+    assert [r["case"] for r in rows] == ["hg"] * 2 + ["exposure"] * 2 + ["rgb"] * 2
+    assert set(rows[0]["err"]) == {"sigma_s", "sigma_t", "g"} and set(rows[2]["err"]) == {"sigma_s", "sigma_t", "exposure"}
+    assert [len(rows[-1]["err"][p]) for p in ("sigma_s", "sigma_t")] == [3, 3]
+    assert [r["start"] for r in rows[:2]] == ["2.5x-dense, g 0.3", "2.5x-thin, g 0.9"]
+    md = (tmp_path / "fit_real_fog.md").read_text()
+    assert "Command: `python experiments/fit_real_fog.py`" in md and "| rgb | 0 | 2.5x-thin | 0 |" in md
+    assert (tmp_path / "fit_real_fog.png").stat().st_size > 0
+    study.main(common + ["--cases", "exposure"])
+    again = json.loads((tmp_path / "fit_real_fog.json").read_text())["rows"]
+    assert [r["case"] for r in again] == ["hg"] * 2 + ["rgb"] * 2 + ["exposure"] * 2
+    with pytest.raises(SystemExit):
+        study.parse_args(["--cases", "smoke"])

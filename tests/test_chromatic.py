@@ -3,7 +3,8 @@
 A chromatic render's channel c estimates what a grey render with channel c's
 coefficients gives (every estimator, per pixel); single scattering matches
 quadrature per channel; white chromatic fog in a furnace is the furnace's
-radiance; the one-pass derivatives are AD's; hard cases stay finite."""
+radiance; the one-pass derivatives are AD's (with g and an exposure too); hard cases stay
+finite."""
 
 import math
 
@@ -110,6 +111,31 @@ def test_one_pass_derivatives_are_ad_per_channel(estimator):
     np.testing.assert_allclose(np.asarray(d.d_log_sigma_s), js, atol=3e-6 * np.abs(js).max())
     assert np.abs(jt[..., :2]).max() > 0
 
+
+
+def test_coloured_forward_scattering_fog_under_an_exposure_differentiates_as_ad():
+    """Coloured Henyey-Greenstein fog with a camera exposure: the one-pass derivatives
+    (per channel in sigma, dI / dg summed over the channels' paths) are AD's with the
+    same key, and the exposure scales the image and every derivative."""
+    s = _room(SS, ST, spp=4, estimator="freeflight+equiangular")
+    s = eqx.tree_at(lambda q: (q.medium.g, q.camera.exposure), s, (jnp.float32(0.5), jnp.float32(1.7)),
+                    is_leaf=lambda x: x is None)
+    key = jax.random.key(5)
+
+    def image(st, g):
+        return jaxvpt.render(eqx.tree_at(lambda q: (q.medium.sigma_t, q.medium.g), s, (st, g)), key=key)
+
+    st, g = s.medium.sigma_t, s.medium.g
+    jt = np.asarray(jax.jit(lambda t: jax.jvp(lambda x: image(x, g), (st,), (t,))[1])(jnp.ones(3, jnp.float32)))
+    jg = np.asarray(jax.jit(lambda t: jax.jvp(lambda x: image(st, x), (g,), (t,))[1])(jnp.float32(1.0)))
+    d = jaxvpt.render_derivatives(s, key=key)
+    np.testing.assert_allclose(np.asarray(d.d_sigma_t), jt, atol=3e-6 * np.abs(jt).max())
+    np.testing.assert_allclose(np.asarray(d.d_g), jg, atol=3e-6 * np.abs(jg).max())
+    assert np.abs(jg).max() > 0 and np.abs(jt).max() > 0
+    unexposed = jaxvpt.render_derivatives(eqx.tree_at(lambda q: q.camera.exposure, s, jnp.float32(1.0)), key=key)
+    for name in ("image", "d_sigma_t", "d_log_sigma_s", "d_g"):
+        np.testing.assert_allclose(np.asarray(getattr(d, name)), 1.7 * np.asarray(getattr(unexposed, name)),
+                                   rtol=1e-5, atol=1e-7 * np.abs(np.asarray(getattr(d, name))).max())
 
 HARD = {
     "a channel without fog": ([0.8e-3, 0.0, 0.8e-3], [1e-3, 0.0, 1e-3]),

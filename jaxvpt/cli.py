@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+from .distributed import DistributedError
 from .fit.driver import SOLVERS
 from .medium import ESTIMATORS
 from .scene import MIS_HEURISTICS, SAMPLERS
@@ -32,7 +33,18 @@ def use_all_cpu_cores() -> None:
         pass
 
 
+def _join(args) -> bool:
+    """Join a run of several processes where the flags or the environment describe one
+    (before anything uses JAX); whether this process writes the outputs."""
+    from . import distributed
+
+    distributed.initialize(distributed.launch_settings(args.coordinator, args.num_processes, args.process_id),
+                           timeout_s=args.join_timeout)
+    return distributed.is_main()
+
+
 def _render(args) -> None:
+    main = _join(args)
     import jax
 
     from . import io
@@ -49,6 +61,8 @@ def _render(args) -> None:
         raise ValueError(f"-o {out}: the output must be an .exr file (use --png for a preview)")
     key = jax.random.key(args.seed)
     stats = render_progressive(scene, key=key, progress=not args.quiet)
+    if not main:  # every process holds the image; process 0 writes it
+        return
     img = jax.device_get(stats.mean)
     io.write_exr(out, img)
     if args.png:
@@ -136,6 +150,16 @@ def _export(args) -> None:
     print(f"wrote {args.output}")
 
 
+def _distributed_flags(p) -> None:
+    g = p.add_argument_group("several processes or hosts (jax.distributed; docs/distributed.md)")
+    g.add_argument("--coordinator", help="HOST:PORT of process 0's coordinator, the same in every process "
+                                         "(it binds to this address only: use loopback or a private network)")
+    g.add_argument("--num-processes", type=int, help="how many processes take part")
+    g.add_argument("--process-id", type=int, help="this process's number, 0 .. N-1 (0 writes the outputs)")
+    g.add_argument("--join-timeout", type=int, default=120,
+                   help="seconds to wait for every process to join (default 120)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxvpt", description="Differentiable volumetric path tracer.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -160,6 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--height", type=int)
     r.add_argument("--chunk", type=int, help="paths per chunk (memory bound)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
+    _distributed_flags(r)
     r.set_defaults(func=_render)
 
     f = sub.add_parser("fit", help="fit sigma_s, sigma_t (and g, exposure) of a scene to a target EXR")
@@ -197,6 +222,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _lost_a_process(e: Exception) -> bool:
+    """Whether ``e`` is a collective that failed because another process is gone."""
+    import jax
+
+    return isinstance(e, jax.errors.JaxRuntimeError) and jax.process_count() > 1
+
+
+def _runtime_message(e: Exception) -> str:
+    text = str(e).replace("Error dispatching computation: ", "")
+    return text.splitlines()[0][:300] if text else type(e).__name__
+
+
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     try:
@@ -204,6 +241,19 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as e:  # SceneError is a ValueError
         print(f"jaxvpt {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except DistributedError as e:
+        print(f"jaxvpt {args.command}: error: {e}", file=sys.stderr)
+        return 3
+    except Exception as e:
+        if not _lost_a_process(e):
+            raise
+        import jax
+
+        print(f"jaxvpt {args.command}: error: process {jax.process_index()} of {jax.process_count()} lost contact "
+              f"with another process of the run, which stopped or crashed (its log says why); nothing was written "
+              f"by this one. ({_runtime_message(e)})", file=sys.stderr, flush=True)
+        # JAX's exit handler would wait for the lost process (up to its heartbeat timeout) and then abort
+        os._exit(3)
     except KeyboardInterrupt:
         what = "best result so far written" if args.command == "fit" else "nothing written"
         print(f"jaxvpt {args.command}: interrupted; {what}", file=sys.stderr)

@@ -22,9 +22,9 @@ AXIS = "paths"
 
 def path_devices(n_paths: int, devices: Optional[Sequence] = None, multiple: int = 1) -> tuple:
     """The devices a render of ``n_paths`` spreads over: the most of ``devices``
-    (default: the default backend's local devices) that each get the same whole
-    multiple of ``multiple`` paths."""
-    devices = tuple(jax.local_devices() if devices is None else devices)
+    (default: the default backend's devices, those of every process in a
+    distributed run) that each get the same whole multiple of ``multiple`` paths."""
+    devices = tuple(jax.devices() if devices is None else devices)
     if not devices:
         raise ValueError("path_devices: no devices given")
     d = len(devices)
@@ -56,3 +56,15 @@ def replicated(devices: tuple):
     if len(devices) == 1:
         return jax.sharding.SingleDeviceSharding(devices[0])
     return jax.sharding.NamedSharding(Mesh(np.asarray(devices), (AXIS,)), PartitionSpec())
+
+
+def local_copy(tree):
+    """``tree`` with every array that lives on several processes' devices (the
+    replicated result of :func:`spread` in a distributed run) replaced by this
+    process's copy, so that it can be read on the host; tracers pass through."""
+    def one(x):
+        if isinstance(x, jax.Array) and not isinstance(x, jax.core.Tracer) and not x.is_fully_addressable:
+            return x.addressable_data(0)
+        return x
+
+    return jax.tree.map(one, tree)

@@ -1,4 +1,4 @@
-"""Host-driven rendering with a progress bar, spread over the local devices."""
+"""Host-driven rendering with a progress bar: chunk groups, each one program over the devices."""
 
 from __future__ import annotations
 
@@ -8,20 +8,20 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
-from .render import RenderStats, configure, finish_stats, path_seeds, chunk_size, chunk_sums, n_chunks
+from .devices import local_copy, path_devices, replicated, spread
+from .render import RenderStats, configure, finish_stats, path_seeds, chunk_size, n_chunks, n_paths, range_sums
 
 
-def group_sums(scene, seeds, first, count: int):
-    """Sums over ``count`` consecutive chunks starting at chunk ``first``."""
-    hw = scene.width * scene.height
-    dtype = scene.camera.eye.dtype
+def group_sums(scene, seeds, first, count: int, devices: tuple):
+    """Sums over the paths of ``count`` consecutive chunks from chunk ``first``, shared by
+    ``devices`` (each takes an equal range of them; their sums add up)."""
+    size = chunk_size(scene)
+    paths = min(count * size, n_paths(scene))  # the last group may be short of whole chunks
 
-    def body(i, acc):
-        a, b = chunk_sums(scene, seeds, ((first + i) * chunk_size(scene)).astype(jnp.uint32))
-        return acc[0] + a, acc[1] + b
+    def sums(start, n, scene, seeds, first):
+        return range_sums(first * jnp.uint32(size) + start, n, scene, seeds)
 
-    zero = jnp.zeros((hw, 3), dtype)
-    return jax.lax.fori_loop(0, count, body, (zero, zero))
+    return spread(sums, devices, paths, scene, seeds, first)
 
 
 _group_jit = eqx.filter_jit(group_sums, donate="none")
@@ -29,50 +29,46 @@ _group_jit = eqx.filter_jit(group_sums, donate="none")
 
 def render_progressive(scene, *, key, spp=None, max_depth=None, estimator=None, progress=True,
                        callback=None, group: int = 8, devices=None) -> RenderStats:
-    """Host-driven render with a progress bar, spread over all local devices.
+    """Host-driven render with a progress bar, spread over ``devices``.
 
-    Chunks are dispatched in groups of ``group`` (one jitted call each),
-    round-robin over ``devices`` (default: ``jax.local_devices()``; on the
-    CPU see the README for using both cores).  Gives the same image as
-    :func:`render` for the same key (same paths, same random numbers; sums
-    may differ in the last float bits).  ``callback(done, total, s, s2)`` is
-    called after every group with the running per-pixel sums.
+    Chunks are dispatched in groups of ``group``; each group is one program whose
+    paths ``devices`` (default: every device, in every process of a distributed
+    run) share (:mod:`jaxvpt.devices`).  Gives :func:`render`'s image for the
+    same key (same paths, same random numbers; sums may differ in the last float
+    bits).  ``callback(done, total, s, s2)`` is called after every group with the
+    running per-pixel sums.
     """
     scene = configure(scene, spp, max_depth, estimator)
     seeds = path_seeds(scene, key)
     hw = scene.width * scene.height
-    dtype = scene.camera.eye.dtype
-    n = n_chunks(scene)
+    n, size = n_chunks(scene), chunk_size(scene)
     group = max(1, min(group, n))
-    devices = list(devices or jax.local_devices())
     starts = list(range(0, n, group))
+    counts = sorted({min(group, n - a) for a in starts})
+    pool = tuple(jax.devices() if devices is None else devices)
+    # each group size's devices: the most of the pool that split its paths evenly
+    use = {c: path_devices(min(c * size, n_paths(scene)), pool) for c in counts}
     t0 = time.perf_counter()
-    per_dev = [(jax.device_put(scene, d), jax.device_put(seeds, d)) for d in devices]
-    compiled = {  # one executable per (device, group size)
-        (i, cnt): _group_jit.lower(sc, se, jax.device_put(jnp.uint32(0), devices[i]), cnt).compile()
-        for i, (sc, se) in enumerate(per_dev)
-        for cnt in sorted({min(group, n - a) for a in starts})
-    }
+    put = {c: (jax.device_put((scene, seeds), replicated(use[c]))) for c in counts}
+    compiled = {c: _group_jit.lower(*put[c], jnp.uint32(0), c, use[c]).compile() for c in counts}
     t1 = time.perf_counter()
     bar = None
-    if progress:
+    if progress and jax.process_index() == 0:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n, unit="chunk", desc=f"{scene.width}x{scene.height} {scene.spp}spp", leave=False)
-    s = jnp.zeros((hw, 3), dtype)
-    s2 = jnp.zeros((hw, 3), dtype)
+    s = jnp.zeros((hw, 3), scene.camera.eye.dtype)
+    s2 = jnp.zeros_like(s)
     pending = []
     try:
         for j, a in enumerate(starts):
-            cnt = min(group, n - a)
-            sc, se = per_dev[j % len(devices)]
-            dev = devices[j % len(devices)]
-            run = compiled[(j % len(devices), cnt)]
-            pending.append((cnt, run(sc, se, jax.device_put(jnp.uint32(a), dev), cnt)))
-            # keep every device busy: wait only for the oldest group
-            while len(pending) > len(devices) or (j == len(starts) - 1 and pending):
+            c = min(group, n - a)
+            pending.append((c, compiled[c](*put[c], jnp.uint32(a), c, use[c])))
+            # keep the devices busy: wait only for the group before this one
+            while len(pending) > 1 or (j == len(starts) - 1 and pending):
                 done, (x, y) = pending.pop(0)
-                s, s2 = s + jax.device_put(x, devices[0]), s2 + jax.device_put(y, devices[0])
+                x, y = local_copy((x, y))
+                s, s2 = s + jax.device_put(x, s.devices().pop()), s2 + jax.device_put(y, s.devices().pop())
                 if bar is not None:
                     bar.update(done)
                 if callback is not None:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from .camera import generate_rays
-from .devices import path_devices, spread
+from .devices import local_copy, path_devices, spread
 from . import derivatives as derivatives_mod
 from .integrator import anisotropic, n_dims, stratified, trace
 from .rng import seeds as make_seeds, stratified_uniforms, uniforms
@@ -85,20 +85,39 @@ def n_chunks(scene, pixels=None) -> int:
     return -(-n_paths(scene, pixels) // chunk_size(scene, pixels))
 
 
-def _sums(scene, key, pixels=None):
-    seeds = path_seeds(scene, key)
+def range_sums(start, count: int, scene, seeds, pixels=None):
+    """Per-pixel sum and sum of squares over the paths ``start .. start + count - 1``
+    (``count`` static; ``start`` may be traced), in chunks of at most ``scene.chunk``."""
     hw = scene.width * scene.height
     dtype = scene.camera.eye.dtype
+    whole = count == n_paths(scene, pixels)  # the whole image: every chunk lane below n_paths is in range
+    local = scene if whole else scene.replace(chunk=min(scene.chunk, count))
+    size = chunk_size(local, pixels)
 
     def body(i, acc):
-        s, s2 = chunk_sums(scene, seeds, (i * chunk_size(scene, pixels)).astype(jnp.uint32), pixels)
+        first = (start + i * size).astype(jnp.uint32) if not whole else (i * size).astype(jnp.uint32)
+        p, valid, pixel, o, d = chunk_paths(local, seeds, first, pixels)
+        if not whole:
+            valid = valid & (p < jnp.asarray(start).astype(jnp.uint32) + jnp.uint32(count))
+        radiance = trace(local, o, d, seeds[1:], p)
+        radiance = jnp.where(valid[:, None], radiance.stack(axis=-1), 0.0)
+        s = jax.ops.segment_sum(radiance, pixel, num_segments=hw)
+        s2 = jax.ops.segment_sum(radiance * radiance, pixel, num_segments=hw)
         return acc[0] + s, acc[1] + s2
 
     if scene.checkpoint:  # reverse mode stores only the running sums between chunks
         body = jax.checkpoint(body)
 
     zero = jnp.zeros((hw, 3), dtype)
-    return jax.lax.fori_loop(0, n_chunks(scene, pixels), body, (zero, zero))
+    return jax.lax.fori_loop(0, -(-count // size), body, (zero, zero))
+
+
+def _sums(scene, key, pixels=None, devices=None):
+    """Sums over all of the image's paths, spread over ``devices`` (one device: a plain call)."""
+    if devices is None or len(devices) == 1:
+        return range_sums(0, n_paths(scene, pixels), scene, path_seeds(scene, key), pixels)
+    return spread(lambda start, count, scene, key: range_sums(start, count, scene, path_seeds(scene, key)),
+                  devices, n_paths(scene), scene, key)
 
 
 def finish_stats(scene, s, s2) -> RenderStats:
@@ -110,8 +129,8 @@ def finish_stats(scene, s, s2) -> RenderStats:
 
 
 @eqx.filter_jit
-def _render_stats(scene, key):
-    return finish_stats(scene, *_sums(scene, key))
+def _render_stats(scene, key, devices=None):
+    return finish_stats(scene, *_sums(scene, key, devices=devices))
 
 
 def lower_render(scene, key):
@@ -126,7 +145,8 @@ def configure(scene, spp, max_depth, estimator, checkpoint=None):
 
 
 def render(scene, *, key: jax.Array, spp: Optional[int] = None, max_depth: Optional[int] = None,
-           estimator: Optional[str] = None, checkpoint: Optional[bool] = None) -> Float[Array, "h w 3"]:
+           estimator: Optional[str] = None, checkpoint: Optional[bool] = None,
+           devices=None) -> Float[Array, "h w 3"]:
     """Render linear RGB radiance, ``(height, width, 3)``.
 
     ``key`` is a JAX PRNG key (same key, same image).  ``spp``, ``max_depth``
@@ -135,8 +155,12 @@ def render(scene, *, key: jax.Array, spp: Optional[int] = None, max_depth: Optio
     ``jax.grad``/``jax.jacfwd``/``jax.jvp`` with respect to any value leaf
     work; ``checkpoint=True`` makes reverse mode recompute each bounce and
     chunk instead of storing them (memory independent of spp and depth).
+    ``devices`` (default: every device, in every process of a distributed run)
+    share the paths in one program (:mod:`jaxvpt.devices`; the same image to
+    float rounding, whatever their number).
     """
-    return _render_stats(configure(scene, spp, max_depth, estimator, checkpoint), key).mean
+    return render_stats(scene, key=key, spp=spp, max_depth=max_depth, estimator=estimator, checkpoint=checkpoint,
+                        devices=devices).mean
 
 
 def sample_counts(pixels, n_pixels: int):
@@ -169,9 +193,11 @@ def _render_allocated(scene, key, pixels):
     return (s / jnp.maximum(n, 1.0)[:, None]).reshape(scene.height, scene.width, 3)
 
 
-def render_stats(scene, *, key, spp=None, max_depth=None, estimator=None, checkpoint=None) -> RenderStats:
+def render_stats(scene, *, key, spp=None, max_depth=None, estimator=None, checkpoint=None,
+                 devices=None) -> RenderStats:
     """Like :func:`render` but also returns the per-pixel standard error."""
-    return _render_stats(configure(scene, spp, max_depth, estimator, checkpoint), key)
+    scene = configure(scene, spp, max_depth, estimator, checkpoint)
+    return local_copy(_render_stats(scene, key, spread_devices(scene, devices)))
 
 
 @eqx.filter_jit
@@ -244,13 +270,13 @@ def render_derivatives(scene, *, key: jax.Array, groups: int = 1, devices=None) 
         raise ValueError("render_derivatives: the scene has no medium, so there is nothing to differentiate")
     if groups < 1 or scene.spp % groups:
         raise ValueError(f"render_derivatives: spp = {scene.spp} must be a multiple of groups = {groups}")
-    return _render_derivatives(dataclasses.replace(scene, strata_groups=groups), key, groups,
-                               spread_devices(scene, devices))
+    return local_copy(_render_derivatives(dataclasses.replace(scene, strata_groups=groups), key, groups,
+                                          spread_devices(scene, devices)))
 
 
 def spread_devices(scene, devices=None) -> tuple:
-    """The devices :func:`render_derivatives` spreads ``scene``'s paths over (each
-    gets whole groups of thinned lanes)."""
+    """The devices a render of ``scene`` spreads its paths over (each gets whole
+    groups of thinned lanes)."""
     return path_devices(n_paths(scene), devices, multiple=4 ** len(thinning_depths(scene, n_paths(scene))))
 
 

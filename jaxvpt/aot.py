@@ -30,6 +30,7 @@ import jax.monitoring
 import jax.numpy as jnp
 
 from . import cache
+from .devices import local_copy, place
 
 _SOURCE: str | None = None
 _LOADED: dict = {}
@@ -168,7 +169,7 @@ def _load(path: Path, leaves, n_out: int, sharding=None):
     from jax.experimental import serialize_executable
 
     cache.lapack_ready()
-    sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    sharding = sharding or jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     devices = list(sharding.mesh.devices.flat) if hasattr(sharding, "mesh") else list(sharding.device_set)
     try:
         run = serialize_executable.deserialize_and_load(path.read_bytes(), jax.tree.structure((tuple(leaves), {})),
@@ -186,13 +187,14 @@ def _placed(run):
     spread = [s for s in shardings if s is not None and len(s.device_set) > 1]
     if spread:
         shardings = [spread[0] if s is None else s for s in shardings]  # (unset: replicated as well)
-        return lambda *a: run(*jax.device_put(list(a), shardings))
+        return lambda *a: run(*[place(x, s) for x, s in zip(a, shardings)])
     home = next((s for s in shardings if s is not None), None)
     if home is None:
         return run
 
     def call(*a):  # only the arguments that live on several devices move (outputs of a spread program)
-        return run(*[jax.device_put(x, home) if len(getattr(x, "sharding", home).device_set) > 1 else x for x in a])
+        return run(*[jax.device_put(local_copy(x), home) if len(getattr(x, "sharding", home).device_set) > 1 else x
+                     for x in a])
 
     return call
 
@@ -200,7 +202,7 @@ def _placed(run):
 def _lower(fn, rebuild, leaves, sharding=None):
     """Lowered for inputs placed by ``sharding`` (default: the first device; explicit,
     so that a stored executable runs there in a process with several devices)."""
-    sharding = sharding or jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    sharding = sharding or jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     flat = jax.jit(lambda *a: _split(fn(*rebuild(list(a))))[0])
     return flat.lower(*[jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding) for x in leaves])
 
@@ -246,7 +248,9 @@ def _fresh_compiles():
 def _path(name: str, sig: str) -> Optional[Path]:
     """Where the executable is stored (None: the cache is off, it stays in memory)."""
     d = cache.current()
-    return None if d is None else d / f"{name}-{sig}.xla"
+    if d is None or jax.process_count() > 1:  # (a program over several processes is not stored)
+        return None
+    return d / f"{name}-{sig}.xla"
 
 
 def _load_or_compile(path: Optional[Path], fn, rebuild, leaves, n_out: int, sharding=None):

@@ -94,9 +94,14 @@ def _fit(args) -> None:
     import time
 
     t0 = time.perf_counter()
-    say = lambda msg: print(f"[{time.perf_counter() - t0:5.1f} s] {msg}", flush=True)  # noqa: E731
-    say(f"loading {args.scene} and {args.target}")
     use_all_cpu_cores()  # the fit's renders spread over the cores (jaxvpt.devices)
+    main = _join(args)  # (every process fits; process 0 reports and writes)
+
+    def say(msg):
+        if main:
+            print(f"[{time.perf_counter() - t0:5.1f} s] {msg}", flush=True)
+
+    say(f"loading {args.scene} and {args.target}")
     import jax
 
     from . import io
@@ -114,6 +119,8 @@ def _fit(args) -> None:
         return "/".join(format(a, spec) for a in x) if isinstance(x, list) else format(x, spec)
 
     def progress(info):
+        if not main:
+            return
         if args.verbose:
             v, e, se = info["values"], info["estimate"], info["stderr"]
             print(f"iter {info['iteration']:3d}  loss {info['loss']:.6g}  " + "  ".join(f"{p} {fmt(v[p], '.6g')}"
@@ -125,7 +132,9 @@ def _fit(args) -> None:
 
     result = fit(scene, args.target, params=params, init=parse_init(args.init), solver=solver, config=config,
                  key=jax.random.key(args.seed), max_steps=args.max_steps, callback=progress, status=say,
-                 progress=not (args.no_progress or args.verbose))
+                 progress=main and not (args.no_progress or args.verbose))
+    if not main:
+        return
     say("done")
     print(result.table())
     if json_path is not None:
@@ -213,6 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--plot", help="convergence plot (.png/.pdf)")
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
     f.add_argument("-v", "--verbose", action="store_true", help="one line per iteration instead of the bar")
+    _distributed_flags(f)
     f.set_defaults(func=_fit)
 
     e = sub.add_parser("export", help="export the analytic scene as a triangle mesh")

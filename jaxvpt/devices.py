@@ -68,3 +68,13 @@ def local_copy(tree):
         return x
 
     return jax.tree.map(one, tree)
+
+
+def place(x, sharding):
+    """``jax.device_put(x, sharding)``, also where ``sharding`` spans other processes'
+    devices: each process places its own copy of a replicated ``x`` on its devices
+    (every process holds the same value, so nothing crosses between hosts)."""
+    if sharding.is_fully_addressable:
+        return jax.device_put(x, sharding)
+    copies = [jax.device_put(x, d) for d in sharding.addressable_devices]
+    return jax.make_array_from_single_device_arrays(np.shape(x), sharding, copies)

@@ -66,6 +66,28 @@ def test_estimate_is_unbiased_and_its_monte_carlo_error_calibrated():
     assert 0.55 < float(np.mean(z * z)) < 1.6, np.mean(z * z, 0)
 
 
+def test_noisy_steps_are_damped_and_the_estimate_stays_calibrated():
+    """Where one step is noisier than ``step_noise`` (and no more pairs are allowed), later
+    steps are damped to ``min_gain``: over 40 keys the iterates of the final window
+    scatter less than undamped ones (by about sqrt(a / (2 - a)) = 0.26), while the
+    estimate stays unbiased and its Monte Carlo error calibrated (the error of the
+    autocorrelated iterates' mean)."""
+    keys = jax.random.split(jax.random.key(5), 40)
+    damped = StochasticGaussNewton(tol=0.0, history=96, step_noise=1e-3, max_pairs=1)
+    full = StochasticGaussNewton(tol=0.0, history=96, step_noise=1e-3, max_pairs=1, min_gain=1.0)
+    out = {}
+    for name, solver in (("damped", damped), ("full", full)):
+        out[name] = jax.vmap(lambda k, s=solver: optx.least_squares(
+            linear_residual, s, jnp.asarray((2.0, -2.0), jnp.float32), (k, problem()), OPTIONS, max_steps=96,
+            throw=False))(keys)
+    assert np.allclose(np.asarray(out["damped"].stats["gain"]), 0.125) and np.all(out["full"].stats["gain"] == 1)
+    spread = {k: float(np.std(np.asarray(o.state.history)[:, -24:], axis=1).mean()) for k, o in out.items()}
+    assert spread["damped"] < 0.5 * spread["full"], spread
+    z = (np.asarray(out["damped"].value) - Y_STAR) / np.asarray(out["damped"].stats["mc_stderr"])
+    assert np.all(np.isfinite(z)) and abs(z.mean()) < 4 / np.sqrt(z.size), z.mean(0)
+    assert 0.5 < float(np.mean(z * z)) < 1.8, np.mean(z * z, 0)
+
+
 def test_pairs_rise_only_when_one_pairs_step_is_too_noisy():
     loud = solve(StochasticGaussNewton(tol=0.0, history=48, step_noise=1e-6, max_pairs=3), jax.random.key(1))
     quiet = solve(StochasticGaussNewton(tol=0.0, history=48, step_noise=1e6, max_pairs=3), jax.random.key(1))

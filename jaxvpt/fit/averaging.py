@@ -31,12 +31,14 @@ def window_mean(history, lo, hi):
     return jnp.where(k > 0, mean, history[jnp.clip(lo, 0, history.shape[0] - 1)])
 
 
-def mc_stderr(values, mask):
+def mc_stderr(values, mask, rho_min=0.0):
     """The mean of the rows of ``values`` ``(n, q)`` where ``mask`` and the standard
     error of that mean for autocorrelated rows: ``sd / sqrt(K)`` inflated by
     ``(1 + rho) / (1 - rho)``, ``rho`` the lag-1 autocorrelation corrected for its
     small-sample bias (``+ (1 + 3 rho) / K``, Kendall's approximation) and clipped to
-    ``[0, 0.9]``; inf for fewer than 3 rows."""
+    ``[rho_min, max(0.9, rho_min)]`` (``rho_min``: the autocorrelation the steps are known
+    to have, ``1 - a`` for steps of a fraction ``a``, which a short window underestimates);
+    inf for fewer than 3 rows."""
     m = mask.astype(values.dtype)[:, None]
     k = jnp.sum(m)
     mean = jnp.sum(values * m, 0) / jnp.maximum(k, 1.0)
@@ -45,12 +47,12 @@ def mc_stderr(values, mask):
     var = ss / jnp.maximum(k - 1.0, 1.0)
     lag = jnp.sum(x[1:] * x[:-1], 0)  # (rows outside the mask are 0)
     rho = jnp.where(ss > 0, lag / jnp.where(ss > 0, ss, 1.0), 0.0)
-    rho = jnp.clip(rho + (1.0 + 3.0 * rho) / jnp.maximum(k, 1.0), 0.0, 0.9)
+    rho = jnp.clip(rho + (1.0 + 3.0 * rho) / jnp.maximum(k, 1.0), rho_min, jnp.maximum(0.9, rho_min))
     se = jnp.sqrt(var / jnp.maximum(k, 1.0) * (1.0 + rho) / (1.0 - rho))
     return mean, jnp.where(k >= 3, se, jnp.inf)
 
 
-def window(history, lo, hi, jacobian_of_map, min_rows: int, z: float):
+def window(history, lo, hi, jacobian_of_map, min_rows: int, z: float, rho_min=0.0):
     """Statistics of the window ``lo..hi-1`` in mapped coordinates (rows linearised
     with ``jacobian_of_map``, ``d map / d y`` at the window's mean: the delta method).
 
@@ -58,13 +60,13 @@ def window(history, lo, hi, jacobian_of_map, min_rows: int, z: float):
     whether the window still drifts (the means of its two halves differ by more
     than ``z`` combined standard errors in some coordinate, a Geweke-style check;
     never below ``min_rows`` rows) and the error of its later half alone (the
-    window after a drift drops the older half).
+    window after a drift drops the older half); ``rho_min`` as for :func:`mc_stderr`.
     """
     n = history.shape[0]
     mid = lo + (hi - lo) // 2
     v = history @ jacobian_of_map.T
-    _, se = mc_stderr(v, _mask(n, lo, hi))
-    early, se_early = mc_stderr(v, _mask(n, lo, mid))
-    late, se_late = mc_stderr(v, _mask(n, mid, hi))
+    _, se = mc_stderr(v, _mask(n, lo, hi), rho_min)
+    early, se_early = mc_stderr(v, _mask(n, lo, mid), rho_min)
+    late, se_late = mc_stderr(v, _mask(n, mid, hi), rho_min)
     drift = (hi - lo >= min_rows) & jnp.any(jnp.abs(late - early) > z * jnp.hypot(se_early, se_late))
     return se, drift, se_late

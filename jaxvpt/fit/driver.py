@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from .. import aot
-from ..devices import replicated
+from ..devices import local_copy, replicated
 from ..render import spread_devices
 from ..timing import CompileTimer
 from . import report
@@ -128,14 +128,14 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
     with timer.paused():  # (prepare measures its compile and load in wall seconds)
         programs = aot.prepare([render, update])
     hist = {k: [] for k in ("loss", "values", "estimates", "time", "pairs", "stderr")}
-    home = jax.sharding.SingleDeviceSharding(jax.devices()[0])  # where the update runs
+    home = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])  # where the update runs (in every process)
     interrupted, bar = False, None
     try:
         for i in range(max_steps):
             pairs = int(state.pairs)
             renders = aot.compiled(render[0], render[1], (gn, RESIDUAL, y, s.args, s.options, state.step,
                                                           state.pairs, render[2][-1]), render[3], render[4])
-            renders = jax.device_put(renders, home)  # (spread over the devices: jaxvpt.devices)
+            renders = jax.device_put(local_copy(renders), home)  # (spread over the devices: jaxvpt.devices)
             y, state, done, sig, est = aot.compiled(update[0], update[1], (gn, RESIDUAL, y, s.args, s.options, state,
                                                                            renders), update[3])
             loss, sig, est, se, drifting, lo = jax.device_get((state.loss, sig, est, state.mc_stderr, state.drifting,

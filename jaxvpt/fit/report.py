@@ -113,7 +113,7 @@ def finish(gn, s, run, timer, t0) -> FitResult:
         solver="gn", spp=scene.spp, max_depth=scene.max_depth, estimator=scene.estimator, width=scene.width,
         height=scene.height, timings=timings, loss_history=hist["loss"], value_history=hist["values"],
         estimate_history=hist["estimates"], time_history=hist["time"], mc_stderr=mc, pairs=int(state.pairs),
-        pairs_history=hist["pairs"], step_sd=step_sd, averaged=max(int(state.step) - int(state.window), 0),
+        pairs_history=hist["pairs"], step_sd=step_sd, gain=float(state.gain), averaged=max(int(state.step) - int(state.window), 0),
         interrupted=run["interrupted"], warnings=warnings,
     )
 
@@ -122,10 +122,12 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
     out = []
     if singular:
         out.append("the Jacobian is singular at the estimate: the image does not determine these coefficients")
-    if step_sd and int(state.pairs) >= gn.max_pairs and max(step_sd.values()) > float(gn.noisy_step()):
-        worst = max(step_sd, key=step_sd.get)
-        sd = f"{step_sd[worst]:.3g}" if worst == "g" else f"{step_sd[worst]:.1%}"  # (g: absolute, the others: logs)
-        out.append(f"one iteration's step is still noisy at {int(state.pairs)} render pairs (sd {sd} in "
+    a = float(state.gain)
+    scatter = {k: v * np.sqrt(a / (2.0 - a)) for k, v in (step_sd or {}).items()}  # the iterates' sd
+    if scatter and int(state.pairs) >= gn.max_pairs and max(scatter.values()) > float(gn.noisy_step()):
+        worst = max(scatter, key=scatter.get)
+        sd = f"{scatter[worst]:.3g}" if worst == "g" else f"{scatter[worst]:.1%}"  # (g: absolute, the others: logs)
+        out.append(f"the iterates are still noisy at {int(state.pairs)} render pairs and steps of {a:.2g} (sd {sd} in "
                    f"{worst}): the estimate may lean by more than its error bars; a larger image or more spp helps")
     if not run["converged"] and not run["interrupted"]:
         if bool(state.drifting) or int(state.start) >= gn.history:

@@ -22,7 +22,8 @@ class FitResult:
     images); ``labels``: the names of ``correlation``'s rows (``sigma_t[r]`` ... for a
     chromatic coefficient); ``pairs``: render pairs per iteration at the end, ``pairs_history``
     per iteration; ``step_sd``: the standard deviation of one step at the final
-    pair count, in log sigma_t and log albedo (where the solver measures it); ``averaged``: iterates in the final averaging window.
+    pair count, in log sigma_t and log albedo (where the solver measures it); ``gain``: the
+    fraction of each Gauss-Newton step taken at the end (below 1 where the steps were noisy); ``averaged``: iterates in the final averaging window.
     ``result``: "successful" when the tolerance was met.
     ``value_history``: the iterates; ``estimate_history``: the estimate after
     each iteration (``gn``: the window's mean once averaging has begun);
@@ -55,6 +56,7 @@ class FitResult:
     pairs: int = 1
     pairs_history: list = dataclasses.field(default_factory=list)
     step_sd: Optional[dict] = None
+    gain: float = 1.0
     averaged: int = 0
     interrupted: bool = False
     warnings: list = dataclasses.field(default_factory=list)

@@ -7,7 +7,7 @@ unbiased at the fixed point: there the *mean* residual is 0.  Once the
 iterates have crossed the fixed point (burn-in), the step uses the mean
 Jacobian of the averaging window and the estimate is the mean of the
 iterates (:mod:`.averaging`).  Where one pair's step is too noisy (heavy-
-tailed renders), every later step averages more pairs.  Everything lives in
+tailed renders), later steps are damped and, if need be, average more pairs.  Everything lives in
 fixed-size buffers, so ``optx.least_squares`` runs a whole fit as one
 compiled program and a host loop can drive the same ``step``.
 
@@ -71,9 +71,11 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     not the fixed point; after burn-in the window's unsmoothed mean is used).
     ``step_noise``: where one pair's step has a larger sd
     than this in the noise coordinates (``Coordinates.noise``; measured from
-    ``pairs_after`` steps with the window's Jacobian on), later steps average
-    more pairs, at most ``max_pairs``: the mean of noisy iterates leans where
-    the image is curved, by about their variance times the curvature.  None
+    ``pairs_after`` steps with the window's Jacobian on), later steps are damped
+    (a fraction of the step, at least ``min_gain``; 1: never) and, where that is
+    not enough, average more pairs, at most ``max_pairs``: the mean of noisy
+    iterates leans where the image is curved, by about their variance times the
+    curvature, and damping shrinks that variance at no cost in the mean's error.  None
     (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
     tol), so the lean stays a fixed fraction of ``tol``
     (``experiments/results/fit_bias_32.md``).
@@ -98,6 +100,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     step_noise: Optional[float] = None
     max_pairs: int = 8
     pairs_after: int = 4
+    min_gain: float = 0.125
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> GNState:
         if f_struct.shape[0] != 2:
@@ -109,7 +112,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         i0, zp = jnp.zeros((), jnp.int32), jnp.zeros((p,), dt)
         return GNState(
             step=i0, history=jnp.broadcast_to(y, (n, p)).astype(dt), start=jnp.array(n, jnp.int32),
-            window=jnp.array(n, jnp.int32), pairs=jnp.ones((), jnp.int32),
+            window=jnp.array(n, jnp.int32), pairs=jnp.ones((), jnp.int32), gain=jnp.ones((), dt),
             noise=noise.empty(f, self.noise_block, dt), jacobian=jnp.zeros((p,) + f, dt),
             gram=jnp.zeros((p, p), dt), jacobians=i0, latest_jacobian=jnp.zeros((p,) + f, dt), residual=jnp.zeros(f, dt), residuals=i0,
             last_residual=jnp.zeros(f, dt), step_var=zp, step_vars=i0, burn_noise=zp, burn_noises=i0,
@@ -139,7 +142,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         y_eval = eval_point(y, options, i)
         m = self._measure(renders, y_eval, options, state, coords)
         gn_i = i - n_probe  # Gauss-Newton steps before this one
-        y_step = y_eval + jnp.where(probing, 0.0, m.step)
+        y_step = y_eval + jnp.where(probing, 0.0, state.gain * m.step)
         state = self._probe(state, m, probing, i, n_probe)
         if n_probe:
             best = cands[jnp.argmin(state.probe_loss)]
@@ -148,7 +151,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         history = state.history.at[jnp.minimum(i, n - 1)].set(y_step)
         state = eqx.tree_at(lambda s: s.history, state, history)
         state = self._burn_in(state, m, i, gn_i, probing)
-        state, y_next = self._raise_pairs(state, i, y_step)
+        state, y_next = self._quieten(state, i, y_step)
         state = self._window(state, i, coords)
         return y_next, eqx.tree_at(lambda s: (s.step, s.loss), state, (i + 1, m.loss)), None
 
@@ -165,7 +168,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         return state.converged | full, result
 
     def postprocess(self, fn, y, aux, args, options, state: GNState, tags, result):
-        return state.estimate, aux, {"mc_stderr": state.mc_stderr, "pairs": state.pairs}
+        return state.estimate, aux, {"mc_stderr": state.mc_stderr, "pairs": state.pairs, "gain": state.gain}
 
     # ------------------------------------------------------------------ pieces of a step
 
@@ -241,30 +244,39 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         return eqx.tree_at(lambda s: (s.start, s.window), state,
                            (jnp.where(end, i + 1, state.start), jnp.where(end, i + 1, state.window)))
 
-    def _raise_pairs(self, state, i, y_step):
-        """Where one pair's step is noisier than ``step_noise``, average more pairs from
-        the next step on: the noisier iterates leave the window and the next step
+    def _quieten(self, state, i, y_step):
+        """Where one pair's step is noisier than ``step_noise``, take a fraction ``a`` of
+        later steps (at least ``min_gain``) and, where that is not enough, average more
+        pairs: the iterates then scatter by ``a / (2 - a)`` of the variance of one step
+        over the pairs, while their mean's error stays that of the renders averaged
+        (Polyak-Ruppert).  The noisier iterates leave the window and the next step
         starts from their mean."""
         dt = y_step.dtype
-        var = state.step_var / jnp.maximum(state.step_vars, 1).astype(dt)
-        need = jnp.clip(jnp.ceil(jnp.max(var) / self.noisy_step() ** 2), 1, self.max_pairs).astype(jnp.int32)
+        var = jnp.max(state.step_var / jnp.maximum(state.step_vars, 1).astype(dt))  # one pair's, one step
+        allowed = self.noisy_step() ** 2
+        least = self.min_gain / (2.0 - self.min_gain)  # a / (2 - a) at the least gain
+        need = jnp.clip(jnp.ceil(var * least / allowed), 1, self.max_pairs).astype(jnp.int32)
+        pairs = jnp.maximum(need, state.pairs)
+        q = allowed * pairs.astype(dt) / jnp.maximum(var, 1e-30)
+        gain = jnp.clip(2.0 * q / (1.0 + q), self.min_gain, 1.0)
         room = i + 1 + 2 * self.min_average <= self.history
-        up = (state.start <= i) & (state.step_vars >= self.pairs_after) & (state.pairs < self.max_pairs) & room
-        up = up & (need > state.pairs)
+        measured = (state.start <= i) & (state.step_vars >= self.pairs_after) & room
+        up = measured & (((need > state.pairs) & (state.pairs < self.max_pairs)) | (gain < 0.5 * state.gain))
         rows = i >= state.window
         y_next = jnp.where(up & rows, averaging.window_mean(state.history, state.window, i + 1), y_step)
         state = restart_window(state, up, i + 1)
         zp = jnp.zeros_like(state.step_var)
-        return eqx.tree_at(lambda s: (s.pairs, s.step_var, s.step_vars), state,
-                           (jnp.where(up, need, state.pairs), jnp.where(up, zp, state.step_var),
-                            jnp.where(up, 0, state.step_vars))), y_next
+        return eqx.tree_at(lambda s: (s.pairs, s.gain, s.step_var, s.step_vars), state,
+                           (jnp.where(up, pairs, state.pairs), jnp.where(up, jnp.minimum(gain, state.gain), state.gain),
+                            jnp.where(up, zp, state.step_var), jnp.where(up, 0, state.step_vars))), y_next
 
     def _window(self, state, i, coords):
         """Drift check, the estimate, its Monte Carlo error and the stopping test."""
         hi, lo = i + 1, state.window
         averaging_on = state.start <= i
         T = jax.jacfwd(coords.physical)(averaging.window_mean(state.history, lo, hi))
-        se, drift, se_late = averaging.window(state.history, lo, hi, T, self.min_average, self.drift_z)
+        se, drift, se_late = averaging.window(state.history, lo, hi, T, self.min_average, self.drift_z,
+                                              1.0 - state.gain)
         drift = averaging_on & drift
         state = restart_window(state, drift, lo + (hi - lo) // 2)
         lo = state.window

@@ -16,6 +16,7 @@ class GNState(eqx.Module):
     start: Int[Array, ""]  # first averaged row (len(history) while burning in)
     window: Int[Array, ""]  # first row of the averaging window
     pairs: Int[Array, ""]  # render pairs per step
+    gain: Float[Array, ""]  # the fraction of the Gauss-Newton step taken (1 until the steps are found noisy)
     noise: noise.NoiseSums
     jacobian: Float[Array, "p *f"]  # sum of replica-mean Jacobians in physical coordinates (window)
     gram: Float[Array, "p p"]  # sum of Grams of their whitened half-differences

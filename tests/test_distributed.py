@@ -1,7 +1,8 @@
-"""Renders past one device: two CPU devices in one process, and two processes on
-localhost joined by ``jax.distributed``, give the one-device image; a run that
-loses a process stops with a clear error instead of hanging."""
+"""Renders and fits past one device: two CPU devices in one process, and two
+processes on localhost joined by ``jax.distributed``, give the one-device image
+and fit; a run that loses a process stops with a clear error instead of hanging."""
 
+import json
 import os
 import socket
 import subprocess
@@ -91,6 +92,28 @@ def test_two_processes_give_the_one_process_image(tmp_path):
     assert "wrote" in outs[0][0] and "wrote" not in outs[1][0] and not (tmp_path / "p1.exr").exists()
     one, two = io.read_exr(tmp_path / "one.exr"), io.read_exr(tmp_path / "p0.exr")
     np.testing.assert_allclose(two, one, rtol=1e-5, atol=1e-6)
+
+
+def test_two_processes_fit_as_one(tmp_path):
+    """``jaxvpt fit`` in two processes (one CPU device each) makes the decisions one
+    process makes with the same seed: the same iterates, renders and estimate (to float
+    rounding); only process 0 writes the JSON."""
+    target = tmp_path / "target.exr"
+    make = _jaxvpt(*RENDER[:-2], "--spp", "64", "--max-depth", "4", "--seed", "9", "-o", str(target))
+    assert make.wait(timeout=600) == 0
+    fit = ["fit", str(target), "--scene", str(SCENES / "cornell_fog.toml"), "--spp", "2", "--max-depth", "4",
+           "--max-steps", "6", "--init", "sigma_s=1.2e-3,sigma_t=1.5e-3", "--no-progress"]
+    flags = ["--coordinator", f"127.0.0.1:{_port()}", "--num-processes", "2"]
+    procs = [_jaxvpt(*fit, "--json", str(tmp_path / f"p{i}.json"), *flags, "--process-id", str(i)) for i in (0, 1)]
+    outs = [p.communicate(timeout=600) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs[0][1][-2000:] + outs[1][1][-2000:]
+    single = _jaxvpt(*fit, "--json", str(tmp_path / "one.json"))
+    assert single.wait(timeout=600) == 0
+    assert not (tmp_path / "p1.json").exists() and "sigma_s" not in outs[1][0]
+    one, two = (json.loads((tmp_path / f).read_text()) for f in ("one.json", "p0.json"))
+    assert (one["iterations"], one["renders"]) == (two["iterations"], two["renders"])
+    flat = lambda r: np.array([[v[p] for p in ("sigma_s", "sigma_t")] for v in r["value_history"]])  # noqa: E731
+    np.testing.assert_allclose(flat(two), flat(one), rtol=1e-4)
 
 
 def test_a_process_that_dies_stops_the_others_with_a_clear_error(tmp_path):

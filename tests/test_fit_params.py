@@ -52,7 +52,7 @@ def test_fit_recovers_g(scene, hg_target):
     """g from 0.2, sigma known, in an isotropic scene file: the fit renders with the
     Henyey-Greenstein program and lands within 4 reported errors of 0.6, ruling out the
     start.  (With sigma_s fitted too, g is poorly determined at this size: sigma_s and g
-    trade off, experiments/results/fit_phase_exposure.md.)"""
+    trade off, experiments/results/fit_real_fog.md.)"""
     r = jaxvpt.fit(scene, hg_target, params=("g",), init={"g": 0.2}, config=FIT_CONFIG, key=jax.random.key(2),
                    max_steps=48)
     assert r.params == ("g",) and set(r.values) == {"g"}

@@ -217,7 +217,7 @@ def end_to_end_lines(rows):
 
 def run_progressive(scene_name, estimator, size, spp, depth, all_cores):
     """``render_progressive`` (the CLI's path) on one CPU device, or with every
-    core exposed as a device (``all_cores``; chunk groups round-robin)."""
+    core exposed as a device (``all_cores``; each chunk group one program over them)."""
     if all_cores:
         from jaxvpt.cli import use_all_cpu_cores
 
@@ -230,7 +230,7 @@ def run_progressive(scene_name, estimator, size, spp, depth, all_cores):
                               max_depth=depth, estimator=estimator)
     jaxvpt.render_progressive(scene, key=jax.random.key(0), progress=False)  # the first call compiles
     r = jaxvpt.render_progressive(scene, key=jax.random.key(1), progress=False)
-    return dict(scene=scene_name, estimator=estimator, devices=len(jax.local_devices()),
+    return dict(scene=scene_name, estimator=estimator, devices=len(jax.devices()),
                 compile_s=r.compile_s, render_s=r.render_s, mpaths_s=size * size * spp / r.render_s / 1e6)
 
 
@@ -316,7 +316,7 @@ def main():
         "",
         f"CLI path (`render_progressive`, one CPU device, groups of 8 chunks): cornell_fog freeflight "
         f"{one['mpaths_s']:.3f} M paths/s, {one['mpaths_s'] / base:.2f}x the single-program row above. "
-        f"With every core exposed as a device ({many['devices']}, chunk groups round-robin): "
+        f"With every core exposed as a device ({many['devices']}, each chunk group one program over them): "
         f"{many['mpaths_s']:.3f} M paths/s, {many['mpaths_s'] / base:.2f}x.",
     ]
     # Russian roulette and path thinning at max_depth 64

@@ -18,9 +18,10 @@ def use_all_cpu_cores() -> None:
 
     ``fit`` calls it: one XLA program keeps about one core busy, and the fit's
     renders spread their paths over the devices in one program
-    (:mod:`jaxvpt.devices`).  ``render`` does not: splitting its chunk groups
-    over two devices made ``render_progressive`` slower (``python
-    experiments/bench.py`` prints both).  It only affects the CPU platform
+    (:mod:`jaxvpt.devices`).  ``render`` does not: on two cores two devices
+    render 1.1x as fast but compile 1.4 s longer, a loss for the default
+    render (``python experiments/bench_distributed.py``); set
+    ``JAX_NUM_CPU_DEVICES`` for long renders.  It only affects the CPU platform
     and does nothing once a backend is running, or where ``JAX_NUM_CPU_DEVICES`` is set.
     """
     import jax

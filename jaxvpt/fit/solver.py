@@ -7,7 +7,7 @@ unbiased at the fixed point: there the *mean* residual is 0.  Once the
 iterates have crossed the fixed point (burn-in), the step uses the mean
 Jacobian of the averaging window and the estimate is the mean of the
 iterates (:mod:`.averaging`).  Where one pair's step is too noisy (heavy-
-tailed renders), later steps average more pairs and, if need be, are damped.  Everything lives in
+tailed renders), later steps are damped and, if need be, average more pairs.  Everything lives in
 fixed-size buffers, so ``optx.least_squares`` runs a whole fit as one
 compiled program and a host loop can drive the same ``step``.
 
@@ -71,12 +71,11 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     not the fixed point; after burn-in the window's unsmoothed mean is used).
     ``step_noise``: where one pair's step has a larger sd
     than this in the noise coordinates (``Coordinates.noise``; measured from
-    ``pairs_after`` steps with the window's Jacobian on), later steps average
-    more pairs, at most ``max_pairs``, and where those leave the iterates more
-    than three times too noisy in variance, take a fraction of each step (at
-    least ``min_gain``; 1: never): the mean of noisy iterates leans where the
-    image is curved, by about their variance times the curvature, and damping
-    shrinks that variance at no cost in the mean's error.  None
+    ``pairs_after`` steps with the window's Jacobian on), later steps are damped
+    (a fraction of the step, at least ``min_gain``; 1: never) and, where that is
+    not enough, average more pairs, at most ``max_pairs``: the mean of noisy
+    iterates leans where the image is curved, by about their variance times the
+    curvature, and damping shrinks that variance at no cost in the mean's error.  None
     (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
     tol), so the lean stays a fixed fraction of ``tol``
     (``experiments/results/fit_bias_32.md``).
@@ -246,19 +245,19 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
                            (jnp.where(end, i + 1, state.start), jnp.where(end, i + 1, state.window)))
 
     def _quieten(self, state, i, y_step):
-        """Where one pair's step is noisier than ``step_noise``, average more pairs from
-        the next step on, at most ``max_pairs``; where even those leave the iterates
-        several times too noisy (in variance), also take a fraction ``a`` of each step
-        (at least ``min_gain``): the iterates then scatter by ``a / (2 - a)`` of one
-        step's variance, while their mean's error stays that of the renders averaged
+        """Where one pair's step is noisier than ``step_noise``, take a fraction ``a`` of
+        later steps (at least ``min_gain``) and, where that is not enough, average more
+        pairs: the iterates then scatter by ``a / (2 - a)`` of the variance of one step
+        over the pairs, while their mean's error stays that of the renders averaged
         (Polyak-Ruppert).  The noisier iterates leave the window and the next step
         starts from their mean."""
         dt = y_step.dtype
         var = jnp.max(state.step_var / jnp.maximum(state.step_vars, 1).astype(dt))  # one pair's, one step
         allowed = self.noisy_step() ** 2
-        need = jnp.clip(jnp.ceil(var / allowed), 1, self.max_pairs).astype(jnp.int32)
+        least = self.min_gain / (2.0 - self.min_gain)  # a / (2 - a) at the least gain
+        need = jnp.clip(jnp.ceil(var * least / allowed), 1, self.max_pairs).astype(jnp.int32)
         pairs = jnp.maximum(need, state.pairs)
-        q = allowed * pairs.astype(dt) / jnp.maximum(var, 1e-30)  # a / (2 - a) that meets step_noise
+        q = allowed * pairs.astype(dt) / jnp.maximum(var, 1e-30)
         gain = jnp.clip(2.0 * q / (1.0 + q), self.min_gain, 1.0)
         room = i + 1 + 2 * self.min_average <= self.history
         measured = (state.start <= i) & (state.step_vars >= self.pairs_after) & room

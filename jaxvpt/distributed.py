@@ -19,8 +19,9 @@ from typing import Optional
 
 import jax
 
-# (variables set by the launchers jax.distributed detects by itself)
-CLUSTER_VARIABLES = {"SLURM_NTASKS": "Slurm", "OMPI_COMM_WORLD_SIZE": "Open MPI"}
+# tasks of the job step, set by the launchers jax.distributed detects by itself (srun, mpirun; a batch
+# script run without srun has no step of several tasks)
+CLUSTER_VARIABLES = {"SLURM_STEP_NUM_TASKS": "Slurm", "OMPI_COMM_WORLD_SIZE": "Open MPI"}
 
 
 class DistributedError(RuntimeError):

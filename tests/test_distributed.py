@@ -41,8 +41,8 @@ def test_launch_settings_from_flags_and_environment():
                                                                        num_processes=2, process_id=1)
     env = {"JAX_COORDINATOR_ADDRESS": "10.0.0.1:99", "JAX_NUM_PROCESSES": "4", "JAX_PROCESS_ID": "3"}
     assert launch_settings(environ=env)["process_id"] == 3
-    assert launch_settings(environ={"SLURM_NTASKS": "8"})["launcher"] == "Slurm"
-    assert launch_settings(environ={"SLURM_NTASKS": "1"}) is None
+    assert launch_settings(environ={"SLURM_STEP_NUM_TASKS": "8"})["launcher"] == "Slurm"
+    assert launch_settings(environ={"SLURM_STEP_NUM_TASKS": "1"}) is None
     for args, words in [(("127.0.0.1:1234", 2, None), "all three"), (("localhost", 2, 0), "HOST:PORT"),
                         (("127.0.0.1:1234", 2, 2), "from 0 to 1")]:
         with pytest.raises(DistributedError, match=words):

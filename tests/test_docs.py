@@ -43,12 +43,23 @@ def workdir(tmp_path_factory):
 
 
 def shell_commands():
+    """``(words, background)`` of every ``jaxvpt`` command (a line ending in ``&`` runs
+    in the background, beside the next ones)."""
     for block in blocks(README, "sh"):
         for line in block.strip().splitlines():
-            for cmd in line.split("&&"):
+            background = line.rstrip().endswith("&") and not line.rstrip().endswith("&&")
+            for cmd in line.rstrip().rstrip("&").split("&&"):
                 words = shlex.split(cmd)
                 if words and words[0] == "jaxvpt":
-                    yield words
+                    yield words, background
+
+
+def _free_port() -> str:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return str(s.getsockname()[1])
 
 
 def test_readme_has_the_two_commands_and_examples():
@@ -58,13 +69,22 @@ def test_readme_has_the_two_commands_and_examples():
     ci = (ROOT / ".ci" / "run").read_text()
     assert "python3 -m pip install -q -e '.[test]' && python3 -m pytest -q" in ci
     assert len(blocks(README, "python")) >= 3 and len(list(shell_commands())) >= 3
+    assert any(background for _, background in shell_commands())  # (the two-process example)
 
 
 def test_readme_shell_and_python_run(workdir, monkeypatch):
-    for words in shell_commands():
-        run = subprocess.run([sys.executable, "-m", "jaxvpt.cli", *words[1:], *TINY.get(words[1], [])],
-                             cwd=workdir, capture_output=True, text=True, env=os.environ | {"COLUMNS": "100"})
-        assert run.returncode == 0, f"{shlex.join(words)}:\n{run.stderr}"
+    port, pending = _free_port(), []  # (the README's coordinator port may be taken here)
+    env = os.environ | {"COLUMNS": "100", "JAX_NUM_CPU_DEVICES": "1"}
+    for words, background in shell_commands():
+        words = [w.replace("127.0.0.1:12345", f"127.0.0.1:{port}") for w in words]
+        run = subprocess.Popen([sys.executable, "-m", "jaxvpt.cli", *words[1:], *TINY.get(words[1], [])], cwd=workdir,
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        pending.append((words, run))
+        if not background:
+            for words, run in pending:
+                _, err = run.communicate(timeout=900)
+                assert run.returncode == 0, f"{shlex.join(words)}:\n{err}"
+            pending = []
     monkeypatch.chdir(workdir)
     namespace = {"FIT_CONFIG": FIT_CONFIG}
     for block in blocks(README, "python"):

@@ -117,9 +117,10 @@ def test_two_processes_fit_as_one(tmp_path):
 
 
 def test_a_process_that_dies_stops_the_others_with_a_clear_error(tmp_path):
-    """Killing one of two rendering processes makes the other exit (code 3) within a bounded
-    time, saying that it lost a process of the run (or, if it died before the join, that
-    the run could not start), and it writes no image."""
+    """Killing one of two rendering processes makes the other exit within a bounded time,
+    saying that it lost a process of the run (code 3; or, if it died before the join, that
+    the run could not start; or JAX's abort after the heartbeat timeout, naming a dead
+    task), and it writes no image."""
     flags = ["--coordinator", f"127.0.0.1:{_port()}", "--num-processes", "2", "--join-timeout", "30"]
     big = [a if a not in ("16", "8") else {"16": "64", "8": "4096"}[a] for a in RENDER]
     p0 = _jaxvpt(*big, "-o", str(tmp_path / "p0.exr"), *flags, "--process-id", "0")
@@ -128,6 +129,9 @@ def test_a_process_that_dies_stops_the_others_with_a_clear_error(tmp_path):
     p1.kill()
     _, err = p0.communicate(timeout=180)  # (a hang fails here)
     p1.communicate()
-    assert p0.returncode == 3, err[-3000:]
-    assert "lost contact with another process" in err or "could not join" in err, err[-3000:]
+    # in a collective: our message and code 3; elsewhere (e.g. compiling): JAX's coordination
+    # service aborts it once the dead one has missed its heartbeats (30 s), saying so
+    ours = p0.returncode == 3 and ("lost contact with another process" in err or "could not join" in err)
+    jax_abort = p0.returncode in (-6, 134) and "another task died" in err
+    assert ours or jax_abort, f"exit code {p0.returncode}:\n{err[-3000:]}"
     assert not (tmp_path / "p0.exr").exists()

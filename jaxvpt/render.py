@@ -70,17 +70,6 @@ def chunk_paths(scene, seeds, start, pixels=None):
     return p, valid, pixel, o, d
 
 
-def chunk_sums(scene, seeds, start, pixels=None) -> tuple[Float[Array, "p 3"], Float[Array, "p 3"]]:
-    """Sum and sum of squares per pixel of the paths ``start .. start+chunk-1``."""
-    hw = scene.width * scene.height
-    p, valid, pixel, o, d = chunk_paths(scene, seeds, start, pixels)
-    radiance = trace(scene, o, d, seeds[1:], p)
-    radiance = jnp.where(valid[:, None], radiance.stack(axis=-1), 0.0)
-    s = jax.ops.segment_sum(radiance, pixel, num_segments=hw)
-    s2 = jax.ops.segment_sum(radiance * radiance, pixel, num_segments=hw)
-    return s, s2
-
-
 def n_chunks(scene, pixels=None) -> int:
     return -(-n_paths(scene, pixels) // chunk_size(scene, pixels))
 

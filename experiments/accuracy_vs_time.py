@@ -10,7 +10,7 @@ For each scene (cornell_fog, thin, dense, white):
    for that depth), saved as EXR (mean and standard error) under
    ``--out/reference/`` and reused if present.
 2. The depth-truncation bias of every max_depth up to ``--ref-depth``, from
-   one set of deep paths (``jaxvpt.depths.render_depths``: the truncated and
+   one set of deep paths (``jaxvpt.render_depths``: the truncated and
    the full estimate share their paths, so their difference has little noise).
 3. For every estimator x max_depth: 8 renders at 1 spp and ``spp-max / 16``
    renders at 16 spp, each with a fresh key.  The error at N spp is measured
@@ -52,10 +52,10 @@ sys.path.insert(0, str(ROOT))
 
 import jaxvpt  # noqa: E402
 from jaxvpt import io  # noqa: E402
-from jaxvpt.medium import ESTIMATORS  # noqa: E402
-from jaxvpt.progressive import render_progressive  # noqa: E402
-from jaxvpt.depths import render_depths  # noqa: E402
-from jaxvpt.render import lower_render  # noqa: E402
+from jaxvpt.scene.settings import ESTIMATORS  # noqa: E402
+from jaxvpt import render_progressive  # noqa: E402
+from jaxvpt import render_depths  # noqa: E402
+from jaxvpt.rendering.images import lower_render  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 from provenance import head_commit, stored_commit  # noqa: E402

@@ -40,7 +40,7 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0,
     import jax
 
     import jaxvpt
-    from jaxvpt.render import lower_render
+    from jaxvpt.rendering.images import lower_render
 
     kw = dict(width=size, height=size, spp=spp, max_depth=depth, estimator=estimator, rr_depth=rr_depth,
               thin_depth=thin_depth)

@@ -40,7 +40,7 @@ def worker(a):
 
     jax.config.update("jax_num_cpu_devices", a.devices)
     if a.processes > 1:
-        from jaxvpt import distributed
+        from jaxvpt.runtime import distributed
 
         distributed.initialize(dict(coordinator=f"127.0.0.1:{a.port}", num_processes=a.processes,
                                     process_id=a.process_id))

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxvpt import fastmath
+from jaxvpt.numerics import fastmath
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))

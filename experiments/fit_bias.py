@@ -34,7 +34,7 @@ sys.path.insert(0, str(HERE))
 from provenance import head_commit  # noqa: E402
 
 import jaxvpt  # noqa: E402
-from jaxvpt.fit import FitConfig, image_solver  # noqa: E402
+from jaxvpt.fitting import FitConfig, image_solver  # noqa: E402
 
 
 def main(argv=None):

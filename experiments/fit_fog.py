@@ -40,8 +40,8 @@ sys.path.insert(0, str(ROOT))
 
 import jaxvpt  # noqa: E402
 from jaxvpt import io  # noqa: E402
-from jaxvpt.fit import FitConfig, image_solver  # noqa: E402
-from jaxvpt.fit.driver import SOLVERS  # noqa: E402
+from jaxvpt.fitting import FitConfig, image_solver  # noqa: E402
+from jaxvpt.fitting.driver import SOLVERS  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 from provenance import head_commit, stored_commit  # noqa: E402

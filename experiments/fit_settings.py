@@ -62,7 +62,7 @@ def run_one(name, keys, size, max_steps):
     import jax
 
     import jaxvpt
-    from jaxvpt.fit import FitConfig
+    from jaxvpt.fitting import FitConfig
 
     from bench import fit_target
 

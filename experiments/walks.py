@@ -41,18 +41,18 @@ def _walk_fn(scene, walk: str):
     import jax
     import jax.numpy as jnp
 
-    from jaxvpt import wavefront
-    from jaxvpt.render import chunk_paths, path_seeds
+    from jaxvpt import walks
+    from jaxvpt.rendering.images import chunk_paths, path_seeds
 
     def run(key):
         seeds = path_seeds(scene, key)
         p, _, _, o, d = chunk_paths(scene, seeds, jnp.uint32(0))
         if walk in ("scan", "thinned-narrowing"):
-            g = wavefront.trace_scan(scene, o, d, seeds[1:], p, derivatives=True)
+            g = walks.scan.trace_scan(scene, o, d, seeds[1:], p, derivatives=True)
         elif walk == "thinned-batched":
-            g = wavefront.trace_batched(scene, o, d, seeds[1:], p, derivatives=True)
+            g = walks.batched.trace_batched(scene, o, d, seeds[1:], p, derivatives=True)
         else:
-            g = wavefront.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True,
+            g = walks.compacted.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True,
                                           reversible=walk == "compacted-scans")
         return jax.tree.map(jnp.sum, g)
 
@@ -99,7 +99,7 @@ def main():
     import jax
 
     import jaxvpt
-    from jaxvpt.fit.problem import Proposal, camera_fog_length
+    from jaxvpt.fitting.problem import Proposal, camera_fog_length
 
     base = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml").replace(
         width=a.size, height=a.size, spp=a.spp, estimator="equiangular", sampler="independent")

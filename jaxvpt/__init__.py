@@ -1,26 +1,25 @@
-"""jaxvpt: a differentiable volumetric path tracer in JAX.
+"""jaxvpt: a differentiable volumetric path tracer in JAX, and an inverse renderer that
+recovers fog coefficients from images.
 
-Importing it points JAX's persistent compilation cache at jaxvpt's cache
-directory (:mod:`jaxvpt.cache`; ``JAXVPT_CACHE_DIR=off`` disables it).  The
-names ``jaxvpt.render`` and ``jaxvpt.fit`` are the functions; their modules are
-``importlib.import_module("jaxvpt.render")`` / ``("jaxvpt.fit")``.
+Importing it changes no global JAX setting.  JAX's persistent compilation cache is
+the caller's choice: :func:`enable_compilation_cache` points it at jaxvpt's cache
+directory (the command line does so).  The implementation lives in subpackages:
+``scene``, ``media``, ``transport``, ``walks``, ``rendering``, ``fitting`` (its
+solver core in ``fitting.solver``), ``runtime`` and ``io``.
 """
 
-from . import cache as _cache
-
-_cache.enable()
-
-from .fit import (  # noqa: E402
-    FitConfig, FitError, FitResult, StochasticGaussNewton, fit, fog_residual, image_solver, setup as fit_setup,
+from .fitting import FitConfig, FitError, FitResult, StochasticGaussNewton, fit, fog_residual, image_solver
+from .fitting import setup as fit_setup
+from .rendering import (
+    Derivatives, RenderStats, render, render_allocated, render_depths, render_derivatives, render_progressive,
+    render_stats,
 )
-from .progressive import render_progressive  # noqa: E402
-from .render import (  # noqa: E402
-    Derivatives, RenderStats, render, render_allocated, render_derivatives, render_stats,
-)
-from .scene import Scene, SceneError, load_scene, scene_from_dict  # noqa: E402
+from .runtime.cache import enable as enable_compilation_cache
+from .scene import Scene, SceneError, bundled_scenes, load_scene, scene_from_dict
 
 __all__ = [
     "Derivatives", "FitConfig", "FitError", "FitResult", "RenderStats", "Scene", "SceneError",
-    "StochasticGaussNewton", "fit", "fit_setup", "fog_residual", "image_solver", "load_scene", "render",
-    "render_allocated", "render_derivatives", "render_progressive", "render_stats", "scene_from_dict",
+    "StochasticGaussNewton", "bundled_scenes", "enable_compilation_cache", "fit", "fit_setup", "fog_residual", "image_solver",
+    "load_scene", "render", "render_allocated", "render_depths", "render_derivatives", "render_progressive",
+    "render_stats", "scene_from_dict",
 ]

@@ -7,10 +7,9 @@ import os
 import sys
 from pathlib import Path
 
-from .distributed import DistributedError
-from .fit.driver import SOLVERS
-from .medium import ESTIMATORS
-from .scene import MIS_HEURISTICS, SAMPLERS
+from .fitting.driver import SOLVERS
+from .runtime.distributed import DistributedError
+from .scene import settings
 
 
 def use_all_cpu_cores() -> None:
@@ -37,7 +36,7 @@ def use_all_cpu_cores() -> None:
 def _join(args) -> bool:
     """Join a run of several processes where the flags or the environment describe one
     (before anything uses JAX); whether this process writes the outputs."""
-    from . import distributed
+    from .runtime import distributed
 
     distributed.initialize(distributed.launch_settings(args.coordinator, args.num_processes, args.process_id),
                            timeout_s=args.join_timeout)
@@ -48,15 +47,11 @@ def _render(args) -> None:
     main = _join(args)
     import jax
 
-    from . import io
-    from .progressive import render_progressive
+    from .io import files as io
+    from .rendering.progressive import render_progressive
     from .scene import load_scene
 
-    scene = load_scene(
-        args.scene, width=args.width, height=args.height, spp=args.spp, max_depth=args.max_depth,
-        estimator=args.estimator, chunk=args.chunk, mis=args.mis, rr_depth=args.rr_depth,
-        thin_depth=args.thin_depth, thin_levels=args.thin_levels, sampler=args.sampler,
-    )
+    scene = load_scene(args.scene, **settings.from_flags(args, RENDER_FLAGS))
     out = Path(args.output)
     if out.suffix.lower() != ".exr":
         raise ValueError(f"-o {out}: the output must be an .exr file (use --png for a preview)")
@@ -105,14 +100,14 @@ def _fit(args) -> None:
     say(f"loading {args.scene} and {args.target}")
     import jax
 
-    from . import io
-    from .fit import FitConfig, fit, image_solver
+    from .io import files as io
+    from .fitting import FitConfig, fit, image_solver
     from .scene import load_scene
 
-    scene = load_scene(args.scene, width=args.width, height=args.height, chunk=args.chunk)
+    given = {k: v for k, v in settings.from_flags(args, FIT_FLAGS).items() if v is not None}
+    scene = load_scene(args.scene, **{k: v for k, v in given.items() if k in ("width", "height")})
     params = tuple(p.strip() for p in args.params.split(",") if p.strip())
-    config = FitConfig(**{k: v for k, v in (("spp", args.spp), ("max_depth", args.max_depth),
-                                            ("estimator", args.estimator)) if v is not None})
+    config = FitConfig(**{k: v for k, v in given.items() if k not in ("width", "height")})
     solver = image_solver(tol=args.tol) if args.solver == "gn" else args.solver
     json_path = Path(args.json) if args.json else None
 
@@ -143,7 +138,7 @@ def _fit(args) -> None:
                                   "target": str(args.target), "scene": str(args.scene), **result.to_json()})
         print(f"wrote {json_path}")
     if args.plot:
-        from .plot import plot_fit
+        from .io.plot import plot_fit
 
         plot_fit(result, args.plot)
         print(f"wrote {args.plot}")
@@ -152,7 +147,7 @@ def _fit(args) -> None:
 
 
 def _export(args) -> None:
-    from . import io
+    from .io import files as io
     from .scene import load_scene
 
     scene = load_scene(args.scene)
@@ -170,47 +165,45 @@ def _distributed_flags(p) -> None:
                    help="seconds to wait for every process to join (default 120)")
 
 
+RENDER_FLAGS = settings.NAMES
+FIT_FLAGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "rr_depth", "thin_depth", "thin_levels",
+             "sampler")
+FIT_HELP = {
+    "width": "camera width (only its aspect with --height matters: the fit renders at the target's size)",
+    "height": "camera height (see --width)",
+    "spp": "samples per pixel of one render (default 4; each iteration renders 2)",
+    "max_depth": "path depth (default 24)",
+    "estimator": "estimator of the fit's renders (default: equiangular, freeflight where the start is dense)",
+    "chunk": "paths traced at once (default: the scene's)",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="jaxvpt", description="Differentiable volumetric path tracer.")
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("render", help="render a scene to EXR (and optionally PNG)")
-    r.add_argument("scene", help="scene TOML file")
+    r.add_argument("scene", help="a scene TOML file, or a bundled scene's name (cornell_fog, nofog, thin, dense, "
+                                 "white, droplet_fog, haze_rgb)")
     r.add_argument("-o", "--output", required=True, help="output .exr (linear RGB, float32)")
     r.add_argument("--png", help="also write a tone-mapped sRGB preview")
     r.add_argument("--exposure", type=float, default=1.0, help="PNG display multiplier (default 1; the EXR is not scaled, the scene's camera.exposure scales both)")
-    r.add_argument("--spp", type=int)
-    r.add_argument("--max-depth", type=int)
-    r.add_argument("--estimator", choices=ESTIMATORS)
-    r.add_argument("--mis", choices=MIS_HEURISTICS, help="MIS heuristic of freeflight+equiangular")
-    r.add_argument("--rr-depth", type=int, help="Russian roulette after this many scattering events (0: off)")
-    r.add_argument("--thin-depth", type=int,
-                   help="path thinning: every this many bounces a random quarter of the paths goes on (0: off)")
-    r.add_argument("--thin-levels", type=int, help="thin at most this many times (0: down to max_depth)")
-    r.add_argument("--sampler", choices=SAMPLERS,
-                   help="stratified: each pixel's camera jitter and first bounce are a Latin hypercube")
     r.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    r.add_argument("--width", type=int)
-    r.add_argument("--height", type=int)
-    r.add_argument("--chunk", type=int, help="paths per chunk (memory bound)")
+    settings.add_flags(r.add_argument_group("render settings (default: the scene file's; docs/scenes.md)"),
+                       RENDER_FLAGS)
     r.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     _distributed_flags(r)
     r.set_defaults(func=_render)
 
     f = sub.add_parser("fit", help="fit sigma_s, sigma_t (and g, exposure) of a scene to a target EXR")
     f.add_argument("target", help="target image (.exr, linear RGB); the fit renders at its size")
-    f.add_argument("--scene", required=True, help="scene TOML (its medium values are the default start)")
-    f.add_argument("--width", type=int, help="camera width (only its aspect with --height matters: the target's "
-                                             "size is used)")
-    f.add_argument("--height", type=int, help="camera height (see --width)")
+    f.add_argument("--scene", required=True, help="scene TOML or bundled scene's name (its medium values are the "
+                                                  "default start)")
     f.add_argument("--params", default="sigma_s,sigma_t",
                    help="comma list of sigma_s, sigma_t, g, exposure (default sigma_s,sigma_t)")
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3,g=0.3,exposure=1.5; per channel "
                                   "of a coloured medium sigma_t=9e-4/1.3e-3/1.8e-3")
-    f.add_argument("--spp", type=int, help="samples per pixel of one render (default 4; each iteration renders 2)")
-    f.add_argument("--max-depth", type=int, help="path depth (default 24)")
-    f.add_argument("--estimator", choices=ESTIMATORS,
-                   help="estimator of the fit's renders (default: equiangular, freeflight where the start is dense)")
+    settings.add_flags(f.add_argument_group("the fit's render settings (docs/fitting.md)"), FIT_FLAGS, help=FIT_HELP)
     f.add_argument("--solver", choices=SOLVERS, default="gn",
                    help="gn: stochastic Gauss-Newton with averaging (default, unbiased); lm, bfgs, adam: "
                         "optimistix on one fixed-key objective (biased at low spp, for comparison)")
@@ -218,7 +211,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="gn: stop when the Monte Carlo error of the estimate is below this fraction (default 0.005)")
     f.add_argument("--max-steps", type=int, default=128, help="iterations at most (default 128)")
     f.add_argument("--seed", type=int, default=1, help="the fit's random seed (default 1)")
-    f.add_argument("--chunk", type=int, help="paths per chunk (memory bound)")
     f.add_argument("--json", help="write the result here (atomically, after every iteration)")
     f.add_argument("--plot", help="convergence plot (.png/.pdf)")
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -247,6 +239,9 @@ def _runtime_message(e: Exception) -> str:
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
+    from .runtime import cache
+
+    cache.enable()  # the command line keeps compiled programs for the next run ($JAXVPT_CACHE_DIR)
     try:
         args.func(args)
     except (ValueError, OSError) as e:  # SceneError is a ValueError

@@ -16,10 +16,11 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-import jaxvpt  # noqa: E402  (points the compilation cache at the directory above)
+import jaxvpt  # noqa: E402
 from helpers import DENSE4, FIT_CONFIG, FIT_SIZE, load  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
+jaxvpt.enable_compilation_cache()  # the directory above
 
 
 def pytest_unconfigure(config):

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import copy
-import importlib
 import tomllib
 from pathlib import Path
 
@@ -13,10 +12,11 @@ import numpy as np
 from scipy import special
 
 import jaxvpt
-from jaxvpt import integrator
-from jaxvpt.vec import V3
+from jaxvpt import walks
+from jaxvpt.transport import bounce as integrator
+from jaxvpt.numerics.vec import V3
 
-render_mod = importlib.import_module("jaxvpt.render")
+from jaxvpt.rendering import images as render_mod
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
 FIT_SIZE = 16
@@ -86,7 +86,7 @@ def trace_ray(scene, origin, direction, n: int, key, chunk: int = 1 << 14):
         d = np.asarray(direction, np.float64)
         d = d / np.linalg.norm(d)
         dd = V3(*(jnp.full(chunk, c, jnp.float32) for c in d))
-        L = integrator.trace(scene, o, dd, seeds[1:], idx).stack(axis=-1)
+        L = walks.trace(scene, o, dd, seeds[1:], idx).stack(axis=-1)
         return L.sum(0), (L * L).sum(0)
 
     s = np.zeros(3)

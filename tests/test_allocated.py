@@ -8,7 +8,7 @@ import pytest
 
 import jaxvpt
 from helpers import load
-from jaxvpt.render import render_allocated
+from jaxvpt.rendering.images import render_allocated
 
 SIZE, SPP = 16, 8
 

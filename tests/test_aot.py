@@ -9,7 +9,7 @@ import sys
 SCRIPT = """
 import json, sys
 import jax, jax.numpy as jnp
-from jaxvpt import aot
+from jaxvpt.runtime import aot
 
 def fn(key, x):
     u = jax.random.uniform(key, (256,))
@@ -43,7 +43,7 @@ def test_stored_executable_loads_in_a_later_process(tmp_path):
 REPEAT = """
 import json
 import jax, jax.numpy as jnp
-from jaxvpt import aot
+from jaxvpt.runtime import aot
 
 def fn(x, c, flag):
     return (x * c).sum() + (1.0 if flag else 0.0)
@@ -68,7 +68,7 @@ SPREAD = """
 import json
 import jax, jax.numpy as jnp
 jax.config.update("jax_num_cpu_devices", 2)
-from jaxvpt import aot, devices
+from jaxvpt.runtime import aot, devices
 
 devs = tuple(jax.devices())
 
@@ -111,7 +111,7 @@ way and store nothing."""
 LAPACK = """
 import json
 import jax, jax.numpy as jnp
-from jaxvpt import aot
+from jaxvpt.runtime import aot
 
 def fn(x):  # LAPACK calls on the CPU, as the solver's update has for three or more values
     a = x @ x.T + jnp.eye(3)

@@ -16,7 +16,8 @@ import pytest
 
 import jaxvpt
 from helpers import assert_agree, scene_dict, stats, trace_ray
-from jaxvpt.medium import ESTIMATORS, chromatic
+from jaxvpt.scene.media.homogeneous import chromatic
+from jaxvpt.scene.settings import ESTIMATORS
 
 ST = [1e-3, 2.5e-3, 0.4e-3]  # channels 6x apart
 SS = [0.8e-3, 1.5e-3, 0.4e-3]  # the blue channel does not absorb

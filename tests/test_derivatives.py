@@ -10,9 +10,10 @@ import pytest
 
 import jaxvpt
 from helpers import load
-from jaxvpt import integrator, wavefront
-from jaxvpt.thinning import thinning_depths
-from jaxvpt.render import chunk_paths, path_seeds
+from jaxvpt import walks
+from jaxvpt.transport import bounce as integrator
+from jaxvpt.walks.thinning import thinning_depths
+from jaxvpt.rendering.images import chunk_paths, path_seeds
 
 CASES = {
     "freeflight": dict(estimator="freeflight"),
@@ -99,8 +100,8 @@ def test_compacting_walk_takes_the_scans_paths(rr, thin, block, reversible):
                  sampler="stratified")
     seeds = path_seeds(scene, jax.random.key(5))
     p, _, _, o, d = chunk_paths(scene, seeds, jnp.uint32(0))
-    a = jax.jit(lambda o, d: wavefront.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
-    b = jax.jit(lambda o, d: wavefront.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True, block=block,
+    a = jax.jit(lambda o, d: walks.scan.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
+    b = jax.jit(lambda o, d: walks.compacted.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True, block=block,
                                                             reversible=reversible))(o, d)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):  # (two programs: rounding differs)
         np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(x)).max())
@@ -116,13 +117,13 @@ def test_batched_walk_takes_the_narrowing_scans_paths():
     seeds = path_seeds(scene, jax.random.key(6))
     p, _, _, o, d = chunk_paths(scene, seeds, jnp.uint32(0))
     assert thinning_depths(scene, p.shape[0]) == (3,)
-    a = jax.jit(lambda o, d: wavefront.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
-    b = jax.jit(lambda o, d: integrator.trace(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
-    walk = str(jax.make_jaxpr(lambda o, d: integrator.trace(scene, o, d, seeds[1:], p, derivatives=True))(o, d))
+    a = jax.jit(lambda o, d: walks.scan.trace_scan(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
+    b = jax.jit(lambda o, d: walks.trace(scene, o, d, seeds[1:], p, derivatives=True))(o, d)
+    walk = str(jax.make_jaxpr(lambda o, d: walks.trace(scene, o, d, seeds[1:], p, derivatives=True))(o, d))
     assert "length=18" in walk  # one scan: 4 batches x 3 bounces, then 6 bounces of the survivors
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-5, atol=1e-6 * np.abs(np.asarray(x)).max())
-    c = jax.jit(lambda o, d: wavefront.trace_batched(scene, o, d, seeds[1:], p, derivatives=False))(o, d)
+    c = jax.jit(lambda o, d: walks.batched.trace_batched(scene, o, d, seeds[1:], p, derivatives=False))(o, d)
     np.testing.assert_allclose(np.asarray(c.x), np.asarray(a.radiance.x), rtol=1e-5, atol=1e-6)
 
 
@@ -157,7 +158,7 @@ SPREAD = """
 import jax, numpy as np
 jax.config.update("jax_num_cpu_devices", 2)
 import jaxvpt
-from jaxvpt.render import spread_devices
+from jaxvpt.rendering.images import spread_devices
 for thin, depth in ((0, 3), (2, 4)):  # (thinned once: each device numbers its groups by their paths)
     scene = jaxvpt.load_scene("scenes/cornell_fog.toml", width=8, height=8, spp=8, max_depth=depth,
                               thin_depth=thin, estimator="equiangular")

@@ -14,7 +14,7 @@ import pytest
 
 from helpers import ROOT, SCENES
 from jaxvpt import io
-from jaxvpt.distributed import DistributedError, launch_settings
+from jaxvpt.runtime.distributed import DistributedError, launch_settings
 
 RENDER = ["render", str(SCENES / "cornell_fog.toml"), "--width", "16", "--height", "16", "--spp", "8", "-q",
           "--seed", "3"]

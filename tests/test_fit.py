@@ -12,7 +12,7 @@ import pytest
 import jaxvpt
 from helpers import DENSE4, FIT_CONFIG, SCENES, load, with_values
 from jaxvpt import io
-from jaxvpt.fit import FitConfig, FitError, fog_residual, image_solver, setup
+from jaxvpt.fitting import FitConfig, FitError, fog_residual, image_solver, setup
 
 TRUTH = {"sigma_s": 0.8e-3, "sigma_t": 1e-3}
 
@@ -73,7 +73,7 @@ def test_target_sets_the_size(scene, target):
 def test_estimator_follows_the_starts_optical_depth(scene, target):
     """``estimator="auto"`` renders with equiangular NEE unless the start's optical depth
     along the camera's central ray reaches ``dense_depth``; a named estimator is kept."""
-    from jaxvpt.fit.problem import camera_fog_length
+    from jaxvpt.fitting.problem import camera_fog_length
 
     dense = {"sigma_s": 0.5 * FIT_CONFIG.dense_depth / camera_fog_length(scene),
              "sigma_t": 1.01 * FIT_CONFIG.dense_depth / camera_fog_length(scene)}
@@ -219,7 +219,7 @@ def test_fit_config_is_immutable():
 def test_weights_leave_out_the_pixels_own_target():
     """A pixel's weight comes from its neighbours only, so it is independent of its own target
     noise (a weight that saw the pixel would bias the fit); masked pixels never leak in."""
-    from jaxvpt.fit.checks import relative_weights
+    from jaxvpt.fitting.checks import relative_weights
 
     rng = np.random.default_rng(0)
     t = rng.uniform(0.5, 1.5, (6, 7, 3))

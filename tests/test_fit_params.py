@@ -11,9 +11,9 @@ import pytest
 
 import jaxvpt
 from helpers import FIT_CONFIG
-from jaxvpt.fit import PARAMS, FitError, FogCoordinates, setup
-from jaxvpt.fit.params import named
-from jaxvpt.fit.report import correlation_warnings
+from jaxvpt.fitting import PARAMS, FitError, FogCoordinates, setup
+from jaxvpt.fitting.params import named
+from jaxvpt.fitting.report import correlation_warnings
 
 TRUTH = {"sigma_s": 0.8e-3, "sigma_t": 1e-3}
 

@@ -7,9 +7,10 @@ import numpy as np
 import pytest
 
 from helpers import load
-from jaxvpt import geometry, io
-from jaxvpt.validate import inside_box
-from jaxvpt.vec import V3
+from jaxvpt import io
+from jaxvpt.scene import geometry
+from jaxvpt.scene.validate import inside_box
+from jaxvpt.numerics.vec import V3
 
 
 @pytest.fixture(scope="module")

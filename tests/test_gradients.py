@@ -8,7 +8,7 @@ import pytest
 
 import jaxvpt
 from helpers import assert_agree, load, with_values
-from jaxvpt.medium import ESTIMATORS
+from jaxvpt.scene.settings import ESTIMATORS
 
 SIGMA = (0.8e-3, 1e-3)  # cornell_fog's (sigma_s, sigma_t)
 
@@ -205,8 +205,8 @@ def test_single_scattering_gradient_matches_quadrature(estimator):
     ref = np.array([f.sum() / SS, -(f * optical).sum()])[None, :] * LE[:, None]  # (3, 2)
 
     from helpers import render_mod
-    from jaxvpt import integrator
-    from jaxvpt.vec import V3
+    from jaxvpt import walks
+    from jaxvpt.numerics.vec import V3
 
     scene = _single_scatter_scene(estimator)
     n, chunk = 1 << 18, 1 << 15
@@ -220,7 +220,7 @@ def test_single_scattering_gradient_matches_quadrature(estimator):
         d = V3(*(jnp.full(chunk, c, jnp.float32) for c in (0.0, 0.0, 1.0)))
 
         def L(p):
-            return integrator.trace(_set_sigma(scene, p), o, d, seeds[1:], idx).stack(axis=-1)
+            return walks.trace(_set_sigma(scene, p), o, d, seeds[1:], idx).stack(axis=-1)
 
         return jax.jacfwd(L)(p)  # (chunk, 3, 2)
 
@@ -253,8 +253,8 @@ def _ray_jacobian(scene, where, value, n: int, chunk: int = 1 << 15):
     """Mean and standard error of AD's derivative of the radiance along the ray
     ``(0, 0, -300) + t (0, 0, 1)`` with respect to the leaf ``where(scene)``."""
     from helpers import render_mod
-    from jaxvpt import integrator
-    from jaxvpt.vec import V3
+    from jaxvpt import walks
+    from jaxvpt.numerics.vec import V3
 
     @jax.jit
     def jac(p, start, key):
@@ -264,7 +264,7 @@ def _ray_jacobian(scene, where, value, n: int, chunk: int = 1 << 15):
         d = V3(*(jnp.full(chunk, c, jnp.float32) for c in (0.0, 0.0, 1.0)))
 
         def L(p):
-            return integrator.trace(eqx.tree_at(where, scene, p), o, d, seeds[1:], idx).stack(axis=-1)
+            return walks.trace(eqx.tree_at(where, scene, p), o, d, seeds[1:], idx).stack(axis=-1)
 
         return jax.jacfwd(L)(p)  # (chunk, 3)
 

@@ -8,7 +8,7 @@ import pytest
 
 import jaxvpt
 from helpers import load, with_values
-from jaxvpt.medium import ESTIMATORS
+from jaxvpt.scene.settings import ESTIMATORS
 
 
 def _ok(img):

@@ -10,9 +10,12 @@ import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from jaxvpt import light as light_mod, medium as medium_mod, rng, sampling
-from jaxvpt.geometry import AABB
-from jaxvpt.vec import V3
+from jaxvpt.numerics import rng, sampling
+from jaxvpt.scene import light as light_mod
+from jaxvpt.scene.media import homogeneous as medium_mod
+from jaxvpt.scene.geometry import AABB
+from jaxvpt.numerics.vec import V3
+from jaxvpt.scene.settings import ESTIMATORS
 
 N = 200_000
 ALPHA = 1e-3
@@ -166,7 +169,7 @@ def test_distance_sampler_chi2(estimator):
     _chi2(counts, np.append(mass, p_surface) * N)
 
 
-@pytest.mark.parametrize("estimator", list(medium_mod.ESTIMATORS))
+@pytest.mark.parametrize("estimator", list(ESTIMATORS))
 def test_event_weights_are_unbiased(estimator):
     """E[weight * 1{medium} * g(t)] = int sigma_s T(s) g ds and E[weight * 1{surface}] = T(l)."""
     st, ss, length = 2e-3, 1.5e-3, 600.0
@@ -284,7 +287,7 @@ def test_front_segment_clips_to_the_lit_side(o, d, expect):
 def test_fastmath_matches_numpy():
     """The vectorised trigonometry the samplers use, against float64 NumPy on
     dense grids that include the reduction boundaries and the octants."""
-    from jaxvpt import fastmath
+    from jaxvpt.numerics import fastmath
 
     u = np.concatenate([np.linspace(-2, 2, 200_001), np.arange(-8, 9) / 8.0])
     c, s = jax.jit(fastmath.sincos_turns)(jnp.asarray(u, jnp.float32))
@@ -316,7 +319,7 @@ def test_fastmath_matches_numpy():
 
 
 def test_fastmath_gradients_match_numpy():
-    from jaxvpt import fastmath
+    from jaxvpt.numerics import fastmath
 
     y = jnp.asarray([0.3, -2.0, 1e-5, 4.0], jnp.float32)
     x = jnp.asarray([1.0, -0.5, 3.0, -4.0], jnp.float32)

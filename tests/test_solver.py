@@ -15,7 +15,8 @@ import optimistix as optx
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from jaxvpt.fit import Coordinates, StochasticGaussNewton, averaging, gauss_newton, noise
+from jaxvpt.fitting.solver import Coordinates, StochasticGaussNewton, averaging, noise
+from jaxvpt.fitting.solver import steps as gauss_newton
 
 N, P = 300, 2
 Y_STAR = np.array([0.3, -0.2], np.float32)

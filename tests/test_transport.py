@@ -11,8 +11,9 @@ import pytest
 
 import jaxvpt
 from helpers import assert_agree, load, render_mod, scene_dict, stats, trace_ray, with_values
-from jaxvpt import integrator, thinning
-from jaxvpt.medium import ESTIMATORS
+from jaxvpt.transport import bounce as integrator
+from jaxvpt.walks import thinning
+from jaxvpt.scene.settings import ESTIMATORS
 
 
 # ----------------------------------------------------------------------------- single scattering
@@ -332,8 +333,8 @@ def test_bounce_carry_changes(tiny):
     seeds = render_mod.path_seeds(tiny, jax.random.key(0))
     n = 256
     idx = jnp.arange(n, dtype=jnp.uint32)
-    from jaxvpt.camera import generate_rays
-    from jaxvpt.rng import uniforms
+    from jaxvpt.scene.camera import generate_rays
+    from jaxvpt.numerics.rng import uniforms
 
     u = uniforms(seeds[0, :2], idx)
     o, d = generate_rays(tiny.camera, jnp.arange(n) % 64, u[0], u[1])

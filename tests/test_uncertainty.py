@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from jaxvpt.fit import uncertainty
+from jaxvpt.fitting.solver import uncertainty
 
 
 @pytest.mark.parametrize("target_scale", [0.0, 1.0, 3.0])

@@ -70,7 +70,7 @@ def test_validation_error(path, value, message):
 def test_bad_override():
     with pytest.raises(jaxvpt.SceneError, match="cornell_fog.toml: spp = 0 must be >= 1"):
         jaxvpt.load_scene(SCENES / "cornell_fog.toml", spp=0)
-    with pytest.raises(jaxvpt.SceneError, match="unknown override colour"):
+    with pytest.raises(jaxvpt.SceneError, match="unknown setting colour"):
         jaxvpt.load_scene(SCENES / "cornell_fog.toml", colour=1)
 
 

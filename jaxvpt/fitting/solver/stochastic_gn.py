@@ -1,0 +1,285 @@
+"""``StochasticGaussNewton``: least squares on a residual known only up to Monte Carlo noise.
+
+Every step renders two independent replicas of the residual with fresh keys
+(one call of ``fn``), weights them by the noise measured so far
+(:mod:`.noise`) and takes a Gauss-Newton step (:mod:`.gauss_newton`) that is
+unbiased at the fixed point: there the *mean* residual is 0.  Once the
+iterates have crossed the fixed point (burn-in), the step uses the mean
+Jacobian of the averaging window and the estimate is the mean of the
+iterates (:mod:`.averaging`).  Where one pair's step is too noisy (heavy-
+tailed renders), later steps are damped and, if need be, average more pairs.  Everything lives in
+fixed-size buffers, so ``optx.least_squares`` runs a whole fit as one
+compiled program and a host loop can drive the same ``step``.
+
+Contract: ``fn(y, args)`` returns the residual's two replicas stacked on a
+leading axis of length 2, and ``args = (key, data)``: step ``i`` calls
+``fn(y, (fold_in(fold_in(key, i), j), data))`` for its pairs ``j``.
+``options["coordinates"]`` (a :class:`.coordinates.Coordinates`) says what
+is reported and how far a step may go; ``options["presearch"]`` (``(k, p)``
+candidate starts, optional) makes the first ``k`` steps evaluate the mean
+residual's mismatch at each and go on from the best.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Optional
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import optimistix as optx
+
+from . import averaging, noise
+from .coordinates import Coordinates
+from .replicas import eval_point, replica_pairs
+from .state import GNState, restart_window
+from .steps import bounded_step, cross_step_terms, denoised, flat, inverse_small, solve_small, window_step_terms
+
+
+class _Step(eqx.Module):
+    """What one step measured (internal to :meth:`StochasticGaussNewton.step`)."""
+
+    white: Any  # the whitening factor used
+    residual: Any
+    jacobian_x: Any
+    step: Any
+    half_diff: Any
+    loss: Any
+
+
+class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
+    """Stochastic Gauss-Newton with iterate averaging (see the module docstring).
+
+    ``tol``: stop once the Monte Carlo error of the estimate is below ``tol``
+    relative to each physical value (``Coordinates.scale``) (after at least ``min_average`` averaged
+    iterates and no drift).  ``max_step``: the step box per coordinate.
+    ``history``: iterates kept (the fit stops when it is full).  Burn-in ends
+    when every coordinate's step has changed sign, when the step is within
+    ``burn_in_z`` of its own noise, or after ``max_burn_in`` steps.
+    ``drift_z``: a window whose halves differ by more is still converging (its
+    older half is dropped).  ``noise_floor``: the least noise sd assumed per
+    residual component; ``noise_block``: the residual's last axis holds
+    components whose noise is correlated (3 for RGB); ``noise_smoothing``: a
+    linear map applied to the measured covariance (e.g. a box blur over
+    pixels); ``noise_shrink``: prior weight of the diagonal, in pairs.
+    ``min_shrink``: the noise correction of the normal matrix removes at most
+    ``1 - min_shrink`` of it.  ``jacobian_smoothing``: a linear map applied to
+    each replica's Jacobian ``(p, *f)`` in burn-in, where one render's Jacobian
+    is noisy (a blur biases it, which slows the approach to the fixed point but
+    not the fixed point; after burn-in the window's unsmoothed mean is used).
+    ``step_noise``: where one pair's step has a larger sd
+    than this in the noise coordinates (``Coordinates.noise``; measured from
+    ``pairs_after`` steps with the window's Jacobian on), later steps are damped
+    (a fraction of the step, at least ``min_gain``; 1: never) and, where that is
+    not enough, average more pairs, at most ``max_pairs``: the mean of noisy
+    iterates leans where the image is curved, by about their variance times the
+    curvature, and damping shrinks that variance at no cost in the mean's error.  None
+    (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
+    tol), so the lean stays a fixed fraction of ``tol``
+    (``experiments/results/fit_bias_32.md``).
+    """
+
+    rtol: float = 0.0
+    atol: float = 0.0
+    norm: Callable = eqx.field(static=True, default=optx.max_norm)
+    tol: float = 0.005
+    max_step: float = 0.5
+    min_average: int = 8
+    history: int = 256
+    max_burn_in: int = 32
+    burn_in_z: float = 2.0
+    drift_z: float = 3.0
+    noise_floor: float = 0.01
+    noise_block: int = 1
+    noise_smoothing: Optional[Callable] = None
+    noise_shrink: float = 2.0
+    jacobian_smoothing: Optional[Callable] = None
+    min_shrink: float = 0.25
+    step_noise: Optional[float] = None
+    max_pairs: int = 8
+    pairs_after: int = 4
+    min_gain: float = 0.125
+
+    def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> GNState:
+        if f_struct.shape[0] != 2:
+            raise ValueError("StochasticGaussNewton: fn must return two independent residual replicas "
+                             f"stacked on a leading axis of length 2 (got shape {f_struct.shape})")
+        p, f, dt = y.shape[0], f_struct.shape[1:], f_struct.dtype
+        k = 0 if options.get("presearch") is None else options["presearch"].shape[0]
+        n = self.history
+        i0, zp = jnp.zeros((), jnp.int32), jnp.zeros((p,), dt)
+        return GNState(
+            step=i0, history=jnp.broadcast_to(y, (n, p)).astype(dt), start=jnp.array(n, jnp.int32),
+            window=jnp.array(n, jnp.int32), pairs=jnp.ones((), jnp.int32), gain=jnp.ones((), dt),
+            noise=noise.empty(f, self.noise_block, dt), jacobian=jnp.zeros((p,) + f, dt),
+            gram=jnp.zeros((p, p), dt), jacobians=i0, latest_jacobian=jnp.zeros((p,) + f, dt), residual=jnp.zeros(f, dt), residuals=i0,
+            last_residual=jnp.zeros(f, dt), step_var=zp, step_vars=i0, burn_noise=zp, burn_noises=i0,
+            first_sign=zp, turned=jnp.zeros((p,), bool), probe_loss=jnp.full((k,), jnp.inf, dt),
+            estimate=y.astype(dt), mc_stderr=jnp.full((p,), jnp.inf, dt), loss=jnp.array(jnp.inf, dt),
+            drifting=jnp.array(False), converged=jnp.array(False),
+        )
+
+    def step(self, fn, y, args, options, state: GNState, tags):
+        renders = self.render(fn, y, args, options, state.step, state.pairs, state.residual.shape)
+        return self.update(fn, y, args, options, state, renders)
+
+    def render(self, fn, y, args, options, step, pairs, shape: tuple):
+        """The first half of :meth:`step`: the mean of ``pairs`` independent replica
+        pairs of the residual (each of ``shape``) and their Jacobians, at the point
+        step ``step`` evaluates (``(r, J)``, ``(2, *shape)`` and ``(2, p, *shape)``).
+        A host loop may compile the halves as two programs (concurrently)."""
+        return replica_pairs(fn, eval_point(y, options, step), args, step, pairs, shape)
+
+    def update(self, fn, y, args, options, state: GNState, renders):
+        """The second half of :meth:`step`: everything after the renders."""
+        coords = options.get("coordinates", Coordinates())
+        cands = options.get("presearch")
+        n_probe = 0 if cands is None else cands.shape[0]
+        i, n = state.step, self.history
+        probing = i < n_probe
+        y_eval = eval_point(y, options, i)
+        m = self._measure(renders, y_eval, options, state, coords)
+        gn_i = i - n_probe  # Gauss-Newton steps before this one
+        y_step = y_eval + jnp.where(probing, 0.0, state.gain * m.step)
+        state = self._probe(state, m, probing, i, n_probe)
+        if n_probe:
+            best = cands[jnp.argmin(state.probe_loss)]
+            y_step = jnp.where(probing, jnp.where(i == n_probe - 1, best, y), y_step)
+        state = self._accumulate(state, m, i, probing, gn_i, coords, y_eval)
+        history = state.history.at[jnp.minimum(i, n - 1)].set(y_step)
+        state = eqx.tree_at(lambda s: s.history, state, history)
+        state = self._burn_in(state, m, i, gn_i, probing)
+        state, y_next = self._quieten(state, i, y_step)
+        state = self._window(state, i, coords)
+        return y_next, eqx.tree_at(lambda s: (s.step, s.loss), state, (i + 1, m.loss)), None
+
+    def noisy_step(self):
+        """The step sd above which later steps average more pairs (see ``step_noise``)."""
+        if self.step_noise is not None:
+            return self.step_noise
+        return jnp.clip(0.28 * jnp.sqrt(jnp.maximum(self.tol, 0.0)), 0.02, 0.06)
+
+    def terminate(self, fn, y, args, options, state: GNState, tags):
+        full = state.step >= self.history
+        stuck = full & ~state.converged  # (the history is full: as many steps as it holds)
+        result = optx.RESULTS.where(stuck, optx.RESULTS.nonlinear_max_steps_reached, optx.RESULTS.successful)
+        return state.converged | full, result
+
+    def postprocess(self, fn, y, aux, args, options, state: GNState, tags, result):
+        return state.estimate, aux, {"mc_stderr": state.mc_stderr, "pairs": state.pairs, "gain": state.gain}
+
+    # ------------------------------------------------------------------ pieces of a step
+
+    def _measure(self, renders, y, options, state, coords) -> _Step:
+        """Whiten the step's renders at ``y`` and form the Gauss-Newton step."""
+        dt = y.dtype
+        r, J = renders  # (2, *f), (2, p, *f)
+        T = jax.jacfwd(coords.physical)(y)  # d physical / d y
+        cov = noise.covariance(state.noise, self.noise_smoothing, self.noise_shrink) / state.pairs.astype(dt)
+        L = noise.factor(cov, self.noise_floor)
+        white = lambda v: noise.whiten(L, v, self.noise_block)  # noqa: E731
+        ra, rb = white(r[0]).ravel(), white(r[1]).ravel()
+        smooth = self.jacobian_smoothing or (lambda x: x)
+        gc = cross_step_terms(ra, rb, flat(white(smooth(J[0]))), flat(white(smooth(J[1]))))
+        k = jnp.maximum(state.jacobians, 1).astype(dt)
+        j_bar = flat(white(jnp.einsum("k...,kj->j...", state.jacobian / k, T)))
+        gw = window_step_terms(ra, rb, j_bar, T.T @ (state.gram / (k * k)) @ T)
+        have = state.jacobians > 0
+        ga, gb, H, Hc = (jnp.where(have, w, c) for w, c in zip(gw, gc))
+        H = denoised(H, Hc, self.min_shrink)
+        g = 0.5 * (ga + gb)
+        lo, hi = coords.step_box(y, self.max_step)
+        ok = jnp.all(jnp.isfinite(H)) & jnp.all(jnp.isfinite(g))
+        s = jnp.where(ok, bounded_step(jnp.where(ok, H, 0.0), jnp.where(ok, g, 0.0), lo, hi), 0.0)
+        half = 0.5 * solve_small(jnp.where(ok, H, 0.0), ga - gb)
+        Jx = jnp.einsum("rj...,jk->rk...", J, inverse_small(T))  # Jacobians in physical coordinates
+        loss = 0.25 * (ra @ ra + rb @ rb)
+        return _Step(L, r, Jx, s, half, loss)
+
+    def _probe(self, state, m, probing, i, n_probe):
+        """Record a presearch candidate's mismatch ``sum(r_a r_b) / 2`` (unbiased for
+        the mean residual's, without the render's variance) and measure the noise."""
+        pairs = state.pairs.astype(m.loss.dtype)
+        new = noise.add(state.noise, m.residual[0] - m.residual[1], pairs)
+        if n_probe:
+            cross = 0.5 * jnp.sum(m.residual[0] * m.residual[1])
+            loss = jnp.where(jnp.isfinite(cross), cross, jnp.inf)
+            probe = jnp.where(probing, state.probe_loss.at[jnp.minimum(i, n_probe - 1)].set(loss), state.probe_loss)
+            state = eqx.tree_at(lambda s: s.probe_loss, state, probe)
+        return eqx.tree_at(lambda s: (s.noise, s.last_residual), state, (new, 0.5 * (m.residual[0] + m.residual[1])))
+
+    def _accumulate(self, state, m, i, probing, gn_i, coords, y):
+        """Window sums (renders at averaged iterates), step-noise statistics and the
+        sign test of burn-in."""
+        dt = m.loss.dtype
+        acc = ((i >= state.start) & ~probing).astype(dt)
+        half_j = flat(noise.whiten(m.white, 0.5 * (m.jacobian_x[0] - m.jacobian_x[1]), self.noise_block))
+        rel = jax.jacfwd(coords.noise)(y) @ m.half_diff  # in the noise coordinates
+        use = ((state.jacobians > 0) & ~probing).astype(dt)
+        quiet = ((gn_i >= 1) & ~probing).astype(dt)
+        first = (gn_i == 0) & ~probing
+        sign = jnp.sign(m.step)
+        mean_j = 0.5 * (m.jacobian_x[0] + m.jacobian_x[1])
+        return eqx.tree_at(
+            lambda s: (s.jacobian, s.gram, s.jacobians, s.latest_jacobian, s.residual, s.residuals, s.step_var,
+                       s.step_vars, s.burn_noise, s.burn_noises, s.first_sign, s.turned),
+            state,
+            (state.jacobian + acc * mean_j, state.gram + acc * (half_j.T @ half_j), state.jacobians + acc.astype(jnp.int32),
+             mean_j, state.residual + acc * 0.5 * (m.residual[0] + m.residual[1]),
+             state.residuals + acc.astype(jnp.int32),
+             state.step_var + use * jnp.where(jnp.isfinite(rel), rel * rel, 0.0) * state.pairs.astype(dt),
+             state.step_vars + use.astype(jnp.int32), state.burn_noise + quiet * m.half_diff**2,
+             state.burn_noises + quiet.astype(jnp.int32), jnp.where(first, sign, state.first_sign),
+             state.turned | ((gn_i >= 1) & ~probing & (sign * state.first_sign < 0))),
+        )
+
+    def _burn_in(self, state, m, i, gn_i, probing):
+        """Burn-in ends once every coordinate's step has changed sign, once the step is
+        within its noise, or after ``max_burn_in`` steps; rows after this one are averaged."""
+        k = jnp.maximum(state.burn_noises, 1).astype(m.loss.dtype)
+        quiet = (state.burn_noises >= 2) & jnp.all(jnp.abs(m.step) < self.burn_in_z * jnp.sqrt(state.burn_noise / k))
+        end = (state.start >= self.history) & ~probing & (quiet | jnp.all(state.turned) | (gn_i + 1 >= self.max_burn_in))
+        return eqx.tree_at(lambda s: (s.start, s.window), state,
+                           (jnp.where(end, i + 1, state.start), jnp.where(end, i + 1, state.window)))
+
+    def _quieten(self, state, i, y_step):
+        """Where one pair's step is noisier than ``step_noise``, take a fraction ``a`` of
+        later steps (at least ``min_gain``) and, where that is not enough, average more
+        pairs: the iterates then scatter by ``a / (2 - a)`` of the variance of one step
+        over the pairs, while their mean's error stays that of the renders averaged
+        (Polyak-Ruppert).  The noisier iterates leave the window and the next step
+        starts from their mean."""
+        dt = y_step.dtype
+        var = jnp.max(state.step_var / jnp.maximum(state.step_vars, 1).astype(dt))  # one pair's, one step
+        allowed = self.noisy_step() ** 2
+        least = self.min_gain / (2.0 - self.min_gain)  # a / (2 - a) at the least gain
+        need = jnp.clip(jnp.ceil(var * least / allowed), 1, self.max_pairs).astype(jnp.int32)
+        pairs = jnp.maximum(need, state.pairs)
+        q = allowed * pairs.astype(dt) / jnp.maximum(var, 1e-30)
+        gain = jnp.clip(2.0 * q / (1.0 + q), self.min_gain, 1.0)
+        room = i + 1 + 2 * self.min_average <= self.history
+        measured = (state.start <= i) & (state.step_vars >= self.pairs_after) & room
+        up = measured & (((need > state.pairs) & (state.pairs < self.max_pairs)) | (gain < 0.5 * state.gain))
+        rows = i >= state.window
+        y_next = jnp.where(up & rows, averaging.window_mean(state.history, state.window, i + 1), y_step)
+        state = restart_window(state, up, i + 1)
+        zp = jnp.zeros_like(state.step_var)
+        return eqx.tree_at(lambda s: (s.pairs, s.gain, s.step_var, s.step_vars), state,
+                           (jnp.where(up, pairs, state.pairs), jnp.where(up, jnp.minimum(gain, state.gain), state.gain),
+                            jnp.where(up, zp, state.step_var), jnp.where(up, 0, state.step_vars))), y_next
+
+    def _window(self, state, i, coords):
+        """Drift check, the estimate, its Monte Carlo error and the stopping test."""
+        hi, lo = i + 1, state.window
+        averaging_on = state.start <= i
+        T = jax.jacfwd(coords.physical)(averaging.window_mean(state.history, lo, hi))
+        se, drift, se_late = averaging.window(state.history, lo, hi, T, self.min_average, self.drift_z,
+                                              1.0 - state.gain)
+        drift = averaging_on & drift
+        state = restart_window(state, drift, lo + (hi - lo) // 2)
+        lo = state.window
+        current = state.history[jnp.minimum(i, self.history - 1)]
+        est = jnp.where(averaging_on & (hi > lo), averaging.window_mean(state.history, lo, hi), current)
+        se = jnp.where(averaging_on, jnp.where(drift, se_late, se), jnp.inf)
+        ok = averaging_on & ~drift & (hi - lo >= self.min_average) & jnp.all(se <= self.tol * coords.scale(est))
+        return eqx.tree_at(lambda s: (s.estimate, s.mc_stderr, s.drifting, s.converged), state, (est, se, drift, ok))

@@ -1,0 +1,200 @@
+"""Scene files: TOML -> validated :class:`Scene`, from a path or a bundled scene's name.
+
+Every error is a :class:`SceneError` that names the file and the field.  The bundled
+scenes ship with the package (``jaxvpt/scene/bundled``, package data).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import jax.numpy as jnp
+import numpy as np
+
+from .camera import Camera
+from .geometry import AABB, Boxes, Quads
+from .light import QuadLights
+from .media.homogeneous import HomogeneousMedium
+from .scene import Scene
+from .settings import DEFAULTS, NAMES, check_names, check_settings
+from .validate import SceneError, area, fail, inside_box, number, table, vec3
+
+TOP_KEYS = NAMES + ("name", "camera", "quad", "box", "light", "medium")
+
+
+def bundled_scenes() -> tuple:
+    """The names of the scenes that ship with jaxvpt (``load_scene(name)`` loads one)."""
+    return tuple(sorted(p.name[:-5] for p in _bundled().iterdir() if p.name.endswith(".toml")))
+
+
+def _bundled():
+    return resources.files("jaxvpt.scene").joinpath("bundled")
+
+
+def _camera(where, cam):
+    cam = table(where, "camera", cam, ("eye", "look_at", "up", "fov", "exposure"), ("eye", "look_at", "fov"))
+    eye = vec3(where, "camera.eye", cam["eye"])
+    look = vec3(where, "camera.look_at", cam["look_at"])
+    up = vec3(where, "camera.up", cam.get("up", [0, 1, 0]))
+    fov = number(where, "camera.fov", cam["fov"], lo=0, hi=180, lo_open=True, hi_open=True)
+    fwd = look - eye
+    if np.linalg.norm(fwd) == 0:
+        fail(where, "camera.look_at equals camera.eye")
+    if np.linalg.norm(np.cross(fwd, up)) <= 1e-9 * np.linalg.norm(fwd) * max(np.linalg.norm(up), 1e-300):
+        fail(where, "camera.up is parallel to the viewing direction (or zero)")
+    exposure = None
+    if "exposure" in cam:  # (absent: no exposure in the program; present, even 1: a traced factor)
+        exposure = jnp.float32(number(where, "camera.exposure", cam["exposure"], lo=0, lo_open=True))
+    return eye, look, up, fov, exposure
+
+
+def _quads(where, quads):
+    if not isinstance(quads, list):
+        fail(where, "quad must be an array of tables ([[quad]])")
+    qc, q1, q2, qa = [], [], [], []
+    for i, q in enumerate(quads):
+        f = f"quad[{i}]"
+        table(where, f, q, ("name", "corner", "edge1", "edge2", "albedo"), ("corner", "edge1", "edge2", "albedo"))
+        e1, e2 = vec3(where, f + ".edge1", q["edge1"]), vec3(where, f + ".edge2", q["edge2"])
+        if area(e1, e2) <= 0:
+            fail(where, f"{f}: edge1 and edge2 span zero area")
+        qc.append(vec3(where, f + ".corner", q["corner"]))
+        q1.append(e1)
+        q2.append(e2)
+        qa.append(vec3(where, f + ".albedo", q["albedo"], lo=0, hi=1))
+    return qc, q1, q2, qa
+
+
+def _boxes(where, boxes, eye):
+    if not isinstance(boxes, list):
+        fail(where, "box must be an array of tables ([[box]])")
+    bc, bs, by, ba = [], [], [], []
+    for i, b in enumerate(boxes):
+        f = f"box[{i}]"
+        table(where, f, b, ("name", "center", "size", "yaw_deg", "albedo"), ("center", "size", "albedo"))
+        size = vec3(where, f + ".size", b["size"])
+        if np.any(size <= 0):
+            fail(where, f"{f}.size = {b['size']!r} must be positive in every component")
+        bc.append(vec3(where, f + ".center", b["center"]))
+        bs.append(size)
+        by.append(math.radians(number(where, f + ".yaw_deg", b.get("yaw_deg", 0.0))))
+        ba.append(vec3(where, f + ".albedo", b["albedo"], lo=0, hi=1))
+        if inside_box(eye, bc[-1], size, by[-1]):
+            fail(where, f"camera.eye {eye.tolist()} is inside {f}")
+    return bc, bs, by, ba
+
+
+def _lights(where, lights):
+    if isinstance(lights, dict):
+        lights, lname = [lights], (lambda i: "light")
+    elif isinstance(lights, list) and lights:
+        lname = lambda i: f"light[{i}]"  # noqa: E731
+    else:
+        fail(where, "light must be a table ([light]) or a non-empty array of tables ([[light]])")
+    lc, l1, l2, lr = [], [], [], []
+    for i, lt in enumerate(lights):
+        f = lname(i)
+        table(where, f, lt, ("name", "corner", "edge1", "edge2", "radiance"), ("corner", "edge1", "edge2", "radiance"))
+        le1, le2 = vec3(where, f + ".edge1", lt["edge1"]), vec3(where, f + ".edge2", lt["edge2"])
+        if area(le1, le2) <= 0:
+            fail(where, f"{f}: edge1 and edge2 span zero area (a light must have positive area)")
+        lc.append(vec3(where, f + ".corner", lt["corner"]))
+        l1.append(le1)
+        l2.append(le2)
+        lr.append(vec3(where, f + ".radiance", lt["radiance"], lo=0))
+    return lc, l1, l2, lr
+
+
+def _medium(where, medium):
+    m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max", "g"),
+              ("sigma_s", "sigma_t", "box_min", "box_max"))
+    st, ss = _coefficient(where, "medium.sigma_t", m["sigma_t"]), _coefficient(where, "medium.sigma_s", m["sigma_s"])
+    if np.ndim(st) != np.ndim(ss):  # one chromatic, one grey: the grey one holds for every channel
+        st, ss = np.broadcast_to(st, (3,)), np.broadcast_to(ss, (3,))
+    for c, (s_c, t_c) in enumerate(zip(np.atleast_1d(ss), np.atleast_1d(st))):
+        channel = f"[{c}]" if np.ndim(st) else ""
+        if s_c > t_c:
+            fail(where, f"medium.sigma_s{channel} = {s_c:g} exceeds medium.sigma_t{channel} = {t_c:g}")
+    lo, hi = vec3(where, "medium.box_min", m["box_min"]), vec3(where, "medium.box_max", m["box_max"])
+    if np.any(lo >= hi):
+        fail(where, f"medium.box_min {lo.tolist()} must be below medium.box_max {hi.tolist()} in every axis")
+    g = number(where, "medium.g", m.get("g", 0.0), lo=-1, hi=1, lo_open=True, hi_open=True)
+    # g = 0 (or absent) compiles the isotropic phase function
+    return HomogeneousMedium(_f32(ss), _f32(st), AABB(_f32(lo), _f32(hi)),
+                             g=None if g == 0 else jnp.float32(g))
+
+
+def _coefficient(where, field, v):
+    """A number (grey) or ``[r, g, b]`` (chromatic: a static choice), each >= 0."""
+    if isinstance(v, (list, tuple)):
+        return vec3(where, field, v, lo=0)
+    return np.float64(number(where, field, v, lo=0))
+
+
+def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
+    """Validate a scene description (the TOML's dict) and build the Scene."""
+    table(where, "<top>", data, TOP_KEYS, ("camera", "light"))
+    settings = dict(DEFAULTS)
+    settings.update({k: data[k] for k in NAMES if k in data})
+    check_names(where, overrides)
+    settings.update({k: v for k, v in overrides.items() if v is not None})
+    settings = check_settings(where, settings)
+    eye, look, up, fov, exposure = _camera(where, data["camera"])
+    qc, q1, q2, qa = _quads(where, data.get("quad", []))
+    bc, bs, by, ba = _boxes(where, data.get("box", []), eye)
+    lc, l1, l2, lr = _lights(where, data["light"])
+    medium = _medium(where, data["medium"]) if "medium" in data else None
+
+    def stack(rows, shape):
+        return _f32(np.array(rows).reshape(shape))
+
+    return Scene(
+        camera=Camera(_f32(eye), _f32(look), _f32(up), jnp.float32(fov), settings["width"], settings["height"],
+                      exposure),
+        quads=Quads(stack(qc, (-1, 3)), stack(q1, (-1, 3)), stack(q2, (-1, 3)), stack(qa, (-1, 3))),
+        boxes=Boxes(stack(bc, (-1, 3)), stack(bs, (-1, 3)), _f32(np.array(by)), stack(ba, (-1, 3))),
+        lights=QuadLights(stack(lc, (-1, 3)), stack(l1, (-1, 3)), stack(l2, (-1, 3)), stack(lr, (-1, 3))),
+        medium=medium,
+        **{k: settings[k] for k in NAMES if k not in ("width", "height")},
+    )
+
+
+def _f32(a):
+    return jnp.asarray(np.asarray(a, dtype=np.float32))
+
+
+def load_scene(scene: str | Path, **overrides: Any) -> Scene:
+    """Load and validate a scene: a TOML file's path, or the name of a bundled scene
+    (:func:`bundled_scenes`); keyword overrides replace top-level settings.
+
+    ``load_scene("cornell_fog", width=128, height=128, spp=16)``.
+    Raises :class:`SceneError` naming the file and the field on any problem.
+    """
+    path = Path(scene)
+    if not path.exists() and _is_name(str(scene)):
+        name = str(scene).removesuffix(".toml")
+        if name not in bundled_scenes():
+            raise SceneError(f"{scene}: no such scene file, and no bundled scene of that name (bundled: "
+                             f"{', '.join(bundled_scenes())})")
+        return scene_from_dict(tomllib.loads(_bundled().joinpath(name + ".toml").read_text()), name + ".toml",
+                               **overrides)
+    where = path.name
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise SceneError(f"{path}: cannot read scene file ({e.strerror}); bundled scenes: "
+                         f"{', '.join(bundled_scenes())}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{where}: not valid TOML ({e})") from None
+    return scene_from_dict(data, where, **overrides)
+
+
+def _is_name(text: str) -> bool:
+    """A bare name (no directory part), which may be a bundled scene's."""
+    return "/" not in text and "\\" not in text and text not in ("", ".", "..")

@@ -1,0 +1,75 @@
+"""The equiangular estimate of light scattered in along a segment.
+
+The ``equiangular`` and ``freeflight+equiangular`` estimators add, for every
+segment through the medium, one light point and one distance sampled
+equiangularly about it (Kulla and Fajardo 2012), then NEE from there.  With
+``freeflight+equiangular`` it is combined by MIS with free flight's own
+medium vertex (:func:`freeflight_nee_weight`).
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from ..scene import geometry, light as light_mod
+from ..scene.media import homogeneous as medium_mod, phase
+from ..numerics import sampling
+from .mis import mis_weight
+from ..numerics.stage import stage
+from ..numerics.vec import V3, dot
+
+
+def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True, with_length: bool = False):
+    """In-scattered light along the medium part ``[a, a + length]`` of a segment.
+
+    Per unit throughput at the segment's start:
+    ``T(t - a) sigma_s phase G T_shadow Le / (pdf_area pdf_t)`` times the MIS
+    weight against free flight's medium sample (``equiangular``: weight 1).
+    The distance pdf does not depend on sigma, so nothing here needs a
+    detached sample.  The grey factor is one stage (:mod:`jaxvpt.stage`).
+    With ``with_length``, also returns the medium length behind the estimate,
+    ``(t - a) + shadow length``, and its phase score (None when isotropic;
+    :mod:`jaxvpt.derivatives`).
+    """
+    lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
+    out = stage(go, lambda *args: _equiangular_factor(scene, *args, with_length), o, d, a, length, u[2], lp)
+    if with_length:
+        return lp.radiance * out[0], out[1], out[2]
+    return lp.radiance * out
+
+
+def _equiangular_factor(scene, o, d, a, length, u, lp, with_length):
+    med = scene.medium
+    a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
+    nonempty = b2 > a2
+    t, pdf_t = sampling.sample_equiangular(o, d, lp.point, a2, jnp.where(nonempty, b2, a2), u)
+    x = o + d * t
+    wi, dist, geom = light_mod.connect(x, lp)
+    blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, geometry.MISS, lp.pick)
+    ok = nonempty & (pdf_t > 0) & ~blocked
+    shadow = medium_mod.shadow_length(med, x, wi, dist)
+    tr = medium_mod.transmittance(med, (t - a) + shadow)
+    if scene.estimator == "equiangular":
+        inv_pdf = 1.0 / jnp.where(ok, pdf_t, 1.0)
+    else:  # MIS weight / pdf
+        p_ff = medium_mod.freeflight_pdf(med, t - a)
+        inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
+    cos_phase = dot(d, wi) if phase.anisotropic(med) else t  # (isotropic: any array of the batch shape)
+    factor = medium_mod.select(ok, medium_mod.spectrum(med.sigma_s) * phase.eval_phase(med, cos_phase) * geom * tr
+                               * inv_pdf, 0.0)  # (per channel: chromatic)
+    if not with_length:
+        return factor
+    score = jnp.where(ok, phase.hg_score(med.g, cos_phase), 0.0) if phase.anisotropic(med) else None
+    return factor, (t - a) + shadow, score
+
+
+def freeflight_nee_weight(scene, o, d, a, length, t, lp):
+    """MIS weight of NEE at free flight's medium vertex ``t`` (light point ``lp``)
+    against the equiangular estimate (0 with ``equiangular``, which counts only
+    its own)."""
+    if scene.estimator == "equiangular":
+        return jnp.zeros_like(t)
+    a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
+    p_eq = sampling.pdf_equiangular(o, d, lp.point, a2, jnp.maximum(a2, b2), t)
+    p_ff = medium_mod.freeflight_pdf(scene.medium, t - a)
+    return mis_weight(scene.mis, p_ff, p_eq)

@@ -169,4 +169,7 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    import jaxvpt
+
+    jaxvpt.enable_compilation_cache()  # keep compiled programs for the next run ($JAXVPT_CACHE_DIR)
     main()

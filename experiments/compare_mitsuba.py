@@ -318,4 +318,7 @@ def write_report(d: dict, json_path: Path) -> str:
 
 
 if __name__ == "__main__":
+    import jaxvpt
+
+    jaxvpt.enable_compilation_cache()  # keep compiled programs for the next run ($JAXVPT_CACHE_DIR)
     main()

@@ -135,4 +135,7 @@ def verdict(summary, z) -> str:
 
 
 if __name__ == "__main__":
+    import jaxvpt
+
+    jaxvpt.enable_compilation_cache()  # keep compiled programs for the next run ($JAXVPT_CACHE_DIR)
     main()

@@ -217,4 +217,7 @@ def write(results, a):
 
 
 if __name__ == "__main__":
+    import jaxvpt
+
+    jaxvpt.enable_compilation_cache()  # keep compiled programs for the next run ($JAXVPT_CACHE_DIR)
     main()

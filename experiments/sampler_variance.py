@@ -92,4 +92,7 @@ def report(d) -> str:
 
 
 if __name__ == "__main__":
+    import jaxvpt
+
+    jaxvpt.enable_compilation_cache()  # keep compiled programs for the next run ($JAXVPT_CACHE_DIR)
     main()

@@ -151,4 +151,7 @@ def markdown(meta, rows) -> str:
 
 
 if __name__ == "__main__":
+    import jaxvpt
+
+    jaxvpt.enable_compilation_cache()  # keep compiled programs for the next run ($JAXVPT_CACHE_DIR)
     main()

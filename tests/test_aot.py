@@ -9,7 +9,9 @@ import sys
 SCRIPT = """
 import json, sys
 import jax, jax.numpy as jnp
+import jaxvpt
 from jaxvpt.runtime import aot
+jaxvpt.enable_compilation_cache()  # $JAXVPT_CACHE_DIR
 
 def fn(key, x):
     u = jax.random.uniform(key, (256,))
@@ -43,7 +45,9 @@ def test_stored_executable_loads_in_a_later_process(tmp_path):
 REPEAT = """
 import json
 import jax, jax.numpy as jnp
+import jaxvpt
 from jaxvpt.runtime import aot
+jaxvpt.enable_compilation_cache()  # $JAXVPT_CACHE_DIR
 
 def fn(x, c, flag):
     return (x * c).sum() + (1.0 if flag else 0.0)
@@ -68,7 +72,9 @@ SPREAD = """
 import json
 import jax, jax.numpy as jnp
 jax.config.update("jax_num_cpu_devices", 2)
+import jaxvpt
 from jaxvpt.runtime import aot, devices
+jaxvpt.enable_compilation_cache()  # $JAXVPT_CACHE_DIR
 
 devs = tuple(jax.devices())
 
@@ -111,7 +117,9 @@ way and store nothing."""
 LAPACK = """
 import json
 import jax, jax.numpy as jnp
+import jaxvpt
 from jaxvpt.runtime import aot
+jaxvpt.enable_compilation_cache()  # $JAXVPT_CACHE_DIR
 
 def fn(x):  # LAPACK calls on the CPU, as the solver's update has for three or more values
     a = x @ x.T + jnp.eye(3)

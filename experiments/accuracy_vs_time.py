@@ -51,11 +51,9 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 
 import jaxvpt  # noqa: E402
-from jaxvpt import io  # noqa: E402
-from jaxvpt.scene.settings import ESTIMATORS  # noqa: E402
-from jaxvpt import render_progressive  # noqa: E402
-from jaxvpt import render_depths  # noqa: E402
+from jaxvpt import io, render_depths, render_progressive  # noqa: E402
 from jaxvpt.rendering.images import lower_render  # noqa: E402
+from jaxvpt.scene.settings import ESTIMATORS  # noqa: E402
 
 sys.path.insert(0, str(HERE))
 from provenance import head_commit, stored_commit  # noqa: E402
@@ -104,8 +102,9 @@ def reference(name, args):
     pm, ps = d / f"{stem}.exr", d / f"{stem}_stderr.exr"
     if pm.exists() and ps.exists():
         return io.read_exr(pm).astype(np.float64), io.read_exr(ps).astype(np.float64), None
-    scene = load(name, args.size, spp=args.ref_spp, max_depth=args.ref_depth,
-                 estimator="freeflight+equiangular", rr_depth=8)
+    scene = load(
+        name, args.size, spp=args.ref_spp, max_depth=args.ref_depth, estimator="freeflight+equiangular", rr_depth=8
+    )
     t = time.perf_counter()
     r = render_progressive(scene, key=jax.random.key(12345), progress=not args.no_progress)
     wall = time.perf_counter() - t
@@ -124,8 +123,14 @@ def light_mask(name, args):
 
 def depth_bias(name, args, ref_mean, mask):
     """Relative RMS truncation bias of max_depth 1 .. ref_depth, and its standard error."""
-    scene = load(name, args.size, spp=args.bias_spp, max_depth=args.ref_depth, estimator="freeflight+equiangular",
-                 chunk=min(1 << 14, args.size * args.size * args.bias_spp))
+    scene = load(
+        name,
+        args.size,
+        spp=args.bias_spp,
+        max_depth=args.ref_depth,
+        estimator="freeflight+equiangular",
+        chunk=min(1 << 14, args.size * args.size * args.bias_spp),
+    )
     _, bias, se = render_depths(scene, key=jax.random.key(777))
     b, s = np.asarray(bias, np.float64)[:, mask], np.asarray(se, np.float64)[:, mask]
     scale = ref_mean[mask].mean()
@@ -158,7 +163,10 @@ def measure(scene_small, scene_block, fns, ref_mean, ref_se, mask, args, seed):
 
     def err(images, n_per, sel=mask):
         groups = len(images) // n_per
-        mse = [np.mean(((np.mean(images[g * n_per:(g + 1) * n_per], axis=0) - ref_mean)[sel]) ** 2) for g in range(groups)]
+        mse = [
+            np.mean(((np.mean(images[g * n_per : (g + 1) * n_per], axis=0) - ref_mean)[sel]) ** 2)
+            for g in range(groups)
+        ]
         ref_var = np.mean(ref_se[sel] ** 2)
         return float(np.sqrt(max(np.mean(mse) - ref_var, 0.0)) / ref_mean[sel].mean()), groups
 
@@ -173,7 +181,9 @@ def measure(scene_small, scene_block, fns, ref_mean, ref_se, mask, args, seed):
     n = 1
     while n * BLOCK <= args.spp_max:
         e, g = err(imgsb, n)
-        rows.append(dict(spp=n * BLOCK, rel_rmse=e, rel_rmse_all=err(imgsb, n, everything)[0], seconds=n * tb, groups=g))
+        rows.append(
+            dict(spp=n * BLOCK, rel_rmse=e, rel_rmse_all=err(imgsb, n, everything)[0], seconds=n * tb, groups=g)
+        )
         n *= 2
     # pooled per-path variance (relative): 16 x the per-pixel variance of the 16-spp block means,
     # averaged over the pixels; uses every path, so it is the steadiest efficiency figure
@@ -197,11 +207,24 @@ def run(args):
     args.out.mkdir(parents=True, exist_ok=True)
     hw = args.size * args.size
     results = dict(
-        config=dict(size=args.size, spp_max=args.spp_max, depths=args.depths, ref_spp=args.ref_spp,
-                    ref_depth=args.ref_depth, bias_spp=args.bias_spp, estimators=args.estimators),
-        machine=dict(platform=platform.platform(), processor=platform.processor(), jax=jax.__version__,
-                     device=str(jax.devices()[0])),
-        scenes={}, compile_s={}, commit=head_commit(),
+        config=dict(
+            size=args.size,
+            spp_max=args.spp_max,
+            depths=args.depths,
+            ref_spp=args.ref_spp,
+            ref_depth=args.ref_depth,
+            bias_spp=args.bias_spp,
+            estimators=args.estimators,
+        ),
+        machine=dict(
+            platform=platform.platform(),
+            processor=platform.processor(),
+            jax=jax.__version__,
+            device=str(jax.devices()[0]),
+        ),
+        scenes={},
+        compile_s={},
+        commit=head_commit(),
     )
     compiled = {}
     try:
@@ -214,11 +237,15 @@ def run(args):
         ref_mean, ref_se, ref_wall = reference(name, args)
         mask = light_mask(name, args)
         bias, bias_se = depth_bias(name, args, ref_mean, mask)
-        entry = dict(reference_rel_stderr=float(np.sqrt(np.mean(ref_se[mask] ** 2)) / ref_mean[mask].mean()),
-                     reference_wall_s=ref_wall, pixels_excluded=int((~mask[..., 0]).sum()),
-                     depth_bias={str(d): float(bias[d - 1]) for d in range(1, args.ref_depth + 1)},
-                     depth_bias_stderr={str(d): float(bias_se[d - 1]) for d in range(1, args.ref_depth + 1)},
-                     runs=[], variance=[])
+        entry = dict(
+            reference_rel_stderr=float(np.sqrt(np.mean(ref_se[mask] ** 2)) / ref_mean[mask].mean()),
+            reference_wall_s=ref_wall,
+            pixels_excluded=int((~mask[..., 0]).sum()),
+            depth_bias={str(d): float(bias[d - 1]) for d in range(1, args.ref_depth + 1)},
+            depth_bias_stderr={str(d): float(bias_se[d - 1]) for d in range(1, args.ref_depth + 1)},
+            runs=[],
+            variance=[],
+        )
         for est in args.estimators:
             for depth in args.depths:
                 s1 = load(name, args.size, spp=1, max_depth=depth, estimator=est, chunk=hw)
@@ -230,8 +257,15 @@ def run(args):
                     results["compile_s"][f"{est}/d{depth}"] = dict(spp1=t1, spp16=tb)
                 seed = (SCENES.index(name) if name in SCENES else 9) * 1000 + ESTIMATORS.index(est) * 100 + depth
                 rows, t1, tb, rel_var = measure(s1, sb, compiled[k], ref_mean, ref_se, mask, args, seed=seed)
-                entry["variance"].append(dict(estimator=est, max_depth=depth, rel_var_per_path=rel_var,
-                                              seconds_per_spp=tb / BLOCK, rel_bias=float(bias[depth - 1])))
+                entry["variance"].append(
+                    dict(
+                        estimator=est,
+                        max_depth=depth,
+                        rel_var_per_path=rel_var,
+                        seconds_per_spp=tb / BLOCK,
+                        rel_bias=float(bias[depth - 1]),
+                    )
+                )
                 for r in rows:
                     r.update(estimator=est, max_depth=depth, rel_bias=float(bias[depth - 1]))
                 entry["runs"].extend(rows)
@@ -271,7 +305,11 @@ def equal_time_table(results, budget):
     for name, entry in results["scenes"].items():
         best = {}
         for e in ests:
-            errs = [r["rel_rmse"] for r in entry["runs"] if r["estimator"] == e and 0 < r["rel_rmse"] and r["seconds"] <= budget]
+            errs = [
+                r["rel_rmse"]
+                for r in entry["runs"]
+                if r["estimator"] == e and 0 < r["rel_rmse"] and r["seconds"] <= budget
+            ]
             best[e] = min(errs) if errs else float("nan")
         base = best.get("freeflight", float("nan"))
         lines.append(f"| {name} | " + " | ".join(f"{best[e]:.3f} ({(base / best[e]) ** 2:.1f}x)" for e in ests) + " |")
@@ -280,8 +318,7 @@ def equal_time_table(results, budget):
 
 def error_table(results, spp=64, depth=8):
     ests = results["config"]["estimators"]
-    lines = ["| scene | " + " | ".join(f"{e}: rel. RMSE / time" for e in ests) + " |",
-             "|---|" + "---|" * len(ests)]
+    lines = ["| scene | " + " | ".join(f"{e}: rel. RMSE / time" for e in ests) + " |", "|---|" + "---|" * len(ests)]
     for name, entry in results["scenes"].items():
         cells = []
         for e in ests:
@@ -305,56 +342,89 @@ def conclusion(results, budget: float = 1.0) -> str:
     for name, entry in results["scenes"].items():
         best = {}
         for e in results["config"]["estimators"]:
-            errs = [r["rel_rmse"] for r in entry["runs"]
-                    if r["estimator"] == e and 0 < r["rel_rmse"] and r["seconds"] <= budget]
+            errs = [
+                r["rel_rmse"]
+                for r in entry["runs"]
+                if r["estimator"] == e and 0 < r["rel_rmse"] and r["seconds"] <= budget
+            ]
             if errs:
                 best[e] = min(errs)
         if best:
             e = min(best, key=best.get)
             winners.add(e)
-            vs = f", {(best['freeflight'] / best[e]) ** 2:.1f}x free flight's efficiency" if "freeflight" in best else ""
+            vs = (
+                f", {(best['freeflight'] / best[e]) ** 2:.1f}x free flight's efficiency" if "freeflight" in best else ""
+            )
             parts.append(f"{name}: `{e}` ({best[e]:.3f}{vs})")
-    verdict = (f"`{winners.pop()}` wins every scene." if len(winners) == 1 else
-               "No estimator wins every scene: which one to use depends on the fog (tables below).")
-    return (f"Conclusion: the lowest relative RMSE within {budget} s of rendering, per scene: " + "; ".join(parts)
-            + ". " + verdict)
+    verdict = (
+        f"`{winners.pop()}` wins every scene."
+        if len(winners) == 1
+        else "No estimator wins every scene: which one to use depends on the fog (tables below)."
+    )
+    return (
+        f"Conclusion: the lowest relative RMSE within {budget} s of rendering, per scene: "
+        + "; ".join(parts)
+        + ". "
+        + verdict
+    )
 
 
 def write_report(results, out: Path):
     cfg = results["config"]
     md = [
-        "# What does accuracy cost in time, per estimator, spp and max_depth?", "",
+        "# What does accuracy cost in time, per estimator, spp and max_depth?",
+        "",
         f"Error against render time at {cfg['size']}x{cfg['size']}; reference {cfg['ref_spp']} spp at max_depth "
-        f"{cfg['ref_depth']}.", "",
+        f"{cfg['ref_depth']}.",
+        "",
         f"Command: `python experiments/accuracy_vs_time.py` (`--report-only` rewrites this file from the JSON); "
         f"commit {stored_commit(results, out / 'accuracy_vs_time.json')}; {results['machine']['platform']}, "
-        f"{results['machine']['device']}, jax {results['machine']['jax']}.", "",
-        conclusion(results), "",
-        "![error vs time](accuracy_vs_time.png)", "",
-        "## Equal time: best relative RMSE within the budget (MSE ratio freeflight / estimator)", "",
-        "Over every spp and max_depth measured (the estimator's Pareto front); bias from depth truncation included.", "",
+        f"{results['machine']['device']}, jax {results['machine']['jax']}.",
+        "",
+        conclusion(results),
+        "",
+        "![error vs time](accuracy_vs_time.png)",
+        "",
+        "## Equal time: best relative RMSE within the budget (MSE ratio freeflight / estimator)",
+        "",
+        "Over every spp and max_depth measured (the estimator's Pareto front); bias from depth truncation included.",
+        "",
     ]
     for budget in (0.1, 1.0):
         md += [f"Budget {budget} s:", "", equal_time_table(results, budget), ""]
     md += [
-        "## Efficiency 1 / (variance x time) relative to freeflight, same max_depth", "",
+        "## Efficiency 1 / (variance x time) relative to freeflight, same max_depth",
+        "",
         "Variance per path pooled over all paths of a configuration (pixels that see the light directly "
-        "excluded). Rare very bright paths make this figure unsteady: compare depth 8 with 64.", "",
+        "excluded). Rare very bright paths make this figure unsteady: compare depth 8 with 64.",
+        "",
     ]
     for d in sorted({8, max(cfg["depths"])} & set(cfg["depths"])):
         md += [f"max_depth {d}:", "", efficiency_table(results, d), ""]
     md += [
-        "## Relative RMSE and time at 64 spp, max_depth 8", "", error_table(results, 64, 8), "",
-        "## Relative RMS depth-truncation bias (vs the reference depth)", "",
-        bias_table(results, [d for d in cfg["depths"]]), "",
+        "## Relative RMSE and time at 64 spp, max_depth 8",
+        "",
+        error_table(results, 64, 8),
+        "",
+        "## Relative RMS depth-truncation bias (vs the reference depth)",
+        "",
+        bias_table(results, [d for d in cfg["depths"]]),
+        "",
     ]
     comp = results["compile_s"]
     if comp:
-        md += ["## Compile time (s, 16-spp program)", "", "| estimator | " + " | ".join(f"D={d}" for d in cfg["depths"]) + " |",
-               "|---|" + "---|" * len(cfg["depths"])]
+        md += [
+            "## Compile time (s, 16-spp program)",
+            "",
+            "| estimator | " + " | ".join(f"D={d}" for d in cfg["depths"]) + " |",
+            "|---|" + "---|" * len(cfg["depths"]),
+        ]
         for e in cfg["estimators"]:
-            md.append(f"| {e} | " + " | ".join(f"{comp.get(f'{e}/d{d}', {}).get('spp16', float('nan')):.1f}"
-                                               for d in cfg["depths"]) + " |")
+            md.append(
+                f"| {e} | "
+                + " | ".join(f"{comp.get(f'{e}/d{d}', {}).get('spp16', float('nan')):.1f}" for d in cfg["depths"])
+                + " |"
+            )
     text = "\n".join(md) + "\n"
     with io.atomic_path(out / "accuracy_vs_time.md") as p:
         Path(p).write_text(text)
@@ -398,8 +468,13 @@ def plot(results, out: Path):
         b = np.array(list(e["depth_bias"].values()))
         keep = (b > 0) & (d < d.max())
         ax.plot(d[keep], b[keep], "-o", ms=3, label=name)
-    ax.set(xscale="log", yscale="log", xlabel="max_depth", ylabel="relative RMS truncation bias",
-           title="depth-truncation bias")
+    ax.set(
+        xscale="log",
+        yscale="log",
+        xlabel="max_depth",
+        ylabel="relative RMS truncation bias",
+        title="depth-truncation bias",
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()

@@ -28,12 +28,22 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 from provenance import head_commit  # noqa: E402
 
-CONFIGS = [("cornell_fog", "freeflight"), ("cornell_fog", "seed"), ("cornell_fog", "transmittance-branch"),
-           ("cornell_fog", "equiangular"), ("cornell_fog", "freeflight+equiangular"),
-           ("nofog", "freeflight"), ("nofog", "seed")]
+CONFIGS = [
+    ("cornell_fog", "freeflight"),
+    ("cornell_fog", "seed"),
+    ("cornell_fog", "transmittance-branch"),
+    ("cornell_fog", "equiangular"),
+    ("cornell_fog", "freeflight+equiangular"),
+    ("nofog", "freeflight"),
+    ("nofog", "seed"),
+]
 # deep paths (max_depth 64): Russian roulette and path thinning, (rr_depth, thin_depth)
-RR_CONFIGS = [("cornell_fog", "freeflight", 0, 0), ("cornell_fog", "freeflight", 4, 0),
-              ("cornell_fog", "freeflight", 0, 8), ("cornell_fog", "freeflight", 4, 8)]
+RR_CONFIGS = [
+    ("cornell_fog", "freeflight", 0, 0),
+    ("cornell_fog", "freeflight", 4, 0),
+    ("cornell_fog", "freeflight", 0, 8),
+    ("cornell_fog", "freeflight", 4, 8),
+]
 
 
 def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0, thin_depth=0):
@@ -42,8 +52,9 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0,
     import jaxvpt
     from jaxvpt.rendering.images import lower_render
 
-    kw = dict(width=size, height=size, spp=spp, max_depth=depth, estimator=estimator, rr_depth=rr_depth,
-              thin_depth=thin_depth)
+    kw = dict(
+        width=size, height=size, spp=spp, max_depth=depth, estimator=estimator, rr_depth=rr_depth, thin_depth=thin_depth
+    )
     if chunk:
         kw["chunk"] = chunk
     scene = jaxvpt.load_scene(ROOT / "scenes" / f"{scene_name}.toml", **kw)
@@ -61,10 +72,21 @@ def run_one(scene_name, estimator, size, spp, depth, repeats, chunk, rr_depth=0,
     dt = statistics.median(times)
     paths = size * size * spp
     return dict(
-        scene=scene_name, estimator=estimator, size=size, spp=spp, max_depth=depth, chunk=scene.chunk, rr_depth=rr_depth,
+        scene=scene_name,
+        estimator=estimator,
+        size=size,
+        spp=spp,
+        max_depth=depth,
+        chunk=scene.chunk,
+        rr_depth=rr_depth,
         thin_depth=thin_depth,
-        compile_s=compile_s, render_s=dt, mpaths_s=paths / dt / 1e6, ms_per_spp=dt / spp * 1e3,
-        peak_rss_mb=rss1 / 1024, rss_growth_mb=(rss1 - rss0) / 1024, device=str(jax.devices()[0]),
+        compile_s=compile_s,
+        render_s=dt,
+        mpaths_s=paths / dt / 1e6,
+        ms_per_spp=dt / spp * 1e3,
+        peak_rss_mb=rss1 / 1024,
+        rss_growth_mb=(rss1 - rss0) / 1024,
+        device=str(jax.devices()[0]),
     )
 
 
@@ -79,16 +101,18 @@ def run_gradients(size, spp, depth, repeats, checkpoint):
 
     import jaxvpt
 
-    scene = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml", width=size, height=size, spp=spp, max_depth=depth,
-                              checkpoint=checkpoint)
+    scene = jaxvpt.load_scene(
+        ROOT / "scenes" / "cornell_fog.toml", width=size, height=size, spp=spp, max_depth=depth, checkpoint=checkpoint
+    )
 
     def img(p, k):
         s = eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t), scene, (p[0], p[1]))
         return jaxvpt.render(s, key=k)
 
     p0 = jnp.array([float(scene.medium.sigma_s), float(scene.medium.sigma_t)], jnp.float32)
-    fns = dict(render=jax.jit(img), jacfwd=jax.jit(jax.jacfwd(img)),
-               grad=jax.jit(jax.grad(lambda p, k: img(p, k).sum())))
+    fns = dict(
+        render=jax.jit(img), jacfwd=jax.jit(jax.jacfwd(img)), grad=jax.jit(jax.grad(lambda p, k: img(p, k).sum()))
+    )
     out = dict(size=size, spp=spp, max_depth=depth, checkpoint=checkpoint)
     for name, f in fns.items():
         if checkpoint and name != "grad":
@@ -120,8 +144,13 @@ def fit_target(scene, size):
     path = HERE / "results" / "fit_targets" / f"cornell_fog_{size}x{size}_spp{FIT_TARGET_SPP}_d{FIT_TARGET_DEPTH}.exr"
     if path.exists():
         return io.read_exr(path)[..., :3]
-    img = jaxvpt.render(scene, key=jax.random.key(2024), spp=FIT_TARGET_SPP, max_depth=FIT_TARGET_DEPTH,
-                        estimator="freeflight+equiangular")
+    img = jaxvpt.render(
+        scene,
+        key=jax.random.key(2024),
+        spp=FIT_TARGET_SPP,
+        max_depth=FIT_TARGET_DEPTH,
+        estimator="freeflight+equiangular",
+    )
     path.parent.mkdir(parents=True, exist_ok=True)
     io.write_exr(path, img)
     return io.read_exr(path)[..., :3]
@@ -170,48 +199,90 @@ def end_to_end_rows(a):
         runs = [("cold", 0.005), ("warm", 0.005), ("warm", 0.01), ("warm", 0.02)]
         for state, tol in runs:
             js = Path(tmp) / f"fit_{state}_{tol}.json"
-            cmd = ["jaxvpt", "fit", str(target_path), "--scene", str(ROOT / "scenes" / "cornell_fog.toml"), "--init",
-                   FIT_START, "--tol", str(tol), "--json", str(js), "--no-progress"]
+            cmd = [
+                "jaxvpt",
+                "fit",
+                str(target_path),
+                "--scene",
+                str(ROOT / "scenes" / "cornell_fog.toml"),
+                "--init",
+                FIT_START,
+                "--tol",
+                str(tol),
+                "--json",
+                str(js),
+                "--no-progress",
+            ]
             wall, rss, _ = _timed_command(cmd, env)
             r = json.loads(js.read_text())
-            rows.append(dict(what="fit", cache=state, tol=tol, wall_s=wall, peak_rss_mb=rss, timings=r["timings"],
-                             iterations=r["iterations"], result=r["result"], estimator=r["estimator"],
-                             err_s=r["values"]["sigma_s"] / 0.8e-3 - 1, err_t=r["values"]["sigma_t"] / 1e-3 - 1,
-                             total_s=r["total_stderr"]["sigma_s"] / r["values"]["sigma_s"],
-                             total_t=r["total_stderr"]["sigma_t"] / r["values"]["sigma_t"]))
+            rows.append(
+                dict(
+                    what="fit",
+                    cache=state,
+                    tol=tol,
+                    wall_s=wall,
+                    peak_rss_mb=rss,
+                    timings=r["timings"],
+                    iterations=r["iterations"],
+                    result=r["result"],
+                    estimator=r["estimator"],
+                    err_s=r["values"]["sigma_s"] / 0.8e-3 - 1,
+                    err_t=r["values"]["sigma_t"] / 1e-3 - 1,
+                    total_s=r["total_stderr"]["sigma_s"] / r["values"]["sigma_s"],
+                    total_t=r["total_stderr"]["sigma_t"] / r["values"]["sigma_t"],
+                )
+            )
     return rows
 
 
 def end_to_end_lines(rows):
-    lines = ["# What a user waits for: `jaxvpt render` and `jaxvpt fit` from process start", "",
-             f"Command: `python experiments/bench.py --e2e-only`; commit {head_commit()}; "
-             f"{platform.machine()}, {os.cpu_count()} cores, jax {importlib.metadata.version('jax')}.", "",
-             "End to end, each in a fresh process (wall from process start to output written; compilation cache "
-             "empty for 'cold', filled by the run before for 'warm'):", "",
-             "| command | cache | wall s | peak RSS MB | output |", "|---|---|---|---|---|"]
+    lines = [
+        "# What a user waits for: `jaxvpt render` and `jaxvpt fit` from process start",
+        "",
+        f"Command: `python experiments/bench.py --e2e-only`; commit {head_commit()}; "
+        f"{platform.machine()}, {os.cpu_count()} cores, jax {importlib.metadata.version('jax')}.",
+        "",
+        "End to end, each in a fresh process (wall from process start to output written; compilation cache "
+        "empty for 'cold', filled by the run before for 'warm'):",
+        "",
+        "| command | cache | wall s | peak RSS MB | output |",
+        "|---|---|---|---|---|",
+    ]
     for r in rows:
         if r["what"] == "render":
-            lines.append(f"| `jaxvpt render scenes/cornell_fog.toml -o r.exr` | {r['cache']} | {r['wall_s']:.1f} | "
-                         f"{r['peak_rss_mb'] or float('nan'):.0f} | {r['line']} |")
-    lines += ["", f"`jaxvpt fit TARGET_64x64.exr --scene scenes/cornell_fog.toml --init {FIT_START} --tol TOL` (truth "
-              "0.8e-3 / 1e-3; the target: 4096 spp, max_depth 64):", "",
-              "| cache | tol | wall s | peak RSS MB | trace s | compile s | load s | solve s | iterations | error "
-              "sigma_s / sigma_t | reported error |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+            lines.append(
+                f"| `jaxvpt render scenes/cornell_fog.toml -o r.exr` | {r['cache']} | {r['wall_s']:.1f} | "
+                f"{r['peak_rss_mb'] or float('nan'):.0f} | {r['line']} |"
+            )
+    lines += [
+        "",
+        f"`jaxvpt fit TARGET_64x64.exr --scene scenes/cornell_fog.toml --init {FIT_START} --tol TOL` (truth "
+        "0.8e-3 / 1e-3; the target: 4096 spp, max_depth 64):",
+        "",
+        "| cache | tol | wall s | peak RSS MB | trace s | compile s | load s | solve s | iterations | error "
+        "sigma_s / sigma_t | reported error |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         if r["what"] == "fit":
             t = r["timings"]
-            lines.append(f"| {r['cache']} | {r['tol']} | {r['wall_s']:.1f} | {r['peak_rss_mb'] or float('nan'):.0f} | "
-                         f"{t['trace'] + t['lower']:.2f} | {t['compile']:.2f} | {t['cache_load']:.2f} | {t['solve']:.1f} | "
-                         f"{r['iterations']} | {r['err_s']:+.2%} / {r['err_t']:+.2%} | "
-                         f"{r['total_s']:.2%} / {r['total_t']:.2%} |")
+            lines.append(
+                f"| {r['cache']} | {r['tol']} | {r['wall_s']:.1f} | {r['peak_rss_mb'] or float('nan'):.0f} | "
+                f"{t['trace'] + t['lower']:.2f} | {t['compile']:.2f} | {t['cache_load']:.2f} | {t['solve']:.1f} | "
+                f"{r['iterations']} | {r['err_s']:+.2%} / {r['err_t']:+.2%} | "
+                f"{r['total_s']:.2%} / {r['total_t']:.2%} |"
+            )
     fits = {(r["cache"], r["tol"]): r for r in rows if r["what"] == "fit"}
     cold, warm = fits.get(("cold", 0.005)), fits.get(("warm", 0.005))
     if cold and warm:
         t = cold["timings"]
-        lines += ["", f"Conclusion: from an empty cache the default fit spends {t['trace'] + t['lower']:.1f} s tracing and "
-                  f"{t['compile']:.1f} s compiling; the filled cache removes both (the step loads in "
-                  f"{warm['timings']['cache_load']:.1f} s), and what is left is the solve, "
-                  f"{warm['timings']['solve']:.1f} s for {warm['iterations']} iterations."]
+        lines += [
+            "",
+            f"Conclusion: from an empty cache the default fit spends {t['trace'] + t['lower']:.1f} s tracing and "
+            f"{t['compile']:.1f} s compiling; the filled cache removes both (the step loads in "
+            f"{warm['timings']['cache_load']:.1f} s), and what is left is the solve, "
+            f"{warm['timings']['solve']:.1f} s for {warm['iterations']} iterations.",
+        ]
     return lines
 
 
@@ -226,12 +297,19 @@ def run_progressive(scene_name, estimator, size, spp, depth, all_cores):
 
     import jaxvpt
 
-    scene = jaxvpt.load_scene(ROOT / "scenes" / f"{scene_name}.toml", width=size, height=size, spp=spp,
-                              max_depth=depth, estimator=estimator)
+    scene = jaxvpt.load_scene(
+        ROOT / "scenes" / f"{scene_name}.toml", width=size, height=size, spp=spp, max_depth=depth, estimator=estimator
+    )
     jaxvpt.render_progressive(scene, key=jax.random.key(0), progress=False)  # the first call compiles
     r = jaxvpt.render_progressive(scene, key=jax.random.key(1), progress=False)
-    return dict(scene=scene_name, estimator=estimator, devices=len(jax.devices()),
-                compile_s=r.compile_s, render_s=r.render_s, mpaths_s=size * size * spp / r.render_s / 1e6)
+    return dict(
+        scene=scene_name,
+        estimator=estimator,
+        devices=len(jax.devices()),
+        compile_s=r.compile_s,
+        render_s=r.render_s,
+        mpaths_s=size * size * spp / r.render_s / 1e6,
+    )
 
 
 def write_e2e(a):
@@ -284,16 +362,33 @@ def main():
 
     rows = []
     for sc, est in CONFIGS:
-        cmd = [sys.executable, __file__, "--one", sc, est, "--size", str(a.size), "--spp", str(a.spp),
-               "--max-depth", str(a.max_depth), "--repeats", str(a.repeats), "--chunk", str(a.chunk)]
+        cmd = [
+            sys.executable,
+            __file__,
+            "--one",
+            sc,
+            est,
+            "--size",
+            str(a.size),
+            "--spp",
+            str(a.spp),
+            "--max-depth",
+            str(a.max_depth),
+            "--repeats",
+            str(a.repeats),
+            "--chunk",
+            str(a.chunk),
+        ]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True, env=os.environ)
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
         r = rows[-1]
         print(f"  {sc:12s} {est:22s} {r['mpaths_s']:.3f} M paths/s", file=sys.stderr)
     ff = {r["scene"]: r for r in rows if r["estimator"] == "freeflight"}
     lines = [
-        "# How fast does jaxvpt render, per scene, estimator, walk and derivative?", "",
-        f"Command: `python experiments/bench.py {' '.join(sys.argv[1:])}`".rstrip() + f"; commit {head_commit()}.", "",
+        "# How fast does jaxvpt render, per scene, estimator, walk and derivative?",
+        "",
+        f"Command: `python experiments/bench.py {' '.join(sys.argv[1:])}`".rstrip() + f"; commit {head_commit()}.",
+        "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, {rows[0]['device']}; "
         f"{a.size}x{a.size}, {a.spp} spp, max_depth {a.max_depth}, chunk {rows[0]['chunk']} paths, "
         f"median of {a.repeats}.",
@@ -307,8 +402,22 @@ def main():
             f"| {r['scene']} | {r['estimator']} | {r['mpaths_s']:.3f} | {r['ms_per_spp']:.1f} | "
             f"{r['compile_s']:.1f} | {r['peak_rss_mb']:.0f} | {rel:.2f}x |"
         )
-    prog = [sub("--one", "cornell_fog", "freeflight", "--progressive", str(all_cores), "--size", str(a.size),
-                "--spp", str(a.spp), "--max-depth", str(a.max_depth)) for all_cores in (0, 1)]
+    prog = [
+        sub(
+            "--one",
+            "cornell_fog",
+            "freeflight",
+            "--progressive",
+            str(all_cores),
+            "--size",
+            str(a.size),
+            "--spp",
+            str(a.spp),
+            "--max-depth",
+            str(a.max_depth),
+        )
+        for all_cores in (0, 1)
+    ]
     rows += prog
     one, many = prog
     base = ff["cornell_fog"]["mpaths_s"]
@@ -320,40 +429,88 @@ def main():
         f"{many['mpaths_s']:.3f} M paths/s, {many['mpaths_s'] / base:.2f}x.",
     ]
     # Russian roulette and path thinning at max_depth 64
-    rr_rows = [sub("--one", sc, est, "--rr", str(rr), "--thin", str(th), "--size", str(a.size), "--spp", str(a.spp),
-                   "--max-depth", "64", "--repeats", str(a.repeats), "--chunk", str(a.chunk))
-               for sc, est, rr, th in RR_CONFIGS]
-    lines += ["", "Deep paths: Russian roulette and path thinning, cornell_fog freeflight, max_depth 64 (same image "
-              "size and spp):", "",
-              "| rr_depth | thin_depth | M paths/s | ms per spp | speed vs neither |", "|---|---|---|---|---|"]
+    rr_rows = [
+        sub(
+            "--one",
+            sc,
+            est,
+            "--rr",
+            str(rr),
+            "--thin",
+            str(th),
+            "--size",
+            str(a.size),
+            "--spp",
+            str(a.spp),
+            "--max-depth",
+            "64",
+            "--repeats",
+            str(a.repeats),
+            "--chunk",
+            str(a.chunk),
+        )
+        for sc, est, rr, th in RR_CONFIGS
+    ]
+    lines += [
+        "",
+        "Deep paths: Russian roulette and path thinning, cornell_fog freeflight, max_depth 64 (same image "
+        "size and spp):",
+        "",
+        "| rr_depth | thin_depth | M paths/s | ms per spp | speed vs neither |",
+        "|---|---|---|---|---|",
+    ]
     for r in rr_rows:
-        lines.append(f"| {r['rr_depth'] or 'off'} | {r['thin_depth'] or 'off'} | {r['mpaths_s']:.3f} | "
-                     f"{r['ms_per_spp']:.1f} | {r['mpaths_s'] / rr_rows[0]['mpaths_s']:.2f}x |")
+        lines.append(
+            f"| {r['rr_depth'] or 'off'} | {r['thin_depth'] or 'off'} | {r['mpaths_s']:.3f} | "
+            f"{r['ms_per_spp']:.1f} | {r['mpaths_s'] / rr_rows[0]['mpaths_s']:.2f}x |"
+        )
     rows += rr_rows
     # gradients: forward-mode Jacobian and reverse mode (with and without checkpointing), own processes
-    g = [sub("--grad", str(c), "--size", str(a.grad_size), "--spp", str(a.grad_spp), "--max-depth", str(a.max_depth),
-             "--repeats", str(a.repeats)) for c in (0, 1)]
-    lines += ["", f"Gradients, cornell_fog freeflight, {a.grad_size}x{a.grad_size}, {a.grad_spp} spp, max_depth "
-              f"{a.max_depth} (each in its own process; peak RSS includes compilation):", "",
-              "| what | seconds | vs forward render | XLA temp buffers MB |", "|---|---|---|---|",
-              f"| forward render | {g[0]['render_s']:.3f} | 1.00x | {g[0]['render_temp_mb']:.1f} |",
-              f"| Jacobian, 2 params, forward mode (jacfwd) | {g[0]['jacfwd_s']:.3f} | "
-              f"{g[0]['jacfwd_s'] / g[0]['render_s']:.2f}x | {g[0]['jacfwd_temp_mb']:.1f} |",
-              f"| reverse-mode grad of the image sum | {g[0]['grad_s']:.3f} | {g[0]['grad_s'] / g[0]['render_s']:.2f}x | "
-              f"{g[0]['grad_temp_mb']:.1f} |",
-              f"| reverse-mode grad, checkpoint = true | {g[1]['grad_s']:.3f} | {g[1]['grad_s'] / g[0]['render_s']:.2f}x | "
-              f"{g[1]['grad_temp_mb']:.1f} |",
-              "", f"Peak RSS of the two processes (compilation included): {g[0]['peak_rss_mb']:.0f} and "
-              f"{g[1]['peak_rss_mb']:.0f} MB."]
+    g = [
+        sub(
+            "--grad",
+            str(c),
+            "--size",
+            str(a.grad_size),
+            "--spp",
+            str(a.grad_spp),
+            "--max-depth",
+            str(a.max_depth),
+            "--repeats",
+            str(a.repeats),
+        )
+        for c in (0, 1)
+    ]
+    lines += [
+        "",
+        f"Gradients, cornell_fog freeflight, {a.grad_size}x{a.grad_size}, {a.grad_spp} spp, max_depth "
+        f"{a.max_depth} (each in its own process; peak RSS includes compilation):",
+        "",
+        "| what | seconds | vs forward render | XLA temp buffers MB |",
+        "|---|---|---|---|",
+        f"| forward render | {g[0]['render_s']:.3f} | 1.00x | {g[0]['render_temp_mb']:.1f} |",
+        f"| Jacobian, 2 params, forward mode (jacfwd) | {g[0]['jacfwd_s']:.3f} | "
+        f"{g[0]['jacfwd_s'] / g[0]['render_s']:.2f}x | {g[0]['jacfwd_temp_mb']:.1f} |",
+        f"| reverse-mode grad of the image sum | {g[0]['grad_s']:.3f} | {g[0]['grad_s'] / g[0]['render_s']:.2f}x | "
+        f"{g[0]['grad_temp_mb']:.1f} |",
+        f"| reverse-mode grad, checkpoint = true | {g[1]['grad_s']:.3f} | {g[1]['grad_s'] / g[0]['render_s']:.2f}x | "
+        f"{g[1]['grad_temp_mb']:.1f} |",
+        "",
+        f"Peak RSS of the two processes (compilation included): {g[0]['peak_rss_mb']:.0f} and "
+        f"{g[1]['peak_rss_mb']:.0f} MB.",
+    ]
     rows += g
-    fastest = max((r for r in rows[:len(CONFIGS)] if r["scene"] == "cornell_fog"), key=lambda r: r["mpaths_s"])
+    fastest = max((r for r in rows[: len(CONFIGS)] if r["scene"] == "cornell_fog"), key=lambda r: r["mpaths_s"])
     deep = max(rr_rows, key=lambda r: r["mpaths_s"])
-    lines += ["", f"Conclusion: on cornell_fog `{fastest['estimator']}` traces the most paths per second "
-              f"({fastest['mpaths_s']:.2f} M/s; the estimators differ in variance too, see accuracy_vs_time.md); "
-              f"at depth 64, rr_depth {deep['rr_depth'] or 'off'} with thin_depth {deep['thin_depth'] or 'off'} is "
-              f"{deep['mpaths_s'] / rr_rows[0]['mpaths_s']:.1f}x as fast as neither; a forward-mode Jacobian costs "
-              f"{g[0]['jacfwd_s'] / g[0]['render_s']:.1f}x a render and a reverse-mode gradient "
-              f"{g[0]['grad_s'] / g[0]['render_s']:.1f}x ({g[1]['grad_s'] / g[0]['render_s']:.1f}x with checkpointing)."]
+    lines += [
+        "",
+        f"Conclusion: on cornell_fog `{fastest['estimator']}` traces the most paths per second "
+        f"({fastest['mpaths_s']:.2f} M/s; the estimators differ in variance too, see accuracy_vs_time.md); "
+        f"at depth 64, rr_depth {deep['rr_depth'] or 'off'} with thin_depth {deep['thin_depth'] or 'off'} is "
+        f"{deep['mpaths_s'] / rr_rows[0]['mpaths_s']:.1f}x as fast as neither; a forward-mode Jacobian costs "
+        f"{g[0]['jacfwd_s'] / g[0]['render_s']:.1f}x a render and a reverse-mode gradient "
+        f"{g[0]['grad_s'] / g[0]['render_s']:.1f}x ({g[1]['grad_s'] / g[0]['render_s']:.1f}x with checkpointing).",
+    ]
     if not a.skip_e2e:
         lines += [""] + write_e2e(a)
     table = "\n".join(lines)
@@ -369,9 +526,12 @@ def main():
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(9, 3.6))
-    bars = [r for r in rows if "mpaths_s" in r and not r.get("rr_depth") and r.get("max_depth", a.max_depth) == a.max_depth]
-    labels = [r["scene"] + "\n" + r["estimator"].replace("+", "+\n") + ("\nall cores" if "devices" in r else "")
-              for r in bars]
+    bars = [
+        r for r in rows if "mpaths_s" in r and not r.get("rr_depth") and r.get("max_depth", a.max_depth) == a.max_depth
+    ]
+    labels = [
+        r["scene"] + "\n" + r["estimator"].replace("+", "+\n") + ("\nall cores" if "devices" in r else "") for r in bars
+    ]
     ax.bar(labels, [r["mpaths_s"] for r in bars], color="#4477aa")
     ax.tick_params(axis="x", labelsize=6)
     ax.set_ylabel("M paths / s")

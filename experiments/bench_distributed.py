@@ -42,14 +42,21 @@ def worker(a):
     if a.processes > 1:
         from jaxvpt.runtime import distributed
 
-        distributed.initialize(dict(coordinator=f"127.0.0.1:{a.port}", num_processes=a.processes,
-                                    process_id=a.process_id))
+        distributed.initialize(
+            dict(coordinator=f"127.0.0.1:{a.port}", num_processes=a.processes, process_id=a.process_id)
+        )
     import numpy as np
 
     import jaxvpt
 
-    scene = jaxvpt.load_scene(ROOT / "scenes" / f"{a.scene}.toml", width=a.size, height=a.size, spp=a.spp,
-                              max_depth=a.max_depth, estimator=a.estimator)
+    scene = jaxvpt.load_scene(
+        ROOT / "scenes" / f"{a.scene}.toml",
+        width=a.size,
+        height=a.size,
+        spp=a.spp,
+        max_depth=a.max_depth,
+        estimator=a.estimator,
+    )
     out = dict(devices=len(jax.devices()), processes=jax.process_count())
     t = time.perf_counter()
     jaxvpt.render_stats(scene, key=jax.random.key(0)).mean.block_until_ready()
@@ -59,8 +66,11 @@ def worker(a):
     out["stats_s"] = time.perf_counter() - t
     first = jaxvpt.render_progressive(scene, key=jax.random.key(0), progress=False)
     r = jaxvpt.render_progressive(scene, key=jax.random.key(1), progress=False)
-    out.update(progressive_compile_s=first.compile_s, progressive_s=r.render_s,
-               progressive_diff=float(np.abs(np.asarray(r.mean) - img).max()))
+    out.update(
+        progressive_compile_s=first.compile_s,
+        progressive_s=r.render_s,
+        progressive_diff=float(np.abs(np.asarray(r.mean) - img).max()),
+    )
     if jax.process_index() == 0:
         np.save(a.image, img)
     print(json.dumps(out), flush=True)
@@ -74,44 +84,87 @@ def free_port() -> int:
 
 def run_layout(a, name, processes, devices, tmp: Path) -> dict:
     port, image = free_port(), tmp / f"{processes}x{devices}.npy"
-    base = [sys.executable, __file__, "--worker", "--size", str(a.size), "--spp", str(a.spp), "--max-depth",
-            str(a.max_depth), "--scene", a.scene, "--estimator", a.estimator, "--devices", str(devices),
-            "--processes", str(processes), "--port", str(port), "--image", str(image)]
-    procs = [subprocess.Popen(base + ["--process-id", str(i)], cwd=ROOT, text=True, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, env=os.environ | {"JAX_NUM_CPU_DEVICES": str(devices)})
-             for i in range(processes)]
+    base = [
+        sys.executable,
+        __file__,
+        "--worker",
+        "--size",
+        str(a.size),
+        "--spp",
+        str(a.spp),
+        "--max-depth",
+        str(a.max_depth),
+        "--scene",
+        a.scene,
+        "--estimator",
+        a.estimator,
+        "--devices",
+        str(devices),
+        "--processes",
+        str(processes),
+        "--port",
+        str(port),
+        "--image",
+        str(image),
+    ]
+    procs = [
+        subprocess.Popen(
+            base + ["--process-id", str(i)],
+            cwd=ROOT,
+            text=True,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            env=os.environ | {"JAX_NUM_CPU_DEVICES": str(devices)},
+        )
+        for i in range(processes)
+    ]
     outs = [p.communicate(timeout=3600) for p in procs]
     for p, (_, err) in zip(procs, outs):
         if p.returncode:
             sys.exit(f"{name}: a worker failed:\n{err[-3000:]}")
     row = json.loads(outs[0][0].strip().splitlines()[-1])
     paths = a.size * a.size * a.spp
-    row.update(layout=name, image=str(image), stats_mpaths_s=paths / row["stats_s"] / 1e6,
-               progressive_mpaths_s=paths / row["progressive_s"] / 1e6)
+    row.update(
+        layout=name,
+        image=str(image),
+        stats_mpaths_s=paths / row["stats_s"] / 1e6,
+        progressive_mpaths_s=paths / row["progressive_s"] / 1e6,
+    )
     return row
 
 
 def report(data) -> str:
     rows, c = data["rows"], data["config"]
     one = rows[0]
-    md = ["# Does a render spread over devices and processes give the same image, and at what cost?", "",
-          f"Command: `python experiments/bench_distributed.py --size {c['size']} --spp {c['spp']}`; commit "
-          f"{data['commit']}.", "",
-          f"Machine: {data['machine']}, {data['cores']} cores, CPU devices; {c['scene']} {c['estimator']}, "
-          f"{c['size']}x{c['size']}, {c['spp']} spp, max_depth {c['max_depth']}; every layout in fresh processes, "
-          "timed on its second render of each kind.", "",
-          "| layout | devices | render_stats M paths/s | speed vs 1 device | first call s (compile) | "
-          "render_progressive M paths/s | speed vs 1 device | its compile s | largest difference from the "
-          "1-device image |", "|---|---|---|---|---|---|---|---|---|"]
+    md = [
+        "# Does a render spread over devices and processes give the same image, and at what cost?",
+        "",
+        f"Command: `python experiments/bench_distributed.py --size {c['size']} --spp {c['spp']}`; commit "
+        f"{data['commit']}.",
+        "",
+        f"Machine: {data['machine']}, {data['cores']} cores, CPU devices; {c['scene']} {c['estimator']}, "
+        f"{c['size']}x{c['size']}, {c['spp']} spp, max_depth {c['max_depth']}; every layout in fresh processes, "
+        "timed on its second render of each kind.",
+        "",
+        "| layout | devices | render_stats M paths/s | speed vs 1 device | first call s (compile) | "
+        "render_progressive M paths/s | speed vs 1 device | its compile s | largest difference from the "
+        "1-device image |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        md.append(f"| {r['layout']} | {r['devices']} | {r['stats_mpaths_s']:.3f} | "
-                  f"{r['stats_mpaths_s'] / one['stats_mpaths_s']:.2f}x | {r['stats_first_s']:.1f} | "
-                  f"{r['progressive_mpaths_s']:.3f} | {r['progressive_mpaths_s'] / one['progressive_mpaths_s']:.2f}x | "
-                  f"{r['progressive_compile_s']:.1f} | {r['diff']:.2g} (image max {data['image_max']:.3g}) |")
+        md.append(
+            f"| {r['layout']} | {r['devices']} | {r['stats_mpaths_s']:.3f} | "
+            f"{r['stats_mpaths_s'] / one['stats_mpaths_s']:.2f}x | {r['stats_first_s']:.1f} | "
+            f"{r['progressive_mpaths_s']:.3f} | {r['progressive_mpaths_s'] / one['progressive_mpaths_s']:.2f}x | "
+            f"{r['progressive_compile_s']:.1f} | {r['diff']:.2g} (image max {data['image_max']:.3g}) |"
+        )
     best = max(rows[1:], key=lambda r: r["stats_mpaths_s"])
-    md += ["", f"Conclusion: every layout renders the one-device image to float rounding; on this machine the "
-           f"fastest spread layout ({best['layout']}) runs at {best['stats_mpaths_s'] / one['stats_mpaths_s']:.2f}x "
-           "the one-device speed (one program per call; the rest is the collectives' and the processes' overhead)."]
+    md += [
+        "",
+        f"Conclusion: every layout renders the one-device image to float rounding; on this machine the "
+        f"fastest spread layout ({best['layout']}) runs at {best['stats_mpaths_s'] / one['stats_mpaths_s']:.2f}x "
+        "the one-device speed (one program per call; the rest is the collectives' and the processes' overhead).",
+    ]
     return "\n".join(md) + "\n"
 
 
@@ -158,9 +211,14 @@ def main(argv=None):
         ref = np.load(rows[0]["image"])
         for r in rows:
             r["diff"] = float(np.abs(np.load(r.pop("image")) - ref).max())
-    data = dict(rows=rows, commit=head_commit(), machine=platform.processor() or platform.machine(),
-                cores=os.cpu_count(), image_max=float(ref.max()),
-                config=dict(size=a.size, spp=a.spp, max_depth=a.max_depth, scene=a.scene, estimator=a.estimator))
+    data = dict(
+        rows=rows,
+        commit=head_commit(),
+        machine=platform.processor() or platform.machine(),
+        cores=os.cpu_count(),
+        image_max=float(ref.max()),
+        config=dict(size=a.size, spp=a.spp, max_depth=a.max_depth, scene=a.scene, estimator=a.estimator),
+    )
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "bench_distributed.json").write_text(json.dumps(data, indent=2) + "\n")
     (a.out / "bench_distributed.md").write_text(report(data))

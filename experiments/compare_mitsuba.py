@@ -111,16 +111,24 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
         st, ss = (np.broadcast_to(np.asarray(x, np.float64), (3,)) for x in (med.sigma_t, med.sigma_s))
         albedo = [float(s / t) if t > 0 else 0.0 for s, t in zip(ss, st)]
         sigma_t = float(st[0]) if np.ndim(med.sigma_t) == 0 else {"type": "rgb", "value": st.tolist()}
-        d["fog"] = {"type": "homogeneous", "sigma_t": sigma_t, "albedo": {"type": "rgb", "value": albedo},
-                    "phase": {"type": "isotropic"} if med.g is None else {"type": "hg", "g": float(med.g)},
-                    "scale": 1.0}
+        d["fog"] = {
+            "type": "homogeneous",
+            "sigma_t": sigma_t,
+            "albedo": {"type": "rgb", "value": albedo},
+            "phase": {"type": "isotropic"} if med.g is None else {"type": "hg", "g": float(med.g)},
+            "scale": 1.0,
+        }
         medium_ref = {"type": "ref", "id": "fog"}
         lo, hi = np.asarray(med.bounds.lo, np.float64) - pad, np.asarray(med.bounds.hi, np.float64) + pad
         m = np.eye(4)
         m[:3, :3] = np.diag(0.5 * (hi - lo))
         m[:3, 3] = 0.5 * (hi + lo)
-        d["fog_boundary"] = {"type": "cube", "to_world": mi.ScalarTransform4f(m.tolist()), "bsdf": {"type": "null"},
-                             "interior": medium_ref}
+        d["fog_boundary"] = {
+            "type": "cube",
+            "to_world": mi.ScalarTransform4f(m.tolist()),
+            "bsdf": {"type": "null"},
+            "interior": medium_ref,
+        }
 
     def media(shape):
         if medium_ref is not None:
@@ -129,34 +137,61 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
         return shape
 
     def diffuse(rgb):
-        return {"type": "twosided", "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [float(x) for x in rgb]}}}
+        return {
+            "type": "twosided",
+            "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [float(x) for x in rgb]}},
+        }
 
     for i in range(q.count):
-        d[f"quad{i}"] = media({"type": "rectangle", "to_world": _frame(mi, q.corner[i], q.edge1[i], q.edge2[i]),
-                               "bsdf": diffuse(q.albedo[i])})
+        d[f"quad{i}"] = media(
+            {
+                "type": "rectangle",
+                "to_world": _frame(mi, q.corner[i], q.edge1[i], q.edge2[i]),
+                "bsdf": diffuse(q.albedo[i]),
+            }
+        )
     for j in range(b.count):
         c, s, yaw = np.asarray(b.center[j], np.float64), np.asarray(b.size[j], np.float64), float(b.yaw[j])
         # jaxvpt's local->world: x = u cos - w sin, z = u sin + w cos (a rotation by -yaw about +y)
-        T = mi.ScalarTransform4f().translate(c.tolist()) @ mi.ScalarTransform4f().rotate([0, 1, 0], -math.degrees(yaw)) \
+        T = (
+            mi.ScalarTransform4f().translate(c.tolist())
+            @ mi.ScalarTransform4f().rotate([0, 1, 0], -math.degrees(yaw))
             @ mi.ScalarTransform4f().scale((0.5 * s).tolist())
+        )
         d[f"box{j}"] = media({"type": "cube", "to_world": T, "bsdf": diffuse(b.albedo[j])})
     for k in range(lt.count):
-        d[f"light{k}"] = media({"type": "rectangle", "to_world": _frame(mi, lt.corner[k], lt.edge1[k], lt.edge2[k]),
-                                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}},
-                                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [float(x) for x in lt.radiance[k]]}}})
+        d[f"light{k}"] = media(
+            {
+                "type": "rectangle",
+                "to_world": _frame(mi, lt.corner[k], lt.edge1[k], lt.edge2[k]),
+                "bsdf": {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.0, 0.0, 0.0]}},
+                "emitter": {"type": "area", "radiance": {"type": "rgb", "value": [float(x) for x in lt.radiance[k]]}},
+            }
+        )
     sensor = {
-        "type": "perspective", "fov": float(cam.fov), "fov_axis": "y",
-        "to_world": mi.ScalarTransform4f().look_at(origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.look_at],
-                                                   up=[float(x) for x in cam.up]),
+        "type": "perspective",
+        "fov": float(cam.fov),
+        "fov_axis": "y",
+        "to_world": mi.ScalarTransform4f().look_at(
+            origin=[float(x) for x in cam.eye], target=[float(x) for x in cam.look_at], up=[float(x) for x in cam.up]
+        ),
         "sampler": {"type": "independent", "sample_count": spp},
-        "film": {"type": "hdrfilm", "width": scene.width, "height": scene.height, "rfilter": {"type": "box"},
-                 "pixel_format": "rgb"},
+        "film": {
+            "type": "hdrfilm",
+            "width": scene.width,
+            "height": scene.height,
+            "rfilter": {"type": "box"},
+            "pixel_format": "rgb",
+        },
     }
     if medium_ref is not None:
         sensor["medium"] = medium_ref
     d["sensor"] = sensor
-    d["integrator"] = {"type": "volpath" if med is not None else "path", "max_depth": max_depth + 1,
-                       "rr_depth": max_depth + 100}
+    d["integrator"] = {
+        "type": "volpath" if med is not None else "path",
+        "max_depth": max_depth + 1,
+        "rr_depth": max_depth + 100,
+    }
     return d
 
 
@@ -178,7 +213,9 @@ def parse_args(argv=None):
     p.add_argument("--ref-spp", type=int, default=4096)
     p.add_argument("--j-repeats", type=int, default=5, help="jaxvpt renders timed (median; the first is compared)")
     p.add_argument("--out", type=Path, default=HERE / "results")
-    p.add_argument("--report-only", action="store_true", help="rewrite the markdown from --out's JSON (no Mitsuba needed)")
+    p.add_argument(
+        "--report-only", action="store_true", help="rewrite the markdown from --out's JSON (no Mitsuba needed)"
+    )
     return p.parse_args(argv)
 
 
@@ -240,8 +277,9 @@ def main(argv=None):
     sidak = 1 - (1 - 1e-3) ** (1 / max(n, 1))
 
     # equal-time error against a converged jaxvpt reference
-    ref_scene = jaxvpt.load_scene(ROOT / "scenes" / f"{args.scene}.toml", spp=args.ref_spp,
-                                  estimator="freeflight+equiangular", **kw)
+    ref_scene = jaxvpt.load_scene(
+        ROOT / "scenes" / f"{args.scene}.toml", spp=args.ref_spp, estimator="freeflight+equiangular", **kw
+    )
     ref = jaxvpt.render_progressive(ref_scene, key=jax.random.key(4242), progress=True)
     rm, rvar = np.asarray(ref.mean, np.float64), float(np.mean(np.asarray(ref.stderr, np.float64) ** 2))
 
@@ -249,12 +287,34 @@ def main(argv=None):
         return float(np.sqrt(max(np.mean((img - rm) ** 2) - rvar, 0.0)) / rm.mean())
 
     e_j, e_m = rel_rmse(jm), rel_rmse(mm)
-    data = dict(scene=args.scene, variant=variant, note=note, paths=paths, jaxvpt_s=t_j, jaxvpt_times=j_times,
-                mitsuba_s=t_m, rel_rmse_jaxvpt=e_j, rel_rmse_mitsuba=e_m, worst_abs_z=float(np.abs(z).max()),
-                min_p=float(p.min()), sidak=sidak, mean_z=float(z.mean()), total_z=z_total.tolist(), size=args.size, spp=args.spp,
-                max_depth=args.max_depth, estimator=args.estimator, n_channels=n, mi_passes=args.mi_passes,
-                j_repeats=args.j_repeats, means=[float(jm.mean()), float(mm.mean()), float(rm.mean())],
-                threads=os.cpu_count(), jax=jax.__version__, mitsuba=mi.__version__, commit=head_commit())
+    data = dict(
+        scene=args.scene,
+        variant=variant,
+        note=note,
+        paths=paths,
+        jaxvpt_s=t_j,
+        jaxvpt_times=j_times,
+        mitsuba_s=t_m,
+        rel_rmse_jaxvpt=e_j,
+        rel_rmse_mitsuba=e_m,
+        worst_abs_z=float(np.abs(z).max()),
+        min_p=float(p.min()),
+        sidak=sidak,
+        mean_z=float(z.mean()),
+        total_z=z_total.tolist(),
+        size=args.size,
+        spp=args.spp,
+        max_depth=args.max_depth,
+        estimator=args.estimator,
+        n_channels=n,
+        mi_passes=args.mi_passes,
+        j_repeats=args.j_repeats,
+        means=[float(jm.mean()), float(mm.mean()), float(rm.mean())],
+        threads=os.cpu_count(),
+        jax=jax.__version__,
+        mitsuba=mi.__version__,
+        commit=head_commit(),
+    )
     args.out.mkdir(parents=True, exist_ok=True)
     stem = result_stem(args.scene, args.estimator)
     io.write_json(args.out / f"{stem}.json", data)
@@ -278,33 +338,52 @@ def report(d: dict, path: Path) -> str:
     # pixels and image totals, each family at familywise 1e-3 (Sidak)
     total_ok = all(math.erfc(abs(z) / math.sqrt(2)) >= 1 - (1 - 1e-3) ** (1 / 3) for z in d.get("total_z", []))
     agree = d["min_p"] >= d["sidak"] and total_ok
-    cmd = f"python experiments/compare_mitsuba.py --scene {d.get('scene', 'cornell_fog')} --size {d['size']} " \
-          f"--spp {d['spp']} --max-depth {d['max_depth']} --estimator {d['estimator']}"
-    md = [f"# Does jaxvpt render what Mitsuba 3 renders, and how efficiently? "
-          f"({d.get('scene', 'cornell_fog')}, {d['size']}x{d['size']}, {d['spp']} spp, max_depth {d['max_depth']})", "",
-          f"Command: `{cmd}` (`--report-only` rewrites this file from the JSON); commit {stored_commit(d, path)}; "
-          f"{d.get('threads', '?')} CPU threads; jax {d.get('jax', '?')}, mitsuba {d.get('mitsuba', '?')}.", ""]
+    cmd = (
+        f"python experiments/compare_mitsuba.py --scene {d.get('scene', 'cornell_fog')} --size {d['size']} "
+        f"--spp {d['spp']} --max-depth {d['max_depth']} --estimator {d['estimator']}"
+    )
+    md = [
+        f"# Does jaxvpt render what Mitsuba 3 renders, and how efficiently? "
+        f"({d.get('scene', 'cornell_fog')}, {d['size']}x{d['size']}, {d['spp']} spp, max_depth {d['max_depth']})",
+        "",
+        f"Command: `{cmd}` (`--report-only` rewrites this file from the JSON); commit {stored_commit(d, path)}; "
+        f"{d.get('threads', '?')} CPU threads; jax {d.get('jax', '?')}, mitsuba {d.get('mitsuba', '?')}.",
+        "",
+    ]
     if d.get("note"):
         md += [f"Note: {d['note']}.", ""]
-    md += [f"| | jaxvpt {d['estimator']} | Mitsuba 3 {d['variant']} volpath |", "|---|---|---|",
-           f"| paths/s (M) | {d['paths'] / t_j / 1e6:.3f} | {d['paths'] / t_m / 1e6:.3f} |",
-           f"| render time (s) | {t_j:.2f} (median of {d.get('j_repeats', len(d['jaxvpt_times']))}) | {t_m:.2f} "
-           f"(sum of {d.get('mi_passes', '?')} passes) |",
-           f"| relative RMSE at this spp | {e_j:.4f} | {e_m:.4f} |",
-           f"| relative RMSE at equal time (jaxvpt's time) | {e_j:.4f} | {e_m * math.sqrt(t_m / t_j):.4f} |",
-           f"| efficiency 1/(MSE t), relative | {eff:.2f} | 1.00 |", "",
-           f"Per-pixel z-test over {d.get('n_channels', 'all')} pixel channels: worst |z| = {d['worst_abs_z']:.2f}, "
-           f"min p = {d['min_p']:.2e} (Sidak threshold {d['sidak']:.2e} at familywise 1e-3): "
-           f"{'AGREE' if d['min_p'] >= d['sidak'] else 'DISAGREE'}; mean z = {d['mean_z']:+.3f} (not a bias test: a pixel's "
-           "mean and its estimated error grow together at low spp, which leans the mean z positive; the image total "
-           "below is the bias test)."]
+    md += [
+        f"| | jaxvpt {d['estimator']} | Mitsuba 3 {d['variant']} volpath |",
+        "|---|---|---|",
+        f"| paths/s (M) | {d['paths'] / t_j / 1e6:.3f} | {d['paths'] / t_m / 1e6:.3f} |",
+        f"| render time (s) | {t_j:.2f} (median of {d.get('j_repeats', len(d['jaxvpt_times']))}) | {t_m:.2f} "
+        f"(sum of {d.get('mi_passes', '?')} passes) |",
+        f"| relative RMSE at this spp | {e_j:.4f} | {e_m:.4f} |",
+        f"| relative RMSE at equal time (jaxvpt's time) | {e_j:.4f} | {e_m * math.sqrt(t_m / t_j):.4f} |",
+        f"| efficiency 1/(MSE t), relative | {eff:.2f} | 1.00 |",
+        "",
+        f"Per-pixel z-test over {d.get('n_channels', 'all')} pixel channels: worst |z| = {d['worst_abs_z']:.2f}, "
+        f"min p = {d['min_p']:.2e} (Sidak threshold {d['sidak']:.2e} at familywise 1e-3): "
+        f"{'AGREE' if d['min_p'] >= d['sidak'] else 'DISAGREE'}; mean z = {d['mean_z']:+.3f} "
+        "(not a bias test: a pixel's "
+        "mean and its estimated error grow together at low spp, which leans the mean z positive; the image total "
+        "below is the bias test).",
+    ]
     if d.get("total_z"):
-        md.append("Image total per channel (r, g, b): z = " + ", ".join(f"{z:+.2f}" for z in d["total_z"])
-                  + f" ({'agree' if total_ok else 'DISAGREE'} at familywise 1e-3 over the 3 channels).")
+        md.append(
+            "Image total per channel (r, g, b): z = "
+            + ", ".join(f"{z:+.2f}" for z in d["total_z"])
+            + f" ({'agree' if total_ok else 'DISAGREE'} at familywise 1e-3 over the 3 channels)."
+        )
     if d.get("means"):
-        md.append(f"Image means: jaxvpt {d['means'][0]:.5f}, Mitsuba {d['means'][1]:.5f}, reference {d['means'][2]:.5f}.")
-    md += ["", f"Conclusion: the two renderers {'agree' if agree else 'DISAGREE'} pixel by pixel at this spp, and "
-           f"jaxvpt's {d['estimator']} is {eff:.2f}x as efficient as Mitsuba's volpath (error at equal time)."]
+        md.append(
+            f"Image means: jaxvpt {d['means'][0]:.5f}, Mitsuba {d['means'][1]:.5f}, reference {d['means'][2]:.5f}."
+        )
+    md += [
+        "",
+        f"Conclusion: the two renderers {'agree' if agree else 'DISAGREE'} pixel by pixel at this spp, and "
+        f"jaxvpt's {d['estimator']} is {eff:.2f}x as efficient as Mitsuba's volpath (error at equal time).",
+    ]
     return "\n".join(md) + "\n"
 
 

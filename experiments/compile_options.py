@@ -67,9 +67,16 @@ def fit_row(flags: dict, tmp: Path) -> dict:
     wall, _ = _run(cmd, flags, tmp / "cache-fit")
     r = json.loads(js.read_text())
     t = r["timings"]
-    return dict(fit_wall_s=wall, fit_trace_s=t["trace"] + t["lower"], fit_compile_s=t["compile"],
-                fit_solve_s=t["solve"], iterations=r["iterations"], renders=r.get("renders"),
-                err_s=r["values"]["sigma_s"] / 0.8e-3 - 1, err_t=r["values"]["sigma_t"] / 1e-3 - 1)
+    return dict(
+        fit_wall_s=wall,
+        fit_trace_s=t["trace"] + t["lower"],
+        fit_compile_s=t["compile"],
+        fit_solve_s=t["solve"],
+        iterations=r["iterations"],
+        renders=r.get("renders"),
+        err_s=r["values"]["sigma_s"] / 0.8e-3 - 1,
+        err_t=r["values"]["sigma_t"] / 1e-3 - 1,
+    )
 
 
 def render_row(flags: dict, tmp: Path) -> dict:
@@ -85,12 +92,14 @@ def render_row(flags: dict, tmp: Path) -> dict:
 def measure(names, rounds: int) -> dict:
     runs = {n: [] for n in names}
     for i in range(rounds):
-        for n in (names if i % 2 == 0 else names[::-1]):
+        for n in names if i % 2 == 0 else names[::-1]:
             with tempfile.TemporaryDirectory() as tmp:
                 row = {**fit_row(SETS[n], Path(tmp)), **render_row(SETS[n], Path(tmp))}
             runs[n].append(row)
-            print(f"round {i + 1} {n}: " + ", ".join(f"{k} {v:.3g}" for k, v in row.items()
-                                                       if isinstance(v, float)), flush=True)
+            print(
+                f"round {i + 1} {n}: " + ", ".join(f"{k} {v:.3g}" for k, v in row.items() if isinstance(v, float)),
+                flush=True,
+            )
     return runs
 
 
@@ -101,21 +110,29 @@ def summary(runs) -> dict:
 
 def lines(med, runs, rounds) -> list[str]:
     base = med["default"]
-    out = ["# XLA's CPU compiler options, end to end", "",
-           f"Command: `python experiments/compile_options.py --rounds {rounds} --sets {','.join(med)}`; commit {head_commit()}; "
-           f"{platform.machine()}, {os.cpu_count()} cores.  Each cell: median over {rounds} rounds, the sets "
-           "interleaved; every run in a fresh process with an empty compilation cache.", "",
-           "Fit: `jaxvpt fit` of the 64x64 bench target from the bench's start (its own timings).  Render: "
-           "`jaxvpt render scenes/cornell_fog.toml` (256x256, the scene's settings).", "",
-           "| settings | fit wall s | trace s | compile s | solve s | iterations | solve vs default | "
-           "render wall s | render compile s | Mpaths/s | paths/s vs default |",
-           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    out = [
+        "# XLA's CPU compiler options, end to end",
+        "",
+        f"Command: `python experiments/compile_options.py --rounds {rounds} --sets {','.join(med)}`; "
+        f"commit {head_commit()}; "
+        f"{platform.machine()}, {os.cpu_count()} cores.  Each cell: median over {rounds} rounds, the sets "
+        "interleaved; every run in a fresh process with an empty compilation cache.",
+        "",
+        "Fit: `jaxvpt fit` of the 64x64 bench target from the bench's start (its own timings).  Render: "
+        "`jaxvpt render scenes/cornell_fog.toml` (256x256, the scene's settings).",
+        "",
+        "| settings | fit wall s | trace s | compile s | solve s | iterations | solve vs default | "
+        "render wall s | render compile s | Mpaths/s | paths/s vs default |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for n, m in med.items():
-        out.append(f"| {n}: `{_env_text(SETS[n])}` | {m['fit_wall_s']:.1f} | {m['fit_trace_s']:.1f} | "
-                   f"{m['fit_compile_s']:.1f} | {m['fit_solve_s']:.1f} | {m['iterations']:.0f} | "
-                   f"{m['fit_solve_s'] / m['iterations'] / (base['fit_solve_s'] / base['iterations']):.2f} | "
-                   f"{m['render_wall_s']:.1f} | {m['render_compile_s']:.1f} | {m['mpaths_s']:.2f} | "
-                   f"{m['mpaths_s'] / base['mpaths_s']:.2f} |")
+        out.append(
+            f"| {n}: `{_env_text(SETS[n])}` | {m['fit_wall_s']:.1f} | {m['fit_trace_s']:.1f} | "
+            f"{m['fit_compile_s']:.1f} | {m['fit_solve_s']:.1f} | {m['iterations']:.0f} | "
+            f"{m['fit_solve_s'] / m['iterations'] / (base['fit_solve_s'] / base['iterations']):.2f} | "
+            f"{m['render_wall_s']:.1f} | {m['render_compile_s']:.1f} | {m['mpaths_s']:.2f} | "
+            f"{m['mpaths_s'] / base['mpaths_s']:.2f} |"
+        )
     out += ["", "'solve vs default' compares the solve's seconds per iteration."]
     return out
 
@@ -153,8 +170,9 @@ def main():
     if "default" not in names:
         names = ["default"] + names
     if not TARGET.exists():  # (bench.py's fit target: rendered once, then kept)
-        import jaxvpt
         from bench import fit_target
+
+        import jaxvpt
 
         fit_target(jaxvpt.load_scene(SCENE, width=64, height=64), 64)
     runs = measure(names, a.rounds)

@@ -47,16 +47,25 @@ def main(argv=None):
     rows = [
         ("multiply-add (reference)", lambda x, y: x * y + y, None),
         ("exp (reference)", lambda x, y: jnp.exp(x) + y, None),
-        ("sin and cos of 2 pi u", lambda x, y: jnp.sin(2 * jnp.pi * x) + jnp.cos(2 * jnp.pi * x) + y,
-         lambda x, y: sum(fastmath.sincos_turns(x)) + y),
+        (
+            "sin and cos of 2 pi u",
+            lambda x, y: jnp.sin(2 * jnp.pi * x) + jnp.cos(2 * jnp.pi * x) + y,
+            lambda x, y: sum(fastmath.sincos_turns(x)) + y,
+        ),
         ("tan(x), x in [0, 1.5]", lambda x, y: jnp.tan(1.5 * x) + y, lambda x, y: fastmath.tan(1.5 * x) + y),
         ("atan2(y, x)", lambda x, y: jnp.arctan2(y, x) + y, lambda x, y: fastmath.atan2(y, x) + y),
     ]
-    lines = ["# Is jaxvpt.fastmath's trigonometry worth having over XLA's on the CPU?", "",
-             f"{a.n} float32 elements, best of 20 calls each, on the same inputs.", "",
-             f"Command: `python experiments/fastmath_cost.py`; commit {head_commit()}; {platform.machine()}, "
-             f"{jax.devices()[0]}, jax {jax.__version__}.", "",
-             "| function | XLA ns/element | fastmath ns/element | speed-up | max difference |", "|---|---|---|---|---|"]
+    lines = [
+        "# Is jaxvpt.fastmath's trigonometry worth having over XLA's on the CPU?",
+        "",
+        f"{a.n} float32 elements, best of 20 calls each, on the same inputs.",
+        "",
+        f"Command: `python experiments/fastmath_cost.py`; commit {head_commit()}; {platform.machine()}, "
+        f"{jax.devices()[0]}, jax {jax.__version__}.",
+        "",
+        "| function | XLA ns/element | fastmath ns/element | speed-up | max difference |",
+        "|---|---|---|---|---|",
+    ]
     gains = []
     for name, ref, fast in rows:
         t_ref = per_element_ns(ref, u, v)
@@ -67,8 +76,11 @@ def main(argv=None):
         diff = float(jnp.max(jnp.abs(jax.jit(ref)(u, v) - jax.jit(fast)(u, v))))
         lines.append(f"| {name} | {t_ref:.2f} | {t_fast:.2f} | {t_ref / t_fast:.1f}x | {diff:.1e} |")
         gains.append((t_ref / t_fast, diff))
-    lines += ["", f"Conclusion: fastmath is {min(g for g, _ in gains):.1f}x to {max(g for g, _ in gains):.1f}x as fast "
-              f"as XLA's functions here, differing by at most {max(d for _, d in gains):.1e}."]
+    lines += [
+        "",
+        f"Conclusion: fastmath is {min(g for g, _ in gains):.1f}x to {max(g for g, _ in gains):.1f}x as fast "
+        f"as XLA's functions here, differing by at most {max(d for _, d in gains):.1e}.",
+    ]
     text = "\n".join(lines) + "\n"
     print(text)
     a.out.mkdir(parents=True, exist_ok=True)

@@ -55,25 +55,38 @@ def fingerprints() -> dict:
         d = jaxvpt.render_derivatives(load(name, estimator="freeflight+equiangular"), key=key)
         out[f"{name}/derivatives"] = digest(*[x for x in d if x is not None])
     base = load("cornell_fog")
-    for label, kw in (("rr", dict(rr_depth=2)), ("thin", dict(thin_depth=2)),
-                      ("stratified", dict(sampler="stratified")), ("power", dict(mis="power",
-                                                                                    estimator="freeflight+equiangular"))):
+    for label, kw in (
+        ("rr", dict(rr_depth=2)),
+        ("thin", dict(thin_depth=2)),
+        ("stratified", dict(sampler="stratified")),
+        ("power", dict(mis="power", estimator="freeflight+equiangular")),
+    ):
         out[f"cornell_fog/{label}"] = digest(jaxvpt.render(base.replace(**kw), key=key))
     thin = base.replace(thin_depth=2, estimator="freeflight+equiangular")
-    out["cornell_fog/thin/derivatives"] = digest(*[x for x in jaxvpt.render_derivatives(thin, key=key)
-                                                   if x is not None])
-    out["cornell_fog/rr/derivatives"] = digest(*[x for x in jaxvpt.render_derivatives(base.replace(rr_depth=2),
-                                                                                      key=key) if x is not None])
+    out["cornell_fog/thin/derivatives"] = digest(
+        *[x for x in jaxvpt.render_derivatives(thin, key=key) if x is not None]
+    )
+    out["cornell_fog/rr/derivatives"] = digest(
+        *[x for x in jaxvpt.render_derivatives(base.replace(rr_depth=2), key=key) if x is not None]
+    )
     out["cornell_fog/depths"] = digest(*render_depths()(base, key=key))
     p = jaxvpt.render_progressive(base.replace(chunk=64), key=key, progress=False)
     out["cornell_fog/progressive"] = digest(p.mean, p.stderr)
     grad = jax.grad(lambda s: jaxvpt.render(s, key=key).sum())(base)
     out["cornell_fog/grad"] = digest(grad.medium.sigma_s, grad.medium.sigma_t)
     target = np.asarray(jaxvpt.render(base, key=jax.random.key(9), spp=64, max_depth=6))
-    res = jaxvpt.fit(base, target, init={"sigma_s": 1.6e-3, "sigma_t": 2e-3},
-                     config=jaxvpt.FitConfig(spp=4, max_depth=6), key=jax.random.key(1), max_steps=12,
-                     progress=False)
-    out["fit/iterates"] = hashlib.sha256(json.dumps([res.value_history, res.estimate_history]).encode()).hexdigest()[:16]
+    res = jaxvpt.fit(
+        base,
+        target,
+        init={"sigma_s": 1.6e-3, "sigma_t": 2e-3},
+        config=jaxvpt.FitConfig(spp=4, max_depth=6),
+        key=jax.random.key(1),
+        max_steps=12,
+        progress=False,
+    )
+    out["fit/iterates"] = hashlib.sha256(json.dumps([res.value_history, res.estimate_history]).encode()).hexdigest()[
+        :16
+    ]
     out["fit/values"] = json.dumps({k: res.values[k] for k in res.params})
     return out
 

@@ -107,8 +107,15 @@ def solver_of(name, args):
 
 
 def one_fit(scene, tgt, init, solver, args, key, spp=None, max_depth=None):
-    r = jaxvpt.fit(scene, tgt, init=init, solver=solver_of(solver, args), config=config(args, spp, max_depth), key=key,
-                   max_steps=args.max_steps)
+    r = jaxvpt.fit(
+        scene,
+        tgt,
+        init=init,
+        solver=solver_of(solver, args),
+        config=config(args, spp, max_depth),
+        key=key,
+        max_steps=args.max_steps,
+    )
     setup_s = r.timings["trace"] + r.timings["lower"] + r.timings["compile"] + r.timings["cache_load"]
     return r, [t - setup_s for t in r.time_history]
 
@@ -117,8 +124,9 @@ def within_1pct(r, truth, times):
     """(first iteration both estimates are within 1%, seconds to it, they stay within 1% afterwards).
 
     The estimate is what the fit would return if stopped there (gn: the running average)."""
-    ok = [abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01
-          for v in r.estimate_history]
+    ok = [
+        abs(v["sigma_s"] / truth[0] - 1) < 0.01 and abs(v["sigma_t"] / truth[1] - 1) < 0.01 for v in r.estimate_history
+    ]
     if True not in ok:
         return None, None, False
     i = ok.index(True)
@@ -127,8 +135,14 @@ def within_1pct(r, truth, times):
 
 def warm_up(scene, tgt, solver, args, spp=None, max_depth=None):
     """A short fit that compiles the solver's program for these settings."""
-    jaxvpt.fit(scene, tgt, solver=solver_of(solver, args), config=config(args, spp, max_depth), key=jax.random.key(99),
-               max_steps=2)
+    jaxvpt.fit(
+        scene,
+        tgt,
+        solver=solver_of(solver, args),
+        config=config(args, spp, max_depth),
+        key=jax.random.key(99),
+        max_steps=2,
+    )
 
 
 def recovery(args):
@@ -144,19 +158,39 @@ def recovery(args):
             init = dict(sigma_s=truth[0] * f, sigma_t=truth[1] * f)
             r, times = one_fit(scene, tgt, init, solver, args, jax.random.key(7))
             it1, t1, settled = within_1pct(r, truth, times)
-            row = dict(truth=name, start=start, solver=solver, sigma_s=r.values["sigma_s"], sigma_t=r.values["sigma_t"],
-                       err_s=r.values["sigma_s"] / truth[0] - 1, err_t=r.values["sigma_t"] / truth[1] - 1,
-                       error_s=r.total_stderr["sigma_s"], error_t=r.total_stderr["sigma_t"],
-                       z_s=(r.values["sigma_s"] - truth[0]) / r.total_stderr["sigma_s"],
-                       z_t=(r.values["sigma_t"] - truth[1]) / r.total_stderr["sigma_t"], iterations=r.iterations,
-                       renders=r.renders, pairs=r.pairs, wall_s=r.timings["solve"], compile_s=r.timings["compile"],
-                       result=r.result, estimator=r.estimator, first_1pct_iteration=it1, first_1pct_s=t1,
-                       settled_1pct=settled, warnings=r.warnings)
+            row = dict(
+                truth=name,
+                start=start,
+                solver=solver,
+                sigma_s=r.values["sigma_s"],
+                sigma_t=r.values["sigma_t"],
+                err_s=r.values["sigma_s"] / truth[0] - 1,
+                err_t=r.values["sigma_t"] / truth[1] - 1,
+                error_s=r.total_stderr["sigma_s"],
+                error_t=r.total_stderr["sigma_t"],
+                z_s=(r.values["sigma_s"] - truth[0]) / r.total_stderr["sigma_s"],
+                z_t=(r.values["sigma_t"] - truth[1]) / r.total_stderr["sigma_t"],
+                iterations=r.iterations,
+                renders=r.renders,
+                pairs=r.pairs,
+                wall_s=r.timings["solve"],
+                compile_s=r.timings["compile"],
+                result=r.result,
+                estimator=r.estimator,
+                first_1pct_iteration=it1,
+                first_1pct_s=t1,
+                settled_1pct=settled,
+                warnings=r.warnings,
+            )
             rows.append(row)
-            print(f"{name:12s} {start:9s} {solver:5s} sigma_s {row['err_s']:+7.1%} sigma_t {row['err_t']:+7.1%} "
-                  f"(z {row['z_s']:+.1f} {row['z_t']:+.1f}) {r.iterations:3d} it {row['wall_s']:6.1f} s  1%: {it1}",
-                  flush=True)
-            io.write_json(args.out / "fit_fog_recovery.json", dict(config=vars_of(args), rows=rows, commit=head_commit()))
+            print(
+                f"{name:12s} {start:9s} {solver:5s} sigma_s {row['err_s']:+7.1%} sigma_t {row['err_t']:+7.1%} "
+                f"(z {row['z_s']:+.1f} {row['z_t']:+.1f}) {r.iterations:3d} it {row['wall_s']:6.1f} s  1%: {it1}",
+                flush=True,
+            )
+            io.write_json(
+                args.out / "fit_fog_recovery.json", dict(config=vars_of(args), rows=rows, commit=head_commit())
+            )
     return rows
 
 
@@ -178,38 +212,68 @@ def sweep(args):
             warm_up(scene, tgt, args.solvers[0], args, spp, depth)
             es, et, ws = [], [], []
             for k in range(args.sweep_keys):
-                r, _ = one_fit(scene, tgt, dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]), args.solvers[0], args,
-                               jax.random.key(100 + k), spp=spp, max_depth=depth)
+                r, _ = one_fit(
+                    scene,
+                    tgt,
+                    dict(sigma_s=5 * truth[0], sigma_t=5 * truth[1]),
+                    args.solvers[0],
+                    args,
+                    jax.random.key(100 + k),
+                    spp=spp,
+                    max_depth=depth,
+                )
                 es.append(r.values["sigma_s"] / truth[0] - 1)
                 et.append(r.values["sigma_t"] / truth[1] - 1)
                 ws.append(r.timings["solve"])
-            row = dict(size=size, spp=spp, max_depth=depth, rms_err_s=float(np.sqrt(np.mean(np.square(es)))),
-                       rms_err_t=float(np.sqrt(np.mean(np.square(et)))), mean_err_s=float(np.mean(es)),
-                       mean_err_t=float(np.mean(et)), wall_s=float(np.median(ws)), keys=args.sweep_keys)
+            row = dict(
+                size=size,
+                spp=spp,
+                max_depth=depth,
+                rms_err_s=float(np.sqrt(np.mean(np.square(es)))),
+                rms_err_t=float(np.sqrt(np.mean(np.square(et)))),
+                mean_err_s=float(np.mean(es)),
+                mean_err_t=float(np.mean(et)),
+                wall_s=float(np.median(ws)),
+                keys=args.sweep_keys,
+            )
             rows.append(row)
-            print(f"{size:3d}px {spp:4d} spp depth {depth:2d}: sigma_s rms {row['rms_err_s']:6.1%} "
-                  f"sigma_t rms {row['rms_err_t']:6.1%} {row['wall_s']:6.1f} s", flush=True)
+            print(
+                f"{size:3d}px {spp:4d} spp depth {depth:2d}: sigma_s rms {row['rms_err_s']:6.1%} "
+                f"sigma_t rms {row['rms_err_t']:6.1%} {row['wall_s']:6.1f} s",
+                flush=True,
+            )
             io.write_json(args.out / "fit_fog_sweep.json", dict(config=vars_of(args), rows=rows, commit=head_commit()))
     return rows
 
 
 def provenance(args, data: dict, part: str) -> str:
     size = "" if args.size == 32 else f" --size {args.size}"
-    return (f"Command: `python experiments/fit_fog.py --part {part}{size}` (`--report-only` rewrites this file "
-            f"from the JSON); commit {stored_commit(data, Path(args.out) / f'fit_fog_{part}.json')}.")
+    return (
+        f"Command: `python experiments/fit_fog.py --part {part}{size}` (`--report-only` rewrites this file "
+        f"from the JSON); commit {stored_commit(data, Path(args.out) / f'fit_fog_{part}.json')}."
+    )
 
 
 def report_recovery(rows, args, data: dict) -> str:
-    md = ["# Does each solver recover sigma_s and sigma_t from 5x-off starts, within its error bars?", "",
-          f"{args.size}x{args.size} targets rendered at {args.target_spp} spp, max_depth {args.target_depth}; "
-          "starts with both coefficients 5x too large or too small.", "", provenance(args, data, "recovery"), "",
-          "| truth | start | solver | sigma_s error | sigma_t error | error / reported error | iterations | renders | "
-          "solve s | compile s | first within 1% (iter / s) | settled |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    md = [
+        "# Does each solver recover sigma_s and sigma_t from 5x-off starts, within its error bars?",
+        "",
+        f"{args.size}x{args.size} targets rendered at {args.target_spp} spp, max_depth {args.target_depth}; "
+        "starts with both coefficients 5x too large or too small.",
+        "",
+        provenance(args, data, "recovery"),
+        "",
+        "| truth | start | solver | sigma_s error | sigma_t error | error / reported error | iterations | renders | "
+        "solve s | compile s | first within 1% (iter / s) | settled |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         first = f"{r['first_1pct_iteration']} / {r['first_1pct_s']:.1f}" if r["first_1pct_iteration"] else "never"
-        md.append(f"| {r['truth']} | {r['start']} | {r['solver']} | {r['err_s']:+.2%} | {r['err_t']:+.2%} | "
-                  f"{r['z_s']:+.1f} / {r['z_t']:+.1f} | {r['iterations']} | {r['renders']} | {r['wall_s']:.1f} | "
-                  f"{r['compile_s']:.1f} | {first} | {'yes' if r['settled_1pct'] else 'no'} |")
+        md.append(
+            f"| {r['truth']} | {r['start']} | {r['solver']} | {r['err_s']:+.2%} | {r['err_t']:+.2%} | "
+            f"{r['z_s']:+.1f} / {r['z_t']:+.1f} | {r['iterations']} | {r['renders']} | {r['wall_s']:.1f} | "
+            f"{r['compile_s']:.1f} | {first} | {'yes' if r['settled_1pct'] else 'no'} |"
+        )
     parts = []
     for solver in dict.fromkeys(r["solver"] for r in rows):
         rs = [r for r in rows if r["solver"] == solver]
@@ -224,19 +288,30 @@ def report_recovery(rows, args, data: dict) -> str:
 
 
 def report_sweep(rows, args, data: dict) -> str:
-    md = ["# How do the fit's image size, spp and max_depth trade error against time?", "",
-          f"cornell_fog, {args.solvers[0]}, start 5x too dense, {args.sweep_keys} keys, at most {args.max_steps} steps.",
-          "", provenance(args, data, "sweep"), "",
-          "| size | spp | max_depth | RMS error sigma_s | RMS error sigma_t | mean error sigma_s | mean error sigma_t | wall s |",
-          "|---|---|---|---|---|---|---|---|"]
+    md = [
+        "# How do the fit's image size, spp and max_depth trade error against time?",
+        "",
+        f"cornell_fog, {args.solvers[0]}, start 5x too dense, {args.sweep_keys} keys, at most {args.max_steps} steps.",
+        "",
+        provenance(args, data, "sweep"),
+        "",
+        "| size | spp | max_depth | RMS error sigma_s | RMS error sigma_t | mean error sigma_s | mean error sigma_t "
+        "| wall s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
-        md.append(f"| {r['size']} | {r['spp']} | {r['max_depth']} | {r['rms_err_s']:.1%} | {r['rms_err_t']:.1%} | "
-                  f"{r['mean_err_s']:+.1%} | {r['mean_err_t']:+.1%} | {r['wall_s']:.1f} |")
+        md.append(
+            f"| {r['size']} | {r['spp']} | {r['max_depth']} | {r['rms_err_s']:.1%} | {r['rms_err_t']:.1%} | "
+            f"{r['mean_err_s']:+.1%} | {r['mean_err_t']:+.1%} | {r['wall_s']:.1f} |"
+        )
     good = [r for r in rows if max(r["rms_err_s"], r["rms_err_t"]) <= 0.01]
     if good:
         r = min(good, key=lambda r: r["wall_s"])
-        md += ["", f"Conclusion: the quickest setting with both RMS errors within 1% is {r['size']}x{r['size']}, "
-               f"{r['spp']} spp, max_depth {r['max_depth']} ({r['wall_s']:.1f} s)."]
+        md += [
+            "",
+            f"Conclusion: the quickest setting with both RMS errors within 1% is {r['size']}x{r['size']}, "
+            f"{r['spp']} spp, max_depth {r['max_depth']} ({r['wall_s']:.1f} s).",
+        ]
     else:
         md += ["", "Conclusion: no setting has both RMS errors within 1%."]
     return "\n".join(md) + "\n"
@@ -254,7 +329,11 @@ def plot(rows, args, part):
         labels = list(dict.fromkeys(f"{r['truth']}\n{r['start']}" for r in rows))
         for ax, key, title in ((axes[0], "err_s", "sigma_s"), (axes[1], "err_t", "sigma_t")):
             for j, s in enumerate(solvers):
-                xs = [labels.index(f"{r['truth']}\n{r['start']}") + 0.18 * (j - len(solvers) / 2) for r in rows if r["solver"] == s]
+                xs = [
+                    labels.index(f"{r['truth']}\n{r['start']}") + 0.18 * (j - len(solvers) / 2)
+                    for r in rows
+                    if r["solver"] == s
+                ]
                 ys = [abs(r[key]) for r in rows if r["solver"] == s]
                 ax.bar(xs, ys, width=0.18, label=s)
             ax.axhline(0.01, color="k", ls="--", lw=1, label="1%")
@@ -269,8 +348,13 @@ def plot(rows, args, part):
                 ax.scatter([r["wall_s"] for r in rs], [r[key] for r in rs], label=f"{size}x{size}")
                 for r in rs:
                     ax.annotate(f"{r['spp']}/{r['max_depth']}", (r["wall_s"], r[key]), fontsize=6)
-            ax.set(xscale="log", yscale="log", xlabel="fit wall time (s, compile excluded)",
-                   ylabel="RMS relative error", title=f"{title} (labels: spp/max_depth)")
+            ax.set(
+                xscale="log",
+                yscale="log",
+                xlabel="fit wall time (s, compile excluded)",
+                ylabel="RMS relative error",
+                title=f"{title} (labels: spp/max_depth)",
+            )
             ax.axhline(0.01, color="k", ls="--", lw=1)
         axes[0].legend(fontsize=8)
     fig.tight_layout()

@@ -47,15 +47,25 @@ EXPOSURE = 0.6
 # case: (target scene, fit scene, fitted values, truth)
 CASES = {
     "hg": ("droplet_fog", "cornell_fog", ("sigma_s", "sigma_t", "g"), {"sigma_s": 0.8e-3, "sigma_t": 1e-3, "g": 0.7}),
-    "exposure": ("cornell_fog", "cornell_fog", ("sigma_s", "sigma_t", "exposure"),
-                 {"sigma_s": 0.8e-3, "sigma_t": 1e-3, "exposure": EXPOSURE}),
-    "rgb": ("haze_rgb", "haze_rgb", ("sigma_s", "sigma_t"),
-            {"sigma_s": [0.7e-3, 1.1e-3, 1.6e-3], "sigma_t": [0.9e-3, 1.3e-3, 1.8e-3]}),
+    "exposure": (
+        "cornell_fog",
+        "cornell_fog",
+        ("sigma_s", "sigma_t", "exposure"),
+        {"sigma_s": 0.8e-3, "sigma_t": 1e-3, "exposure": EXPOSURE},
+    ),
+    "rgb": (
+        "haze_rgb",
+        "haze_rgb",
+        ("sigma_s", "sigma_t"),
+        {"sigma_s": [0.7e-3, 1.1e-3, 1.6e-3], "sigma_t": [0.9e-3, 1.3e-3, 1.8e-3]},
+    ),
 }
 # the starts: sigma times the (channel-mean) truth, with g or the exposure where fitted
-STARTS = {"hg": {"2.5x-dense, g 0.3": (2.5, {"g": 0.3}), "2.5x-thin, g 0.9": (0.4, {"g": 0.9})},
-          "exposure": {"2.5x-dense": (2.5, {"exposure": 1.0}), "2.5x-thin": (0.4, {"exposure": 1.0})},
-          "rgb": {"2.5x-dense": (2.5, {}), "2.5x-thin": (0.4, {})}}
+STARTS = {
+    "hg": {"2.5x-dense, g 0.3": (2.5, {"g": 0.3}), "2.5x-thin, g 0.9": (0.4, {"g": 0.9})},
+    "exposure": {"2.5x-dense": (2.5, {"exposure": 1.0}), "2.5x-thin": (0.4, {"exposure": 1.0})},
+    "rgb": {"2.5x-dense": (2.5, {}), "2.5x-thin": (0.4, {})},
+}
 CLOSE = {"sigma_s": 0.02, "sigma_t": 0.02, "exposure": 0.02, "g": 0.01}  # relative, g absolute
 
 
@@ -118,12 +128,21 @@ def run(args) -> list:
             tgt = target(case, t, args)
             for label, init in starts(case):
                 for k in range(args.keys):
-                    r = jaxvpt.fit(scene(fit_scene, args.size), tgt, params=params, init=init,
-                                   key=jax.random.key(100 + k), config=config(args), max_steps=args.max_steps)
+                    r = jaxvpt.fit(
+                        scene(fit_scene, args.size),
+                        tgt,
+                        params=params,
+                        init=init,
+                        key=jax.random.key(100 + k),
+                        config=config(args),
+                        max_steps=args.max_steps,
+                    )
                     rows.append(row(case, t, label, k, r, truth))
                     print(case, t, label, k, format_errors(rows[-1]), f"{r.iterations} it {r.wall_s:.1f} s", flush=True)
-                    io.write_json(path, dict(rows=rows, commit=head_commit(),
-                                             config=dict(size=args.size, target_spp=args.target_spp)))
+                    io.write_json(
+                        path,
+                        dict(rows=rows, commit=head_commit(), config=dict(size=args.size, target_spp=args.target_spp)),
+                    )
     return rows
 
 
@@ -132,15 +151,32 @@ def row(case, t, start, key, r, truth) -> dict:
         return np.asarray(v) - truth[p] if p == "g" else np.asarray(v) / np.asarray(truth[p]) - 1
 
     err_ = {p: np.ravel(err(p, r.values[p])).tolist() for p in r.params}
-    z = {p: np.ravel((np.asarray(r.values[p]) - np.asarray(truth[p])) / np.asarray(r.total_stderr[p])).tolist()
-         for p in r.params}
+    z = {
+        p: np.ravel((np.asarray(r.values[p]) - np.asarray(truth[p])) / np.asarray(r.total_stderr[p])).tolist()
+        for p in r.params
+    }
     c = np.abs(np.asarray(r.correlation) - np.eye(len(r.correlation)))
     i, j = np.unravel_index(np.argmax(c), c.shape)
     labels = r.labels or list(r.params)
-    return dict(case=case, target=t, start=start, key=key, params=list(r.params), values=r.values,
-                total_stderr=r.total_stderr, err=err_, z=z, max_correlation=float(c.max()),
-                max_pair=[labels[i], labels[j]], warnings=r.warnings, iterations=r.iterations, renders=r.renders,
-                wall_s=r.wall_s, compile_s=r.timings["compile"], result=r.result)
+    return dict(
+        case=case,
+        target=t,
+        start=start,
+        key=key,
+        params=list(r.params),
+        values=r.values,
+        total_stderr=r.total_stderr,
+        err=err_,
+        z=z,
+        max_correlation=float(c.max()),
+        max_pair=[labels[i], labels[j]],
+        warnings=r.warnings,
+        iterations=r.iterations,
+        renders=r.renders,
+        wall_s=r.wall_s,
+        compile_s=r.timings["compile"],
+        result=r.result,
+    )
 
 
 def format_errors(r) -> str:
@@ -161,21 +197,30 @@ def within(r, n=3) -> bool:
 def report(data, args) -> str:
     rows = data["rows"]
     size, spp = data["config"]["size"], data["config"]["target_spp"]
-    md = ["# Is real fog recovered: g, coloured sigma, sigma under an unknown exposure?", "",
-          f"{size}x{size} targets at {spp} spp, max_depth 64, each case on independent targets: `droplet_fog` "
-          f"(Henyey-Greenstein g = 0.7) fitted from the isotropic scene (`hg`), `cornell_fog` times {EXPOSURE} "
-          "(`exposure`), `haze_rgb` fitted per channel (`rgb`, 6 values). Starts: sigma 2.5x too dense or too thin "
-          "(`rgb`: of the channels' mean; 1.9-3.7x off per channel), the dense one with g = 0.3 and the thin one with g = 0.9, "
-          "exposure 1. Default solver and settings.", "",
-          f"Command: `python experiments/fit_real_fog.py`; commit "
-          f"{stored_commit(data, Path(args.out) / 'fit_real_fog.json')}.", "",
-          "| case | target | start | key | errors (g: absolute; rgb: r/g/b) | error / reported error | "
-          "largest correlation | iterations | wall s | result |", "|---|---|---|---|---|---|---|---|---|---|"]
+    md = [
+        "# Is real fog recovered: g, coloured sigma, sigma under an unknown exposure?",
+        "",
+        f"{size}x{size} targets at {spp} spp, max_depth 64, each case on independent targets: `droplet_fog` "
+        f"(Henyey-Greenstein g = 0.7) fitted from the isotropic scene (`hg`), `cornell_fog` times {EXPOSURE} "
+        "(`exposure`), `haze_rgb` fitted per channel (`rgb`, 6 values). Starts: sigma 2.5x too dense or too thin "
+        "(`rgb`: of the channels' mean; 1.9-3.7x off per channel), the dense one with g = 0.3 "
+        "and the thin one with g = 0.9, "
+        "exposure 1. Default solver and settings.",
+        "",
+        f"Command: `python experiments/fit_real_fog.py`; commit "
+        f"{stored_commit(data, Path(args.out) / 'fit_real_fog.json')}.",
+        "",
+        "| case | target | start | key | errors (g: absolute; rgb: r/g/b) | error / reported error | "
+        "largest correlation | iterations | wall s | result |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         zs = ", ".join("/".join(f"{z:+.1f}" for z in r["z"][p]) for p in r["params"])
-        md.append(f"| {r['case']} | {r['target']} | {r['start']} | {r['key']} | {format_errors(r)} | {zs} | "
-                  f"{r['max_correlation']:.3f} ({' / '.join(r['max_pair'])}) | {r['iterations']} | "
-                  f"{r['wall_s']:.1f} | {r['result']} |")
+        md.append(
+            f"| {r['case']} | {r['target']} | {r['start']} | {r['key']} | {format_errors(r)} | {zs} | "
+            f"{r['max_correlation']:.3f} ({' / '.join(r['max_pair'])}) | {r['iterations']} | "
+            f"{r['wall_s']:.1f} | {r['result']} |"
+        )
     md += [""]
     for case in CASES:
         rs = [r for r in rows if r["case"] == case]
@@ -184,9 +229,11 @@ def report(data, args) -> str:
         warned = sum(any("strongly correlated" in w for w in r["warnings"]) for r in rs)
         mean = {p: np.mean([r["err"][p] for r in rs], axis=0) for p in rs[0]["params"]}
         mean = format_errors(dict(params=rs[0]["params"], err={p: np.ravel(m).tolist() for p, m in mean.items()}))
-        md.append(f"- `{case}`: {sum(map(close, rs))} of {len(rs)} fits within 2% (g within 0.01) in every value, "
-                  f"{sum(map(within, rs))} within 3 reported errors; {warned} warned of a strong correlation; "
-                  f"mean error {mean} over {len({r['target'] for r in rs})} targets.")
+        md.append(
+            f"- `{case}`: {sum(map(close, rs))} of {len(rs)} fits within 2% (g within 0.01) in every value, "
+            f"{sum(map(within, rs))} within 3 reported errors; {warned} warned of a strong correlation; "
+            f"mean error {mean} over {len({r['target'] for r in rs})} targets."
+        )
     return "\n".join(md) + "\n"
 
 
@@ -200,8 +247,12 @@ def plot(data, path):
     fig, axes = plt.subplots(1, len(cases), figsize=(5.5 * len(cases), 4.5), squeeze=False)
     for ax, case in zip(axes[0], cases):
         rs = [r for r in data["rows"] if r["case"] == case]
-        names = [f"{p}[{c}]" if len(r["z"][p]) > 1 else p for r in rs[:1] for p in r["params"]
-                 for c in ("rgb"[:len(r["z"][p])])]
+        names = [
+            f"{p}[{c}]" if len(r["z"][p]) > 1 else p
+            for r in rs[:1]
+            for p in r["params"]
+            for c in ("rgb"[: len(r["z"][p])])
+        ]
         zs = np.array([[z for p in r["params"] for z in r["z"][p]] for r in rs])
         for j, name in enumerate(names):
             xs = np.arange(len(rs)) + 0.7 * (j / max(len(names) - 1, 1) - 0.5)

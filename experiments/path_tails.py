@@ -45,9 +45,11 @@ def tails(values: np.ndarray) -> dict:
     mean = values.mean(0)
     x = np.sort((values / np.where(mean > 0, mean, np.inf)).ravel())[::-1]
     n = x.size
-    return dict(paths=int(n),
-                tail_index={f"{f:g}": hill(x, max(int(f * n), 10)) for f in FRACTIONS},
-                top_share={f"{f:g}": float(x[: max(int(f * n), 1)].sum() / x.sum()) for f in (1e-4, 1e-3)})
+    return dict(
+        paths=int(n),
+        tail_index={f"{f:g}": hill(x, max(int(f * n), 10)) for f in FRACTIONS},
+        top_share={f"{f:g}": float(x[: max(int(f * n), 1)].sum() / x.sum()) for f in (1e-4, 1e-3)},
+    )
 
 
 def main(argv=None):
@@ -59,15 +61,20 @@ def main(argv=None):
     rows = []
     for spec in a.specs:
         name, size, *est = spec.split(":")
-        scene = jaxvpt.load_scene(HERE.parent / "scenes" / f"{name}.toml", width=int(size), height=int(size),
-                                  max_depth=24)
+        scene = jaxvpt.load_scene(
+            HERE.parent / "scenes" / f"{name}.toml", width=int(size), height=int(size), max_depth=24
+        )
         estimator = est[0] if est else scene.estimator
         one = jax.jit(lambda k: jaxvpt.render(scene, key=k, spp=1, estimator=estimator))  # noqa: B023
         values = np.stack([np.asarray(one(jax.random.key(i))).sum(-1) for i in range(a.renders)])
         rows.append(dict(scene=name, size=int(size), estimator=estimator, renders=a.renders, **tails(values)))
         print(rows[-1], flush=True)
-    data = dict(config=vars(a) | {"out": str(a.out)}, rows=rows, commit=head_commit(),
-                command="python experiments/path_tails.py " + " ".join(argv if argv is not None else sys.argv[1:]))
+    data = dict(
+        config=vars(a) | {"out": str(a.out)},
+        rows=rows,
+        commit=head_commit(),
+        command="python experiments/path_tails.py " + " ".join(argv if argv is not None else sys.argv[1:]),
+    )
     text = report(data)
     print(text)
     a.out.mkdir(parents=True, exist_ok=True)
@@ -76,23 +83,40 @@ def main(argv=None):
 
 
 def report(d: dict) -> str:
-    lines = ["# How heavy-tailed is one path's contribution?", "",
-             f"One path per pixel, {d['rows'][0]['renders']} renders per scene at max_depth 24; each path's value "
-             "over its pixel's mean. A tail index below 2 means the variance is carried by rare paths.", "",
-             f"Command: `{d['command'].strip()}`; commit {d['commit']}.", "",
-             "| scene | size | estimator | tail index, top " + " / ".join(f"{f:.2%}" for f in FRACTIONS)
-             + " | share of the top 0.01% / 0.1% |", "|---|---|---|---|---|"]
+    lines = [
+        "# How heavy-tailed is one path's contribution?",
+        "",
+        f"One path per pixel, {d['rows'][0]['renders']} renders per scene at max_depth 24; each path's value "
+        "over its pixel's mean. A tail index below 2 means the variance is carried by rare paths.",
+        "",
+        f"Command: `{d['command'].strip()}`; commit {d['commit']}.",
+        "",
+        "| scene | size | estimator | tail index, top "
+        + " / ".join(f"{f:.2%}" for f in FRACTIONS)
+        + " | share of the top 0.01% / 0.1% |",
+        "|---|---|---|---|---|",
+    ]
     heavy = []
     for r in d["rows"]:
-        lines.append(f"| {r['scene']} | {r['size']} | {r['estimator']} | "
-                     + " / ".join(f"{v:.2f}" for v in r["tail_index"].values()) + " | "
-                     + " / ".join(f"{v:.1%}" for v in r["top_share"].values()) + " |")
+        lines.append(
+            f"| {r['scene']} | {r['size']} | {r['estimator']} | "
+            + " / ".join(f"{v:.2f}" for v in r["tail_index"].values())
+            + " | "
+            + " / ".join(f"{v:.1%}" for v in r["top_share"].values())
+            + " |"
+        )
         if min(r["tail_index"].values()) < 2:
             heavy.append(f"{r['scene']} ({r['estimator']})")
-    lines += ["", "Conclusion: " + (f"the tail index falls below 2 in {', '.join(heavy)}: there a pixel's variance "
-                                    "estimated from a few renders is usually too small."
-                                    if heavy else "every tail index is 2 or more: the variance is finite and "
-                                    "estimable from a few renders.")]
+    lines += [
+        "",
+        "Conclusion: "
+        + (
+            f"the tail index falls below 2 in {', '.join(heavy)}: there a pixel's variance "
+            "estimated from a few renders is usually too small."
+            if heavy
+            else "every tail index is 2 or more: the variance is finite and estimable from a few renders."
+        ),
+    ]
     return "\n".join(lines) + "\n"
 
 

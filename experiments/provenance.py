@@ -19,6 +19,5 @@ def stored_commit(results: dict, path: Path) -> str:
     (results measured before studies recorded their commit)."""
     if results.get("commit"):
         return results["commit"]
-    out = subprocess.run(["git", "log", "-1", "--format=%h", "--", str(path)], cwd=ROOT, capture_output=True,
-                         text=True)
+    out = subprocess.run(["git", "log", "-1", "--format=%h", "--", str(path)], cwd=ROOT, capture_output=True, text=True)
     return (out.stdout.strip() + " (the commit that stored the results)") if out.stdout.strip() else "unknown"

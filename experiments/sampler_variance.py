@@ -49,8 +49,10 @@ def main(argv=None):
     rows = []
     for name in ("nofog", "cornell_fog", "thin", "dense"):
         path = ROOT / "scenes" / f"{name}.toml"
-        speed = {s: 1.0 / seconds(jaxvpt.load_scene(path, width=128, height=128, spp=64, max_depth=8, sampler=s))
-                 for s in ("independent", "stratified")}
+        speed = {
+            s: 1.0 / seconds(jaxvpt.load_scene(path, width=128, height=128, spp=64, max_depth=8, sampler=s))
+            for s in ("independent", "stratified")
+        }
         for spp in (16, 64):
             var = {}
             for s in ("independent", "stratified"):
@@ -61,9 +63,16 @@ def main(argv=None):
             sr = speed["stratified"] / speed["independent"]
             rows.append(dict(scene=name, spp=spp, variance_ratio=vr, speed_ratio=sr, efficiency_ratio=vr * sr))
             print(rows[-1], flush=True)
-    data = dict(command="python experiments/sampler_variance.py " + " ".join(argv or sys.argv[1:]),
-                commit=head_commit(), device=str(jax.devices()[0]), machine=platform.machine(), jax=jax.__version__,
-                size=a.size, renders=a.renders, rows=rows)
+    data = dict(
+        command="python experiments/sampler_variance.py " + " ".join(argv or sys.argv[1:]),
+        commit=head_commit(),
+        device=str(jax.devices()[0]),
+        machine=platform.machine(),
+        jax=jax.__version__,
+        size=a.size,
+        renders=a.renders,
+        rows=rows,
+    )
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     text = report(data)
@@ -74,20 +83,32 @@ def main(argv=None):
 
 def report(d) -> str:
     rows = d["rows"]
-    lines = ["# Does the stratified sampler pay for itself?", "",
-             f"Pixel variance at equal spp ({d['size']}x{d['size']}, max_depth 8, {d['renders']} renders per "
-             "variance, mean over pixels and channels) and speed (128x128, 64 spp, median of 3) of "
-             "`sampler = \"stratified\"` against `\"independent\"`.", "",
-             f"Command: `{d['command'].strip()}`; commit {d['commit']}; {d['machine']}, {d['device']}, jax {d['jax']}.",
-             "", "| scene | spp | variance ratio (independent / stratified) | speed ratio (stratified / independent) | "
-             "efficiency ratio |", "|---|---|---|---|---|"]
-    lines += [f"| {r['scene']} | {r['spp']} | {r['variance_ratio']:.2f} | {r['speed_ratio']:.2f} | "
-              f"{r['efficiency_ratio']:.2f} |" for r in rows]
+    lines = [
+        "# Does the stratified sampler pay for itself?",
+        "",
+        f"Pixel variance at equal spp ({d['size']}x{d['size']}, max_depth 8, {d['renders']} renders per "
+        "variance, mean over pixels and channels) and speed (128x128, 64 spp, median of 3) of "
+        '`sampler = "stratified"` against `"independent"`.',
+        "",
+        f"Command: `{d['command'].strip()}`; commit {d['commit']}; {d['machine']}, {d['device']}, jax {d['jax']}.",
+        "",
+        "| scene | spp | variance ratio (independent / stratified) | speed ratio (stratified / independent) | "
+        "efficiency ratio |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [
+        f"| {r['scene']} | {r['spp']} | {r['variance_ratio']:.2f} | {r['speed_ratio']:.2f} | "
+        f"{r['efficiency_ratio']:.2f} |"
+        for r in rows
+    ]
     loses = [f"{r['scene']} at {r['spp']} spp" for r in rows if r["efficiency_ratio"] <= 1]
     best = max(rows, key=lambda r: r["efficiency_ratio"])
-    lines += ["", "Conclusion: stratification is more efficient in every row"
-              + (f" but {', '.join(loses)}" if loses else "")
-              + f"; the largest gain is {best['efficiency_ratio']:.1f}x ({best['scene']}, {best['spp']} spp)."]
+    lines += [
+        "",
+        "Conclusion: stratification is more efficient in every row"
+        + (f" but {', '.join(loses)}" if loses else "")
+        + f"; the largest gain is {best['efficiency_ratio']:.1f}x ({best['scene']}, {best['spp']} spp).",
+    ]
     return "\n".join(lines) + "\n"
 
 

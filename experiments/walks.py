@@ -52,8 +52,9 @@ def _walk_fn(scene, walk: str):
         elif walk == "thinned-batched":
             g = walks.batched.trace_batched(scene, o, d, seeds[1:], p, derivatives=True)
         else:
-            g = walks.compacted.trace_compacted(scene, o, d, seeds[1:], p, derivatives=True,
-                                          reversible=walk == "compacted-scans")
+            g = walks.compacted.trace_compacted(
+                scene, o, d, seeds[1:], p, derivatives=True, reversible=walk == "compacted-scans"
+            )
         return jax.tree.map(jnp.sum, g)
 
     return jax.jit(run)
@@ -102,11 +103,13 @@ def main():
     from jaxvpt.fitting.problem import Proposal, camera_fog_length
 
     base = jaxvpt.load_scene(ROOT / "scenes" / "cornell_fog.toml").replace(
-        width=a.size, height=a.size, spp=a.spp, estimator="equiangular", sampler="independent")
+        width=a.size, height=a.size, spp=a.spp, estimator="equiangular", sampler="independent"
+    )
     base = base.replace(chunk=a.size * a.size * a.spp)  # one chunk: the walk over all paths
     st = base.medium.sigma_t
-    base = eqx.tree_at(lambda s: s.medium.sigma_sample, base, Proposal()(st, camera_fog_length(base)),
-                       is_leaf=lambda x: x is None)
+    base = eqx.tree_at(
+        lambda s: s.medium.sigma_sample, base, Proposal()(st, camera_fog_length(base)), is_leaf=lambda x: x is None
+    )
     rows = []
     for depth in (int(x) for x in a.depths.split(",")):
         exes, part = [], []
@@ -116,13 +119,21 @@ def main():
             part.append(r)
         for r, run_s in zip(part, timed_rounds(exes, a.repeats)):
             r["run_s"] = run_s
-            print(f"{r['walk']:17s} rr_depth {r['rr_depth']}  thin_depth {r['thin_depth']}  max_depth {depth:3d}: "
-                  f"compile {r['compile_s']:5.1f} s, run {run_s:.3f} s", flush=True)
+            print(
+                f"{r['walk']:17s} rr_depth {r['rr_depth']}  thin_depth {r['thin_depth']}  max_depth {depth:3d}: "
+                f"compile {r['compile_s']:5.1f} s, run {run_s:.3f} s",
+                flush=True,
+            )
         rows += part
     commit = head_commit()
-    meta = dict(command="python experiments/walks.py " + " ".join(sys.argv[1:]), commit=commit,
-                machine=f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
-                jax=importlib.metadata.version("jax"), size=a.size, spp=a.spp)
+    meta = dict(
+        command="python experiments/walks.py " + " ".join(sys.argv[1:]),
+        commit=commit,
+        machine=f"{platform.machine()}, {jax.device_count()} {jax.default_backend()} device(s)",
+        jax=importlib.metadata.version("jax"),
+        size=a.size,
+        spp=a.spp,
+    )
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "walks.json").write_text(json.dumps(dict(meta=meta, rows=rows), indent=1))
@@ -132,21 +143,32 @@ def main():
 
 def markdown(meta, rows) -> str:
     scan = {(r["rr_depth"], r["max_depth"]): r["run_s"] for r in rows if r["walk"] == "scan"}
-    lines = ["# Which walk traces the fit's renders fastest?", "",
-             f"One fit step's renders: cornell_fog at {meta['size']}x{meta['size']}, {meta['spp']} spp, equiangular "
-             "NEE with the fit's frozen proposal, image and sigma derivatives in one pass, all paths in one chunk.", "",
-             f"Command: `{meta['command'].strip()}`; commit {meta['commit']}; {meta['machine']}, jax {meta['jax']}.", "",
-             "| walk | rr_depth | thin_depth (once) | max_depth | compile s | run s | run / scan's |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        "# Which walk traces the fit's renders fastest?",
+        "",
+        f"One fit step's renders: cornell_fog at {meta['size']}x{meta['size']}, {meta['spp']} spp, equiangular "
+        "NEE with the fit's frozen proposal, image and sigma derivatives in one pass, all paths in one chunk.",
+        "",
+        f"Command: `{meta['command'].strip()}`; commit {meta['commit']}; {meta['machine']}, jax {meta['jax']}.",
+        "",
+        "| walk | rr_depth | thin_depth (once) | max_depth | compile s | run s | run / scan's |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in rows:
         ratio = r["run_s"] / scan[(r["rr_depth"], r["max_depth"])]
-        lines.append(f"| {r['walk']} | {r['rr_depth']} | {r.get('thin_depth', 0)} | {r['max_depth']} | {r['compile_s']:.1f} "
-                     f"| {r['run_s']:.3f} "
-                     f"| {ratio:.2f} |")
+        lines.append(
+            f"| {r['walk']} | {r['rr_depth']} | {r.get('thin_depth', 0)} | {r['max_depth']} | {r['compile_s']:.1f} "
+            f"| {r['run_s']:.3f} "
+            f"| {ratio:.2f} |"
+        )
     best = min(rows, key=lambda r: r["run_s"])
-    lines += ["", "Conclusion: the fastest row is "
-              f"`{best['walk']}` with rr_depth {best['rr_depth']}, max_depth {best['max_depth']} "
-              f"({best['run_s']:.3f} s).  Compared with the scan at the same settings, see the last column.", ""]
+    lines += [
+        "",
+        "Conclusion: the fastest row is "
+        f"`{best['walk']}` with rr_depth {best['rr_depth']}, max_depth {best['max_depth']} "
+        f"({best['run_s']:.3f} s).  Compared with the scan at the same settings, see the last column.",
+        "",
+    ]
     return "\n".join(lines)
 
 

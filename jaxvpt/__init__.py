@@ -11,7 +11,13 @@ solver core in ``fitting.solver``), ``runtime`` and ``io``.
 from .fitting import FitConfig, FitError, FitResult, StochasticGaussNewton, fit, fog_residual, image_solver
 from .fitting import setup as fit_setup
 from .rendering import (
-    Derivatives, RenderStats, render, render_allocated, render_depths, render_derivatives, render_progressive,
+    Derivatives,
+    RenderStats,
+    render,
+    render_allocated,
+    render_depths,
+    render_derivatives,
+    render_progressive,
     render_stats,
 )
 from .runtime.cache import enable as enable_compilation_cache
@@ -19,7 +25,8 @@ from .scene import Scene, SceneError, bundled_scenes, load_scene, scene_from_dic
 
 __all__ = [
     "Derivatives", "FitConfig", "FitError", "FitResult", "RenderStats", "Scene", "SceneError",
-    "StochasticGaussNewton", "bundled_scenes", "enable_compilation_cache", "fit", "fit_setup", "fog_residual", "image_solver",
+    "StochasticGaussNewton", "bundled_scenes", "enable_compilation_cache", "fit", "fit_setup", "fog_residual",
+    "image_solver",
     "load_scene", "render", "render_allocated", "render_depths", "render_derivatives", "render_progressive",
     "render_stats", "scene_from_dict",
 ]

@@ -100,8 +100,8 @@ def _fit(args) -> None:
     say(f"loading {args.scene} and {args.target}")
     import jax
 
-    from .io import files as io
     from .fitting import FitConfig, fit, image_solver
+    from .io import files as io
     from .scene import load_scene
 
     given = {k: v for k, v in settings.from_flags(args, FIT_FLAGS).items() if v is not None}
@@ -187,7 +187,9 @@ def build_parser() -> argparse.ArgumentParser:
                                  "white, droplet_fog, haze_rgb)")
     r.add_argument("-o", "--output", required=True, help="output .exr (linear RGB, float32)")
     r.add_argument("--png", help="also write a tone-mapped sRGB preview")
-    r.add_argument("--exposure", type=float, default=1.0, help="PNG display multiplier (default 1; the EXR is not scaled, the scene's camera.exposure scales both)")
+    r.add_argument("--exposure", type=float, default=1.0,
+                   help="PNG display multiplier (default 1; the EXR is not scaled, the scene's camera.exposure "
+                        "scales both)")
     r.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     settings.add_flags(r.add_argument_group("render settings (default: the scene file's; docs/scenes.md)"),
                        RENDER_FLAGS)

@@ -15,9 +15,9 @@ os.environ["JAXVPT_CACHE_DIR"] = os.environ["JAXVPT_TEST_CACHE_DIR"]
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+from helpers import DENSE4, FIT_CONFIG, FIT_SIZE, load  # noqa: E402
 
 import jaxvpt  # noqa: E402
-from helpers import DENSE4, FIT_CONFIG, FIT_SIZE, load  # noqa: E402
 
 jax.config.update("jax_numpy_rank_promotion", "raise")
 jaxvpt.enable_compilation_cache()  # the directory above

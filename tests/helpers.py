@@ -13,10 +13,9 @@ from scipy import special
 
 import jaxvpt
 from jaxvpt import walks
-from jaxvpt.transport import bounce as integrator
 from jaxvpt.numerics.vec import V3
-
 from jaxvpt.rendering import images as render_mod
+
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"
 FIT_SIZE = 16
@@ -38,9 +37,9 @@ def with_values(scene, **kw):
 
     for k, v in kw.items():
         if k in ("sigma_s", "sigma_t"):
-            scene = eqx.tree_at(lambda s: getattr(s.medium, k), scene, jnp.asarray(v, jnp.float32))
+            scene = eqx.tree_at(lambda s, k=k: getattr(s.medium, k), scene, jnp.asarray(v, jnp.float32))
         elif k in ("eye", "look_at"):
-            scene = eqx.tree_at(lambda s: getattr(s.camera, k), scene, jnp.asarray(v, jnp.float32))
+            scene = eqx.tree_at(lambda s, k=k: getattr(s.camera, k), scene, jnp.asarray(v, jnp.float32))
         else:
             raise KeyError(k)
     return scene

@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import load
 
 import jaxvpt
-from helpers import load
 from jaxvpt.rendering.images import render_allocated
 
 SIZE, SPP = 16, 8

@@ -13,9 +13,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import assert_agree, scene_dict, stats, trace_ray
 
 import jaxvpt
-from helpers import assert_agree, scene_dict, stats, trace_ray
 from jaxvpt.scene.media.homogeneous import chromatic
 from jaxvpt.scene.settings import ESTIMATORS
 

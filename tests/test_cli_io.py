@@ -6,8 +6,8 @@ import sys
 
 import numpy as np
 import pytest
-
 from helpers import SCENES
+
 from jaxvpt import cli, io
 
 

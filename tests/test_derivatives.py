@@ -7,13 +7,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import load
 
 import jaxvpt
-from helpers import load
 from jaxvpt import walks
-from jaxvpt.transport import bounce as integrator
-from jaxvpt.walks.thinning import thinning_depths
 from jaxvpt.rendering.images import chunk_paths, path_seeds
+from jaxvpt.walks.thinning import thinning_depths
 
 CASES = {
     "freeflight": dict(estimator="freeflight"),

@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 import pytest
-
 from helpers import ROOT, SCENES
+
 from jaxvpt import io
 from jaxvpt.runtime.distributed import DistributedError, launch_settings
 

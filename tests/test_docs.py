@@ -16,13 +16,13 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from helpers import FIT_CONFIG, FIT_SIZE
 
 ROOT = Path(__file__).resolve().parents[1]
 N = str(FIT_SIZE)
 TINY = {"render": ["--width", N, "--height", N, "--spp", "4", "-q"],
-        "fit": ["--max-steps", "2", "--no-progress", "--spp", str(FIT_CONFIG.spp), "--max-depth", str(FIT_CONFIG.max_depth)]}
+        "fit": ["--max-steps", "2", "--no-progress", "--spp", str(FIT_CONFIG.spp),
+                "--max-depth", str(FIT_CONFIG.max_depth)]}
 SHRINK = [(r"width=\d+", f"width={N}"), (r"height=\d+", f"height={N}"), (r"max_steps=\d+", "max_steps=2"),
           (r"jaxvpt\.fit\(scene, target, ", "jaxvpt.fit(scene, target, max_steps=2, config=FIT_CONFIG, "),
           (r"jaxvpt\.fit_setup\(scene, target, ", "jaxvpt.fit_setup(scene, target, config=FIT_CONFIG, ")]

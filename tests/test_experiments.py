@@ -4,7 +4,6 @@ import importlib.util
 import json
 
 import pytest
-
 from helpers import ROOT
 
 
@@ -52,7 +51,9 @@ def test_notebook_runs_at_a_tiny_size(tmp_path):
     for c in nb.cells:  # run from a temporary copy of experiments/
         if c.cell_type == "code":
             c.source = c.source.replace('"../scenes/', f'"{ROOT}/scenes/')
-    nbclient.NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(tmp_path)}}).execute()
+    client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
+                                     resources={"metadata": {"path": str(tmp_path)}})
+    client.execute()
     assert (tmp_path / "fit_convergence.png").stat().st_size > 0
     outputs = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", []))
     assert "sigma_s" in outputs and "sigma_t" in outputs
@@ -100,7 +101,8 @@ def test_fit_settings_report_from_rows(tmp_path):
     fits themselves are the study's, measured in fresh processes)."""
     fs = _module("fit_settings")
     row = dict(key=1, iterations=10, result="successful", s_per_iteration=0.1, error={"sigma_s": 0.01, "sigma_t": 0.0},
-               step_sd=None, pairs=1, timings=dict(trace=1.0, lower=0.5, compile=5.0, cache_load=0.0, solve=2.0, total=9.0),
+               step_sd=None, pairs=1,
+               timings=dict(trace=1.0, lower=0.5, compile=5.0, cache_load=0.0, solve=2.0, total=9.0),
                first={"0.02": dict(time=1.0, error={"sigma_s": 0.01, "sigma_t": 0.005})})
     a = fs.argparse.Namespace(size=8, keys=1, out=tmp_path)
     fs.write({"eq": [row]}, a)
@@ -141,7 +143,8 @@ def test_real_fog_study_runs_at_a_tiny_size(tmp_path):
     study.main(common)
     rows = json.loads((tmp_path / "fit_real_fog.json").read_text())["rows"]
     assert [r["case"] for r in rows] == ["hg"] * 2 + ["exposure"] * 2 + ["rgb"] * 2
-    assert set(rows[0]["err"]) == {"sigma_s", "sigma_t", "g"} and set(rows[2]["err"]) == {"sigma_s", "sigma_t", "exposure"}
+    assert set(rows[0]["err"]) == {"sigma_s", "sigma_t", "g"}
+    assert set(rows[2]["err"]) == {"sigma_s", "sigma_t", "exposure"}
     assert [len(rows[-1]["err"][p]) for p in ("sigma_s", "sigma_t")] == [3, 3]
     assert [r["start"] for r in rows[:2]] == ["2.5x-dense, g 0.3", "2.5x-thin, g 0.9"]
     md = (tmp_path / "fit_real_fog.md").read_text()

@@ -1,6 +1,7 @@
 """The fit: recovery within its error bars, the one-program optimistix run, baselines,
 hard inputs, clear errors, the target's size, the CLI."""
 
+import dataclasses
 import json
 import math
 
@@ -8,9 +9,9 @@ import jax
 import numpy as np
 import optimistix as optx
 import pytest
+from helpers import DENSE4, FIT_CONFIG, SCENES, load, with_values
 
 import jaxvpt
-from helpers import DENSE4, FIT_CONFIG, SCENES, load, with_values
 from jaxvpt import io
 from jaxvpt.fitting import FitConfig, FitError, fog_residual, image_solver, setup
 
@@ -205,13 +206,13 @@ def test_cli_fit_at_the_targets_size_writes_json_and_plot(target, tmp_path, caps
     r = json.loads(out.read_text())
     assert r["status"] == "done" and set(r["values"]) == {"sigma_s", "sigma_t"} and r["width"] == 16
     assert png.stat().st_size > 1000
-    assert main(["fit", str(t), "--scene", str(SCENES / "cornell_fog.toml"), "--init", "sigma_s=2e-3,sigma_t=1e-3"]) == 2
+    assert main(["fit", str(t), "--scene", "cornell_fog", "--init", "sigma_s=2e-3,sigma_t=1e-3"]) == 2
     assert main(["fit", str(t), "--scene", str(SCENES / "cornell_fog.toml"), "--init", "sigma_s"]) == 2
 
 
 def test_fit_config_is_immutable():
     c = FitConfig()
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         c.spp = 3
     assert c.replace(spp=2).spp == 2 and c.spp == FitConfig().spp
 

@@ -8,9 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import FIT_CONFIG
 
 import jaxvpt
-from helpers import FIT_CONFIG
 from jaxvpt.fitting import PARAMS, FitError, FogCoordinates, setup
 from jaxvpt.fitting.params import named
 from jaxvpt.fitting.report import correlation_warnings

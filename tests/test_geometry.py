@@ -5,12 +5,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from helpers import load
+
 from jaxvpt import io
+from jaxvpt.numerics.vec import V3
 from jaxvpt.scene import geometry
 from jaxvpt.scene.validate import inside_box
-from jaxvpt.numerics.vec import V3
 
 
 @pytest.fixture(scope="module")

@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import assert_agree, load, with_values
 
 import jaxvpt
-from helpers import assert_agree, load, with_values
 from jaxvpt.scene.settings import ESTIMATORS
 
 SIGMA = (0.8e-3, 1e-3)  # cornell_fog's (sigma_s, sigma_t)
@@ -189,7 +189,7 @@ def test_g_gradient_matches_fd_of_mean_image(grad_scene):
 @pytest.mark.parametrize("estimator", ["freeflight", "transmittance-branch", "freeflight+equiangular"])
 def test_single_scattering_gradient_matches_quadrature(estimator):
     """d L / d sigma of the single-scattering ray of test_transport, by quadrature."""
-    from test_transport import LE, LIGHT_Y, FOG_TOP, SS, ST, _single_scatter_scene
+    from test_transport import FOG_TOP, LE, LIGHT_Y, SS, ST, _single_scatter_scene
 
     xt, wt = np.polynomial.legendre.leggauss(96)
     xl, wl = np.polynomial.legendre.leggauss(48)
@@ -205,6 +205,7 @@ def test_single_scattering_gradient_matches_quadrature(estimator):
     ref = np.array([f.sum() / SS, -(f * optical).sum()])[None, :] * LE[:, None]  # (3, 2)
 
     from helpers import render_mod
+
     from jaxvpt import walks
     from jaxvpt.numerics.vec import V3
 
@@ -253,6 +254,7 @@ def _ray_jacobian(scene, where, value, n: int, chunk: int = 1 << 15):
     """Mean and standard error of AD's derivative of the radiance along the ray
     ``(0, 0, -300) + t (0, 0, 1)`` with respect to the leaf ``where(scene)``."""
     from helpers import render_mod
+
     from jaxvpt import walks
     from jaxvpt.numerics.vec import V3
 

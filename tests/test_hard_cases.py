@@ -5,9 +5,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import load, with_values
 
 import jaxvpt
-from helpers import load, with_values
 from jaxvpt.scene.settings import ESTIMATORS
 
 

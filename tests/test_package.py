@@ -11,7 +11,6 @@ import zipfile
 from pathlib import Path
 
 import pytest
-
 from helpers import ROOT
 
 PACKAGES = sorted(p.parent.relative_to(ROOT).as_posix() for p in (ROOT / "jaxvpt").rglob("__init__.py"))

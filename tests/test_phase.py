@@ -4,14 +4,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import scene_dict, sidak_alpha
 from scipy import stats as sps
 
 import jaxvpt
-from helpers import scene_dict, sidak_alpha
-from jaxvpt.scene.media import phase
-from jaxvpt.scene.geometry import AABB
-from jaxvpt.scene.media.homogeneous import HomogeneousMedium
 from jaxvpt.numerics.vec import V3, dot
+from jaxvpt.scene.geometry import AABB
+from jaxvpt.scene.media import phase
+from jaxvpt.scene.media.homogeneous import HomogeneousMedium
 
 GS = [-0.95, -0.5, 5e-4, 0.3, 0.95]  # 5e-4: the nearly isotropic branch
 MU = np.linspace(-1.0, 1.0, 400_001)

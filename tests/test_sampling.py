@@ -11,10 +11,10 @@ import pytest
 from scipy import integrate, stats
 
 from jaxvpt.numerics import rng, sampling
-from jaxvpt.scene import light as light_mod
-from jaxvpt.scene.media import homogeneous as medium_mod
-from jaxvpt.scene.geometry import AABB
 from jaxvpt.numerics.vec import V3
+from jaxvpt.scene import light as light_mod
+from jaxvpt.scene.geometry import AABB
+from jaxvpt.scene.media import homogeneous as medium_mod
 from jaxvpt.scene.settings import ESTIMATORS
 
 N = 200_000
@@ -237,7 +237,8 @@ def test_equiangular_chi2_and_pdf(case):
     # the density the sampler reports is the exact one (relative 1e-3 in float32)
     exact = D / (total * (D * D + (t - delta) ** 2))
     assert np.allclose(pdf, exact, rtol=2e-3)
-    pdf_at = np.asarray(sampling.pdf_equiangular(ro, rd, yy, jnp.float32(a), jnp.float32(b), jnp.asarray(t, jnp.float32)))
+    pdf_at = np.asarray(sampling.pdf_equiangular(ro, rd, yy, jnp.float32(a), jnp.float32(b),
+                                                 jnp.asarray(t, jnp.float32)))
     assert np.allclose(pdf_at, pdf, rtol=1e-5)
 
 
@@ -257,7 +258,8 @@ def test_equiangular_ray_through_the_light_point():
 def test_equiangular_empty_segment_has_zero_pdf():
     ro, rd = _ray((0.0, 0.0, 0.0), (0.0, 0.0, 1.0), n=8)
     yy = V3(jnp.float32(30.0), jnp.float32(50.0), jnp.float32(200.0))
-    t, pdf = sampling.sample_equiangular(ro, rd, yy, jnp.float32(40.0), jnp.float32(40.0), jnp.full(8, 0.5, jnp.float32))
+    t, pdf = sampling.sample_equiangular(ro, rd, yy, jnp.float32(40.0), jnp.float32(40.0),
+                                         jnp.full(8, 0.5, jnp.float32))
     assert np.all(np.asarray(pdf) == 0) and np.all(np.asarray(t) == 40.0)
 
 

@@ -13,7 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from jaxvpt.fitting.solver import Coordinates, StochasticGaussNewton, averaging, noise
 from jaxvpt.fitting.solver import steps as gauss_newton
@@ -156,7 +157,7 @@ def test_bounded_step_in_six_coordinates_is_the_box_minimum():
         g = rng.normal(size=6) * 5
         lo, hi = -rng.uniform(0.1, 1, 6), rng.uniform(0.1, 1, 6)
         s = np.asarray(gauss_newton.bounded_step(*(jnp.asarray(x, jnp.float32) for x in (H, g, lo, hi))), np.float64)
-        q = lambda x: x @ g + 0.5 * np.einsum("...i,ij,...j->...", x, H, x)  # noqa: E731
+        q = lambda x, g=g, H=H: x @ g + 0.5 * np.einsum("...i,ij,...j->...", x, H, x)  # noqa: E731
         best = 0.0
         for faces in itertools.product((None, 0, 1), repeat=6):
             x = np.array([0.0 if f is None else (lo, hi)[f][j] for j, f in enumerate(faces)])

@@ -8,13 +8,12 @@ import jax.extend
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import assert_agree, load, render_mod, scene_dict, stats, trace_ray, with_values
 
 import jaxvpt
-from helpers import assert_agree, load, render_mod, scene_dict, stats, trace_ray, with_values
+from jaxvpt.scene.settings import ESTIMATORS
 from jaxvpt.transport import bounce as integrator
 from jaxvpt.walks import thinning
-from jaxvpt.scene.settings import ESTIMATORS
-
 
 # ----------------------------------------------------------------------------- single scattering
 
@@ -333,8 +332,8 @@ def test_bounce_carry_changes(tiny):
     seeds = render_mod.path_seeds(tiny, jax.random.key(0))
     n = 256
     idx = jnp.arange(n, dtype=jnp.uint32)
-    from jaxvpt.scene.camera import generate_rays
     from jaxvpt.numerics.rng import uniforms
+    from jaxvpt.scene.camera import generate_rays
 
     u = uniforms(seeds[0, :2], idx)
     o, d = generate_rays(tiny.camera, jnp.arange(n) % 64, u[0], u[1])

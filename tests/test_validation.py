@@ -4,9 +4,9 @@ import subprocess
 import sys
 
 import pytest
+from helpers import SCENES, deep, scene_dict
 
 import jaxvpt
-from helpers import SCENES, deep, scene_dict
 
 
 def _set(d, path, value):

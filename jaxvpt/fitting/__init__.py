@@ -7,13 +7,13 @@ solver) over the residual :func:`fog_residual`; :func:`setup` builds what
 The method is described in ``docs/fitting.md``.
 """
 
+from .build import FitSetup, image_solver, setup
 from .config import FitConfig
-from .solver.coordinates import Coordinates
 from .driver import SOLVERS, fit
 from .params import PARAMS, SIGMA, FitError, FogCoordinates
 from .problem import BoxBlur, FogProblem, Proposal, camera_fog_length, fog_residual
 from .result import FitResult
-from .build import FitSetup, image_solver, setup
+from .solver.coordinates import Coordinates
 from .solver.stochastic_gn import GNState, StochasticGaussNewton
 
 __all__ = [

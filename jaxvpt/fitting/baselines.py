@@ -20,11 +20,11 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 
-from .solver import uncertainty
+from .build import WithNoAux, dof
 from .params import FitError, named
 from .problem import fog_residual
 from .result import FitResult
-from .build import WithNoAux, dof
+from .solver import uncertainty
 
 ADAM_LEARNING_RATE = 0.05  # in theta: log sigma_t / logit albedo
 
@@ -84,7 +84,8 @@ def run(s, solver, max_steps, callback, status) -> dict:
     if status:
         status(f"compiling {name} on a fixed-key objective")
     # optax mixes Python floats and int32 step counts (refused under strict promotion)
-    promotion = jax.numpy_dtype_promotion("standard") if isinstance(opt, optx.OptaxMinimiser) else contextlib.nullcontext()
+    optax_solver = isinstance(opt, optx.OptaxMinimiser)
+    promotion = jax.numpy_dtype_promotion("standard") if optax_solver else contextlib.nullcontext()
     with promotion:
         return _loop(s, opt, fn, args, name, max_steps, callback)
 

@@ -10,9 +10,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..scene.media.homogeneous import chromatic
 from .checks import check_init, check_mask, load_target, relative_weights
 from .config import FitConfig
-from ..scene.media.homogeneous import chromatic
 from .params import SIGMA, FitError, FogCoordinates, check_params, flat_values
 from .problem import BoxBlur, FogProblem, camera_fog_length, fog_residual
 from .solver.stochastic_gn import StochasticGaussNewton

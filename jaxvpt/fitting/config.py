@@ -32,7 +32,8 @@ class FitConfig:
     render's samples of a pixel a Latin hypercube (the two renders of a step
     stay independent), ``"independent"``; ``chunk``: paths
     per chunk (None: the scene's).  ``rr_depth``: Russian roulette after this many
-    vertices, its ended paths compacted away (:mod:`jaxvpt.wavefront`; 0: off).  ``relative_floor``: residuals are divided by
+    vertices, its ended paths compacted away (:mod:`jaxvpt.walks.compacted`; 0: off).  ``relative_floor``:
+    residuals are divided by
     the local target brightness plus this fraction of the mean (so dark
     pixels do not dominate before the noise is measured).  ``proposal``: the free-flight
     proposal (:class:`.problem.Proposal`).  ``presearch``: ``sigma_t`` scales

@@ -17,15 +17,15 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from ..rendering.images import spread_devices
 from ..runtime import aot
 from ..runtime.devices import local_copy, replicated
-from ..rendering.images import spread_devices
 from ..runtime.timing import CompileTimer
 from . import report
+from .build import RESIDUAL, image_solver, setup
 from .config import FitConfig
 from .params import SIGMA, FitError, named
 from .result import FitResult
-from .build import RESIDUAL, image_solver, setup
 from .solver.stochastic_gn import StochasticGaussNewton
 
 SOLVERS = ("gn", "lm", "bfgs", "adam")

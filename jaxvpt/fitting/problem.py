@@ -18,8 +18,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..scene.media.homogeneous import chromatic
 from ..rendering.images import render_derivatives
+from ..scene.media.homogeneous import chromatic
 from .params import FogCoordinates
 
 

@@ -8,10 +8,10 @@ import time
 import equinox as eqx
 import numpy as np
 
-from .solver import noise, uncertainty
+from .build import dof
 from .params import FitError
 from .result import FitResult
-from .build import dof
+from .solver import noise, uncertainty
 
 
 @eqx.filter_jit
@@ -48,7 +48,8 @@ def progress_text(params, estimate, stderr) -> str:
     return " ".join(one(p) for p in params)
 
 
-STRONG_CORRELATION = 0.99  # above this |r| the fit says two values are poorly separated (sigma_s/sigma_t: ~0.96 in a good fit)
+# above this |r| the fit says two values are poorly separated (sigma_s/sigma_t: about 0.96 in a good fit)
+STRONG_CORRELATION = 0.99
 
 
 def correlation_warnings(params, correlation) -> list:
@@ -113,7 +114,8 @@ def finish(gn, s, run, timer, t0) -> FitResult:
         solver="gn", spp=scene.spp, max_depth=scene.max_depth, estimator=scene.estimator, width=scene.width,
         height=scene.height, timings=timings, loss_history=hist["loss"], value_history=hist["values"],
         estimate_history=hist["estimates"], time_history=hist["time"], mc_stderr=mc, pairs=int(state.pairs),
-        pairs_history=hist["pairs"], step_sd=step_sd, gain=float(state.gain), averaged=max(int(state.step) - int(state.window), 0),
+        pairs_history=hist["pairs"], step_sd=step_sd, gain=float(state.gain),
+        averaged=max(int(state.step) - int(state.window), 0),
         interrupted=run["interrupted"], warnings=warnings,
     )
 

@@ -23,7 +23,8 @@ class FitResult:
     chromatic coefficient); ``pairs``: render pairs per iteration at the end, ``pairs_history``
     per iteration; ``step_sd``: the standard deviation of one step at the final
     pair count, in log sigma_t and log albedo (where the solver measures it); ``gain``: the
-    fraction of each Gauss-Newton step taken at the end (below 1 where the steps were noisy); ``averaged``: iterates in the final averaging window.
+    fraction of each Gauss-Newton step taken at the end (below 1 where the steps were noisy); ``averaged``:
+    iterates in the final averaging window.
     ``result``: "successful" when the tolerance was met.
     ``value_history``: the iterates; ``estimate_history``: the estimate after
     each iteration (``gn``: the window's mean once averaging has begun);

@@ -35,7 +35,8 @@ def plot_fit(result, path, truth=None) -> None:
         ax.set_xlabel("iteration")
         ax.set_ylabel(p)
         ax.legend(fontsize=7)
-    fig.suptitle(f"{r['solver']}: {r['iterations']} iterations, {r['timings']['total']:.1f} s, {r['result']}", fontsize=9)
+    fig.suptitle(f"{r['solver']}: {r['iterations']} iterations, {r['timings']['total']:.1f} s, {r['result']}",
+                 fontsize=9)
     fig.tight_layout()
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format=str(path).rsplit(".", 1)[-1])

@@ -17,12 +17,13 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from ..scene.camera import generate_rays
+from ..numerics.rng import seeds as make_seeds
+from ..numerics.rng import stratified_uniforms, uniforms
 from ..runtime.devices import local_copy, path_devices, spread
+from ..scene.camera import generate_rays
 from ..transport import derivatives as derivatives_mod
 from ..transport.bounce import anisotropic, n_dims, stratified
 from ..walks import trace
-from ..numerics.rng import seeds as make_seeds, stratified_uniforms, uniforms
 from ..walks.thinning import thinning_depths
 
 

@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from ..runtime.devices import local_copy, path_devices, replicated, spread
-from .images import RenderStats, configure, finish_stats, path_seeds, chunk_size, n_chunks, n_paths, range_sums
+from .images import RenderStats, chunk_size, configure, finish_stats, n_chunks, n_paths, path_seeds, range_sums
 
 
 def group_sums(scene, seeds, first, count: int, devices: tuple):

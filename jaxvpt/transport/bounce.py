@@ -35,17 +35,19 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int
 
-from . import bsdf, derivatives
 from ..numerics import sampling
-from ..scene import geometry, light as light_mod
-from ..scene.media import homogeneous as medium_mod, phase
-from .derivatives import Gathered
-from .inscatter import equiangular_next_event, freeflight_nee_weight
-from .mis import emitter_hit_weight, light_sample_weight
 from ..numerics.rng import can_stratify
 from ..numerics.stage import stage
 from ..numerics.vec import V3, dot, where
+from ..scene import geometry
+from ..scene import light as light_mod
+from ..scene.media import homogeneous as medium_mod
+from ..scene.media import phase
 from ..scene.settings import EQUIANGULAR
+from . import bsdf, derivatives
+from .derivatives import Gathered
+from .inscatter import equiangular_next_event, freeflight_nee_weight
+from .mis import emitter_hit_weight, light_sample_weight
 
 N_DIMS = 6  # uniforms per bounce: branch, distance, light (2), direction (2)
 EQUIANGULAR_DIMS = 3  # equiangular estimators: light point (2), distance (1)

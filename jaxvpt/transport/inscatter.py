@@ -11,12 +11,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..scene import geometry, light as light_mod
-from ..scene.media import homogeneous as medium_mod, phase
 from ..numerics import sampling
-from .mis import mis_weight
 from ..numerics.stage import stage
 from ..numerics.vec import V3, dot
+from ..scene import geometry
+from ..scene import light as light_mod
+from ..scene.media import homogeneous as medium_mod
+from ..scene.media import phase
+from .mis import mis_weight
 
 
 def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True, with_length: bool = False):

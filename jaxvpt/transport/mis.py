@@ -13,8 +13,9 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ..scene import geometry, light as light_mod
 from ..numerics.vec import V3, dot
+from ..scene import geometry
+from ..scene import light as light_mod
 
 
 def mis_weight(heuristic: str, p, q):

@@ -36,7 +36,8 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
         state, counters, buf, buf_counters, bank = c
         first = t < t0
         q, k = jnp.minimum(t // d, f - 1), jnp.where(first, t % d, t - t0 + d)
-        fresh = initial_state(jax.tree.map(lambda x: cut(x, q, b), origin), jax.tree.map(lambda x: cut(x, q, b), direction),
+        fresh = initial_state(jax.tree.map(lambda x: cut(x, q, b), origin),
+                              jax.tree.map(lambda x: cut(x, q, b), direction),
                               derivatives, derivatives and anisotropic(scene))
         state = choose(first & (k == 0), fresh, choose(t == t0, buf, state))
         counters = jnp.where(first & (k == 0), cut(index, q, b), jnp.where(t == t0, buf_counters, counters))

@@ -25,7 +25,6 @@ from ..transport.bounce import anisotropic, bounce, initial_state, stratified
 from .thinning import thin_in_place, thinning_depths
 from .uniforms import bounce_uniforms
 
-
 BLOCK = 1024  # lanes per block (python experiments/bench.py --blocks: the fastest at 64x64)
 
 

@@ -112,7 +112,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
             step=i0, history=jnp.broadcast_to(y, (n, p)).astype(dt), start=jnp.array(n, jnp.int32),
             window=jnp.array(n, jnp.int32), pairs=jnp.ones((), jnp.int32), gain=jnp.ones((), dt),
             noise=noise.empty(f, self.noise_block, dt), jacobian=jnp.zeros((p,) + f, dt),
-            gram=jnp.zeros((p, p), dt), jacobians=i0, latest_jacobian=jnp.zeros((p,) + f, dt), residual=jnp.zeros(f, dt), residuals=i0,
+            gram=jnp.zeros((p, p), dt), jacobians=i0, latest_jacobian=jnp.zeros((p,) + f, dt),
+            residual=jnp.zeros(f, dt), residuals=i0,
             last_residual=jnp.zeros(f, dt), step_var=zp, step_vars=i0, burn_noise=zp, burn_noises=i0,
             first_sign=zp, turned=jnp.zeros((p,), bool), probe_loss=jnp.full((k,), jnp.inf, dt),
             estimate=y.astype(dt), mc_stderr=jnp.full((p,), jnp.inf, dt), loss=jnp.array(jnp.inf, dt),
@@ -224,7 +225,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
             lambda s: (s.jacobian, s.gram, s.jacobians, s.latest_jacobian, s.residual, s.residuals, s.step_var,
                        s.step_vars, s.burn_noise, s.burn_noises, s.first_sign, s.turned),
             state,
-            (state.jacobian + acc * mean_j, state.gram + acc * (half_j.T @ half_j), state.jacobians + acc.astype(jnp.int32),
+            (state.jacobian + acc * mean_j, state.gram + acc * (half_j.T @ half_j),
+             state.jacobians + acc.astype(jnp.int32),
              mean_j, state.residual + acc * 0.5 * (m.residual[0] + m.residual[1]),
              state.residuals + acc.astype(jnp.int32),
              state.step_var + use * jnp.where(jnp.isfinite(rel), rel * rel, 0.0) * state.pairs.astype(dt),
@@ -238,7 +240,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         within its noise, or after ``max_burn_in`` steps; rows after this one are averaged."""
         k = jnp.maximum(state.burn_noises, 1).astype(m.loss.dtype)
         quiet = (state.burn_noises >= 2) & jnp.all(jnp.abs(m.step) < self.burn_in_z * jnp.sqrt(state.burn_noise / k))
-        end = (state.start >= self.history) & ~probing & (quiet | jnp.all(state.turned) | (gn_i + 1 >= self.max_burn_in))
+        done = quiet | jnp.all(state.turned) | (gn_i + 1 >= self.max_burn_in)
+        end = (state.start >= self.history) & ~probing & done
         return eqx.tree_at(lambda s: (s.start, s.window), state,
                            (jnp.where(end, i + 1, state.start), jnp.where(end, i + 1, state.window)))
 

@@ -52,11 +52,10 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float
 
-from ..geometry import AABB, slab
-from ..settings import EQUIANGULAR, ESTIMATORS
 from ...numerics.sampling import sample_exponential, sample_transmittance_branch, sample_uniform_segment
 from ...numerics.vec import V3, where
-
+from ..geometry import AABB, slab
+from ..settings import EQUIANGULAR, ESTIMATORS
 
 
 class HomogeneousMedium(eqx.Module):

@@ -54,8 +54,8 @@ def _update(solver, fn, y, args, options, state, renders):
 def _programs(solver, y, args, options, state):
     """The step as two :mod:`jaxvpt.aot` jobs, renders and update (compiled concurrently
     the first time, on two cores in about the renders' time; loaded from disk later)."""
-    shape = tuple(state.residual.shape)
-    p, dt = y.shape[0], state.residual.dtype
+    shape = tuple(state.last.residual.shape)
+    p, dt = y.shape[0], state.last.residual.dtype
     renders = (jax.ShapeDtypeStruct((2,) + shape, dt), jax.ShapeDtypeStruct((2, p) + shape, dt))
     sigma = jax.ShapeDtypeStruct(options["coordinates"].fixed.shape, y.dtype)
     spread = replicated(spread_devices(args[1].scene))  # (the renders' devices take the arguments whole)
@@ -141,7 +141,7 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
             loss, sig, est, se, drifting, lo = jax.device_get((state.loss, sig, est, state.mc_stderr, state.drifting,
                                                                 state.window))
             if i == 0:
-                report.check_brightness(s, np.asarray(state.last_residual))
+                report.check_brightness(s, np.asarray(state.last.residual))
                 if status:
                     status("fitting")
                 if progress:

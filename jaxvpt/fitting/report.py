@@ -72,9 +72,9 @@ def _errors(gn, s, state):
     cov_one = np.asarray(_covariance(gn, state.noise), dt)
     pairs = int(state.pairs)
     L = uncertainty.whitening(cov_one / pairs, gn.noise_floor)
-    n_res, n_jac = int(state.residuals), int(state.jacobians)
-    r = np.asarray(state.residual, dt) / n_res if n_res >= 2 else np.asarray(state.last_residual, dt)
-    J = np.asarray(state.jacobian, dt) / max(n_jac, 1) if n_jac else np.asarray(state.latest_jacobian, dt)
+    n_res, n_jac = int(state.sums.residuals), int(state.sums.jacobians)
+    r = np.asarray(state.sums.residual, dt) / n_res if n_res >= 2 else np.asarray(state.last.residual, dt)
+    J = np.asarray(state.sums.jacobian, dt) / max(n_jac, 1) if n_jac else np.asarray(state.last.jacobian, dt)
     rw, Jw = uncertainty.whiten(L, r), uncertainty.whiten(L[None], J)
     cov, singular = uncertainty.gauss_newton_covariance(Jw, rw, dof(s.mask))
     target = None
@@ -93,8 +93,8 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     total_flat = np.sqrt(mc_flat**2 + target) if mc_flat is not None and target is not None else se
     mc, total = (None if mc_flat is None else coords.group(mc_flat)), coords.group(total_flat)
     step_sd = None
-    if int(state.step_vars):
-        sd = np.sqrt(np.asarray(state.step_var) / int(state.step_vars) / int(state.pairs))
+    if int(state.step_noise.count):
+        sd = np.sqrt(np.asarray(state.step_noise.var) / int(state.step_noise.count) / int(state.pairs))
         step_sd = dict(zip(s.coordinates.noise_names(), map(float, sd)))
     correlation = uncertainty.correlation(cov).tolist()
     warnings = _warnings(gn, s, state, run, est, coords.group(se), singular, step_sd, len(hist["loss"]))

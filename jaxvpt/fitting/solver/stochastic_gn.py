@@ -22,6 +22,7 @@ residual's mismatch at each and go on from the best.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any, Callable, Optional
 
 import equinox as eqx
@@ -32,7 +33,7 @@ import optimistix as optx
 from . import averaging, noise
 from .coordinates import Coordinates
 from .replicas import eval_point, replica_pairs
-from .state import GNState, restart_window
+from .state import BurnIn, GNState, StepNoise, WindowSums, initial_state, restart_window
 from .steps import bounded_step, cross_step_terms, denoised, flat, inverse_small, solve_small, window_step_terms
 
 
@@ -104,24 +105,11 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         if f_struct.shape[0] != 2:
             raise ValueError("StochasticGaussNewton: fn must return two independent residual replicas "
                              f"stacked on a leading axis of length 2 (got shape {f_struct.shape})")
-        p, f, dt = y.shape[0], f_struct.shape[1:], f_struct.dtype
         k = 0 if options.get("presearch") is None else options["presearch"].shape[0]
-        n = self.history
-        i0, zp = jnp.zeros((), jnp.int32), jnp.zeros((p,), dt)
-        return GNState(
-            step=i0, history=jnp.broadcast_to(y, (n, p)).astype(dt), start=jnp.array(n, jnp.int32),
-            window=jnp.array(n, jnp.int32), pairs=jnp.ones((), jnp.int32), gain=jnp.ones((), dt),
-            noise=noise.empty(f, self.noise_block, dt), jacobian=jnp.zeros((p,) + f, dt),
-            gram=jnp.zeros((p, p), dt), jacobians=i0, latest_jacobian=jnp.zeros((p,) + f, dt),
-            residual=jnp.zeros(f, dt), residuals=i0,
-            last_residual=jnp.zeros(f, dt), step_var=zp, step_vars=i0, burn_noise=zp, burn_noises=i0,
-            first_sign=zp, turned=jnp.zeros((p,), bool), probe_loss=jnp.full((k,), jnp.inf, dt),
-            estimate=y.astype(dt), mc_stderr=jnp.full((p,), jnp.inf, dt), loss=jnp.array(jnp.inf, dt),
-            drifting=jnp.array(False), converged=jnp.array(False),
-        )
+        return initial_state(y, f_struct.shape[1:], f_struct.dtype, self.history, k, self.noise_block)
 
     def step(self, fn, y, args, options, state: GNState, tags):
-        renders = self.render(fn, y, args, options, state.step, state.pairs, state.residual.shape)
+        renders = self.render(fn, y, args, options, state.step, state.pairs, state.last.residual.shape)
         return self.update(fn, y, args, options, state, renders)
 
     def render(self, fn, y, args, options, step, pairs, shape: tuple):
@@ -148,11 +136,11 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
             y_step = jnp.where(probing, jnp.where(i == n_probe - 1, best, y), y_step)
         state = self._accumulate(state, m, i, probing, gn_i, coords, y_eval)
         history = state.history.at[jnp.minimum(i, n - 1)].set(y_step)
-        state = eqx.tree_at(lambda s: s.history, state, history)
+        state = dataclasses.replace(state, history=history)
         state = self._burn_in(state, m, i, gn_i, probing)
         state, y_next = self._quieten(state, i, y_step)
         state = self._window(state, i, coords)
-        return y_next, eqx.tree_at(lambda s: (s.step, s.loss), state, (i + 1, m.loss)), None
+        return y_next, dataclasses.replace(state, step=i + 1, loss=m.loss), None
 
     def noisy_step(self):
         """The step sd above which later steps average more pairs (see ``step_noise``)."""
@@ -182,10 +170,11 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         ra, rb = white(r[0]).ravel(), white(r[1]).ravel()
         smooth = self.jacobian_smoothing or (lambda x: x)
         gc = cross_step_terms(ra, rb, flat(white(smooth(J[0]))), flat(white(smooth(J[1]))))
-        k = jnp.maximum(state.jacobians, 1).astype(dt)
-        j_bar = flat(white(jnp.einsum("k...,kj->j...", state.jacobian / k, T)))
-        gw = window_step_terms(ra, rb, j_bar, T.T @ (state.gram / (k * k)) @ T)
-        have = state.jacobians > 0
+        sums = state.sums
+        k = jnp.maximum(sums.jacobians, 1).astype(dt)
+        j_bar = flat(white(jnp.einsum("k...,kj->j...", sums.jacobian / k, T)))
+        gw = window_step_terms(ra, rb, j_bar, T.T @ (sums.gram / (k * k)) @ T)
+        have = sums.jacobians > 0
         ga, gb, H, Hc = (jnp.where(have, w, c) for w, c in zip(gw, gc))
         H = denoised(H, Hc, self.min_shrink)
         g = 0.5 * (ga + gb)
@@ -206,8 +195,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
             cross = 0.5 * jnp.sum(m.residual[0] * m.residual[1])
             loss = jnp.where(jnp.isfinite(cross), cross, jnp.inf)
             probe = jnp.where(probing, state.probe_loss.at[jnp.minimum(i, n_probe - 1)].set(loss), state.probe_loss)
-            state = eqx.tree_at(lambda s: s.probe_loss, state, probe)
-        return eqx.tree_at(lambda s: (s.noise, s.last_residual), state, (new, 0.5 * (m.residual[0] + m.residual[1])))
+            state = dataclasses.replace(state, probe_loss=probe)
+        last = dataclasses.replace(state.last, residual=0.5 * (m.residual[0] + m.residual[1]))
+        return dataclasses.replace(state, noise=new, last=last)
 
     def _accumulate(self, state, m, i, probing, gn_i, coords, y):
         """Window sums (renders at averaged iterates), step-noise statistics and the
@@ -216,34 +206,39 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         acc = ((i >= state.start) & ~probing).astype(dt)
         half_j = flat(noise.whiten(m.white, 0.5 * (m.jacobian_x[0] - m.jacobian_x[1]), self.noise_block))
         rel = jax.jacfwd(coords.noise)(y) @ m.half_diff  # in the noise coordinates
-        use = ((state.jacobians > 0) & ~probing).astype(dt)
+        sums, sn, burn = state.sums, state.step_noise, state.burn_in
+        use = ((sums.jacobians > 0) & ~probing).astype(dt)
         quiet = ((gn_i >= 1) & ~probing).astype(dt)
         first = (gn_i == 0) & ~probing
         sign = jnp.sign(m.step)
         mean_j = 0.5 * (m.jacobian_x[0] + m.jacobian_x[1])
-        return eqx.tree_at(
-            lambda s: (s.jacobian, s.gram, s.jacobians, s.latest_jacobian, s.residual, s.residuals, s.step_var,
-                       s.step_vars, s.burn_noise, s.burn_noises, s.first_sign, s.turned),
+        return dataclasses.replace(
             state,
-            (state.jacobian + acc * mean_j, state.gram + acc * (half_j.T @ half_j),
-             state.jacobians + acc.astype(jnp.int32),
-             mean_j, state.residual + acc * 0.5 * (m.residual[0] + m.residual[1]),
-             state.residuals + acc.astype(jnp.int32),
-             state.step_var + use * jnp.where(jnp.isfinite(rel), rel * rel, 0.0) * state.pairs.astype(dt),
-             state.step_vars + use.astype(jnp.int32), state.burn_noise + quiet * m.half_diff**2,
-             state.burn_noises + quiet.astype(jnp.int32), jnp.where(first, sign, state.first_sign),
-             state.turned | ((gn_i >= 1) & ~probing & (sign * state.first_sign < 0))),
+            sums=WindowSums(
+                jacobian=sums.jacobian + acc * mean_j, gram=sums.gram + acc * (half_j.T @ half_j),
+                jacobians=sums.jacobians + acc.astype(jnp.int32),
+                residual=sums.residual + acc * 0.5 * (m.residual[0] + m.residual[1]),
+                residuals=sums.residuals + acc.astype(jnp.int32)),
+            last=dataclasses.replace(state.last, jacobian=mean_j),
+            step_noise=dataclasses.replace(
+                sn, var=sn.var + use * jnp.where(jnp.isfinite(rel), rel * rel, 0.0) * sn.pairs.astype(dt),
+                count=sn.count + use.astype(jnp.int32)),
+            burn_in=BurnIn(
+                noise=burn.noise + quiet * m.half_diff**2, count=burn.count + quiet.astype(jnp.int32),
+                first_sign=jnp.where(first, sign, burn.first_sign),
+                turned=burn.turned | ((gn_i >= 1) & ~probing & (sign * burn.first_sign < 0))),
         )
 
     def _burn_in(self, state, m, i, gn_i, probing):
         """Burn-in ends once every coordinate's step has changed sign, once the step is
         within its noise, or after ``max_burn_in`` steps; rows after this one are averaged."""
-        k = jnp.maximum(state.burn_noises, 1).astype(m.loss.dtype)
-        quiet = (state.burn_noises >= 2) & jnp.all(jnp.abs(m.step) < self.burn_in_z * jnp.sqrt(state.burn_noise / k))
-        done = quiet | jnp.all(state.turned) | (gn_i + 1 >= self.max_burn_in)
+        burn = state.burn_in
+        k = jnp.maximum(burn.count, 1).astype(m.loss.dtype)
+        quiet = (burn.count >= 2) & jnp.all(jnp.abs(m.step) < self.burn_in_z * jnp.sqrt(burn.noise / k))
+        done = quiet | jnp.all(burn.turned) | (gn_i + 1 >= self.max_burn_in)
         end = (state.start >= self.history) & ~probing & done
-        return eqx.tree_at(lambda s: (s.start, s.window), state,
-                           (jnp.where(end, i + 1, state.start), jnp.where(end, i + 1, state.window)))
+        return dataclasses.replace(state, start=jnp.where(end, i + 1, state.start),
+                                   window=jnp.where(end, i + 1, state.window))
 
     def _quieten(self, state, i, y_step):
         """Where one pair's step is noisier than ``step_noise``, take a fraction ``a`` of
@@ -253,23 +248,23 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         (Polyak-Ruppert).  The noisier iterates leave the window and the next step
         starts from their mean."""
         dt = y_step.dtype
-        var = jnp.max(state.step_var / jnp.maximum(state.step_vars, 1).astype(dt))  # one pair's, one step
+        sn = state.step_noise
+        var = jnp.max(sn.var / jnp.maximum(sn.count, 1).astype(dt))  # one pair's, one step
         allowed = self.noisy_step() ** 2
         least = self.min_gain / (2.0 - self.min_gain)  # a / (2 - a) at the least gain
         need = jnp.clip(jnp.ceil(var * least / allowed), 1, self.max_pairs).astype(jnp.int32)
-        pairs = jnp.maximum(need, state.pairs)
+        pairs = jnp.maximum(need, sn.pairs)
         q = allowed * pairs.astype(dt) / jnp.maximum(var, 1e-30)
         gain = jnp.clip(2.0 * q / (1.0 + q), self.min_gain, 1.0)
         room = i + 1 + 2 * self.min_average <= self.history
-        measured = (state.start <= i) & (state.step_vars >= self.pairs_after) & room
-        up = measured & (((need > state.pairs) & (state.pairs < self.max_pairs)) | (gain < 0.5 * state.gain))
+        measured = (state.start <= i) & (sn.count >= self.pairs_after) & room
+        up = measured & (((need > sn.pairs) & (sn.pairs < self.max_pairs)) | (gain < 0.5 * sn.gain))
         rows = i >= state.window
         y_next = jnp.where(up & rows, averaging.window_mean(state.history, state.window, i + 1), y_step)
         state = restart_window(state, up, i + 1)
-        zp = jnp.zeros_like(state.step_var)
-        return eqx.tree_at(lambda s: (s.pairs, s.gain, s.step_var, s.step_vars), state,
-                           (jnp.where(up, pairs, state.pairs), jnp.where(up, jnp.minimum(gain, state.gain), state.gain),
-                            jnp.where(up, zp, state.step_var), jnp.where(up, 0, state.step_vars))), y_next
+        sn = StepNoise(var=jnp.where(up, jnp.zeros_like(sn.var), sn.var), count=jnp.where(up, 0, sn.count),
+                       pairs=jnp.where(up, pairs, sn.pairs), gain=jnp.where(up, jnp.minimum(gain, sn.gain), sn.gain))
+        return dataclasses.replace(state, step_noise=sn), y_next
 
     def _window(self, state, i, coords):
         """Drift check, the estimate, its Monte Carlo error and the stopping test."""
@@ -285,4 +280,4 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         est = jnp.where(averaging_on & (hi > lo), averaging.window_mean(state.history, lo, hi), current)
         se = jnp.where(averaging_on, jnp.where(drift, se_late, se), jnp.inf)
         ok = averaging_on & ~drift & (hi - lo >= self.min_average) & jnp.all(se <= self.tol * coords.scale(est))
-        return eqx.tree_at(lambda s: (s.estimate, s.mc_stderr, s.drifting, s.converged), state, (est, se, drift, ok))
+        return dataclasses.replace(state, estimate=est, mc_stderr=se, drifting=drift, converged=ok)

@@ -42,7 +42,7 @@ def _walk_fn(scene, walk: str):
     import jax.numpy as jnp
 
     from jaxvpt import walks
-    from jaxvpt.rendering.images import chunk_paths, path_seeds
+    from jaxvpt.rendering.accumulate import chunk_paths, path_seeds
 
     def run(key):
         seeds = path_seeds(scene, key)

@@ -14,7 +14,7 @@ from scipy import special
 import jaxvpt
 from jaxvpt import walks
 from jaxvpt.numerics.vec import V3
-from jaxvpt.rendering import images as render_mod
+from jaxvpt.rendering import accumulate as render_mod
 
 ROOT = Path(__file__).resolve().parent.parent
 SCENES = ROOT / "scenes"

@@ -8,7 +8,7 @@ import pytest
 from helpers import load
 
 import jaxvpt
-from jaxvpt.rendering.images import render_allocated
+from jaxvpt import render_allocated
 
 SIZE, SPP = 16, 8
 

@@ -11,7 +11,7 @@ from helpers import load
 
 import jaxvpt
 from jaxvpt import walks
-from jaxvpt.rendering.images import chunk_paths, path_seeds
+from jaxvpt.rendering.accumulate import chunk_paths, path_seeds
 from jaxvpt.walks.thinning import thinning_depths
 
 CASES = {

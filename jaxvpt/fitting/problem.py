@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from ..rendering.images import render_derivatives
+from ..rendering.derivatives import render_derivatives
 from ..scene.media.homogeneous import chromatic
 from .params import FogCoordinates
 

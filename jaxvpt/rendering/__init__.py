@@ -2,7 +2,8 @@
 functions (images, standard errors, one-pass derivatives, depth images, progressive)."""
 
 from .depths import render_depths
-from .images import Derivatives, RenderStats, render, render_allocated, render_derivatives, render_stats
+from .derivatives import Derivatives, render_derivatives
+from .images import RenderStats, render, render_allocated, render_stats
 from .progressive import render_progressive
 
 __all__ = ["Derivatives", "RenderStats", "render", "render_allocated", "render_depths", "render_derivatives",

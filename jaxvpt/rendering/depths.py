@@ -1,33 +1,20 @@
-"""Images truncated at every depth from one set of paths: the depth-truncation bias."""
+"""Images truncated at every depth from one set of paths: the depth-truncation bias
+(the depths tally on the accumulation pipeline)."""
 
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 
-from ..walks import trace
-from .images import chunk_paths, chunk_size, configure, n_chunks, path_seeds
+from . import tallies
+from .accumulate import mean_and_stderr, n_paths, path_seeds, range_sums
+from .images import configure
 
 
 @eqx.filter_jit
 def _depth_sums(scene, key):
-    seeds = path_seeds(scene, key)
-    hw = scene.width * scene.height
-    steps = max(scene.max_depth, 1)
-    dtype = scene.camera.eye.dtype
-
-    def body(i, acc):
-        p, valid, pixel, o, d = chunk_paths(scene, seeds, (i * chunk_size(scene)).astype(jnp.uint32))
-        per = trace(scene, o, d, seeds[1:], p, record=True).stack(axis=-1)  # (steps, chunk, 3)
-        per = jnp.where(valid[None, :, None], per, 0.0)
-        last = per[-1]
-        seg = jax.vmap(lambda x: jax.ops.segment_sum(x, pixel, num_segments=hw))
-        diff = per - last[None]  # truncated minus full: small variance (same paths)
-        return acc[0] + seg(per), acc[1] + seg(diff), acc[2] + seg(diff * diff)
-
-    zero = jnp.zeros((steps, hw, 3), dtype)
-    return jax.lax.fori_loop(0, n_chunks(scene), body, (zero, zero, zero))
+    zero = jnp.zeros((max(scene.max_depth, 1), scene.width * scene.height, 3), scene.camera.eye.dtype)
+    return range_sums(0, n_paths(scene), scene, path_seeds(scene, key), tallies.depths, (zero, zero, zero))
 
 
 def render_depths(scene, *, key, spp=None, max_depth=None, estimator=None):
@@ -44,8 +31,6 @@ def render_depths(scene, *, key, spp=None, max_depth=None, estimator=None):
     if scene.max_depth < 1:
         raise ValueError("render_depths needs max_depth >= 1")
     s, sd, sd2 = _depth_sums(scene, key)
-    n = scene.spp
+    bias, bias_stderr = mean_and_stderr(sd, sd2, scene.spp)
     shape = (scene.max_depth, scene.height, scene.width, 3)
-    bias = sd / n
-    var = jnp.maximum(sd2 / n - bias * bias, 0.0) * (n / max(n - 1, 1))
-    return (s / n).reshape(shape), bias.reshape(shape), jnp.sqrt(var / n).reshape(shape)
+    return (s / scene.spp).reshape(shape), bias.reshape(shape), bias_stderr.reshape(shape)

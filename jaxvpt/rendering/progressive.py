@@ -9,7 +9,9 @@ import jax
 import jax.numpy as jnp
 
 from ..runtime.devices import local_copy, path_devices, replicated, spread
-from .images import RenderStats, chunk_size, configure, finish_stats, n_chunks, n_paths, path_seeds, range_sums
+from . import tallies
+from .accumulate import chunk_size, n_chunks, n_paths, path_seeds, range_sums
+from .images import RenderStats, configure, finish_stats
 
 
 def group_sums(scene, seeds, first, count: int, devices: tuple):
@@ -19,7 +21,8 @@ def group_sums(scene, seeds, first, count: int, devices: tuple):
     paths = min(count * size, n_paths(scene))  # the last group may be short of whole chunks
 
     def sums(start, n, scene, seeds, first):
-        return range_sums(first * jnp.uint32(size) + start, n, scene, seeds)
+        return range_sums(first * jnp.uint32(size) + start, n, scene, seeds, tallies.radiance,
+                          tallies.radiance_zero(scene))
 
     return spread(sums, devices, paths, scene, seeds, first)
 

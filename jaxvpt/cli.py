@@ -17,9 +17,9 @@ def use_all_cpu_cores() -> None:
 
     ``fit`` calls it: one XLA program keeps about one core busy, and the fit's
     renders spread their paths over the devices in one program
-    (:mod:`jaxvpt.devices`).  ``render`` does not: on two cores two devices
-    render 1.1x as fast but compile 1.4 s longer, a loss for the default
-    render (``python experiments/bench_distributed.py``); set
+    (:mod:`jaxvpt.runtime.devices`).  ``render`` does not: the second device's
+    compilation costs more than it saves on the default render
+    (``experiments/results/bench_distributed.md``); set
     ``JAX_NUM_CPU_DEVICES`` for long renders.  It only affects the CPU platform
     and does nothing once a backend is running, or where ``JAX_NUM_CPU_DEVICES`` is set.
     """
@@ -90,7 +90,7 @@ def _fit(args) -> None:
     import time
 
     t0 = time.perf_counter()
-    use_all_cpu_cores()  # the fit's renders spread over the cores (jaxvpt.devices)
+    use_all_cpu_cores()  # the fit's renders spread over the cores (jaxvpt.runtime.devices)
     main = _join(args)  # (every process fits; process 0 reports and writes)
 
     def say(msg):

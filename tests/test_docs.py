@@ -1,7 +1,7 @@
 """The README's commands and Python run as written, at a tiny size.
 
-Shell blocks run in a fresh directory holding the scenes (``pip install`` and
-the test command itself are skipped); every ``jaxvpt render`` / ``jaxvpt fit``
+Shell blocks run in a fresh, empty directory (``pip install`` and the test
+command itself are skipped; the scenes are the bundled ones, by name); every ``jaxvpt render`` / ``jaxvpt fit``
 gets a tiny size appended (argparse keeps the last value).  Python blocks run
 one after another in one namespace, with image sizes and step counts shrunk.
 The fits use the fit tests' size and settings, so they load the session's
@@ -37,9 +37,7 @@ README = (ROOT / "README.md").read_text()
 
 @pytest.fixture(scope="module")
 def workdir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("readme")
-    (d / "scenes").symlink_to(ROOT / "scenes")
-    return d
+    return tmp_path_factory.mktemp("readme")
 
 
 def shell_commands():
@@ -66,8 +64,8 @@ def test_readme_has_the_two_commands_and_examples():
     sh = blocks(README, "sh")
     assert sh[0].startswith("pip install -e . && jaxvpt render")
     assert sh[1].strip() == "pip install -e '.[test]' && pytest -q"
-    ci = (ROOT / ".ci" / "run").read_text()
-    assert "python3 -m pip install -q -e '.[test]' && python3 -m pytest -q" in ci
+    ci = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert "python3 -m pip install -q -e '.[test]'" in ci and ci[-1] == "python3 -m pytest -q"
     assert len(blocks(README, "python")) >= 3 and len(list(shell_commands())) >= 3
     assert any(background for _, background in shell_commands())  # (the two-process example)
 

@@ -65,7 +65,7 @@ def setup(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] 
     """Check the inputs and build the fit's problem (no rendering, no compilation).
 
     The fit renders at the target's size (the scene camera's aspect); see
-    :func:`jaxvpt.fit.fit` for the arguments.
+    :func:`jaxvpt.fit` for the arguments.
     """
     config = config or FitConfig()
     if scene.medium is None:

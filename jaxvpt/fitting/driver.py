@@ -5,7 +5,7 @@ driven step by step from the host, so every iteration can report progress,
 call ``callback`` and be interrupted; each step runs two compiled programs,
 the renders (render pair and derivatives) and the update (statistics, step),
 compiled concurrently once per image size and settings and cached on disk
-(:mod:`jaxvpt.cache`).
+(:mod:`jaxvpt.runtime.cache`).
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ def _update(solver, fn, y, args, options, state, renders):
 
 
 def _programs(solver, y, args, options, state):
-    """The step as two :mod:`jaxvpt.aot` jobs, renders and update (compiled concurrently
+    """The step as two :mod:`jaxvpt.runtime.aot` jobs, renders and update (compiled concurrently
     the first time, on two cores in about the renders' time; loaded from disk later)."""
     shape = tuple(state.last.residual.shape)
     p, dt = y.shape[0], state.last.residual.dtype
@@ -80,7 +80,7 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
     in the result).
     ``init``: start values in scene units (default: the scene's; ``g`` 0 and
     ``exposure`` 1 where it has none).
-    ``solver``: ``"gn"`` (default, :func:`.setup.image_solver`), a
+    ``solver``: ``"gn"`` (default, :func:`.build.image_solver`), a
     :class:`StochasticGaussNewton` with other settings, or a fixed-key
     baseline: ``"lm"``, ``"bfgs"``, ``"adam"`` or any optimistix least-squares
     solver or minimiser (:mod:`.baselines`).  ``config``: render and weighting
@@ -135,7 +135,7 @@ def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:
             pairs = int(state.pairs)
             renders = aot.compiled(render[0], render[1], (gn, RESIDUAL, y, s.args, s.options, state.step,
                                                           state.pairs, render[2][-1]), render[3], render[4])
-            renders = jax.device_put(local_copy(renders), home)  # (spread over the devices: jaxvpt.devices)
+            renders = jax.device_put(local_copy(renders), home)  # (spread over the devices: jaxvpt.runtime.devices)
             y, state, done, sig, est = aot.compiled(update[0], update[1], (gn, RESIDUAL, y, s.args, s.options, state,
                                                                            renders), update[3])
             loss, sig, est, se, drifting, lo = jax.device_get((state.loss, sig, est, state.mc_stderr, state.drifting,

@@ -4,7 +4,7 @@
 it renders two independent images at ``theta`` in one program (the samples
 of each pixel split in two groups) and returns their weighted differences
 from the target.  Its derivative with respect to ``theta`` comes from the
-same pass (:func:`jaxvpt.render.render_derivatives`), so ``jax.jvp`` and
+same pass (:func:`jaxvpt.render_derivatives`), so ``jax.jvp`` and
 ``jax.jacfwd`` of it trace no derivative of the renderer.
 """
 

@@ -16,7 +16,7 @@ class FitResult:
     ``gn`` the Monte Carlo error of the averaged estimate (``mc_stderr``, from
     the spread of the iterates) combined with the target's own noise and any
     model mismatch (a sandwich covariance of the averaged residual,
-    :func:`jaxvpt.fit.uncertainty.target_covariance`); for the fixed-key
+    :func:`jaxvpt.fitting.solver.uncertainty.target_covariance`); for the fixed-key
     baselines the Gauss-Newton covariance ``stderr``.  ``correlation``: p x p in
     ``params`` order.  ``renders``: images rendered (each with its derivative
     images); ``labels``: the names of ``correlation``'s rows (``sigma_t[r]`` ... for a

@@ -8,7 +8,7 @@ from .files import atomic_path
 def plot_fit(result, path, truth=None) -> None:
     """Loss and fitted coefficients against iteration (written atomically).
 
-    ``result``: a :class:`jaxvpt.fit.FitResult` or its JSON dict;
+    ``result``: a :class:`jaxvpt.FitResult` or its JSON dict;
     ``truth``: optional dict of true values, drawn as dashed lines.
     """
     import matplotlib

@@ -1,11 +1,10 @@
 """Trigonometry that XLA's CPU backend vectorises.
 
 XLA:CPU evaluates ``sin``, ``cos``, ``tan``, ``atan`` and ``atan2`` one element
-at a time through a library call, 5-11 ns per element on this project's
-machine against 0.3 ns for ``exp`` or a multiply-add, and the functions here
-0.5-0.75 ns (``python experiments/fastmath_cost.py`` measures both).  A bounce samples a direction (a sine and a
-cosine) and the equiangular estimators add a ``tan`` and two ``atan2``, so
-these calls were a large part of a bounce.  The functions here are range
+at a time through a library call, an order of magnitude slower than ``exp`` or
+a multiply-add (``experiments/results/fastmath_cost.md``).  A bounce samples a
+direction (a sine and a cosine) and the equiangular estimators add a ``tan``
+and two ``atan2``, so these calls would be a large part of a bounce.  The functions here are range
 reduction plus a polynomial in plain elementwise operations, which XLA fuses
 and vectorises.  They are accurate to a few float32 ulps on their domains
 (``tests/test_sampling.py`` checks them against float64 NumPy) and

@@ -4,9 +4,9 @@ XLA's CPU backend builds single-output loop fusions, and it duplicates a
 shared elementwise producer into every consumer.  A bounce has many
 consumers of the same few heavy values (the three components of a normal,
 the three colour channels of a throughput all read the nearest hit and the
-shadow ray's visibility), so without a boundary the primitive tests were
-compiled into each of them: the nearest-hit search was computed about ten
-times per bounce.  ``lax.optimization_barrier`` does not help: the CPU
+shadow ray's visibility), so without a boundary the primitive tests are
+compiled into each of them: the nearest-hit search would be computed about
+ten times per bounce.  ``lax.optimization_barrier`` does not help: the CPU
 pipeline removes it before fusion.  A branch of ``lax.cond`` is its own
 computation whose outputs are buffers, so :func:`stage` runs a function as
 the taken branch of a ``cond`` on a predicate that is always true but not a

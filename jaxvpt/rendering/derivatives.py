@@ -21,7 +21,7 @@ from .images import spread_devices
 
 class Derivatives(NamedTuple):
     """An image and its exact derivatives with respect to the medium's coefficients,
-    from the same paths (:mod:`jaxvpt.derivatives`); each ``(..., h, w, 3)``."""
+    from the same paths (:mod:`jaxvpt.transport.derivatives`); each ``(..., h, w, 3)``."""
 
     image: Float[Array, "*g h w 3"]
     d_sigma_t: Float[Array, "*g h w 3"]  # dI / dsigma_t
@@ -42,7 +42,7 @@ def render_derivatives(scene, *, key: jax.Array, groups: int = 1, devices=None) 
     stratified sampler each set is stratified alone, so the sets stay
     independent.  Needs a scene with a medium and ``spp`` divisible by
     ``groups``.  ``devices`` (default: the local devices) share the paths
-    (:mod:`jaxvpt.devices`; the same image to float rounding).
+    (:mod:`jaxvpt.runtime.devices`; the same image to float rounding).
     """
     if scene.medium is None:
         raise ValueError("render_derivatives: the scene has no medium, so there is nothing to differentiate")

@@ -73,7 +73,7 @@ def render(scene, *, key: jax.Array, spp: Optional[int] = None, max_depth: Optio
     work; ``checkpoint=True`` makes reverse mode recompute each bounce and
     chunk instead of storing them (memory independent of spp and depth).
     ``devices`` (default: every device, in every process of a distributed run)
-    share the paths in one program (:mod:`jaxvpt.devices`; the same image to
+    share the paths in one program (:mod:`jaxvpt.runtime.devices`; the same image to
     float rounding, whatever their number).
     """
     return render_stats(scene, key=key, spp=spp, max_depth=max_depth, estimator=estimator, checkpoint=checkpoint,

@@ -36,7 +36,7 @@ def render_progressive(scene, *, key, spp=None, max_depth=None, estimator=None, 
 
     Chunks are dispatched in groups of ``group``; each group is one program whose
     paths ``devices`` (default: every device, in every process of a distributed
-    run) share (:mod:`jaxvpt.devices`).  Gives :func:`render`'s image for the
+    run) share (:mod:`jaxvpt.runtime.devices`).  Gives :func:`render`'s image for the
     same key (same paths, same random numbers; sums may differ in the last float
     bits).  ``callback(done, total, s, s2)`` is called after every group with the
     running per-pixel sums.

@@ -1,8 +1,8 @@
 """Executables compiled once, kept on disk: a later process skips tracing too.
 
-JAX's persistent compilation cache (:mod:`jaxvpt.cache`) spares a new process
-the XLA compilation, not the tracing and lowering that compute its key (about
-3 s for a fit's step).  :func:`compiled` compiles a function of array pytrees
+JAX's persistent compilation cache (:mod:`jaxvpt.runtime.cache`) spares a new
+process the XLA compilation, not the tracing and lowering that compute its key
+(seconds for a fit's step: ``experiments/results/bench_e2e.md``).  :func:`compiled` compiles a function of array pytrees
 the first time (in this process, or when its file is missing), stores the
 serialized executable in the cache directory and later loads it, untraced.
 The file name hashes the static structure of the arguments, their shapes and
@@ -99,7 +99,7 @@ def compiled(name: str, fn: Callable, args: tuple, out_like, sharding=None):
     structure, shapes and dtypes of its outputs (so that a stored executable is
     used without tracing ``fn``).  ``sharding``: where the program takes its
     arguments (default: the first device; a program spread over several devices,
-    :mod:`jaxvpt.devices`, takes them replicated on all of them), and they are
+    :mod:`jaxvpt.runtime.devices`, takes them replicated on all of them), and they are
     moved there.
     """
     flat, treedef = jax.tree.flatten(args)
@@ -127,7 +127,7 @@ def _kind(x) -> int:
 
 class _Call:
     """A later call with arguments of the same structure: the executable's arrays picked
-    from the flat leaves directly (the general split and rebuild take ~10 ms a call)."""
+    from the flat leaves directly (the general split and rebuild would cost every call)."""
 
     def __init__(self, flat, run, out_like):
         self.kinds = tuple(map(_kind, flat))
@@ -182,7 +182,7 @@ def _load(path: Path, leaves, n_out: int, sharding=None):
 def _placed(run):
     """``run`` with its arguments first moved where its program takes them (an executable
     does not move them itself): a program spread over several devices
-    (:mod:`jaxvpt.devices`) takes them on all, a one-device program on its device."""
+    (:mod:`jaxvpt.runtime.devices`) takes them on all, a one-device program on its device."""
     shardings = list(run.input_shardings[0])
     spread = [s for s in shardings if s is not None and len(s.device_set) > 1]
     if spread:

@@ -5,8 +5,8 @@ devices device ``d`` traces the paths ``[d N / D, (d + 1) N / D)`` and the
 sums of the devices add up (``psum``) to the one-device sums, up to the float
 rounding of the additions.  On a CPU, ``jax_num_cpu_devices`` (set before JAX
 starts; the CLI's ``fit`` does it) makes each core a device: one XLA program
-keeps about one core busy, so on two cores the default fit solves about 1.5x
-as fast on two devices as on one (measured in ``docs/fitting.md``).
+keeps about one core busy, so the fit solves faster on one device per core
+(``experiments/results/fit_choices.md``).
 """
 
 from __future__ import annotations

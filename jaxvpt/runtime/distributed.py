@@ -2,7 +2,7 @@
 
 Once :func:`initialize` has run in every process, ``jax.devices()`` lists
 every process's devices, and a render spreads its paths over all of them in
-one program (:mod:`jaxvpt.devices`): each process traces its share and a
+one program (:mod:`jaxvpt.runtime.devices`): each process traces its share and a
 collective adds the sums (CPU: gloo; GPU: NCCL), so every process holds the
 whole image.  Process 0 writes the outputs (:func:`is_main`).
 

@@ -1,6 +1,6 @@
 """Pinhole camera with a box pixel filter.
 
-Conventions (those of ``cornell_fog_spec.md``): image row 0 is the top (+up),
+Conventions (those of ``docs/cornell_fog_spec.md``): image row 0 is the top (+up),
 columns increase toward ``forward x up`` (for the Cornell box, toward -x, so
 the red wall at x = 556 is on the left).  ``fov`` is the full vertical field
 of view in degrees; pixels are square.  Ray directions are unit vectors, so

@@ -1,6 +1,6 @@
 """Analytic geometry: parallelogram quads, yawed boxes, axis-aligned slabs.
 
-Rays are ``(origin, direction)`` pairs of :class:`~jaxvpt.vec.V3`; ``t`` is
+Rays are ``(origin, direction)`` pairs of :class:`~jaxvpt.numerics.vec.V3`; ``t`` is
 measured in multiples of the direction (unit directions: distances).
 Primitives are stacked per type (``Quads``, ``Boxes``) and tested with a
 Python loop over the (static) primitive count, so the compiled program is
@@ -215,7 +215,7 @@ def closest_hit(quads: Quads, boxes: Boxes, lights, o: V3, d: V3, exclude, go=Tr
     Primitive ids: quads ``0..Q-1``, lights ``Q..Q+K-1``, boxes after them
     (see :func:`box_id`).  ``exclude`` (int, per ray) is the id the ray
     leaves from.  The search (:func:`nearest`) runs as its own stage
-    (:func:`jaxvpt.stage.stage`, with ``go`` its always-true predicate), so
+    (:func:`jaxvpt.numerics.stage.stage`, with ``go`` its always-true predicate), so
     the compiled program tests each primitive once, not once per field of
     the hit record.
     """

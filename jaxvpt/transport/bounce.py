@@ -59,7 +59,7 @@ def uses_equiangular(scene) -> bool:
 
 
 def stratified(scene) -> bool:
-    """Static: whether the camera jitter and the first bounce use :func:`jaxvpt.rng.stratified_uniforms`
+    """Static: whether the camera jitter and the first bounce use :func:`jaxvpt.numerics.rng.stratified_uniforms`
     (``sampler = "stratified"`` and spp, or each of ``scene.strata_groups`` sets of a pixel's
     samples, a power of two up to 2^16; otherwise independent numbers)."""
     per, rest = divmod(scene.spp, scene.strata_groups)
@@ -89,7 +89,7 @@ class PathState(NamedTuple):
     alive: Bool[Array, " n"]
     prim: Int[Array, " n"]  # primitive the ray leaves from (MISS: none)
     pdf: Float[Array, " n"]  # solid-angle pdf of the direction (0: its emitter hits count nothing)
-    # with derivatives (:mod:`jaxvpt.derivatives`): medium length travelled and medium scatterings so far,
+    # with derivatives (:mod:`jaxvpt.transport.derivatives`): medium length travelled and medium scatterings so far,
     # and with a Henyey-Greenstein medium the phase score of the sampled directions
     length: Optional[Float[Array, " n"]] = None
     scatters: Optional[Float[Array, " n"]] = None
@@ -114,14 +114,14 @@ def next_event(scene, x: V3, d: V3, hit: geometry.Hit, in_medium, u1, u2, mis_of
     Surface vertices weigh it by the Lambertian BRDF and cosine; medium
     vertices by the phase function (sigma_s is already in the throughput).
     The light sample is weighted by MIS against sampling the BSDF/phase
-    function toward it (:func:`jaxvpt.mis.light_sample_weight`), except where
+    function toward it (:func:`jaxvpt.transport.mis.light_sample_weight`), except where
     ``mis_off`` (weight 1); ``d`` is the direction the path arrived in (for an
     anisotropic phase function).  Everything but the colours (albedo, light
-    radiance) is one grey factor, computed as one stage (:mod:`jaxvpt.stage`)
+    radiance) is one grey factor, computed as one stage (:mod:`jaxvpt.numerics.stage`)
     so that the shadow ray is traced once for the three channels.  Returns
     the radiance and the light point, and with ``with_length`` the shadow
     ray's length inside the medium and (Henyey-Greenstein media) the phase score
-    of the connection (:func:`jaxvpt.phase.hg_score`, 0 at surfaces).
+    of the connection (:func:`jaxvpt.scene.media.phase.hg_score`, 0 at surfaces).
     """
     lp = light_mod.sample_light_point(scene.lights, u1, u2)
     d = d if anisotropic(scene) else None  # (isotropic scenes' programs do not take it)
@@ -181,7 +181,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     segment, the only one whose directly hit emitters are counted.
     ``scatter`` (static) is False only for ``max_depth = 0``.  A state with
     ``length`` set also gathers the sigma derivatives (and with ``score`` set the
-    g derivative: :mod:`jaxvpt.derivatives`).
+    g derivative: :mod:`jaxvpt.transport.derivatives`).
     """
     o, d, beta, acc, alive, prim, pdf_dir, ell, n_sc, score = state
     derivs = ell is not None

@@ -28,10 +28,10 @@ def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True, with_leng
     ``T(t - a) sigma_s phase G T_shadow Le / (pdf_area pdf_t)`` times the MIS
     weight against free flight's medium sample (``equiangular``: weight 1).
     The distance pdf does not depend on sigma, so nothing here needs a
-    detached sample.  The grey factor is one stage (:mod:`jaxvpt.stage`).
+    detached sample.  The grey factor is one stage (:mod:`jaxvpt.numerics.stage`).
     With ``with_length``, also returns the medium length behind the estimate,
     ``(t - a) + shadow length``, and its phase score (None when isotropic;
-    :mod:`jaxvpt.derivatives`).
+    :mod:`jaxvpt.transport.derivatives`).
     """
     lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
     out = stage(go, lambda *args: _equiangular_factor(scene, *args, with_length), o, d, a, length, u[2], lp)

@@ -16,7 +16,7 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
     compiled bounce over ``n / THIN_FACTOR`` lanes.
 
     The first ``d`` bounces run batch by batch (each ``n / THIN_FACTOR``
-    consecutive lanes, ``d`` bounces, then :func:`jaxvpt.thinning.thin`'s choice
+    consecutive lanes, ``d`` bounces, then :func:`jaxvpt.walks.thinning.thin`'s choice
     of its paths goes into the buffer of survivors); then the buffer, full,
     runs the remaining bounces.  ``THIN_FACTOR * d + max_depth - d`` bounces
     of a quarter of the lanes, with one program body; the image is

@@ -11,7 +11,7 @@ one-pass derivatives, which nothing differentiates again) the loops run
 only as long as paths live (a ``while_loop``: faster, forward mode only).
 
 Every path keeps its counter, so its random numbers, and the image, are
-those of :func:`jaxvpt.integrator.trace` with the same key (to float
+those of :func:`jaxvpt.walks.trace` with the same key (to float
 rounding of the sums); what a path gathered is moved back to its lane at the
 end.
 """
@@ -25,7 +25,7 @@ from ..transport.bounce import anisotropic, bounce, initial_state, stratified
 from .thinning import thin_in_place, thinning_depths
 from .uniforms import bounce_uniforms
 
-BLOCK = 1024  # lanes per block (python experiments/bench.py --blocks: the fastest at 64x64)
+BLOCK = 1024  # lanes per block (``python experiments/bench.py --blocks`` compares block sizes)
 
 
 def block_size(n: int, target: int) -> int:
@@ -49,12 +49,12 @@ def _live_first(alive):
 
 def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = False, block: int = BLOCK,
                     reversible: bool = True):
-    """:func:`jaxvpt.integrator.trace` for scenes with Russian roulette, and for the
+    """:func:`jaxvpt.walks.trace` for scenes with Russian roulette, and for the
     one-pass derivatives: every bounce traces only the blocks of live paths (their
     lanes gathered, bounced and put back), so ended paths cost nothing.
     ``reversible=False`` runs the bounces and blocks as loops that end with the
     last live path (forward mode only).  With thinning as well, it ends
-    paths in place (:func:`jaxvpt.thinning.thin_in_place`), so every depth runs
+    paths in place (:func:`jaxvpt.walks.thinning.thin_in_place`), so every depth runs
     the same compiled bounce.  (Thinning alone runs faster in :func:`trace_scan`'s
     narrowing scans: there each level is a full-width bounce, at the price of
     one compiled body per level, experiments/results/fit_settings.md.)"""

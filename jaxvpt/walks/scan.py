@@ -13,7 +13,7 @@ from .uniforms import bounce_uniforms
 
 
 def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = False, derivatives: bool = False):
-    """:func:`jaxvpt.integrator.trace` as fixed-length scans over every lane (ended paths included);
+    """:func:`jaxvpt.walks.trace` as fixed-length scans over every lane (ended paths included);
     with thinning, one scan per depth over a quarter of the previous lanes (the
     reference the compacted walk is tested against)."""
     scatter = scene.max_depth > 0

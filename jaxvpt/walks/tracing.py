@@ -19,22 +19,22 @@ def trace(scene, origin: V3, direction: V3, seeds, index, record: bool = False, 
     ``record=True`` returns the radiance gathered after each bounce instead
     (leading axis: bounce), i.e. the estimate truncated at every max_depth up
     to the scene's, from the same paths (without thinning).
-    ``derivatives=True`` returns a :class:`jaxvpt.derivatives.Gathered`: the
+    ``derivatives=True`` returns a :class:`jaxvpt.transport.derivatives.Gathered`: the
     radiance and its exact derivatives with respect to the medium's sigma_t
     and log sigma_s (and g, with a Henyey-Greenstein phase function), from the
     same paths (the scene must have a medium).  The camera's exposure scales
-    the lights (:func:`jaxvpt.light.exposed`).
+    the lights (:func:`jaxvpt.scene.light.exposed`).
 
     ``seeds``: uint32 ``(steps, n_dims(scene))``, one row per bounce (from
     the key); ``index``: uint32 per path, the counter the uniforms are hashed
     from.  With Russian roulette, and for ``derivatives=True``, the ended
     paths (escaped, or ended by roulette) are compacted away
-    (:mod:`jaxvpt.wavefront`; the derivatives' walk is forward-mode only).
-    With path thinning (:mod:`jaxvpt.thinning`: after each thinning depth a
+    (:mod:`jaxvpt.walks.compacted`; the derivatives' walk is forward-mode only).
+    With path thinning (:mod:`jaxvpt.walks.thinning`: after each thinning depth a
     random quarter of the paths goes on) deep bounces, which carry little of
     the image, cost a quarter, a sixteenth, ... of the first ones; with one
     thinning depth the derivatives' walk is one scan of one compiled bounce
-    over a quarter of the lanes (:func:`jaxvpt.wavefront.trace_batched`).
+    over a quarter of the lanes (:func:`jaxvpt.walks.batched.trace_batched`).
     """
     if derivatives and (record or scene.medium is None):
         raise ValueError("trace: derivatives need a scene with a medium and record=False")

@@ -2,7 +2,7 @@
 
 Every step renders two independent replicas of the residual with fresh keys
 (one call of ``fn``), weights them by the noise measured so far
-(:mod:`.noise`) and takes a Gauss-Newton step (:mod:`.gauss_newton`) that is
+(:mod:`.noise`) and takes a Gauss-Newton step (:mod:`.steps`) that is
 unbiased at the fixed point: there the *mean* residual is 0.  Once the
 iterates have crossed the fixed point (burn-in), the step uses the mean
 Jacobian of the averaging window and the estimate is the mean of the

@@ -4,8 +4,8 @@ The medium fills an axis-aligned box with constant coefficients in inverse
 scene units: ``sigma_t`` (extinction) and ``sigma_s <= sigma_t``
 (scattering); ``sigma_a = sigma_t - sigma_s``.  They are grey (one value,
 shape ``()``) or chromatic (one per channel, shape ``(3,)``: a static choice;
-transmittances and weights are then per channel, :class:`jaxvpt.vec.V3`).  It
-does not emit.  The phase function lives in :mod:`jaxvpt.phase`.
+transmittances and weights are then per channel, :class:`jaxvpt.numerics.vec.V3`).  It
+does not emit.  The phase function lives in :mod:`jaxvpt.scene.media.phase`.
 
 A ray segment ``[0, t_surface]`` meets the medium on ``[a, b]``
 (:func:`medium_segment`).  The surface event is always the geometric hit:
@@ -40,7 +40,7 @@ weight of that choice, i.e. (transport term) / (probability of the choice):
   the channels' ``T(l)``).
 * ``equiangular`` and ``freeflight+equiangular`` use free flight for this
   choice (the path's continuation) and add an equiangular estimate of the
-  light scattered in along the segment (:mod:`jaxvpt.integrator`).
+  light scattered in along the segment (:mod:`jaxvpt.transport.bounce`).
 """
 
 from __future__ import annotations
@@ -77,7 +77,7 @@ class HomogeneousMedium(eqx.Module):
     sigma_t: Float[Array, ""]
     bounds: AABB
     sigma_sample: Optional[Float[Array, "*3"]] = None
-    g: Optional[Float[Array, ""]] = None  # Henyey-Greenstein asymmetry (None: isotropic, :mod:`jaxvpt.phase`)
+    g: Optional[Float[Array, ""]] = None  # Henyey-Greenstein asymmetry (None: isotropic, :mod:`jaxvpt.scene.media.phase`)
 
 
 def chromatic(medium) -> bool:

@@ -34,7 +34,7 @@ def henyey_greenstein(g, cos_theta):
 def hg_score(g, cos_theta):
     """``d log p_g(cos_theta) / dg`` of the Henyey-Greenstein phase function: the one-pass
     derivative with respect to ``g`` of a contribution that evaluates it
-    (:mod:`jaxvpt.derivatives`)."""
+    (:mod:`jaxvpt.transport.derivatives`)."""
     return -2.0 * g / (1.0 - g * g) + 3.0 * (cos_theta - g) / (1.0 + g * g - 2.0 * g * cos_theta)
 
 

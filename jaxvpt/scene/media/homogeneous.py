@@ -77,7 +77,7 @@ class HomogeneousMedium(eqx.Module):
     sigma_t: Float[Array, ""]
     bounds: AABB
     sigma_sample: Optional[Float[Array, "*3"]] = None
-    g: Optional[Float[Array, ""]] = None  # Henyey-Greenstein asymmetry (None: isotropic, :mod:`jaxvpt.scene.media.phase`)
+    g: Optional[Float[Array, ""]] = None  # Henyey-Greenstein asymmetry (None: isotropic; :mod:`.phase`)
 
 
 def chromatic(medium) -> bool:

@@ -69,6 +69,11 @@ def where(cond, a: V3, b: V3) -> V3:
     return V3(jnp.where(cond, a.x, b.x), jnp.where(cond, a.y, b.y), jnp.where(cond, a.z, b.z))
 
 
+def select(cond, a, b):
+    """``jnp.where`` for arrays or :class:`V3` spectra (a V3 where either is one)."""
+    return where(cond, a, b) if isinstance(a, V3) or isinstance(b, V3) else jnp.where(cond, a, b)
+
+
 def dot(a: V3, b: V3):
     return a.x * b.x + a.y * b.y + a.z * b.z
 

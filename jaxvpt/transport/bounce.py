@@ -41,8 +41,6 @@ from ..numerics.stage import stage
 from ..numerics.vec import V3, dot, where
 from ..scene import geometry
 from ..scene import light as light_mod
-from ..scene.media import homogeneous as medium_mod
-from ..scene.media import phase
 from ..scene.settings import EQUIANGULAR
 from . import bsdf, derivatives
 from .derivatives import Gathered
@@ -121,7 +119,7 @@ def next_event(scene, x: V3, d: V3, hit: geometry.Hit, in_medium, u1, u2, mis_of
     so that the shadow ray is traced once for the three channels.  Returns
     the radiance and the light point, and with ``with_length`` the shadow
     ray's length inside the medium and (Henyey-Greenstein media) the phase score
-    of the connection (:func:`jaxvpt.scene.media.phase.hg_score`, 0 at surfaces).
+    of the connection (the medium's ``phase_score``, 0 at surfaces).
     """
     lp = light_mod.sample_light_point(scene.lights, u1, u2)
     d = d if anisotropic(scene) else None  # (isotropic scenes' programs do not take it)
@@ -137,7 +135,7 @@ def next_event(scene, x: V3, d: V3, hit: geometry.Hit, in_medium, u1, u2, mis_of
 
 def anisotropic(scene) -> bool:
     """Static: the scene's medium has a Henyey-Greenstein phase function."""
-    return phase.anisotropic(scene.medium)
+    return scene.medium is not None and scene.medium.anisotropic
 
 
 def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_length):
@@ -148,30 +146,30 @@ def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_l
     exclude = prim
     cos_phase = dot(d, wi) if d is not None else dist  # (isotropic: any array of the batch shape)
     if scene.medium is not None:
-        f = jnp.where(in_medium, phase.eval_phase(scene.medium, cos_phase), f)
+        f = jnp.where(in_medium, scene.medium.phase(cos_phase), f)
         exclude = jnp.where(in_medium, geometry.MISS, prim)
     blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, exclude, lp.pick)
     g = jnp.where(blocked, 0.0, geom)
     shadow = None
     if scene.medium is not None:
-        shadow = medium_mod.shadow_length(scene.medium, x, wi, dist)
-        g = g * medium_mod.transmittance(scene.medium, shadow)
+        shadow = scene.medium.shadow_length(x, wi, dist)
+        g = g * scene.medium.transmittance(shadow)
     # MIS against sampling the BSDF / phase function toward the light (off where mis_off)
     p_scatter = sampling.pdf_cosine_hemisphere(dot(normal, wi))
     if scene.medium is not None:
-        p_scatter = jnp.where(in_medium, phase.phase_pdf(scene.medium, cos_phase), p_scatter)
+        p_scatter = jnp.where(in_medium, scene.medium.phase_pdf(cos_phase), p_scatter)
     p_scatter = jnp.where(mis_off, 0.0, p_scatter)
     factor = f * (g * light_sample_weight(scene.mis, geom, p_scatter))
     if not with_length:
         return factor
-    score = None if d is None else jnp.where(in_medium, phase.hg_score(scene.medium.g, cos_phase), 0.0)
+    score = None if d is None else jnp.where(in_medium, scene.medium.phase_score(cos_phase), 0.0)
     return factor, shadow, score
 
 
 def _segment_event(scene, o, d, t_surface, u_branch, u_dist):
     """The medium part ``(a, length)`` of the segment and the sampled event on it."""
-    a, length = medium_mod.medium_segment(scene.medium, o, d, t_surface)
-    return a, length, medium_mod.sample_event(scene.estimator, scene.medium, a, length, u_branch, u_dist)
+    a, length = scene.medium.segment(o, d, t_surface)
+    return a, length, scene.medium.sample_event(scene.estimator, a, length, u_branch, u_dist)
 
 
 def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool) -> PathState:
@@ -237,7 +235,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
     pdf_wo = sampling.pdf_cosine_hemisphere(dot(hit.normal, wo))
     if scene.medium is not None:
-        wo_m, w_m, pdf_m, score_m = phase.sample_phase(scene.medium, d, u[4], u[5], with_score=True)
+        wo_m, w_m, pdf_m, score_m = scene.medium.sample_phase(d, u[4], u[5], with_score=True)
         if score is not None:  # the continuation's phase score, for what the path gathers later
             score = score + jnp.where(in_medium, score_m, 0.0)
         wo, w = where(in_medium, wo_m, wo), where(in_medium, w_m, w)

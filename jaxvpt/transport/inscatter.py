@@ -13,11 +13,9 @@ import jax.numpy as jnp
 
 from ..numerics import sampling
 from ..numerics.stage import stage
-from ..numerics.vec import V3, dot
+from ..numerics.vec import V3, dot, select
 from ..scene import geometry
 from ..scene import light as light_mod
-from ..scene.media import homogeneous as medium_mod
-from ..scene.media import phase
 from .mis import mis_weight
 
 
@@ -49,19 +47,18 @@ def _equiangular_factor(scene, o, d, a, length, u, lp, with_length):
     wi, dist, geom = light_mod.connect(x, lp)
     blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, geometry.MISS, lp.pick)
     ok = nonempty & (pdf_t > 0) & ~blocked
-    shadow = medium_mod.shadow_length(med, x, wi, dist)
-    tr = medium_mod.transmittance(med, (t - a) + shadow)
+    shadow = med.shadow_length(x, wi, dist)
+    tr = med.transmittance((t - a) + shadow)
     if scene.estimator == "equiangular":
         inv_pdf = 1.0 / jnp.where(ok, pdf_t, 1.0)
     else:  # MIS weight / pdf
-        p_ff = medium_mod.freeflight_pdf(med, t - a)
+        p_ff = med.freeflight_pdf(t - a)
         inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
-    cos_phase = dot(d, wi) if phase.anisotropic(med) else t  # (isotropic: any array of the batch shape)
-    factor = medium_mod.select(ok, medium_mod.spectrum(med.sigma_s) * phase.eval_phase(med, cos_phase) * geom * tr
-                               * inv_pdf, 0.0)  # (per channel: chromatic)
+    cos_phase = dot(d, wi) if med.anisotropic else t  # (isotropic: any array of the batch shape)
+    factor = select(ok, med.scattering() * med.phase(cos_phase) * geom * tr * inv_pdf, 0.0)  # (per channel)
     if not with_length:
         return factor
-    score = jnp.where(ok, phase.hg_score(med.g, cos_phase), 0.0) if phase.anisotropic(med) else None
+    score = jnp.where(ok, med.phase_score(cos_phase), 0.0) if med.anisotropic else None
     return factor, (t - a) + shadow, score
 
 
@@ -73,5 +70,5 @@ def freeflight_nee_weight(scene, o, d, a, length, t, lp):
         return jnp.zeros_like(t)
     a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
     p_eq = sampling.pdf_equiangular(o, d, lp.point, a2, jnp.maximum(a2, b2), t)
-    p_ff = medium_mod.freeflight_pdf(scene.medium, t - a)
+    p_ff = scene.medium.freeflight_pdf(t - a)
     return mis_weight(scene.mis, p_ff, p_eq)

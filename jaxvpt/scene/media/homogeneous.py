@@ -45,21 +45,23 @@ weight of that choice, i.e. (transport term) / (probability of the choice):
 
 from __future__ import annotations
 
-from typing import NamedTuple, Optional
+from typing import Optional
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Bool, Float
+from jaxtyping import Array, Float
 
 from ...numerics.sampling import sample_exponential, sample_transmittance_branch, sample_uniform_segment
-from ...numerics.vec import V3, where
+from ...numerics.vec import V3, select, where
 from ..geometry import AABB, slab
 from ..settings import EQUIANGULAR, ESTIMATORS
+from . import phase as phase_fn
+from .medium import Event, Medium
 
 
-class HomogeneousMedium(eqx.Module):
-    """Constant coefficients in a box.
+class HomogeneousMedium(Medium):
+    """Constant coefficients in a box (the :class:`~.medium.Medium` methods below call
+    this module's functions).
 
     ``sigma_sample`` (optional) freezes the extinction that ``freeflight``
     samples distances from (an importance-sampling proposal): a scalar
@@ -78,6 +80,44 @@ class HomogeneousMedium(eqx.Module):
     bounds: AABB
     sigma_sample: Optional[Float[Array, "*3"]] = None
     g: Optional[Float[Array, ""]] = None  # Henyey-Greenstein asymmetry (None: isotropic; :mod:`.phase`)
+
+    def segment(self, o, d, t_end):
+        return medium_segment(self, o, d, t_end)
+
+    def sample_event(self, estimator, a, length, u_branch, u_dist) -> Event:
+        return sample_event(estimator, self, a, length, u_branch, u_dist)
+
+    def shadow_length(self, o, d, dist):
+        return shadow_length(self, o, d, dist)
+
+    def transmittance(self, length):
+        return transmittance(self, length)
+
+    def freeflight_pdf(self, s):
+        return freeflight_pdf(self, s)
+
+    def scattering(self):
+        return spectrum(self.sigma_s)
+
+    @property
+    def chromatic(self) -> bool:
+        return chromatic(self)
+
+    @property
+    def anisotropic(self) -> bool:
+        return phase_fn.anisotropic(self)
+
+    def phase(self, cos_theta):
+        return phase_fn.eval_phase(self, cos_theta)
+
+    def phase_pdf(self, cos_theta):
+        return phase_fn.phase_pdf(self, cos_theta)
+
+    def sample_phase(self, d, u1, u2, with_score: bool = False):
+        return phase_fn.sample_phase(self, d, u1, u2, with_score)
+
+    def phase_score(self, cos_theta):
+        return phase_fn.hg_score(self.g, cos_theta)
 
 
 def chromatic(medium) -> bool:
@@ -98,12 +138,6 @@ def _exp(x):
 def _mean(x):
     """The mean over channels of a :class:`V3` (an array stays itself)."""
     return (x.x + x.y + x.z) / 3.0 if isinstance(x, V3) else x
-
-
-class Event(NamedTuple):
-    in_medium: Bool[Array, "*b"]  # medium event (else: the surface at the end)
-    t: Float[Array, "*b"]  # distance of a medium event (undefined otherwise)
-    weight: Float[Array, "*b"] | V3  # transport / probability of the choice (per channel: chromatic)
 
 
 def medium_segment(medium: HomogeneousMedium, o, d, t_end):
@@ -135,11 +169,6 @@ def seed_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:
     w_surface = two * transmittance(medium, length)
     w_medium = 2.0 * length * spectrum(medium.sigma_s) * transmittance(medium, s)
     return Event(in_medium, a + s, select(in_medium, w_medium, w_surface))
-
-
-def select(cond, a, b):
-    """``jnp.where`` for arrays or :class:`V3` spectra."""
-    return where(cond, a, b) if isinstance(a, V3) or isinstance(b, V3) else jnp.where(cond, a, b)
 
 
 def spectral_event(medium: HomogeneousMedium, a, length, u_branch, u_dist) -> Event:

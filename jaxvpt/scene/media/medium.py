@@ -1,0 +1,91 @@
+"""The medium interface: everything the walk asks of a participating medium.
+
+The walk (:mod:`jaxvpt.transport`) calls these methods and nothing else, so it does
+not know which medium it walks through; the scene's static structure (which
+``Medium`` subclass, and its static fields) decides what is compiled.  A segment
+``[0, t_end]`` of a ray meets the medium on ``[a, a + length]`` (:meth:`segment`);
+:meth:`sample_event` chooses the surface at its end or a medium point on it, with
+the Monte Carlo weight of that choice; a light sample's shadow ray is attenuated by
+``transmittance(shadow_length(...))``.  Lengths are medium path lengths: what
+transmittance, the distance pdf and the one-pass derivatives
+(:mod:`jaxvpt.transport.derivatives`: ``dc / dsigma_t = -l c``) are functions of in a
+medium whose coefficients do not vary along the path.
+"""
+
+from __future__ import annotations
+
+import abc
+from typing import NamedTuple
+
+import equinox as eqx
+from jaxtyping import Array, Bool, Float
+
+from ...numerics.vec import V3
+
+
+class Event(NamedTuple):
+    in_medium: Bool[Array, "*b"]  # medium event (else: the surface at the end)
+    t: Float[Array, "*b"]  # distance of a medium event (undefined otherwise)
+    weight: Float[Array, "*b"] | V3  # transport / probability of the choice (per channel: chromatic)
+
+
+class Medium(eqx.Module):
+    """A participating medium, as the walk sees it."""
+
+    @abc.abstractmethod
+    def segment(self, o: V3, d: V3, t_end):
+        """``(a, length)``: where the ray segment ``[0, t_end]`` is inside the medium."""
+
+    @abc.abstractmethod
+    def sample_event(self, estimator: str, a, length, u_branch, u_dist) -> Event:
+        """The surface at the segment's end or a medium point on ``[a, a + length]``,
+        chosen by the (static) ``estimator``, and its weight."""
+
+    @abc.abstractmethod
+    def shadow_length(self, o: V3, d: V3, dist):
+        """The medium length of the shadow ray from ``o`` along the unit ``d`` to ``dist``."""
+
+    @abc.abstractmethod
+    def transmittance(self, length):
+        """The transmittance of a medium length (per channel for a chromatic medium)."""
+
+    @abc.abstractmethod
+    def freeflight_pdf(self, s):
+        """The density (per unit length, detached) of free flight's medium event at ``s``
+        past the medium's entry: what MIS against another distance sampler needs."""
+
+    @abc.abstractmethod
+    def scattering(self):
+        """The scattering coefficient as the renderer multiplies it (an array, or a
+        :class:`~jaxvpt.numerics.vec.V3` of channels)."""
+
+    @property
+    @abc.abstractmethod
+    def chromatic(self) -> bool:
+        """Static: the coefficients are given per channel."""
+
+    # the phase function
+
+    @property
+    @abc.abstractmethod
+    def anisotropic(self) -> bool:
+        """Static: the phase function depends on the angle (else isotropic)."""
+
+    @abc.abstractmethod
+    def phase(self, cos_theta):
+        """The phase function per steradian at ``cos_theta`` (between the directions
+        before and after scattering)."""
+
+    @abc.abstractmethod
+    def phase_pdf(self, cos_theta):
+        """The pdf (per steradian, detached) of :meth:`sample_phase`'s directions."""
+
+    @abc.abstractmethod
+    def sample_phase(self, d: V3, u1, u2, with_score: bool = False):
+        """A direction after scattering ``d``, its weight and pdf (and with ``with_score``
+        the score :meth:`phase_score` of the sampled cosine; None when isotropic)."""
+
+    @abc.abstractmethod
+    def phase_score(self, cos_theta):
+        """``d log p(cos_theta) / d g`` of an anisotropic phase function (its one-pass
+        derivative with respect to its parameter)."""

@@ -84,3 +84,21 @@ def test_the_compilation_cache_is_turned_on_by_an_explicit_call(tmp_path):
                        env=os.environ | {"JAXVPT_CACHE_DIR": str(tmp_path / "c")})
     assert r.returncode == 0, r.stderr[-3000:]
     assert r.stdout.split() == [str(tmp_path / "c")] * 2
+
+
+def test_no_public_name_shadows_a_module():
+    """Every module is reachable by its dotted name as an attribute: no function or class
+    that a package exports has the name of one of its modules, and no import cycle stops
+    a package from importing."""
+    import importlib
+    import pkgutil
+
+    import jaxvpt
+
+    shadowed = []
+    for info in pkgutil.walk_packages(jaxvpt.__path__, "jaxvpt."):
+        module = importlib.import_module(info.name)
+        parent, _, name = info.name.rpartition(".")
+        if getattr(importlib.import_module(parent), name, module) is not module:
+            shadowed.append(info.name)
+    assert not shadowed, f"shadowed by a name of their package: {shadowed}"

@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+from .fitting.config import RENDER_SETTINGS as FIT_RENDER_SETTINGS
 from .fitting.driver import SOLVERS
 from .runtime.distributed import DistributedError
 from .scene import settings
@@ -166,8 +167,7 @@ def _distributed_flags(p) -> None:
 
 
 RENDER_FLAGS = settings.NAMES
-FIT_FLAGS = ("width", "height", "spp", "max_depth", "estimator", "chunk", "rr_depth", "thin_depth", "thin_levels",
-             "sampler")
+FIT_FLAGS = ("width", "height", "estimator") + FIT_RENDER_SETTINGS  # the fit renders at the target's size
 FIT_HELP = {
     "width": "camera width (only its aspect with --height matters: the fit renders at the target's size)",
     "height": "camera height (see --width)",

@@ -18,32 +18,31 @@ import equinox as eqx
 from .camera import Camera
 from .geometry import Boxes, Quads
 from .light import QuadLights
-from .media.homogeneous import HomogeneousMedium
-from .settings import NAMES, check_names, check_settings
+from .media.medium import Medium
+from .settings import DEFAULTS, NAMES, check_names, check_settings
 
 
 class Scene(eqx.Module):
+    """A scene: its values are array leaves (differentiable, vmappable), its structure and
+    render settings static.  The settings' meanings, defaults and checks are those of
+    :data:`jaxvpt.scene.settings.SETTINGS` (``width`` and ``height`` live in the camera);
+    :meth:`replace` changes them, validated."""
+
     camera: Camera
     quads: Quads
     boxes: Boxes
     lights: QuadLights
-    medium: Optional[HomogeneousMedium]
-    spp: int = eqx.field(static=True)
-    max_depth: int = eqx.field(static=True)
-    estimator: str = eqx.field(static=True)
-    chunk: int = eqx.field(static=True)
-    # reverse mode: recompute each bounce and chunk instead of storing them
-    checkpoint: bool = eqx.field(static=True, default=False)
-    # MIS of light samples and emitter hits: "balance", "power" or "nee" (light samples alone, a reference)
-    mis: str = eqx.field(static=True, default="balance")
-    # Russian roulette after this many vertices (0: off)
-    rr_depth: int = eqx.field(static=True, default=0)
-    # path thinning: every thin_depth bounces, a random quarter of the paths goes on (weight 4); 0: off
-    thin_depth: int = eqx.field(static=True, default=0)
-    # at most this many thinning depths (0: every thin_depth bounces down to max_depth)
-    thin_levels: int = eqx.field(static=True, default=0)
-    # "stratified": the camera jitter and the first bounce's numbers are a Latin hypercube per pixel
-    sampler: str = eqx.field(static=True, default="independent")
+    medium: Optional[Medium]
+    spp: int = eqx.field(static=True, default=DEFAULTS["spp"])
+    max_depth: int = eqx.field(static=True, default=DEFAULTS["max_depth"])
+    estimator: str = eqx.field(static=True, default=DEFAULTS["estimator"])
+    chunk: int = eqx.field(static=True, default=DEFAULTS["chunk"])
+    checkpoint: bool = eqx.field(static=True, default=DEFAULTS["checkpoint"])
+    mis: str = eqx.field(static=True, default=DEFAULTS["mis"])
+    rr_depth: int = eqx.field(static=True, default=DEFAULTS["rr_depth"])
+    thin_depth: int = eqx.field(static=True, default=DEFAULTS["thin_depth"])
+    thin_levels: int = eqx.field(static=True, default=DEFAULTS["thin_levels"])
+    sampler: str = eqx.field(static=True, default=DEFAULTS["sampler"])
     # independent sets a pixel's samples form (render_derivatives' groups), each stratified alone
     strata_groups: int = eqx.field(static=True, default=1)
 

@@ -105,17 +105,16 @@ def range_sums(start, count: int, scene, seeds, tally: Tally, zero, pixels=None)
 
 
 def per_pixel(values, chunk: Chunk, segments: int, segment=None):
-    """``values`` of the chunk's valid paths (``(n, c)``, or ``(k, n, c)``) summed per pixel
-    (or per ``segment``, an index per path below ``segments``)."""
+    """``values`` (``(n, c)``, or ``(k, n, c)``; 0 on the chunk's invalid paths, which the
+    tally masks) summed per pixel, or per ``segment`` (an index per path below ``segments``)."""
     seg = chunk.pixel if segment is None else segment
     total = lambda x: jax.ops.segment_sum(x, seg, num_segments=segments)  # noqa: E731
-    if values.ndim == 3:
-        return jax.vmap(total)(jnp.where(chunk.valid[None, :, None], values, 0.0))
-    return total(jnp.where(chunk.valid[:, None], values, 0.0))
+    return jax.vmap(total)(values) if values.ndim == 3 else total(values)
 
 
-def mean_and_stderr(s, s2, n: int):
-    """The mean of ``n`` samples from their sum and sum of squares, and its standard error."""
+def mean_and_stderr(s, s2, n: int, shape: tuple):
+    """The mean of ``n`` samples from their sum and sum of squares, and its standard error,
+    each reshaped to ``shape``."""
     mean = s / n
     var = jnp.maximum(s2 / n - mean * mean, 0.0) * (n / max(n - 1, 1))
-    return mean, jnp.sqrt(var / n)
+    return mean.reshape(shape), jnp.sqrt(var / n).reshape(shape)

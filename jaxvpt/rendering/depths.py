@@ -31,6 +31,5 @@ def render_depths(scene, *, key, spp=None, max_depth=None, estimator=None):
     if scene.max_depth < 1:
         raise ValueError("render_depths needs max_depth >= 1")
     s, sd, sd2 = _depth_sums(scene, key)
-    bias, bias_stderr = mean_and_stderr(sd, sd2, scene.spp)
     shape = (scene.max_depth, scene.height, scene.width, 3)
-    return (s / scene.spp).reshape(shape), bias.reshape(shape), bias_stderr.reshape(shape)
+    return ((s / scene.spp).reshape(shape),) + mean_and_stderr(sd, sd2, scene.spp, shape)

@@ -40,9 +40,7 @@ def radiance_sums(scene, key, pixels=None, devices=None):
 
 
 def finish_stats(scene, s, s2) -> RenderStats:
-    mean, stderr = mean_and_stderr(s, s2, scene.spp)
-    shape = (scene.height, scene.width, 3)
-    return RenderStats(mean.reshape(shape), stderr.reshape(shape), scene.spp)
+    return RenderStats(*mean_and_stderr(s, s2, scene.spp, (scene.height, scene.width, 3)), scene.spp)
 
 
 @eqx.filter_jit

@@ -16,7 +16,8 @@ def pixels_of(scene) -> int:
 
 def radiance(scene, seeds, c: Chunk):
     """The sum and the sum of squares of the radiance per pixel, ``(H*W, 3)`` each."""
-    r = jnp.where(c.valid[:, None], trace(scene, c.origin, c.direction, seeds[1:], c.p).stack(axis=-1), 0.0)
+    r = trace(scene, c.origin, c.direction, seeds[1:], c.p)
+    r = jnp.where(c.valid[:, None], r.stack(axis=-1), 0.0)
     return per_pixel(r, c, pixels_of(scene)), per_pixel(r * r, c, pixels_of(scene))
 
 
@@ -33,7 +34,7 @@ def with_derivatives(groups: int, per_group: int):
         hw = pixels_of(scene)
         g = derivatives.stack(trace(scene, c.origin, c.direction, seeds[1:], c.p, derivatives=True))
         group = (c.p // jnp.uint32(hw) // jnp.uint32(per_group)).astype(jnp.int32)
-        return per_pixel(g, c, groups * hw, segment=c.pixel + hw * group)
+        return per_pixel(jnp.where(c.valid[:, None], g, 0.0), c, groups * hw, segment=c.pixel + hw * group)
 
     return tally
 

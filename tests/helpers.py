@@ -6,6 +6,7 @@ import copy
 import tomllib
 from pathlib import Path
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -21,6 +22,8 @@ SCENES = ROOT / "scenes"
 FIT_SIZE = 16
 FIT_CONFIG = jaxvpt.FitConfig(spp=4, max_depth=6)  # every fit test renders with these: one program
 DENSE4 = {"sigma_s": 3.2e-3, "sigma_t": 4e-3}  # the fit tests' start: 4x cornell_fog's truth (equiangular renders)
+# the size of every render whose test needs no size of its own: tests share its programs
+TINY = dict(width=8, height=8, spp=4, max_depth=4)
 
 
 def scene_dict(name: str = "cornell_fog") -> dict:
@@ -29,6 +32,60 @@ def scene_dict(name: str = "cornell_fog") -> dict:
 
 def load(name: str = "cornell_fog", **kw) -> jaxvpt.Scene:
     return jaxvpt.load_scene(SCENES / f"{name}.toml", **kw)
+
+
+def tiny(name: str = "cornell_fog", **kw) -> jaxvpt.Scene:
+    """A bundled scene at the shared test size :data:`TINY` (``kw`` overrides settings)."""
+    return load(name, **(TINY | kw))
+
+
+# ----------------------------------------------------------------------------- AD, one program per structure
+
+
+def ad_leaves(scene) -> tuple:
+    """The values the AD tests differentiate: sigma_s, sigma_t, the surfaces' albedos, the
+    light's radiance, and g and the exposure where the scene has them."""
+    leaves = [scene.medium.sigma_s, scene.medium.sigma_t, scene.quads.albedo, scene.boxes.albedo,
+              scene.lights.radiance]
+    if scene.medium.g is not None:
+        leaves.append(scene.medium.g)
+    if scene.camera.exposure is not None:
+        leaves.append(scene.camera.exposure)
+    return tuple(leaves)
+
+
+def _image_of(scene, key):
+    return lambda xs: jaxvpt.render(eqx.tree_at(ad_leaves, scene, xs), key=key)
+
+
+@eqx.filter_jit
+def image_jvp(scene, key, tangents):
+    """AD's image and its derivative along ``tangents`` (one per :func:`ad_leaves`):
+    every forward-mode test of a scene structure shares this one program."""
+    return jax.jvp(_image_of(scene, key), (ad_leaves(scene),), (tangents,))
+
+
+@eqx.filter_jit
+def image_sum_grad(scene, key):
+    """Reverse mode: the gradient of the image's sum with respect to each of :func:`ad_leaves`."""
+    return jax.grad(lambda xs: _image_of(scene, key)(xs).sum())(ad_leaves(scene))
+
+
+def along(scene, **parts):
+    """Tangents for :func:`image_jvp`: ``parts`` for the leaves named (``sigma_s``,
+    ``sigma_t``, ``g``, ``exposure``), zero for the others."""
+    names = ["sigma_s", "sigma_t", "quads_albedo", "boxes_albedo", "radiance"]
+    names += ["g"] * (scene.medium.g is not None) + ["exposure"] * (scene.camera.exposure is not None)
+    assert set(parts) <= set(names), parts
+    return tuple(jnp.broadcast_to(jnp.asarray(parts.get(n, 0.0), x.dtype), x.shape)
+                 for n, x in zip(names, ad_leaves(scene)))
+
+
+def generic_tangents(scene, seed: int = 0):
+    """Tangents that move every value of :func:`ad_leaves` (a derivative along them is
+    finite only if every partial derivative is)."""
+    rng = np.random.default_rng(seed)
+    return tuple(jnp.asarray(rng.uniform(0.5, 1.5, np.shape(x)), x.dtype) for x in ad_leaves(scene))
 
 
 def with_values(scene, **kw):

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_agree, scene_dict, stats, trace_ray
+from helpers import along, assert_agree, image_jvp, scene_dict, stats, trace_ray
 
 import jaxvpt
 from jaxvpt.scene.media.homogeneous import chromatic
@@ -100,13 +100,8 @@ def test_one_pass_derivatives_are_ad_per_channel(estimator):
     coefficients only); a channel with sigma = 0 included."""
     s = _room([0.8e-3, 1.5e-3, 0.0], [1e-3, 2.5e-3, 0.0], spp=4, estimator=estimator)
     key = jax.random.key(3)
-
-    def image(ss, st):
-        return jaxvpt.render(eqx.tree_at(lambda q: (q.medium.sigma_s, q.medium.sigma_t), s, (ss, st)), key=key)
-
-    ss, st, ones = s.medium.sigma_s, s.medium.sigma_t, jnp.ones(3, jnp.float32)
-    jt = np.asarray(jax.jit(lambda t: jax.jvp(lambda x: image(ss, x), (st,), (t,))[1])(ones))
-    js = np.asarray(jax.jit(lambda t: jax.jvp(lambda x: image(x, st), (ss,), (t,))[1])(ss))  # tangent sigma_s
+    jt = np.asarray(image_jvp(s, key, along(s, sigma_t=1.0))[1])
+    js = np.asarray(image_jvp(s, key, along(s, sigma_s=s.medium.sigma_s))[1])  # (one program)
     d = jaxvpt.render_derivatives(s, key=key)
     np.testing.assert_allclose(np.asarray(d.d_sigma_t), jt, atol=3e-6 * np.abs(jt).max())
     np.testing.assert_allclose(np.asarray(d.d_log_sigma_s), js, atol=3e-6 * np.abs(js).max())
@@ -122,13 +117,8 @@ def test_coloured_forward_scattering_fog_under_an_exposure_differentiates_as_ad(
     s = eqx.tree_at(lambda q: (q.medium.g, q.camera.exposure), s, (jnp.float32(0.5), jnp.float32(1.7)),
                     is_leaf=lambda x: x is None)
     key = jax.random.key(5)
-
-    def image(st, g):
-        return jaxvpt.render(eqx.tree_at(lambda q: (q.medium.sigma_t, q.medium.g), s, (st, g)), key=key)
-
-    st, g = s.medium.sigma_t, s.medium.g
-    jt = np.asarray(jax.jit(lambda t: jax.jvp(lambda x: image(x, g), (st,), (t,))[1])(jnp.ones(3, jnp.float32)))
-    jg = np.asarray(jax.jit(lambda t: jax.jvp(lambda x: image(st, x), (g,), (t,))[1])(jnp.float32(1.0)))
+    jt = np.asarray(image_jvp(s, key, along(s, sigma_t=1.0))[1])
+    jg = np.asarray(image_jvp(s, key, along(s, g=1.0))[1])  # (one program)
     d = jaxvpt.render_derivatives(s, key=key)
     np.testing.assert_allclose(np.asarray(d.d_sigma_t), jt, atol=3e-6 * np.abs(jt).max())
     np.testing.assert_allclose(np.asarray(d.d_g), jg, atol=3e-6 * np.abs(jg).max())

@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import load
+from helpers import along, image_jvp, load, tiny
 
 import jaxvpt
 from jaxvpt import walks
@@ -26,28 +26,21 @@ CASES = {
 }
 
 
-def _scene(**kw):
-    return load("cornell_fog", width=8, height=8, spp=4, max_depth=5, **kw)
-
-
 def _ad_and_one_pass(scene, key, tangent):
     """AD's directional derivative of the image along ``tangent`` (in ``(sigma_s,
     sigma_t)``) and the one-pass derivatives, both compiled."""
-    sigma = jnp.asarray([float(scene.medium.sigma_s), float(scene.medium.sigma_t)], jnp.float32)
-
-    def image(p):
-        return jaxvpt.render(eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t), scene, (p[0], p[1])), key=key)
-
-    img, jvp = jax.jit(lambda t: jax.jvp(image, (sigma,), (t,)))(jnp.asarray(tangent, jnp.float32))
-    return np.asarray(img), np.asarray(jvp), jaxvpt.render_derivatives(scene, key=key), np.asarray(sigma)
+    sigma = np.asarray([float(scene.medium.sigma_s), float(scene.medium.sigma_t)], np.float32)
+    img, jvp = image_jvp(scene, key, along(scene, sigma_s=tangent[0], sigma_t=tangent[1]))
+    return np.asarray(img), np.asarray(jvp), jaxvpt.render_derivatives(scene, key=key), sigma
 
 
+@pytest.mark.xdist_group("ad-tiny")  # (programs the hard-case gradients share)
 @pytest.mark.parametrize("case", list(CASES), ids=list(CASES))
 def test_derivatives_are_forward_mode_ad_with_the_same_key(case):
     """Per pixel, AD's derivative along a direction that moves both coefficients equals
     the one-pass derivatives' combination (and the images are the same bits)."""
     t = (0.6, -0.8)
-    img, jvp, d, sigma = _ad_and_one_pass(_scene(**CASES[case]), jax.random.key(3), t)
+    img, jvp, d, sigma = _ad_and_one_pass(tiny(**CASES[case]), jax.random.key(3), t)
     one_pass = t[0] * np.asarray(d.d_log_sigma_s) / sigma[0] + t[1] * np.asarray(d.d_sigma_t)
     np.testing.assert_allclose(np.asarray(d.image), img, rtol=1e-5, atol=1e-7)  # (fused differently)
     np.testing.assert_allclose(one_pass, jvp, atol=3e-6 * np.abs(jvp).max())
@@ -57,7 +50,7 @@ def test_derivatives_are_forward_mode_ad_with_the_same_key(case):
 def test_each_coefficients_derivative_alone():
     """Along sigma_s alone and sigma_t alone (free flight)."""
     for t, part in (((1.0, 0.0), "d_log_sigma_s"), ((0.0, 1.0), "d_sigma_t")):
-        _, jvp, d, sigma = _ad_and_one_pass(_scene(estimator="freeflight"), jax.random.key(3), t)
+        _, jvp, d, sigma = _ad_and_one_pass(tiny(estimator="freeflight"), jax.random.key(3), t)
         mine = np.asarray(getattr(d, part)) / (sigma[0] if part == "d_log_sigma_s" else 1.0)
         np.testing.assert_allclose(mine, jvp, atol=3e-6 * np.abs(jvp).max())
 
@@ -65,16 +58,13 @@ def test_each_coefficients_derivative_alone():
 def test_derivatives_with_a_frozen_mixture_proposal_and_groups():
     """With the fit's frozen proposal the derivatives are still AD's, and ``groups``
     splits each pixel's samples into independent renders whose mean is the image."""
-    scene = _scene(estimator="freeflight")
+    scene = tiny(estimator="freeflight")
     st = float(scene.medium.sigma_t)
     scene = eqx.tree_at(lambda s: s.medium.sigma_sample, scene, jnp.asarray([st / 8, st, 0.2], jnp.float32),
                         is_leaf=lambda x: x is None)
     key = jax.random.key(4)
 
-    def image(t):
-        return jaxvpt.render(eqx.tree_at(lambda s: s.medium.sigma_t, scene, t), key=key)
-
-    J = np.asarray(jax.jit(lambda t: jax.jvp(image, (t,), (jnp.float32(1.0),))[1])(jnp.float32(st)))
+    J = np.asarray(image_jvp(scene, key, along(scene, sigma_t=1.0))[1])
     d1 = jaxvpt.render_derivatives(scene, key=key)
     np.testing.assert_allclose(np.asarray(d1.d_sigma_t), J, atol=2e-6 * np.abs(J).max())
     d2 = jaxvpt.render_derivatives(scene, key=key, groups=2)
@@ -188,32 +178,25 @@ def test_g_derivative_is_forward_mode_ad_with_the_same_key(estimator):
     """With Henyey-Greenstein fog the one-pass ``dI / dg`` (phase scores of the sampled
     directions and of the NEE / equiangular connections) is AD's, per pixel; an
     isotropic scene has none."""
-    scene = eqx.tree_at(lambda s: s.medium.g, _scene(estimator=estimator), jnp.float32(0.6),
+    scene = eqx.tree_at(lambda s: s.medium.g, tiny(estimator=estimator), jnp.float32(0.6),
                         is_leaf=lambda x: x is None)
     key = jax.random.key(3)
-
-    def image(g):
-        return jaxvpt.render(eqx.tree_at(lambda s: s.medium.g, scene, g), key=key)
-
-    jvp = np.asarray(jax.jit(lambda g: jax.jvp(image, (g,), (jnp.float32(1.0),))[1])(jnp.float32(0.6)))
+    jvp = np.asarray(image_jvp(scene, key, along(scene, g=1.0))[1])
     d = jaxvpt.render_derivatives(scene, key=key)
     np.testing.assert_allclose(np.asarray(d.d_g), jvp, atol=3e-6 * np.abs(jvp).max())
     assert np.abs(jvp).max() > 0
-    assert jaxvpt.render_derivatives(_scene(estimator=estimator), key=key).d_g is None
+    assert jaxvpt.render_derivatives(tiny(estimator=estimator), key=key).d_g is None
 
 
 def test_exposure_scales_the_image_and_its_derivatives():
     """A camera exposure multiplies the image and its sigma derivatives (same key), and
     AD's derivative with respect to it is the image over the exposure."""
-    scene = _scene(estimator="freeflight")
+    scene = tiny(estimator="freeflight")
     exposed = eqx.tree_at(lambda s: s.camera.exposure, scene, jnp.float32(2.5), is_leaf=lambda x: x is None)
     key = jax.random.key(7)
     a, b = jaxvpt.render_derivatives(scene, key=key), jaxvpt.render_derivatives(exposed, key=key)
     for x, y in zip(a[:3], b[:3]):
         np.testing.assert_allclose(np.asarray(y), 2.5 * np.asarray(x), rtol=1e-5, atol=1e-7)
 
-    def image(e):
-        return jaxvpt.render(eqx.tree_at(lambda s: s.camera.exposure, exposed, e), key=key)
-
-    img, jvp = jax.jit(lambda e: jax.jvp(image, (e,), (jnp.float32(1.0),)))(jnp.float32(2.5))
+    img, jvp = image_jvp(exposed, key, along(exposed, exposure=1.0))
     np.testing.assert_allclose(np.asarray(jvp), np.asarray(img) / 2.5, rtol=1e-5, atol=1e-7)

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import assert_agree, load, with_values
+from helpers import ad_leaves, along, assert_agree, generic_tangents, image_jvp, image_sum_grad, load, tiny, with_values
 
 import jaxvpt
 from jaxvpt.scene.settings import ESTIMATORS
@@ -21,12 +21,7 @@ def _set_sigma(scene, p):
     return eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t), scene, (p[0], p[1]))
 
 
-def _leaf_getters():
-    return {
-        "sigma": lambda s: (s.medium.sigma_s, s.medium.sigma_t),
-        "albedo": lambda s: (s.quads.albedo, s.boxes.albedo),
-        "radiance": lambda s: (s.lights.radiance,),
-    }
+FD_LEAVES = {"sigma": (0, 1), "albedo": (2, 3), "radiance": (4,)}  # their places in ad_leaves
 
 
 # ----------------------------------------------------------------------------- same-key FD (x64)
@@ -47,20 +42,17 @@ def test_same_key_finite_differences_x64(leaf, estimator):
             scene = scene.replace(estimator=estimator.removesuffix("-frozen"))
         else:
             scene = scene.replace(estimator="seed")
-        get = _leaf_getters()[leaf]
-        x0 = get(scene)
-        rng = np.random.default_rng(0)
-        tangent = tuple(jnp.asarray(rng.normal(size=x.shape) * np.asarray(x) * 0.5) for x in x0)
+        x0 = ad_leaves(scene)
+        rng = np.random.default_rng(0)  # a random direction in this leaf's values, zero in the others'
+        tangent = tuple(jnp.asarray(rng.normal(size=x.shape) * np.asarray(x) * 0.5) if i in FD_LEAVES[leaf]
+                        else jnp.zeros_like(x) for i, x in enumerate(x0))
         key = jax.random.key(7)
-
-        def img(xs):
-            return jaxvpt.render(eqx.tree_at(get, scene, xs), key=key)
-
-        _, jvp = jax.jit(lambda xs, t: jax.jvp(img, (xs,), (t,)))(x0, tangent)
+        _, jvp = image_jvp(scene, key, tangent)  # (one program for every leaf)
         h = 1e-4
 
         def shifted(c):
-            return img(tuple(x + c * h * t for x, t in zip(x0, tangent)))
+            xs = tuple(x + c * h * t for x, t in zip(x0, tangent))
+            return jaxvpt.render(eqx.tree_at(ad_leaves, scene, xs), key=key)
 
         fd = (shifted(1.0) - shifted(-1.0)) / (2 * h)
         jvp, fd = np.asarray(jvp), np.asarray(fd)
@@ -71,19 +63,18 @@ def test_same_key_finite_differences_x64(leaf, estimator):
 # ----------------------------------------------------------------------------- AD modes agree
 
 
+@pytest.mark.xdist_group("ad-tiny")  # (the hard cases' programs)
 def test_grad_jacfwd_jvp_agree():
-    scene = load("cornell_fog", width=8, height=8, spp=8, max_depth=3)
+    """Reverse mode, forward mode's Jacobian and its directional derivatives agree."""
+    scene = tiny()
     key = jax.random.key(3)
     p0 = jnp.array(SIGMA, jnp.float32)
-
-    def total(p):
-        return jaxvpt.render(_set_sigma(scene, p), key=key).sum()
-
-    g = jax.jit(jax.grad(total))(p0)
-    j = jax.jit(jax.jacfwd(total))(p0)
-    _, t0 = jax.jvp(total, (p0,), (jnp.array([1.0, 0.0], jnp.float32),))
-    np.testing.assert_allclose(g, j, rtol=2e-4)
-    np.testing.assert_allclose(g[0], t0, rtol=2e-4)
+    g = image_sum_grad(scene, key)
+    j = jax.jit(jax.jacfwd(lambda p: jaxvpt.render(_set_sigma(scene, p), key=key).sum()))(p0)
+    for i, leaf in enumerate(("sigma_s", "sigma_t")):
+        t0 = image_jvp(scene, key, along(scene, **{leaf: 1.0}))[1].sum()
+        np.testing.assert_allclose(g[i], j[i], rtol=2e-4)
+        np.testing.assert_allclose(g[i], t0, rtol=2e-4)
 
 
 def test_checkpoint_gives_the_same_gradient():
@@ -290,46 +281,34 @@ HARD = {
     "max_depth=0": dict(max_depth=0),
     "max_depth=1": dict(max_depth=1),
     "grazing": dict(eye=(278.0, 0.0, -100.0), look_at=(278.0, 0.0, 300.0)),
-    "roulette": dict(rr_depth=1),
+    "roulette": dict(rr_depth=2),
 }
-
-
-@pytest.fixture(scope="module")
-def hard_base():
-    return load("cornell_fog", width=8, height=8, spp=4, max_depth=3)
-
-
-def _leaves(s):
-    return (s.medium.sigma_s, s.medium.sigma_t, s.quads.albedo, s.lights.radiance)
-
-
-@eqx.filter_jit
-def _both_modes(scene, reverse: bool = True):
-    """Forward-mode (and, if ``reverse``, reverse-mode) gradients of the image sum."""
-
-    def total(xs):
-        return jaxvpt.render(eqx.tree_at(_leaves, scene, xs), key=jax.random.key(0)).sum()
-
-    x0 = _leaves(scene)
-    return (jax.jacfwd(total)(x0),) + ((jax.grad(total)(x0),) if reverse else ())
-
+LEAVES = ("sigma_s", "sigma_t", "quads' albedo", "boxes' albedo", "radiance")
 
 # reverse mode for these (the seed's, the default and the most involved); forward mode for all
 REVERSE = ("seed", "freeflight", "freeflight+equiangular")
 
 
-@pytest.mark.xdist_group("hard-gradients")  # one worker: the value cases share its compiled programs
+@pytest.mark.xdist_group("ad-tiny")  # one worker compiles test_derivatives' and these programs once
 @pytest.mark.parametrize("case", list(HARD), ids=list(HARD))
-def test_gradients_finite_in_hard_cases(hard_base, case):
+def test_gradients_finite_in_hard_cases(case):
+    """Forward mode along tangents that move every value (finite only if every partial
+    derivative is) for every estimator, reverse mode per value for three; the value
+    cases run test_derivatives' programs (same structure and size, values traced)."""
     kw = dict(HARD[case])
     depth, rr = kw.pop("max_depth", None), kw.pop("rr_depth", None)
-    scene = with_values(hard_base, **kw).replace(max_depth=depth, rr_depth=rr)
+    scene = with_values(tiny(), **kw).replace(max_depth=depth, rr_depth=rr)
     # roulette is independent of the distance sampler: one estimator suffices there
     estimators = ("freeflight+equiangular",) if rr else ESTIMATORS
     # the depth cases change the program's structure (one more compile per estimator and mode):
     # reverse mode there for the default estimator only
     reverse = ("freeflight",) if depth is not None else REVERSE
+    key = jax.random.key(0)
     for est in estimators:
-        for name, g in zip(("jacfwd", "grad"), _both_modes(scene.replace(estimator=est), est in reverse)):
-            for x, leaf in zip(g, ("sigma_s", "sigma_t", "albedo", "radiance")):
-                assert np.all(np.isfinite(np.asarray(x))), f"{case}, {est}, {name}: d/d{leaf} not finite"
+        s = scene.replace(estimator=est)
+        img, jvp = image_jvp(s, key, generic_tangents(s))
+        assert np.all(np.isfinite(np.asarray(img))), f"{case}, {est}: image not finite"
+        assert np.all(np.isfinite(np.asarray(jvp))), f"{case}, {est}: forward-mode derivative not finite"
+        if est in reverse:
+            for x, leaf in zip(image_sum_grad(s, key), LEAVES):
+                assert np.all(np.isfinite(np.asarray(x))), f"{case}, {est}, reverse mode: d/d{leaf} not finite"

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import load, with_values
+from helpers import load, tiny, with_values
 
 import jaxvpt
 from jaxvpt.scene.settings import ESTIMATORS
@@ -20,7 +20,7 @@ def _ok(img):
 
 @pytest.fixture(scope="module")
 def base():
-    return load("cornell_fog", width=8, height=8, spp=4, max_depth=4)
+    return tiny()
 
 
 @pytest.mark.parametrize("estimator", list(ESTIMATORS))

@@ -5,7 +5,7 @@ import dataclasses
 import jax
 import numpy as np
 import pytest
-from helpers import load
+from helpers import tiny
 
 import jaxvpt
 from jaxvpt.scene.media.homogeneous import HomogeneousMedium
@@ -66,7 +66,7 @@ def test_a_medium_is_the_interface_it_implements():
 def test_the_walk_knows_a_medium_only_by_its_interface(name):
     """Images and one-pass derivatives through a relaying medium are those of the medium it
     relays to, bit for bit (forward-scattering and coloured fog, equiangular NEE)."""
-    scene = load(name, width=8, height=6, spp=4, max_depth=3, estimator="freeflight+equiangular")
+    scene = tiny(name, estimator="freeflight+equiangular")  # (test_derivatives' and test_chromatic's programs)
     relayed = dataclasses.replace(scene, medium=Relayed(scene.medium))
     key = jax.random.key(4)
     a, b = jaxvpt.render_derivatives(scene, key=key), jaxvpt.render_derivatives(relayed, key=key)

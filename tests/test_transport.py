@@ -3,6 +3,7 @@
 import math
 
 import equinox as eqx
+import helpers
 import jax
 import jax.extend
 import jax.numpy as jnp
@@ -233,7 +234,7 @@ def test_vanishing_fog_equals_no_fog():
     estimator (which still branches into the medium half the time) must
     agree within statistical error.
     """
-    kw = dict(width=12, height=12, spp=256, max_depth=6)
+    kw = dict(width=12, height=12, spp=512, max_depth=8)  # small_fog's: its programs
     nofog = load("nofog", **kw)
     fog = load("cornell_fog", **kw)
     m0, s0 = stats(nofog, seed=5)
@@ -306,7 +307,7 @@ def test_only_requested_effects_are_compiled():
 
 @pytest.fixture(scope="module")
 def tiny():
-    return load("cornell_fog", width=8, height=8, spp=4, max_depth=4)
+    return helpers.tiny()
 
 
 def test_same_key_same_bits_and_chunking_invariance(tiny):

@@ -1,10 +1,25 @@
-"""Test settings: strict dtype and rank promotion; JAX's persistent compilation cache in a
-temporary directory for the session (so subprocesses and notebook kernels reuse programs);
-the session's shared scene, target and fit (each program compiled once)."""
+"""Test settings: XLA's quicker-compiling CPU code generator; strict dtype and rank
+promotion; JAX's persistent compilation cache in a temporary directory for the session
+(so subprocesses and notebook kernels reuse programs); the session's shared scene,
+target and fit (each program compiled once)."""
 
 import os
 import shutil
+import subprocess
+import sys
 import tempfile
+
+# XLA's older CPU fusion code generator compiles the suite's programs faster (the same
+# programs, other machine code: docs/testing.md); JAXVPT_TEST_CODEGEN=default keeps XLA's
+# defaults.  Decided once, by the process that starts the session (the workers inherit it).
+_QUICK = "--xla_cpu_use_fusion_emitters=false"
+if "JAXVPT_TEST_CODEGEN" not in os.environ:
+    _flags = f"{os.environ.get('XLA_FLAGS', '')} {_QUICK}".strip()
+    _known = subprocess.run([sys.executable, "-c", "import jax; jax.devices()"], capture_output=True,
+                            env=os.environ | {"XLA_FLAGS": _flags, "JAX_PLATFORMS": "cpu"}).returncode == 0
+    os.environ["JAXVPT_TEST_CODEGEN"] = "quick" if _known else "default"  # (an XLA without the flag)
+    if _known:
+        os.environ["XLA_FLAGS"] = _flags
 
 # never the user's cache; xdist's workers inherit the controller's directory
 _OWN_CACHE = None

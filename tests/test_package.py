@@ -46,7 +46,8 @@ def test_the_installed_wheel_renders_a_bundled_scene_from_another_directory(whee
     assert r.returncode == 0, r.stderr[-3000:]
     work = tmp_path / "elsewhere"
     work.mkdir()
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"JAXVPT_CACHE_DIR": "off"}
+    # as a user runs it: no path into the checkout, no cache, XLA's own code generator
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "XLA_FLAGS")} | {"JAXVPT_CACHE_DIR": "off"}
     code = ("import json, jax, jaxvpt; s = jaxvpt.load_scene('cornell_fog', width=4, height=3, spp=2, max_depth=2); "
             "i = jaxvpt.render(s, key=jax.random.key(0)); "
             "print(json.dumps([jaxvpt.__file__, list(jaxvpt.bundled_scenes()), list(i.shape), bool((i > 0).any())]))")

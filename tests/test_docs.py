@@ -20,7 +20,7 @@ from helpers import FIT_CONFIG, FIT_SIZE
 
 ROOT = Path(__file__).resolve().parents[1]
 N = str(FIT_SIZE)
-TINY = {"render": ["--width", N, "--height", N, "--spp", "4", "-q"],
+TINY = {"render": ["--width", N, "--height", N, "--spp", "4", "--max-depth", "8", "-q"],  # (one program)
         "fit": ["--max-steps", "2", "--no-progress", "--spp", str(FIT_CONFIG.spp),
                 "--max-depth", str(FIT_CONFIG.max_depth)]}
 SHRINK = [(r"width=\d+", f"width={N}"), (r"height=\d+", f"height={N}"), (r"max_steps=\d+", "max_steps=2"),

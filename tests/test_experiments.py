@@ -155,3 +155,20 @@ def test_real_fog_study_runs_at_a_tiny_size(tmp_path):
     assert [r["case"] for r in again] == ["hg"] * 2 + ["rgb"] * 2 + ["exposure"] * 2
     with pytest.raises(SystemExit):
         study.parse_args(["--cases", "smoke"])
+
+
+def test_suite_compiles_report_sums_per_test(tmp_path, capsys):
+    """suite_compiles.py's report adds up each test's compilations over its parameters and
+    the workers' files, and ranks the tests by backend compile time."""
+    sc = _module("suite_compiles")
+    rows = {"gw0": [["t.py::a[1]", "backend_compile_duration", "jit(f)", 2.0],
+                    ["t.py::a[2]", "backend_compile_duration", "jit(g)", 1.5],
+                    ["t.py::a[2]", "jaxpr_trace_duration", "f", 0.25]],
+            "gw1": [["t.py::b", "backend_compile_duration", "jit(h)", 3.0],
+                    [None, "compile_time_saved_sec", "jit(f)", 1.0]]}
+    for worker, r in rows.items():
+        (tmp_path / f"p.{worker}.json").write_text(json.dumps(r))
+    sc.report(str(tmp_path / "p"), top=5)
+    out = capsys.readouterr().out
+    assert "| backend_compile_duration | 3 | 6.5 |" in out and "| compile_time_saved_sec | 1 | 1.0 |" in out
+    assert out.index("| t.py::a | 3.5 | 0.2 |") < out.index("| t.py::b | 3.0 | 0.0 |")  # (most first)

@@ -42,16 +42,26 @@ def tiny(name: str = "cornell_fog", **kw) -> jaxvpt.Scene:
 # ----------------------------------------------------------------------------- AD, one program per structure
 
 
+# the values the AD tests differentiate, by name; g and the exposure where the scene has them
+AD_VALUES = (
+    ("sigma_s", lambda s: s.medium.sigma_s),
+    ("sigma_t", lambda s: s.medium.sigma_t),
+    ("quads_albedo", lambda s: s.quads.albedo),
+    ("boxes_albedo", lambda s: s.boxes.albedo),
+    ("radiance", lambda s: s.lights.radiance),
+    ("g", lambda s: s.medium.g),
+    ("exposure", lambda s: s.camera.exposure),
+)
+
+
+def ad_names(scene) -> tuple:
+    """The names of :func:`ad_leaves`, in their order."""
+    return tuple(n for n, get in AD_VALUES if get(scene) is not None)
+
+
 def ad_leaves(scene) -> tuple:
-    """The values the AD tests differentiate: sigma_s, sigma_t, the surfaces' albedos, the
-    light's radiance, and g and the exposure where the scene has them."""
-    leaves = [scene.medium.sigma_s, scene.medium.sigma_t, scene.quads.albedo, scene.boxes.albedo,
-              scene.lights.radiance]
-    if scene.medium.g is not None:
-        leaves.append(scene.medium.g)
-    if scene.camera.exposure is not None:
-        leaves.append(scene.camera.exposure)
-    return tuple(leaves)
+    """The values of :data:`AD_VALUES` that ``scene`` has."""
+    return tuple(get(scene) for _, get in AD_VALUES if get(scene) is not None)
 
 
 def _image_of(scene, key):
@@ -72,10 +82,9 @@ def image_sum_grad(scene, key):
 
 
 def along(scene, **parts):
-    """Tangents for :func:`image_jvp`: ``parts`` for the leaves named (``sigma_s``,
-    ``sigma_t``, ``g``, ``exposure``), zero for the others."""
-    names = ["sigma_s", "sigma_t", "quads_albedo", "boxes_albedo", "radiance"]
-    names += ["g"] * (scene.medium.g is not None) + ["exposure"] * (scene.camera.exposure is not None)
+    """Tangents for :func:`image_jvp`: ``parts`` for the values named (:func:`ad_names`),
+    zero for the others."""
+    names = ad_names(scene)
     assert set(parts) <= set(names), parts
     return tuple(jnp.broadcast_to(jnp.asarray(parts.get(n, 0.0), x.dtype), x.shape)
                  for n, x in zip(names, ad_leaves(scene)))
@@ -90,8 +99,6 @@ def generic_tangents(scene, seed: int = 0):
 
 def with_values(scene, **kw):
     """A copy of ``scene`` with some medium/camera values replaced (same structure)."""
-    import equinox as eqx
-
     for k, v in kw.items():
         if k in ("sigma_s", "sigma_t"):
             scene = eqx.tree_at(lambda s, k=k: getattr(s.medium, k), scene, jnp.asarray(v, jnp.float32))

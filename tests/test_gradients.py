@@ -5,7 +5,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import ad_leaves, along, assert_agree, generic_tangents, image_jvp, image_sum_grad, load, tiny, with_values
+from helpers import (
+    ad_leaves,
+    ad_names,
+    along,
+    assert_agree,
+    generic_tangents,
+    image_jvp,
+    image_sum_grad,
+    load,
+    tiny,
+    with_values,
+)
 
 import jaxvpt
 from jaxvpt.scene.settings import ESTIMATORS
@@ -21,7 +32,7 @@ def _set_sigma(scene, p):
     return eqx.tree_at(lambda s: (s.medium.sigma_s, s.medium.sigma_t), scene, (p[0], p[1]))
 
 
-FD_LEAVES = {"sigma": (0, 1), "albedo": (2, 3), "radiance": (4,)}  # their places in ad_leaves
+FD_LEAVES = {"sigma": ("sigma_s", "sigma_t"), "albedo": ("quads_albedo", "boxes_albedo"), "radiance": ("radiance",)}
 
 
 # ----------------------------------------------------------------------------- same-key FD (x64)
@@ -44,8 +55,8 @@ def test_same_key_finite_differences_x64(leaf, estimator):
             scene = scene.replace(estimator="seed")
         x0 = ad_leaves(scene)
         rng = np.random.default_rng(0)  # a random direction in this leaf's values, zero in the others'
-        tangent = tuple(jnp.asarray(rng.normal(size=x.shape) * np.asarray(x) * 0.5) if i in FD_LEAVES[leaf]
-                        else jnp.zeros_like(x) for i, x in enumerate(x0))
+        tangent = tuple(jnp.asarray(rng.normal(size=x.shape) * np.asarray(x) * 0.5) if name in FD_LEAVES[leaf]
+                        else jnp.zeros_like(x) for name, x in zip(ad_names(scene), x0))
         key = jax.random.key(7)
         _, jvp = image_jvp(scene, key, tangent)  # (one program for every leaf)
         h = 1e-4
@@ -283,7 +294,6 @@ HARD = {
     "grazing": dict(eye=(278.0, 0.0, -100.0), look_at=(278.0, 0.0, 300.0)),
     "roulette": dict(rr_depth=2),
 }
-LEAVES = ("sigma_s", "sigma_t", "quads' albedo", "boxes' albedo", "radiance")
 
 # reverse mode for these (the seed's, the default and the most involved); forward mode for all
 REVERSE = ("seed", "freeflight", "freeflight+equiangular")
@@ -310,5 +320,5 @@ def test_gradients_finite_in_hard_cases(case):
         assert np.all(np.isfinite(np.asarray(img))), f"{case}, {est}: image not finite"
         assert np.all(np.isfinite(np.asarray(jvp))), f"{case}, {est}: forward-mode derivative not finite"
         if est in reverse:
-            for x, leaf in zip(image_sum_grad(s, key), LEAVES):
+            for x, leaf in zip(image_sum_grad(s, key), ad_names(s)):
                 assert np.all(np.isfinite(np.asarray(x))), f"{case}, {est}, reverse mode: d/d{leaf} not finite"

@@ -90,10 +90,14 @@ def test_recovery_and_bias_studies_run_at_a_tiny_size(tmp_path):
     md = (tmp_path / "fit_fog_recovery.md").read_text()
     assert "Command: `python experiments/fit_fog.py --part recovery" in md and "Conclusion: `gn`" in md
     fb = _module("fit_bias")
-    fb.main(["--keys", "2", "--max-steps", "6", "--target-spp", "64"] + small)
+    # (tol 0 for both protocols: one compiled update)
+    fb.main(["--keys", "2", "--truth-steps", "6", "--max-steps", "6", "--tol", "0", "--target-spp", "64"] + small)
     bias = json.loads(next(tmp_path.glob("fit_bias*.json")).read_text())
-    assert len(bias["fits"]) == 2 and set(bias["summary"]) == {"sigma_s", "sigma_t"}
-    assert "| sigma_t |" in next(tmp_path.glob("fit_bias*.md")).read_text()
+    assert {p: len(rows) for p, rows in bias["fits"].items()} == {"truth": 2, "start": 2}
+    assert set(bias["summary"]["start"]["values"]) == {"sigma_s", "sigma_t"}
+    assert bias["fits"]["start"][0]["values"]["sigma_t"]["err"] != bias["fits"]["truth"][0]["values"]["sigma_t"]["err"]
+    md = next(tmp_path.glob("fit_bias*.md")).read_text()
+    assert "| truth | sigma_t |" in md and "| start | sigma_s |" in md
 
 
 def test_fit_settings_report_from_rows(tmp_path):

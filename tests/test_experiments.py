@@ -3,6 +3,7 @@
 import importlib.util
 import json
 
+import numpy as np
 import pytest
 from helpers import ROOT
 
@@ -176,3 +177,20 @@ def test_suite_compiles_report_sums_per_test(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "| backend_compile_duration | 3 | 6.5 |" in out and "| compile_time_saved_sec | 1 | 1.0 |" in out
     assert out.index("| t.py::a | 3.5 | 0.2 |") < out.index("| t.py::b | 3.0 | 0.0 |")  # (most first)
+
+
+def test_fit_renderers_summary_is_the_ratio_of_means_with_its_error():
+    """fit_renderers.py's comparison on synthetic rounds whose answer is known: the
+    weighted sums' ratio and the mean shift, each within 4 of its standard error, and
+    the standard error itself that of independent rounds."""
+    fr = _module("fit_renderers")
+    rng = np.random.default_rng(0)
+    n = 400
+    fit = 100.0 * (1.002 + 0.01 * rng.standard_normal(n))
+    target = 100.0 * (1.0 + 0.01 * rng.standard_normal(n))
+    shifts = list(np.array([0.003, -0.001]) + 0.02 * rng.standard_normal((n, 2)))
+    s = fr.summary({"fit": list(fit), "target": list(target)}, shifts, ["sigma_s", "sigma_t"])
+    assert s["rounds"] == n and abs(s["weighted_sum_diff"] - 0.002) < 4 * s["weighted_sum_se"]
+    assert abs(s["weighted_sum_se"] / (0.01 * np.sqrt(2.0 / n)) - 1.0) < 0.15
+    for name, true in (("sigma_s", 0.003), ("sigma_t", -0.001)):
+        assert abs(s["shift"][name]["mean"] - true) < 4 * s["shift"][name]["se"]

@@ -39,7 +39,10 @@ class FitConfig:
     proposal (:class:`.problem.Proposal`).  ``presearch``: ``sigma_t`` scales
     tried at the start's albedo before the first step (``()``: none).
     ``no_fog_depth``: below this optical depth across the fog box the fit
-    warns that the target shows little fog.  ``albedo_clip``: a start's
+    warns that the target shows little fog.  ``dense_error_factor``: where the
+    estimate's optical depth along the camera's central ray is at least
+    ``dense_depth``, the errors measured this many times the error bars (RMS;
+    ``experiments/results/fit_bias_dense_32.md``), and the fit says so.  ``albedo_clip``: a start's
     albedo is clipped into ``[albedo_clip, 1 - albedo_clip]``.
     """
 
@@ -56,6 +59,7 @@ class FitConfig:
     proposal: Proposal = Proposal()
     presearch: tuple = ()
     no_fog_depth: float = 0.2
+    dense_error_factor: float = 1.4
     albedo_clip: float = 1e-3
 
     def replace(self, **changes) -> "FitConfig":

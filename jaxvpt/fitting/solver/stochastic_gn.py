@@ -53,7 +53,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
 
     ``tol``: stop once the Monte Carlo error of the estimate is below ``tol``
     relative to each physical value (``Coordinates.scale``) (after at least ``min_average`` averaged
-    iterates and no drift).  ``max_step``: the step box per coordinate.
+    iterates and as many residuals summed since the window last restarted, which the error bars
+    need, and no drift).  ``max_step``: the step box per coordinate.
     ``history``: iterates kept (the fit stops when it is full).  Burn-in ends
     when every coordinate's step has changed sign, when the step is within
     ``burn_in_z`` of its own noise, or after ``max_burn_in`` steps.
@@ -72,12 +73,13 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     than this in the noise coordinates (``Coordinates.noise``; measured from
     ``pairs_after`` steps with the window's Jacobian on), later steps are damped
     (a fraction of the step, at least ``min_gain``; 1: never) and, where that is
-    not enough, average more pairs, at most ``max_pairs``: the mean of noisy
+    not enough, average more pairs, at most ``max_pairs`` (32: fits of ``g`` need up to
+    about that many to reach the default ``tol``, ``experiments/results/fit_bias_hg_32.md``): the mean of noisy
     iterates leans where the image is curved, by about their variance times the
     curvature, and damping shrinks that variance at no cost in the mean's error.  None
     (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
-    tol), so the lean stays a fixed fraction of ``tol``
-    (``experiments/results/fit_bias_32.md``).
+    tol), so the lean stays a fixed fraction of ``tol`` (undamped, the grey fit leans
+    +0.15%: ``experiments/results/fit_bias_grey_32_step_noise_1.md``).
     """
 
     rtol: float = 0.0
@@ -97,7 +99,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     jacobian_smoothing: Optional[Callable] = None
     min_shrink: float = 0.25
     step_noise: Optional[float] = None
-    max_pairs: int = 8
+    max_pairs: int = 32
     pairs_after: int = 4
     min_gain: float = 0.125
 
@@ -279,5 +281,6 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         current = state.history[jnp.minimum(i, self.history - 1)]
         est = jnp.where(averaging_on & (hi > lo), averaging.window_mean(state.history, lo, hi), current)
         se = jnp.where(averaging_on, jnp.where(drift, se_late, se), jnp.inf)
-        ok = averaging_on & ~drift & (hi - lo >= self.min_average) & jnp.all(se <= self.tol * coords.scale(est))
+        enough = (hi - lo >= self.min_average) & (state.sums.residuals >= self.min_average)  # (the error bars' mean)
+        ok = averaging_on & ~drift & enough & jnp.all(se <= self.tol * coords.scale(est))
         return dataclasses.replace(state, estimate=est, mc_stderr=se, drifting=drift, converged=ok)

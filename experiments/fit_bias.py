@@ -152,7 +152,8 @@ def main(argv=None):
     config = FitConfig(**{k: v for k, v in (("spp", a.spp), ("max_depth", a.max_depth)) if v is not None})
     gain = EXPOSURE if a.kind == "exposure" else 1.0
     path = a.out / (f"fit_bias_{a.kind}_{a.size}" + ("" if a.max_depth == 24 else f"_d{a.max_depth}")
-                    + "".join(f"_{k}_{v:g}" for k, v in a.settings.items()) + ".json")
+                    + "".join(f"_{k}_{v:g}" for k, v in a.settings.items())
+                    + ("" if set(a.protocols) == set(PROTOCOLS) else "_" + "_".join(a.protocols)) + ".json")
     stored = json.loads(path.read_text()) if a.merge else None
     rows = {q: list(stored["fits"].get(q, [])) for q in a.protocols} if stored else {q: [] for q in a.protocols}
     runs = (stored or {}).get("runs", []) + [dict(

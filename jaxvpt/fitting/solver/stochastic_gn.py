@@ -73,13 +73,12 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     than this in the noise coordinates (``Coordinates.noise``; measured from
     ``pairs_after`` steps with the window's Jacobian on), later steps are damped
     (a fraction of the step, at least ``min_gain``; 1: never) and, where that is
-    not enough, average more pairs, at most ``max_pairs`` (32: fits of ``g`` need up to
-    about that many to reach the default ``tol``, ``experiments/results/fit_bias_hg_32.md``): the mean of noisy
+    not enough, average more pairs, at most ``max_pairs``: the mean of noisy
     iterates leans where the image is curved, by about their variance times the
     curvature, and damping shrinks that variance at no cost in the mean's error.  None
     (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
     tol), so the lean stays a fixed fraction of ``tol`` (undamped, the grey fit leans
-    +0.15%: ``experiments/results/fit_bias_grey_32_step_noise_1.md``).
+    +0.15%: ``experiments/results/fit_bias_grey_32_step_noise_1_truth.md``).
     """
 
     rtol: float = 0.0

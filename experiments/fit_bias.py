@@ -128,7 +128,8 @@ def parse(argv):
     p.add_argument("--protocols", default=",".join(PROTOCOLS), help="comma-separated: truth, start")
     p.add_argument("--truth-steps", type=int, default=64, help="iterations of the truth protocol")
     p.add_argument("--tol", type=float, default=None, help="the start protocol's tolerance (default: the solver's)")
-    p.add_argument("--max-steps", type=int, default=128, help="the start protocol's iterations at most")
+    p.add_argument("--max-steps", type=int, default=None,
+                   help="the start protocol's iterations at most (default: jaxvpt.fit's)")
     p.add_argument("--solver", action="append", default=[], metavar="NAME=VALUE",
                    help="a setting of the solver for both protocols, e.g. step_noise=1 (never damp) or max_pairs=32")
     p.add_argument("--out", type=Path, default=HERE / "results")
@@ -209,7 +210,7 @@ def markdown(a, summary: dict, runs: list, truth: dict) -> str:
         f"two protocols: `truth` (from the true values, {a.truth_steps} iterations, tol 0) and `start` (from "
         f"sigma 2x too dense{', g 0.3' if 'g' in truth else ''}{', exposure 1' if 'exposure' in truth else ''}; "
         f"the default stopping rule at tol {a.tol if a.tol is not None else image_solver().tol}, at most "
-        f"{a.max_steps} iterations)"
+        f"{a.max_steps or FitConfig().steps(params)} iterations)"
         + "".join(f"; the solver's {k} {v:g}" for k, v in a.settings.items())
         + ". Errors are relative (g: absolute); channels r/g/b.",
         "",

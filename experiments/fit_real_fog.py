@@ -76,7 +76,7 @@ def parse_args(argv=None):
     p.add_argument("--target-spp", type=int, default=4096)
     p.add_argument("--targets", type=int, default=3, help="independent targets per case")
     p.add_argument("--keys", type=int, default=1, help="fit keys per target and start")
-    p.add_argument("--max-steps", type=int, default=128)
+    p.add_argument("--max-steps", type=int, default=None, help="iterations at most (default: jaxvpt.fit's)")
     p.add_argument("--spp", type=int, default=None, help="fit spp (default: jaxvpt.fit's)")
     p.add_argument("--max-depth", type=int, default=None, help="fit max_depth (default: jaxvpt.fit's)")
     p.add_argument("--out", type=Path, default=HERE / "results")

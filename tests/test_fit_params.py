@@ -52,9 +52,11 @@ def test_fit_recovers_g(scene, hg_target):
     """g from 0.2, sigma known, in an isotropic scene file: the fit renders with the
     Henyey-Greenstein program and lands within 4 reported errors of 0.6, ruling out the
     start.  (With sigma_s fitted too, g is poorly determined at this size: sigma_s and g
-    trade off, experiments/results/fit_real_fog.md.)"""
-    r = jaxvpt.fit(scene, hg_target, params=("g",), init={"g": 0.2}, config=FIT_CONFIG, key=jax.random.key(2),
-                   max_steps=48)
+    trade off, experiments/results/fit_real_fog.md.)  Without ``max_steps`` a fit of g
+    takes the config's ``max_steps_g`` (48 here; its ``max_steps`` for fits without g is 1)."""
+    config = FIT_CONFIG.replace(max_steps=1, max_steps_g=48)
+    r = jaxvpt.fit(scene, hg_target, params=("g",), init={"g": 0.2}, config=config, key=jax.random.key(2))
+    assert 1 < r.iterations <= 48 and (r.iterations == 48 or r.success)
     assert r.params == ("g",) and set(r.values) == {"g"}
     err = r.total_stderr["g"]
     assert abs(r.values["g"] - 0.6) < 4 * err and abs(r.values["g"] - 0.2) > 4 * err, r.table()

@@ -42,7 +42,11 @@ class FitConfig:
     warns that the target shows little fog.  ``dense_error_factor``: where the
     estimate's optical depth along the camera's central ray is at least
     ``dense_depth``, the errors measured this many times the error bars (RMS;
-    ``experiments/results/fit_bias_dense_32.md``), and the fit says so.  ``albedo_clip``: a start's
+    ``experiments/results/fit_bias_dense_32.md``), and the fit says so.
+    ``max_steps``, ``max_steps_g``: the fit's iterations at most where ``max_steps`` is
+    not given, without and with ``g`` among the fitted values (a step tells less about
+    ``g``: with 128, 3 of 12 fits of g reached the default tolerance,
+    ``experiments/results/fit_bias_hg_32_start.md``).  ``albedo_clip``: a start's
     albedo is clipped into ``[albedo_clip, 1 - albedo_clip]``.
     """
 
@@ -60,7 +64,13 @@ class FitConfig:
     presearch: tuple = ()
     no_fog_depth: float = 0.2
     dense_error_factor: float = 1.4
+    max_steps: int = 128
+    max_steps_g: int = 512
     albedo_clip: float = 1e-3
+
+    def steps(self, params) -> int:
+        """The iterations at most of a fit of ``params`` (see ``max_steps``)."""
+        return self.max_steps_g if "g" in params else self.max_steps
 
     def replace(self, **changes) -> "FitConfig":
         return dataclasses.replace(self, **changes)

@@ -67,7 +67,8 @@ def _programs(solver, y, args, options, state):
 
 
 def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = None, solver="gn",
-        config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None, max_steps: int = 128,
+        config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None,
+        max_steps: Optional[int] = None,
         callback: Optional[Callable[[dict], None]] = None, status: Optional[Callable[[str], None]] = None,
         progress: bool = False) -> FitResult:
     """Fit the fog of ``scene`` so that its render matches ``target``.
@@ -86,7 +87,8 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
     solver or minimiser (:mod:`.baselines`).  ``config``: render and weighting
     settings (:class:`FitConfig`).  ``key``: the fit's PRNG key (use another
     than the one that rendered a synthetic target).  ``mask``: ``(h, w)`` or
-    ``(h, w, 3)`` weights, 0 excludes.  ``max_steps``: iterations at most.
+    ``(h, w, 3)`` weights, 0 excludes.  ``max_steps``: iterations at most (None: 128, or 512 where ``g`` is fitted:
+    :meth:`FitConfig.steps`).
     ``callback(info)`` after every iteration, with ``iteration``, ``loss``,
     ``values`` (the iterate), ``estimate``, ``stderr`` (its Monte Carlo error,
     None before averaging), ``pairs``, ``drifting`` (the averaging window
@@ -95,6 +97,8 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
     begins (compiling, fitting); ``progress``: a progress bar.  Ctrl-C stops
     the fit and returns the estimate so far with ``interrupted=True``.
     """
+    if max_steps is None:
+        max_steps = (config or FitConfig()).steps(params)
     if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
         raise FitError(f"max_steps = {max_steps!r} must be a positive integer")
     t0 = time.perf_counter()

@@ -103,6 +103,17 @@ def test_stops_once_the_tolerance_is_met():
     assert np.all(np.asarray(sol.stats["mc_stderr"]) <= 0.05 * np.abs(np.asarray(sol.value)) + 1e-7)
 
 
+def test_stops_only_once_the_error_bars_have_their_residuals():
+    """Short steps from far off make the windows drift (each drift drops the older half
+    of the iterates and restarts the residual sums the error bars are built from): a fit
+    that stops has summed at least ``min_average`` residuals since (before the rule,
+    most stopped with 3-7)."""
+    solver = StochasticGaussNewton(tol=0.05, history=160, step_noise=1e9, max_step=0.05, max_burn_in=8, drift_z=1.0)
+    out = jax.vmap(lambda k: solve(solver, k, max_steps=160))(jax.random.split(jax.random.key(7), 40))
+    done, summed = np.asarray(out.state.converged), np.asarray(out.state.sums.residuals)
+    assert done.sum() >= 30 and np.all(summed[done] >= solver.min_average), summed[done]
+
+
 def test_presearch_goes_on_from_the_best_candidate():
     """The first k steps only evaluate the candidates; the iterate after them is the one
     whose mean residual is smallest (here the candidate next to the truth)."""

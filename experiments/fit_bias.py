@@ -14,7 +14,7 @@ Every key renders an independent target (free flight, the fit's max_depth,
 ``--kind``: ``grey`` (cornell_fog; sigma_s, sigma_t), ``hg`` (droplet_fog,
 g = 0.7; sigma_s, sigma_t, g), ``rgb`` (haze_rgb; sigma_s and sigma_t per
 channel), ``exposure`` (cornell_fog photographed at exposure 0.6; sigma_s,
-sigma_t, exposure) or ``dense`` (optical depth 6.5 across the box).
+sigma_t, exposure) or ``dense`` (optical depth 7.3 along the camera's central ray).
 
 Per protocol and value: the mean error over keys with its standard error (an
 unbiased fit: within about 2 of 0), the spread next to the mean reported
@@ -224,7 +224,7 @@ def markdown(a, summary: dict, runs: list, truth: dict) -> str:
     mag = lambda q, x: f"{x:.4f}" if q == "g" else f"{x:.3%}"  # noqa: E731
     for proto, s in summary.items():
         for q, v in s["values"].items():
-            j = lambda key, f: "/".join(f(q, x) for x in v[key])  # noqa: E731
+            j = lambda key, f, q=q, v=v: "/".join(f(q, x) for x in v[key])  # noqa: E731
             lines.append(
                 f"| {proto} | {LABELS[q]} | {j('mean_err', pct)} | {j('se_mean', mag)} | "
                 f"{'/'.join(f'{z:+.1f}' for z in v['z_mean'])} | {j('spread', mag)} | {j('mean_reported', mag)} "

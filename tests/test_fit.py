@@ -155,21 +155,6 @@ def test_fog_free_target_reports_sigma_near_zero(scene):
     assert all(math.isfinite(v) for v in r.values.values())
 
 
-def test_dense_fog_says_by_how_much_its_error_bars_are_short(fitted, scene, target):
-    """Where the estimate's optical depth along the camera's central ray reaches
-    ``dense_depth`` the fit warns with the measured factor (here the default test scene
-    counts as dense by a lowered ``dense_depth``, its estimator kept: the same programs);
-    the default fit of thinner fog does not."""
-    assert not any("dense" in w for w in fitted.warnings)
-    config = FIT_CONFIG.replace(dense_depth=0.1, estimator="equiangular")
-    r = jaxvpt.fit(scene, target, init=DENSE4, config=config, key=jax.random.key(2), max_steps=6)
-    (w,) = [w for w in r.warnings if "dense" in w]
-    assert f"{config.dense_error_factor:.2g}x the error bars" in w
-    quiet = jaxvpt.fit(scene, target, init=DENSE4, config=config.replace(dense_error_factor=1.0),
-                       key=jax.random.key(2), max_steps=6)
-    assert not any("dense" in w for w in quiet.warnings)
-
-
 def test_bad_targets_get_clear_errors(scene, target, tmp_path):
     t = np.asarray(target)
     nan = t.copy()

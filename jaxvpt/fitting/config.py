@@ -39,14 +39,12 @@ class FitConfig:
     proposal (:class:`.problem.Proposal`).  ``presearch``: ``sigma_t`` scales
     tried at the start's albedo before the first step (``()``: none).
     ``no_fog_depth``: below this optical depth across the fog box the fit
-    warns that the target shows little fog.  ``dense_error_factor``: where the
-    estimate's optical depth along the camera's central ray is at least
-    ``dense_depth``, the errors measured this many times the error bars (RMS;
-    ``experiments/results/fit_bias_dense_32.md``), and the fit says so.
+    warns that the target shows little fog.
     ``max_steps``, ``max_steps_g``: the fit's iterations at most where ``max_steps`` is
     not given, without and with ``g`` among the fitted values (a step tells less about
-    ``g``: with 128, 3 of 12 fits of g reached the default tolerance,
-    ``experiments/results/fit_bias_hg_32_start.md``).  ``albedo_clip``: a start's
+    ``g``: with 128, 3 of 12 fits of g from a 2x-off start reached the default tolerance,
+    with 512, 10 of 10: ``experiments/results/fit_bias_hg_32.md``, ``fit_bias_hg_32_start.md``).
+    ``albedo_clip``: a start's
     albedo is clipped into ``[albedo_clip, 1 - albedo_clip]``.
     """
 
@@ -63,7 +61,6 @@ class FitConfig:
     proposal: Proposal = Proposal()
     presearch: tuple = ()
     no_fog_depth: float = 0.2
-    dense_error_factor: float = 1.4
     max_steps: int = 128
     max_steps_g: int = 512
     albedo_clip: float = 1e-3

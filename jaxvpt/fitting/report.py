@@ -147,16 +147,5 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
     if no_fog:
         out.append(f"the target shows little or no fog: sigma_t = {st:.3g} gives optical depth {depth:.2g} "
                    "across the fog box; the coefficients are near 0 and poorly determined")
-    out += dense_fog_warning(s.config, st * float(s.args[1].fog_length))
     return out
 
-
-def dense_fog_warning(config, depth: float) -> list:
-    """In fog of optical depth ``depth`` along the camera's central ray at least ``dense_depth``
-    the error bars are too small by the measured ``dense_error_factor`` (``docs/fitting.md``)."""
-    f = config.dense_error_factor
-    if depth < config.dense_depth or f <= 1.0:
-        return []
-    return [f"the fog is dense (optical depth {depth:.2g} along the camera's central ray): in fog this dense the "
-            f"errors measured about {f:.2g}x the error bars, so read them as {f:.2g}x larger (docs/fitting.md, "
-            "'Error bars')"]

@@ -34,13 +34,30 @@ from provenance import head_commit  # noqa: E402
 
 def fit_once(tree: Path, target: Path, cache: Path, out: Path) -> dict:
     env = {**os.environ, "JAXVPT_CACHE_DIR": str(cache), "PYTHONPATH": str(tree)}
-    cmd = [sys.executable, "-m", "jaxvpt.cli", "fit", str(target), "--scene", str(ROOT / "scenes" / "cornell_fog.toml"),
-           "--init", FIT_START, "--json", str(out), "--no-progress"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "jaxvpt.cli",
+        "fit",
+        str(target),
+        "--scene",
+        str(ROOT / "scenes" / "cornell_fog.toml"),
+        "--init",
+        FIT_START,
+        "--json",
+        str(out),
+        "--no-progress",
+    ]
     wall, rss, _ = _timed_command(cmd, env)
     r = json.loads(out.read_text())
-    return dict(wall_s=wall, peak_rss_mb=rss, iterations=r["iterations"], result=r["result"],
-                err={p: r["values"][p] / t - 1 for p, t in (("sigma_s", 0.8e-3), ("sigma_t", 1e-3))},
-                reported={p: r["total_stderr"][p] / r["values"][p] for p in ("sigma_s", "sigma_t")})
+    return dict(
+        wall_s=wall,
+        peak_rss_mb=rss,
+        iterations=r["iterations"],
+        result=r["result"],
+        err={p: r["values"][p] / t - 1 for p, t in (("sigma_s", 0.8e-3), ("sigma_t", 1e-3))},
+        reported={p: r["total_stderr"][p] / r["values"][p] for p in ("sigma_s", "sigma_t")},
+    )
 
 
 def main(argv=None):
@@ -56,8 +73,9 @@ def main(argv=None):
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         old = tmp / "before"
-        subprocess.run(["git", "worktree", "add", "--detach", str(old), a.before], cwd=ROOT, check=True,
-                       capture_output=True)
+        subprocess.run(
+            ["git", "worktree", "add", "--detach", str(old), a.before], cwd=ROOT, check=True, capture_output=True
+        )
         try:
             target = tmp / "target.exr"
             io.write_exr(target, fit_target(jaxvpt.load_scene("cornell_fog", width=64, height=64), 64))
@@ -67,15 +85,26 @@ def main(argv=None):
                     for state in ("cold", "warm"):
                         r = dict(fit_once(tree, target, cache, tmp / "fit.json"), tree=name, cache=state, repeat=rep)
                         rows.append(r)
-                        print(f"{name} {state}: {r['wall_s']:.1f} s, {r['iterations']} iterations, errors "
-                              f"{r['err']['sigma_s']:+.2%} / {r['err']['sigma_t']:+.2%}", flush=True)
+                        print(
+                            f"{name} {state}: {r['wall_s']:.1f} s, {r['iterations']} iterations, errors "
+                            f"{r['err']['sigma_s']:+.2%} / {r['err']['sigma_t']:+.2%}",
+                            flush=True,
+                        )
         finally:
             subprocess.run(["git", "worktree", "remove", "--force", str(old)], cwd=ROOT, capture_output=True)
-    med = {(t, c): float(np.median([r["wall_s"] for r in rows if r["tree"] == t and r["cache"] == c]))
-           for t in ("before", "after") for c in ("cold", "warm")}
+    med = {
+        (t, c): float(np.median([r["wall_s"] for r in rows if r["tree"] == t and r["cache"] == c]))
+        for t in ("before", "after")
+        for c in ("cold", "warm")
+    }
     ratio = {c: med[("after", c)] / med[("before", c)] for c in ("cold", "warm")}
-    doc = dict(before=a.before, after=head_commit(), rows=rows, ratio=ratio,
-               command="python experiments/fit_before_after.py " + " ".join(sys.argv[1:] if argv is None else argv))
+    doc = dict(
+        before=a.before,
+        after=head_commit(),
+        rows=rows,
+        ratio=ratio,
+        command="python experiments/fit_before_after.py " + " ".join(sys.argv[1:] if argv is None else argv),
+    )
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "fit_before_after.json").write_text(json.dumps(doc, indent=2) + "\n")
     (a.out / "fit_before_after.md").write_text(markdown(doc, med))
@@ -96,12 +125,18 @@ def markdown(doc, med) -> str:
         "|---|---|---|---|---|---|---|",
     ]
     for r in doc["rows"]:
-        lines.append(f"| {r['tree']} | {r['cache']} | {r['repeat']} | {r['wall_s']:.1f} | {r['iterations']} | "
-                     f"{r['err']['sigma_s']:+.2%} / {r['err']['sigma_t']:+.2%} | "
-                     f"{r['reported']['sigma_s']:.2%} / {r['reported']['sigma_t']:.2%} |")
-    lines += ["", f"Median wall: cold {med[('before', 'cold')]:.1f} s before, {med[('after', 'cold')]:.1f} s after "
-              f"(ratio {doc['ratio']['cold']:.2f}); warm {med[('before', 'warm')]:.1f} s before, "
-              f"{med[('after', 'warm')]:.1f} s after (ratio {doc['ratio']['warm']:.2f}).", ""]
+        lines.append(
+            f"| {r['tree']} | {r['cache']} | {r['repeat']} | {r['wall_s']:.1f} | {r['iterations']} | "
+            f"{r['err']['sigma_s']:+.2%} / {r['err']['sigma_t']:+.2%} | "
+            f"{r['reported']['sigma_s']:.2%} / {r['reported']['sigma_t']:.2%} |"
+        )
+    lines += [
+        "",
+        f"Median wall: cold {med[('before', 'cold')]:.1f} s before, {med[('after', 'cold')]:.1f} s after "
+        f"(ratio {doc['ratio']['cold']:.2f}); warm {med[('before', 'warm')]:.1f} s before, "
+        f"{med[('after', 'warm')]:.1f} s after (ratio {doc['ratio']['warm']:.2f}).",
+        "",
+    ]
     return "\n".join(lines)
 
 

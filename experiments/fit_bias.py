@@ -104,15 +104,23 @@ def summarise(rows: list) -> dict:
         n = len(rows)
         se = e.std(0, ddof=1) / np.sqrt(n) if n > 1 else np.full(e.shape[1], np.inf)
         out[q] = dict(
-            mean_err=e.mean(0).tolist(), se_mean=se.tolist(), z_mean=(e.mean(0) / se).tolist(),
+            mean_err=e.mean(0).tolist(),
+            se_mean=se.tolist(),
+            z_mean=(e.mean(0) / se).tolist(),
             spread=(e.std(0, ddof=1) if n > 1 else np.zeros(e.shape[1])).tolist(),
-            mean_reported=bars.mean(0).tolist(), mean_mc=mc.mean(0).tolist(),
+            mean_reported=bars.mean(0).tolist(),
+            mean_mc=mc.mean(0).tolist(),
             z_rms=np.sqrt(np.mean((e / bars) ** 2, 0)).tolist(),
         )
     its = [r["iterations"] for r in rows]
-    return dict(values=out, keys=len(rows), converged=sum(r["result"] == "successful" for r in rows),
-                median_iterations=float(np.median(its)), max_iterations=int(max(its)),
-                median_wall_s=float(np.median([r["wall_s"] for r in rows])))
+    return dict(
+        values=out,
+        keys=len(rows),
+        converged=sum(r["result"] == "successful" for r in rows),
+        median_iterations=float(np.median(its)),
+        max_iterations=int(max(its)),
+        median_wall_s=float(np.median([r["wall_s"] for r in rows])),
+    )
 
 
 def parse(argv):
@@ -128,16 +136,23 @@ def parse(argv):
     p.add_argument("--protocols", default=",".join(PROTOCOLS), help="comma-separated: truth, start")
     p.add_argument("--truth-steps", type=int, default=64, help="iterations of the truth protocol")
     p.add_argument("--tol", type=float, default=None, help="the start protocol's tolerance (default: the solver's)")
-    p.add_argument("--max-steps", type=int, default=None,
-                   help="the start protocol's iterations at most (default: jaxvpt.fit's)")
-    p.add_argument("--solver", action="append", default=[], metavar="NAME=VALUE",
-                   help="a setting of the solver for both protocols, e.g. step_noise=1 (never damp) or max_pairs=32")
+    p.add_argument(
+        "--max-steps", type=int, default=None, help="the start protocol's iterations at most (default: jaxvpt.fit's)"
+    )
+    p.add_argument(
+        "--solver",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a setting of the solver for both protocols, e.g. step_noise=1 (never damp) or max_pairs=32",
+    )
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     a.protocols = tuple(x for x in a.protocols.split(",") if x)
     try:
-        a.settings = {k: (int(v) if v.lstrip("-").isdigit() else float(v))
-                      for k, v in (item.split("=", 1) for item in a.solver)}
+        a.settings = {
+            k: (int(v) if v.lstrip("-").isdigit() else float(v)) for k, v in (item.split("=", 1) for item in a.solver)
+        }
     except ValueError:
         p.error("--solver: NAME=VALUE with a number, e.g. max_pairs=32")
     if not set(a.protocols) <= set(PROTOCOLS):
@@ -152,44 +167,80 @@ def main(argv=None):
     truth = truth_of(a.kind, scene)
     config = FitConfig(**{k: v for k, v in (("spp", a.spp), ("max_depth", a.max_depth)) if v is not None})
     gain = EXPOSURE if a.kind == "exposure" else 1.0
-    path = a.out / (f"fit_bias_{a.kind}_{a.size}" + ("" if a.max_depth == 24 else f"_d{a.max_depth}")
-                    + "".join(f"_{k}_{v:g}" for k, v in a.settings.items())
-                    + ("" if set(a.protocols) == set(PROTOCOLS) else "_" + "_".join(a.protocols)) + ".json")
+    path = a.out / (
+        f"fit_bias_{a.kind}_{a.size}"
+        + ("" if a.max_depth == 24 else f"_d{a.max_depth}")
+        + "".join(f"_{k}_{v:g}" for k, v in a.settings.items())
+        + ("" if set(a.protocols) == set(PROTOCOLS) else "_" + "_".join(a.protocols))
+        + ".json"
+    )
     stored = json.loads(path.read_text()) if a.merge else None
     rows = {q: list(stored["fits"].get(q, [])) for q in a.protocols} if stored else {q: [] for q in a.protocols}
-    runs = (stored or {}).get("runs", []) + [dict(
-        command="python experiments/fit_bias.py " + " ".join(sys.argv[1:] if argv is None else argv),
-        commit=head_commit())]
+    runs = (stored or {}).get("runs", []) + [
+        dict(
+            command="python experiments/fit_bias.py " + " ".join(sys.argv[1:] if argv is None else argv),
+            commit=head_commit(),
+        )
+    ]
     extra = a.settings
-    solvers = {"truth": image_solver(tol=0.0, **extra),
-               "start": image_solver(**extra) if a.tol is None else image_solver(tol=a.tol, **extra)}
+    solvers = {
+        "truth": image_solver(tol=0.0, **extra),
+        "start": image_solver(**extra) if a.tol is None else image_solver(tol=a.tol, **extra),
+    }
     a.out.mkdir(parents=True, exist_ok=True)
     for k in range(a.first_key, a.first_key + a.keys):
-        target = gain * np.asarray(jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=a.target_spp,
-                                                 estimator="freeflight"))
+        target = gain * np.asarray(
+            jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=a.target_spp, estimator="freeflight")
+        )
         for proto in a.protocols:
             init = {q: plain(v) for q, v in truth.items()} if proto == "truth" else start_of(truth)
             t0 = time.perf_counter()
-            r = jaxvpt.fit(scene, target, params=params, init=init, solver=solvers[proto], config=config,
-                           max_steps=a.truth_steps if proto == "truth" else a.max_steps,
-                           key=jax.random.key((100 if proto == "truth" else 5000) + k))
+            r = jaxvpt.fit(
+                scene,
+                target,
+                params=params,
+                init=init,
+                solver=solvers[proto],
+                config=config,
+                max_steps=a.truth_steps if proto == "truth" else a.max_steps,
+                key=jax.random.key((100 if proto == "truth" else 5000) + k),
+            )
             row = dict(fit_row(r, truth, time.perf_counter() - t0), key=k)
             rows[proto].append(row)
-            print(f"key {k} {proto}: " + "  ".join(
-                f"{q} " + "/".join(f"{e:+.2%}" if q != "g" else f"{e:+.4f}" for e in v["err"])
-                + " (" + "/".join(f"{t:.2%}" if q != "g" else f"{t:.4f}" for t in v["total"]) + ")"
-                for q, v in row["values"].items()) + f"  {r.iterations} it, {r.result}", flush=True)
+            print(
+                f"key {k} {proto}: "
+                + "  ".join(
+                    f"{q} "
+                    + "/".join(f"{e:+.2%}" if q != "g" else f"{e:+.4f}" for e in v["err"])
+                    + " ("
+                    + "/".join(f"{t:.2%}" if q != "g" else f"{t:.4f}" for t in v["total"])
+                    + ")"
+                    for q, v in row["values"].items()
+                )
+                + f"  {r.iterations} it, {r.result}",
+                flush=True,
+            )
         write(a, path, truth, rows, runs)
     for proto, s in ((q, summarise(rs)) for q, rs in rows.items() if rs):
         for q, v in s["values"].items():
-            print(f"{proto} {q}: mean error " + "/".join(f"{m:+.3%} +- {e:.3%}" for m, e in zip(v["mean_err"],
-                  v["se_mean"])) + "; RMS error / reported " + "/".join(f"{z:.2f}" for z in v["z_rms"]))
+            print(
+                f"{proto} {q}: mean error "
+                + "/".join(f"{m:+.3%} +- {e:.3%}" for m, e in zip(v["mean_err"], v["se_mean"]))
+                + "; RMS error / reported "
+                + "/".join(f"{z:.2f}" for z in v["z_rms"])
+            )
 
 
 def write(a, path: Path, truth: dict, rows: dict, runs: list):
     summary = {q: summarise(rs) for q, rs in rows.items() if rs}
-    doc = dict(kind=a.kind, config={k: str(v) for k, v in vars(a).items()},
-               truth={q: plain(v) for q, v in truth.items()}, fits=rows, summary=summary, runs=runs)
+    doc = dict(
+        kind=a.kind,
+        config={k: str(v) for k, v in vars(a).items()},
+        truth={q: plain(v) for q, v in truth.items()},
+        fits=rows,
+        summary=summary,
+        runs=runs,
+    )
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(doc, indent=2) + "\n")
     tmp.replace(path)  # (a run stopped mid-write keeps the previous file)
@@ -228,12 +279,18 @@ def markdown(a, summary: dict, runs: list, truth: dict) -> str:
             lines.append(
                 f"| {proto} | {LABELS[q]} | {j('mean_err', pct)} | {j('se_mean', mag)} | "
                 f"{'/'.join(f'{z:+.1f}' for z in v['z_mean'])} | {j('spread', mag)} | {j('mean_reported', mag)} "
-                f"({j('mean_mc', mag)}) | {'/'.join(f'{z:.2f}' for z in v['z_rms'])} |")
-    lines += ["", "| protocol | keys | reached the tolerance | median iterations | most iterations | median wall s |",
-              "|---|---|---|---|---|---|"]
+                f"({j('mean_mc', mag)}) | {'/'.join(f'{z:.2f}' for z in v['z_rms'])} |"
+            )
+    lines += [
+        "",
+        "| protocol | keys | reached the tolerance | median iterations | most iterations | median wall s |",
+        "|---|---|---|---|---|---|",
+    ]
     for proto, s in summary.items():
-        lines.append(f"| {proto} | {s['keys']} | {s['converged'] if proto == 'start' else '(fixed iterations)'} | "
-                     f"{s['median_iterations']:.0f} | {s['max_iterations']} | {s['median_wall_s']:.1f} |")
+        lines.append(
+            f"| {proto} | {s['keys']} | {s['converged'] if proto == 'start' else '(fixed iterations)'} | "
+            f"{s['median_iterations']:.0f} | {s['max_iterations']} | {s['median_wall_s']:.1f} |"
+        )
     lines += ["", verdict(summary), ""]
     return "\n".join(lines)
 
@@ -243,9 +300,11 @@ def verdict(summary: dict) -> str:
     for proto, s in summary.items():
         zs = [abs(z) for v in s["values"].values() for z in v["z_mean"]]
         rms = [z for v in s["values"].values() for z in v["z_rms"]]
-        out.append(f"`{proto}`: the largest |mean error| is {max(zs):.1f} of its standard errors over {s['keys']} keys "
-                   f"(unbiased: within about 2); the RMS of error / reported error is {min(rms):.2f} to {max(rms):.2f} "
-                   "(calibrated error bars: about 1).")
+        out.append(
+            f"`{proto}`: the largest |mean error| is {max(zs):.1f} of its standard errors over {s['keys']} keys "
+            f"(unbiased: within about 2); the RMS of error / reported error is {min(rms):.2f} to {max(rms):.2f} "
+            "(calibrated error bars: about 1)."
+        )
     return "Conclusion: " + " ".join(out)
 
 

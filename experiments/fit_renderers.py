@@ -56,15 +56,17 @@ def main(argv=None):
     truth = truth_of(a.kind, scene)
     gain = float(truth.get("exposure", 1.0))
     ref = gain * np.asarray(jaxvpt.render(scene, key=jax.random.key(7), spp=4 * a.spp, estimator="freeflight"))
-    s = jaxvpt.fit_setup(scene, ref, params=params, init={q: plain(v) for q, v in truth.items()},
-                         config=FitConfig(max_depth=a.max_depth))
+    s = jaxvpt.fit_setup(
+        scene, ref, params=params, init={q: plain(v) for q, v in truth.items()}, config=FitConfig(max_depth=a.max_depth)
+    )
     problem = s.args[1]
     problem = eqx.tree_at(lambda p: p.scene, problem, problem.scene.replace(spp=a.spp))
     v = s.coordinates.values(jnp.asarray(s.y0))
     w2 = np.asarray(problem.weight, np.float64) ** 2
     fit_render = jax.jit(lambda key: fog_images(v, problem, key).mean(0))
-    jac = jax.jit(lambda key: jax.jacfwd(lambda th: fog_images(s.coordinates.values(th), problem, key).mean(0))(
-        jnp.asarray(s.y0)))
+    jac = jax.jit(
+        lambda key: jax.jacfwd(lambda th: fog_images(s.coordinates.values(th), problem, key).mean(0))(jnp.asarray(s.y0))
+    )
     J = np.moveaxis(np.asarray(jac(jax.random.key(3)), np.float64), -1, 0)  # (p, h, w, 3), in theta
     A = np.einsum("ihwc,jhwc,hwc->ij", J, J, w2)
     T = np.asarray(jax.jacfwd(s.coordinates.physical)(jnp.asarray(s.y0)), np.float64)  # d value / d theta
@@ -73,8 +75,9 @@ def main(argv=None):
     sums, shifts, t0 = {"fit": [], "target": []}, [], time.perf_counter()
     for i in range(a.rounds):
         img_fit = np.asarray(fit_render(jax.random.key(10_000 + i)), np.float64)
-        img_tgt = gain * np.asarray(jaxvpt.render(scene, key=jax.random.key(20_000 + i), spp=2 * a.spp,
-                                                  estimator="freeflight"), np.float64)
+        img_tgt = gain * np.asarray(
+            jaxvpt.render(scene, key=jax.random.key(20_000 + i), spp=2 * a.spp, estimator="freeflight"), np.float64
+        )
         w = np.asarray(problem.weight, np.float64)
         sums["fit"].append(float((w * img_fit).sum()))
         sums["target"].append(float((w * img_tgt).sum()))
@@ -83,9 +86,14 @@ def main(argv=None):
         if (i + 1) % 8 == 0 or i + 1 == a.rounds:
             print(f"{i + 1} rounds, {time.perf_counter() - t0:.0f} s: " + report_line(sums, shifts, labels), flush=True)
     out = summary(sums, shifts, labels)
-    doc = dict(kind=a.kind, config={k: str(x) for k, x in vars(a).items()}, estimator=s.scene.estimator,
-               summary=out, commit=head_commit(),
-               command="python experiments/fit_renderers.py " + " ".join(sys.argv[1:] if argv is None else argv))
+    doc = dict(
+        kind=a.kind,
+        config={k: str(x) for k, x in vars(a).items()},
+        estimator=s.scene.estimator,
+        summary=out,
+        commit=head_commit(),
+        command="python experiments/fit_renderers.py " + " ".join(sys.argv[1:] if argv is None else argv),
+    )
     a.out.mkdir(parents=True, exist_ok=True)
     name = f"fit_renderers_{a.kind}_{a.size}" + ("" if a.max_depth == 24 else f"_d{a.max_depth}")
     (a.out / f"{name}.json").write_text(json.dumps(doc, indent=2) + "\n")
@@ -99,14 +107,20 @@ def summary(sums, shifts, labels) -> dict:
     se = np.sqrt(f.var(ddof=1) / f.mean() ** 2 + t.var(ddof=1) / t.mean() ** 2) / np.sqrt(n) if n > 1 else np.inf
     sh = np.array(shifts)
     se_sh = sh.std(0, ddof=1) / np.sqrt(n) if n > 1 else np.full(sh.shape[1], np.inf)
-    return dict(rounds=n, weighted_sum_diff=float(ratio), weighted_sum_se=float(se),
-                shift={lab: dict(mean=float(m), se=float(e)) for lab, m, e in zip(labels, sh.mean(0), se_sh)})
+    return dict(
+        rounds=n,
+        weighted_sum_diff=float(ratio),
+        weighted_sum_se=float(se),
+        shift={lab: dict(mean=float(m), se=float(e)) for lab, m, e in zip(labels, sh.mean(0), se_sh)},
+    )
 
 
 def report_line(sums, shifts, labels) -> str:
     s = summary(sums, shifts, labels)
-    return (f"weighted sum fit/target - 1 = {s['weighted_sum_diff']:+.4%} +- {s['weighted_sum_se']:.4%}; shift "
-            + ", ".join(f"{k} {v['mean']:+.4%} +- {v['se']:.4%}" for k, v in s["shift"].items()))
+    return (
+        f"weighted sum fit/target - 1 = {s['weighted_sum_diff']:+.4%} +- {s['weighted_sum_se']:.4%}; shift "
+        + ", ".join(f"{k} {v['mean']:+.4%} +- {v['se']:.4%}" for k, v in s["shift"].items())
+    )
 
 
 def markdown(a, doc) -> str:
@@ -127,8 +141,11 @@ def markdown(a, doc) -> str:
     ]
     for k, v in s["shift"].items():
         lines.append(f"| shift of {k} the difference would cause | {v['mean']:+.4%} | {v['se']:.4%} |")
-    lines += ["", f"Conclusion: the weighted sums differ by {z:+.1f} standard errors (agreeing renderers: within "
-              "about 2).", ""]
+    lines += [
+        "",
+        f"Conclusion: the weighted sums differ by {z:+.1f} standard errors (agreeing renderers: within about 2).",
+        "",
+    ]
     return "\n".join(lines)
 
 

@@ -148,4 +148,3 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
         out.append(f"the target shows little or no fog: sigma_t = {st:.3g} gives optical depth {depth:.2g} "
                    "across the fog box; the coefficients are near 0 and poorly determined")
     return out
-

@@ -250,6 +250,19 @@ def write(a, path: Path, truth: dict, rows: dict, runs: list):
 LABELS = {"sigma_s": "sigma_s", "sigma_t": "sigma_t", "g": "g (absolute)", "exposure": "exposure"}
 
 
+def protocols_text(a, params, truth: dict) -> str:
+    """What the run's protocols did, in words."""
+    text = {
+        "truth": f"`truth` (from the true values, {a.truth_steps} iterations, tol 0)",
+        "start": f"`start` (from sigma 2x too dense{', g 0.3' if 'g' in truth else ''}"
+        f"{', exposure 1' if 'exposure' in truth else ''}; the default stopping rule at tol "
+        f"{a.tol if a.tol is not None else image_solver().tol}, at most {a.max_steps or FitConfig().steps(params)} "
+        "iterations)",
+    }
+    parts = [text[p] for p in a.protocols]
+    return ("by two protocols: " + " and ".join(parts)) if len(parts) > 1 else "by the protocol " + parts[0]
+
+
 def markdown(a, summary: dict, runs: list, truth: dict) -> str:
     scene_name, params = KINDS[a.kind]
     lines = [
@@ -257,11 +270,8 @@ def markdown(a, summary: dict, runs: list, truth: dict) -> str:
         "",
         f"{scene_name} at {a.size}x{a.size}, max_depth {a.max_depth}"
         + (f", photographed at exposure {EXPOSURE}" if a.kind == "exposure" else "")
-        + f"; fitted: {', '.join(params)}. Every key fits its own {a.target_spp}-spp free-flight target, by "
-        f"two protocols: `truth` (from the true values, {a.truth_steps} iterations, tol 0) and `start` (from "
-        f"sigma 2x too dense{', g 0.3' if 'g' in truth else ''}{', exposure 1' if 'exposure' in truth else ''}; "
-        f"the default stopping rule at tol {a.tol if a.tol is not None else image_solver().tol}, at most "
-        f"{a.max_steps or FitConfig().steps(params)} iterations)"
+        + f"; fitted: {', '.join(params)}. Every key fits its own {a.target_spp}-spp free-flight target, "
+        + protocols_text(a, params, truth)
         + "".join(f"; the solver's {k} {v:g}" for k, v in a.settings.items())
         + ". Errors are relative (g: absolute); channels r/g/b.",
         "",

@@ -117,7 +117,8 @@ def test_a_step_too_noisy_at_the_most_pairs_is_reported(scene, target):
     r = jaxvpt.fit(scene, target, init=TRUTH, config=FIT_CONFIG, key=jax.random.key(4), max_steps=16,
                    solver=image_solver(step_noise=1e-6))
     assert r.pairs == image_solver().max_pairs and set(r.step_sd) == {"log sigma_t", "log albedo"}
-    assert any("still noisy at 8 render pairs" in w and "log " in w for w in r.warnings), r.warnings
+    most = image_solver().max_pairs
+    assert any(f"still noisy at {most} render pairs" in w and "log " in w for w in r.warnings), r.warnings
 
 
 def test_mask_excludes_pixels(scene, target):

@@ -159,7 +159,7 @@ def fit_target(scene, size):
 FIT_START = "sigma_s=1.5e-3,sigma_t=3e-3"  # about 2x and 3x the truth
 
 
-def _timed_command(cmd, env):
+def timed_command(cmd, env):
     """Wall seconds of a fresh process, its peak RSS (MB, from GNU time where present) and output."""
     time_bin = "/usr/bin/time"
     use_time = os.path.exists(time_bin)
@@ -193,7 +193,7 @@ def end_to_end_rows(a):
         io.write_exr(target_path, target)
         render = ["jaxvpt", "render", str(ROOT / "scenes" / "cornell_fog.toml"), "-o", str(Path(tmp) / "r.exr"), "-q"]
         for state in ("cold", "warm"):
-            wall, rss, out = _timed_command(render, env)
+            wall, rss, out = timed_command(render, env)
             last = out.strip().splitlines()[-1]
             rows.append(dict(what="render", cache=state, wall_s=wall, peak_rss_mb=rss, line=last))
         runs = [("cold", 0.005), ("warm", 0.005), ("warm", 0.01), ("warm", 0.02)]
@@ -213,7 +213,7 @@ def end_to_end_rows(a):
                 str(js),
                 "--no-progress",
             ]
-            wall, rss, _ = _timed_command(cmd, env)
+            wall, rss, _ = timed_command(cmd, env)
             r = json.loads(js.read_text())
             rows.append(
                 dict(

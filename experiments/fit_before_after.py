@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
-from bench import FIT_START, _timed_command, fit_target  # noqa: E402
+from bench import FIT_START, timed_command, fit_target  # noqa: E402
 from provenance import head_commit  # noqa: E402
 
 
@@ -48,7 +48,7 @@ def fit_once(tree: Path, target: Path, cache: Path, out: Path) -> dict:
         str(out),
         "--no-progress",
     ]
-    wall, rss, _ = _timed_command(cmd, env)
+    wall, rss, _ = timed_command(cmd, env)
     r = json.loads(out.read_text())
     return dict(
         wall_s=wall,

@@ -28,7 +28,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
-from bench import FIT_START, timed_command, fit_target  # noqa: E402
+from bench import FIT_START, fit_target, timed_command  # noqa: E402
 from provenance import head_commit  # noqa: E402
 
 

@@ -123,6 +123,16 @@ def summarise(rows: list) -> dict:
     )
 
 
+def setting(v: str):
+    """A solver setting from the command line: an int, a float, or else the word itself."""
+    for kind in (int, float):
+        try:
+            return kind(v)
+        except ValueError:
+            pass
+    return v
+
+
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--kind", choices=sorted(KINDS), default="grey")
@@ -144,17 +154,15 @@ def parse(argv):
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="a setting of the solver for both protocols, e.g. step_noise=1 (never damp) or max_pairs=32",
+        help="a setting of the solver for both protocols, e.g. step_noise=1 (never damp), max_pairs=32 or "
+        "average=iterates",
     )
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     a.protocols = tuple(x for x in a.protocols.split(",") if x)
-    try:
-        a.settings = {
-            k: (int(v) if v.lstrip("-").isdigit() else float(v)) for k, v in (item.split("=", 1) for item in a.solver)
-        }
-    except ValueError:
-        p.error("--solver: NAME=VALUE with a number, e.g. max_pairs=32")
+    if any("=" not in item for item in a.solver):
+        p.error("--solver: NAME=VALUE, e.g. max_pairs=32 or average=iterates")
+    a.settings = {k: setting(v) for k, v in (item.split("=", 1) for item in a.solver)}
     if not set(a.protocols) <= set(PROTOCOLS):
         p.error(f"--protocols: each of {', '.join(PROTOCOLS)}")
     return a
@@ -170,7 +178,7 @@ def main(argv=None):
     path = a.out / (
         f"fit_bias_{a.kind}_{a.size}"
         + ("" if a.max_depth == 24 else f"_d{a.max_depth}")
-        + "".join(f"_{k}_{v:g}" for k, v in a.settings.items())
+        + "".join(f"_{k}_{v:g}" if not isinstance(v, str) else f"_{k}_{v}" for k, v in a.settings.items())
         + ("" if set(a.protocols) == set(PROTOCOLS) else "_" + "_".join(a.protocols))
         + ".json"
     )

@@ -138,3 +138,18 @@ def test_stored_executable_with_lapack_calls_runs_in_a_later_process(tmp_path):
     assert [r.returncode for r in runs] == [0, 0], runs[-1].stderr[-2000:]
     assert len(list(tmp_path.glob("aot-lapack-*.xla"))) == 1
     assert runs[0].stdout.strip().splitlines()[-1] == runs[1].stdout.strip().splitlines()[-1]
+
+
+def test_stored_programs_are_named_by_all_of_jaxvpts_source():
+    """A stored program's name hashes every module of the package (a change anywhere, in
+    the solver as in the runtime, compiles anew instead of loading a stale program)."""
+    import jaxvpt
+    from jaxvpt.runtime import aot
+
+    root = os.path.dirname(jaxvpt.__file__)
+    modules = {os.path.relpath(p, root) for p in aot.source_files()}
+    for d, _, files in os.walk(root):
+        for f in files:
+            if f.endswith(".py"):
+                assert os.path.relpath(os.path.join(d, f), root) in modules
+    assert os.path.join("fitting", "solver", "stochastic_gn.py") in modules

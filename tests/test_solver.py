@@ -5,6 +5,7 @@ Gaussian noise, and a Jacobian with noise of its own (``custom_jvp``), so the
 fixed point, the iterates' spread and the Monte Carlo error are known.
 """
 
+import dataclasses
 import itertools
 
 import equinox as eqx
@@ -72,8 +73,7 @@ def test_noisy_steps_are_damped_and_the_estimate_stays_calibrated():
     """Where one step is noisier than ``step_noise`` (and no more pairs are allowed), later
     steps are damped to ``min_gain``: over 40 keys the iterates of the final window
     scatter less than undamped ones (by about sqrt(a / (2 - a)) = 0.26), while the
-    estimate stays unbiased and its Monte Carlo error calibrated (the error of the
-    autocorrelated iterates' mean)."""
+    estimate stays unbiased and its Monte Carlo error calibrated."""
     keys = jax.random.split(jax.random.key(5), 40)
     damped = StochasticGaussNewton(tol=0.0, history=96, step_noise=1e-3, max_pairs=1)
     full = StochasticGaussNewton(tol=0.0, history=96, step_noise=1e-3, max_pairs=1, min_gain=1.0)
@@ -88,6 +88,42 @@ def test_noisy_steps_are_damped_and_the_estimate_stays_calibrated():
     z = (np.asarray(out["damped"].value) - Y_STAR) / np.asarray(out["damped"].stats["mc_stderr"])
     assert np.all(np.isfinite(z)) and abs(z.mean()) < 4 / np.sqrt(z.size), z.mean(0)
     assert 0.5 < float(np.mean(z * z)) < 1.8, np.mean(z * z, 0)
+
+
+def test_damped_steps_from_off_the_fixed_point_do_not_lean_toward_it():
+    """A window of damped steps (a fraction ``a`` of each) that opens ``d`` off the fixed
+    point: the mean of its ``K`` iterates leans toward where it opened by about
+    ``d / (a K)``, while the estimate, the mean of the points the whole Gauss-Newton steps
+    land on, does not.  Over 40 keys: the estimate's z-scores have mean ~0 and variance
+    ~1, the iterates' mean is many of its errors off.  (The Jacobian here is exact: a
+    window's mean of a few noisy ones overshoots from far off.)"""
+    solver = StochasticGaussNewton(tol=0.0, history=48, step_noise=1e9, drift_z=1e9, max_step=2.0)
+    fn = lambda y, a: (linear_residual(y, a), None)  # noqa: E731
+    d = np.array([1.0, -1.0], np.float32)
+    y0 = jnp.asarray(Y_STAR + d)
+
+    exact = Linear(problem().A, jnp.asarray(Y_STAR), jac_sd=0.0)
+
+    def fit(key):
+        args = (key, exact)
+        state = solver.init(fn, y0, args, OPTIONS, jax.ShapeDtypeStruct((2, N), jnp.float32), None, frozenset())
+        state = dataclasses.replace(state, start=jnp.zeros_like(state.start), window=jnp.zeros_like(state.window),
+                                    step_noise=dataclasses.replace(state.step_noise, gain=jnp.float32(0.125)))
+
+        def body(carry, _):
+            y, st, _ = solver.step(fn, carry[0], args, OPTIONS, carry[1], frozenset())
+            return (y, st), None
+
+        return jax.lax.scan(body, (y0, state), None, length=48)[0][1]
+
+    st = jax.jit(jax.vmap(fit))(jax.random.split(jax.random.key(11), 40))
+    assert np.allclose(np.asarray(st.step_noise.gain), 0.125) and np.all(np.asarray(st.window) == 0)
+    se = np.asarray(st.mc_stderr)
+    z = (np.asarray(st.estimate) - Y_STAR) / se
+    assert np.all(np.isfinite(z)) and abs(z.mean()) < 4 / np.sqrt(z.size), z.mean(0)
+    assert 0.5 < float(np.mean(z * z)) < 1.8, np.mean(z * z, 0)
+    lean = (np.asarray(st.history).mean(1) - Y_STAR) * np.sign(d) / se  # toward the start
+    assert lean.mean() > 5.0, lean.mean(0)
 
 
 def test_pairs_rise_only_when_one_pairs_step_is_too_noisy():
@@ -127,6 +163,11 @@ def test_presearch_goes_on_from_the_best_candidate():
     for _ in range(3):
         y, state, _ = solver.step(fn, y, args, options, state, frozenset())
     np.testing.assert_allclose(np.asarray(y), [0.32, -0.21])
+
+
+def test_rejects_an_unknown_average():
+    with pytest.raises(ValueError, match="average must be 'landing' or 'iterates'"):
+        StochasticGaussNewton(average="median")
 
 
 def test_rejects_a_residual_without_two_replicas():

@@ -75,6 +75,9 @@ def _errors(gn, s, state):
     n_res, n_jac = int(state.sums.residuals), int(state.sums.jacobians)
     r = np.asarray(state.sums.residual, dt) / n_res if n_res >= 2 else np.asarray(state.last.residual, dt)
     J = np.asarray(state.sums.jacobian, dt) / max(n_jac, 1) if n_jac else np.asarray(state.last.jacobian, dt)
+    if n_res >= 2:  # the mean residual moved from the mean rendered point to the estimate (to first order)
+        shift = np.asarray(s.coordinates.physical(state.estimate), dt) - np.asarray(state.sums.point, dt) / n_res
+        r = r + np.einsum("j...,j->...", J, shift)
     rw, Jw = uncertainty.whiten(L, r), uncertainty.whiten(L[None], J)
     cov, singular = uncertainty.gauss_newton_covariance(Jw, rw, dof(s.mask))
     target = None

@@ -37,13 +37,18 @@ _LOADED: dict = {}
 _CALLS: dict = {}  # (name, argument treedef) -> _Call
 
 
+def source_files() -> list:
+    """Every module of the jaxvpt package: the stored programs' names hash them all."""
+    return sorted(Path(__file__).resolve().parents[1].rglob("*.py"))
+
+
 def _source_hash() -> str:
     """Hash of jaxvpt's own source (a change of the code exports anew)."""
     global _SOURCE
     if _SOURCE is None:
         h = hashlib.sha256()
-        root = Path(__file__).resolve().parent
-        for p in sorted(root.rglob("*.py")):
+        root = Path(__file__).resolve().parents[1]
+        for p in source_files():
             h.update(p.relative_to(root).as_posix().encode())
             h.update(p.read_bytes())
         _SOURCE = h.hexdigest()[:16]

@@ -1,16 +1,20 @@
 """Averaging iterates: the estimate, its Monte Carlo error, and drift.
 
-The iterates of a stochastic Gauss-Newton fit, once past burn-in, scatter
-about the fixed point with the noise of one iteration's renders; their mean
-is the estimate and the spread of the window of averaged iterates gives its
-Monte Carlo error.  The window lives in a fixed-size buffer of rows
+Once past burn-in, a stochastic Gauss-Newton fit averages the points its
+whole Gauss-Newton steps land on (``y + step``, even where it moves only a
+fraction ``a`` of the way): they scatter about the fixed point with the noise
+of one iteration's renders, nearly independently, so their mean is the
+estimate and their spread gives its Monte Carlo error.  The iterates
+themselves would do for ``a = 1``; for damped steps their mean also holds the
+window's approach, ``d / (a K)`` for a window of ``K`` rows that opens ``d`` off
+the fixed point.  The window lives in a fixed-size buffer of rows
 ``history[lo:hi]`` (masked), so everything here compiles to a few small
 reductions.
 
-Iterates are averaged in theta (not in scene units): a Gauss-Newton
-iterate's noise is linear in the renders' noise, so it has mean 0 in theta,
-while ``sigma = exp(log sigma_t)`` of a noisy iterate is biased up by about
-half its variance.
+Rows are averaged in theta (not in scene units): a Gauss-Newton step's noise
+is linear in the renders' noise, so it has mean 0 in theta, while
+``sigma = exp(log sigma_t)`` of a noisy row is biased up by about half its
+variance.
 """
 
 from __future__ import annotations
@@ -36,9 +40,9 @@ def mc_stderr(values, mask, rho_min=0.0):
     error of that mean for autocorrelated rows: ``sd / sqrt(K)`` inflated by
     ``(1 + rho) / (1 - rho)``, ``rho`` the lag-1 autocorrelation corrected for its
     small-sample bias (``+ (1 + 3 rho) / K``, Kendall's approximation) and clipped to
-    ``[rho_min, max(0.9, rho_min)]`` (``rho_min``: the autocorrelation the steps are known
-    to have, ``1 - a`` for steps of a fraction ``a``, which a short window underestimates);
-    inf for fewer than 3 rows."""
+    ``[rho_min, max(0.9, rho_min)]`` (``rho_min``: the autocorrelation the rows are known
+    to have, ``1 - a`` for iterates of steps of a fraction ``a``, which a short window
+    underestimates); inf for fewer than 3 rows."""
     m = mask.astype(values.dtype)[:, None]
     k = jnp.sum(m)
     mean = jnp.sum(values * m, 0) / jnp.maximum(k, 1.0)

@@ -20,6 +20,7 @@ class WindowSums(eqx.Module):
     gram: Float[Array, "p p"]  # sum of the Grams of their whitened half-differences
     jacobians: Int[Array, ""]  # how many Jacobians are summed
     residual: Float[Array, "*f"]  # sum of replica-mean residuals
+    point: Float[Array, " p"]  # sum of the points they were rendered at, physical coordinates
     residuals: Int[Array, ""]  # how many residuals are summed
 
     def restarted(self, when) -> WindowSums:
@@ -32,6 +33,7 @@ class WindowSums(eqx.Module):
             gram=jnp.where(when, self.gram / (k * k), self.gram),
             jacobians=jnp.where(when, jnp.minimum(self.jacobians, 1), self.jacobians),
             residual=jnp.where(when, 0.0, self.residual),
+            point=jnp.where(when, 0.0, self.point),
             residuals=jnp.where(when, 0, self.residuals),
         )
 
@@ -64,6 +66,7 @@ class BurnIn(eqx.Module):
 class GNState(eqx.Module):
     step: Int[Array, ""]
     history: Float[Array, "n p"]  # the iterate after each step
+    landing: Float[Array, "n p"]  # where each step's whole Gauss-Newton step lands (the averaged rows)
     start: Int[Array, ""]  # first averaged row (len(history) while burning in)
     window: Int[Array, ""]  # first row of the averaging window
     noise: noise.NoiseSums  # the residual's noise, from the replicas' differences
@@ -93,10 +96,11 @@ def initial_state(y, f: tuple, dt, history: int, presearch: int, noise_block: in
     i0, zp = jnp.zeros((), jnp.int32), jnp.zeros((p,), dt)
     zj = jnp.zeros((p,) + f, dt)
     return GNState(
-        step=i0, history=jnp.broadcast_to(y, (history, p)).astype(dt), start=jnp.array(history, jnp.int32),
+        step=i0, history=jnp.broadcast_to(y, (history, p)).astype(dt),
+        landing=jnp.broadcast_to(y, (history, p)).astype(dt), start=jnp.array(history, jnp.int32),
         window=jnp.array(history, jnp.int32), noise=noise.empty(f, noise_block, dt),
         sums=WindowSums(jacobian=zj, gram=jnp.zeros((p, p), dt), jacobians=i0, residual=jnp.zeros(f, dt),
-                        residuals=i0),
+                        point=zp, residuals=i0),
         last=LastStep(jacobian=zj, residual=jnp.zeros(f, dt)),
         step_noise=StepNoise(var=zp, count=i0, pairs=jnp.ones((), jnp.int32), gain=jnp.ones((), dt)),
         burn_in=BurnIn(noise=zp, count=i0, first_sign=zp, turned=jnp.zeros((p,), bool)),

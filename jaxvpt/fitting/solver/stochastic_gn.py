@@ -5,8 +5,8 @@ Every step renders two independent replicas of the residual with fresh keys
 (:mod:`.noise`) and takes a Gauss-Newton step (:mod:`.steps`) that is
 unbiased at the fixed point: there the *mean* residual is 0.  Once the
 iterates have crossed the fixed point (burn-in), the step uses the mean
-Jacobian of the averaging window and the estimate is the mean of the
-iterates (:mod:`.averaging`).  Where one pair's step is too noisy (heavy-
+Jacobian of the averaging window and the estimate is the mean of the points
+its whole steps land on (:mod:`.averaging`).  Where one pair's step is too noisy (heavy-
 tailed renders), later steps are damped and, if need be, average more pairs.  Everything lives in
 fixed-size buffers, so ``optx.least_squares`` runs a whole fit as one
 compiled program and a host loop can drive the same ``step``.
@@ -79,6 +79,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
     tol), so the lean stays a fixed fraction of ``tol`` (undamped, the grey fit leans
     +0.15%: ``experiments/results/fit_bias_grey_32_step_noise_1_truth.md``).
+    ``average``: what the estimate is the mean of, ``"landing"`` (the points the whole
+    Gauss-Newton steps land on: free of the damped approach) or ``"iterates"`` (their
+    Monte Carlo error then takes ``1 - a`` as the least lag-1 autocorrelation).
     """
 
     rtol: float = 0.0
@@ -101,6 +104,11 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     max_pairs: int = 32
     pairs_after: int = 4
     min_gain: float = 0.125
+    average: str = eqx.field(static=True, default="landing")
+
+    def __check_init__(self):
+        if self.average not in ("landing", "iterates"):
+            raise ValueError(f"StochasticGaussNewton: average must be 'landing' or 'iterates' (got {self.average!r})")
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> GNState:
         if f_struct.shape[0] != 2:
@@ -136,8 +144,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
             best = cands[jnp.argmin(state.probe_loss)]
             y_step = jnp.where(probing, jnp.where(i == n_probe - 1, best, y), y_step)
         state = self._accumulate(state, m, i, probing, gn_i, coords, y_eval)
-        history = state.history.at[jnp.minimum(i, n - 1)].set(y_step)
-        state = dataclasses.replace(state, history=history)
+        row = jnp.minimum(i, n - 1)
+        y_land = jnp.where(probing, y_step, y_eval + m.step)
+        state = dataclasses.replace(state, history=state.history.at[row].set(y_step),
+                                    landing=state.landing.at[row].set(y_land))
         state = self._burn_in(state, m, i, gn_i, probing)
         state, y_next = self._quieten(state, i, y_step)
         state = self._window(state, i, coords)
@@ -219,6 +229,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
                 jacobian=sums.jacobian + acc * mean_j, gram=sums.gram + acc * (half_j.T @ half_j),
                 jacobians=sums.jacobians + acc.astype(jnp.int32),
                 residual=sums.residual + acc * 0.5 * (m.residual[0] + m.residual[1]),
+                point=sums.point + acc * coords.physical(y),
                 residuals=sums.residuals + acc.astype(jnp.int32)),
             last=dataclasses.replace(state.last, jacobian=mean_j),
             step_noise=dataclasses.replace(
@@ -245,9 +256,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         """Where one pair's step is noisier than ``step_noise``, take a fraction ``a`` of
         later steps (at least ``min_gain``) and, where that is not enough, average more
         pairs: the iterates then scatter by ``a / (2 - a)`` of the variance of one step
-        over the pairs, while their mean's error stays that of the renders averaged
-        (Polyak-Ruppert).  The noisier iterates leave the window and the next step
-        starts from their mean."""
+        over the pairs, so the curvature leans less, while the estimate's error stays
+        that of the renders averaged.  The noisier rows leave the window and the next
+        step starts from their mean."""
         dt = y_step.dtype
         sn = state.step_noise
         var = jnp.max(sn.var / jnp.maximum(sn.count, 1).astype(dt))  # one pair's, one step
@@ -262,23 +273,27 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         up = measured & (((need > sn.pairs) & (sn.pairs < self.max_pairs)) | (gain < 0.5 * sn.gain))
         rows = i >= state.window
         y_next = jnp.where(up & rows, averaging.window_mean(state.history, state.window, i + 1), y_step)
-        state = restart_window(state, up, i + 1)
+        gain = jnp.where(up, jnp.minimum(gain, sn.gain), sn.gain)
+        # the window opens once the damped approach from y_next has decayed (by e^-2)
+        state = restart_window(state, up, i + 1 + jnp.ceil(2.0 / gain).astype(jnp.int32))
         sn = StepNoise(var=jnp.where(up, jnp.zeros_like(sn.var), sn.var), count=jnp.where(up, 0, sn.count),
-                       pairs=jnp.where(up, pairs, sn.pairs), gain=jnp.where(up, jnp.minimum(gain, sn.gain), sn.gain))
+                       pairs=jnp.where(up, pairs, sn.pairs), gain=gain)
         return dataclasses.replace(state, step_noise=sn), y_next
 
     def _window(self, state, i, coords):
         """Drift check, the estimate, its Monte Carlo error and the stopping test."""
         hi, lo = i + 1, state.window
         averaging_on = state.start <= i
-        T = jax.jacfwd(coords.physical)(averaging.window_mean(state.history, lo, hi))
-        se, drift, se_late = averaging.window(state.history, lo, hi, T, self.min_average, self.drift_z,
-                                              1.0 - state.gain)
+        landing = self.average == "landing"
+        rows = state.landing if landing else state.history
+        rho_min = 0.0 if landing else 1.0 - state.gain
+        T = jax.jacfwd(coords.physical)(averaging.window_mean(rows, lo, hi))
+        se, drift, se_late = averaging.window(rows, lo, hi, T, self.min_average, self.drift_z, rho_min)
         drift = averaging_on & drift
         state = restart_window(state, drift, lo + (hi - lo) // 2)
         lo = state.window
         current = state.history[jnp.minimum(i, self.history - 1)]
-        est = jnp.where(averaging_on & (hi > lo), averaging.window_mean(state.history, lo, hi), current)
+        est = jnp.where(averaging_on & (hi > lo), averaging.window_mean(rows, lo, hi), current)
         se = jnp.where(averaging_on, jnp.where(drift, se_late, se), jnp.inf)
         enough = (hi - lo >= self.min_average) & (state.sums.residuals >= self.min_average)  # (the error bars' mean)
         ok = averaging_on & ~drift & enough & jnp.all(se <= self.tol * coords.scale(est))

@@ -90,14 +90,14 @@ def test_noisy_steps_are_damped_and_the_estimate_stays_calibrated():
     assert 0.5 < float(np.mean(z * z)) < 1.8, np.mean(z * z, 0)
 
 
-def test_damped_steps_from_off_the_fixed_point_do_not_lean_toward_it():
+def test_landing_average_does_not_lean_toward_where_a_damped_window_opened():
     """A window of damped steps (a fraction ``a`` of each) that opens ``d`` off the fixed
     point: the mean of its ``K`` iterates leans toward where it opened by about
-    ``d / (a K)``, while the estimate, the mean of the points the whole Gauss-Newton steps
-    land on, does not.  Over 40 keys: the estimate's z-scores have mean ~0 and variance
+    ``d / (a K)``, while the estimate with ``average="landing"``, the mean of the points
+    the whole Gauss-Newton steps land on, does not.  Over 40 keys: the estimate's z-scores have mean ~0 and variance
     ~1, the iterates' mean is many of its errors off.  (The Jacobian here is exact: a
     window's mean of a few noisy ones overshoots from far off.)"""
-    solver = StochasticGaussNewton(tol=0.0, history=48, step_noise=1e9, drift_z=1e9, max_step=2.0)
+    solver = StochasticGaussNewton(tol=0.0, history=48, step_noise=1e9, drift_z=1e9, max_step=2.0, average="landing")
     fn = lambda y, a: (linear_residual(y, a), None)  # noqa: E731
     d = np.array([1.0, -1.0], np.float32)
     y0 = jnp.asarray(Y_STAR + d)

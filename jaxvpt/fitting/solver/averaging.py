@@ -1,15 +1,14 @@
 """Averaging iterates: the estimate, its Monte Carlo error, and drift.
 
-Once past burn-in, a stochastic Gauss-Newton fit averages the points its
-whole Gauss-Newton steps land on (``y + step``, even where it moves only a
-fraction ``a`` of the way): they scatter about the fixed point with the noise
-of one iteration's renders, nearly independently, so their mean is the
-estimate and their spread gives its Monte Carlo error.  The iterates
-themselves would do for ``a = 1``; for damped steps their mean also holds the
-window's approach, ``d / (a K)`` for a window of ``K`` rows that opens ``d`` off
-the fixed point.  The window lives in a fixed-size buffer of rows
-``history[lo:hi]`` (masked), so everything here compiles to a few small
-reductions.
+Once past burn-in, a stochastic Gauss-Newton fit's iterates scatter about the
+fixed point with the noise of one iteration's renders; their mean is the
+estimate and the spread of the window's rows gives its Monte Carlo error.
+The rows may instead be the points the whole Gauss-Newton steps land on
+(``y + step``, where the fit moves a fraction ``a`` of the way): nearly
+independent, and free of the damped approach that the iterates' mean holds
+(``d / (a K)`` for a window of ``K`` rows that opens ``d`` off the fixed point).
+The window lives in a fixed-size buffer of rows ``history[lo:hi]`` (masked), so
+everything here compiles to a few small reductions.
 
 Rows are averaged in theta (not in scene units): a Gauss-Newton step's noise
 is linear in the renders' noise, so it has mean 0 in theta, while

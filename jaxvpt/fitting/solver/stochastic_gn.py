@@ -79,9 +79,12 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
     tol), so the lean stays a fixed fraction of ``tol`` (undamped, the grey fit leans
     +0.15%: ``experiments/results/fit_bias_grey_32_step_noise_1_truth.md``).
-    ``average``: what the estimate is the mean of, ``"landing"`` (the points the whole
-    Gauss-Newton steps land on: free of the damped approach) or ``"iterates"`` (their
-    Monte Carlo error then takes ``1 - a`` as the least lag-1 autocorrelation).
+    ``average``: what the estimate is the mean of, ``"iterates"`` (their Monte Carlo
+    error takes ``1 - a`` as the least lag-1 autocorrelation) or ``"landing"`` (the
+    points the whole Gauss-Newton steps land on: free of the damped approach, but they
+    carry the full noise of each step's normal matrix: grey error bars came out 2-3x
+    larger).  ``settle``: after a change of damping or pairs, the window opens
+    ``settle / a`` steps later (0: at once; 2: once the approach has decayed by e^-2).
     """
 
     rtol: float = 0.0
@@ -104,7 +107,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     max_pairs: int = 32
     pairs_after: int = 4
     min_gain: float = 0.125
-    average: str = eqx.field(static=True, default="landing")
+    average: str = eqx.field(static=True, default="iterates")
+    settle: float = 0.0
 
     def __check_init__(self):
         if self.average not in ("landing", "iterates"):
@@ -274,8 +278,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         rows = i >= state.window
         y_next = jnp.where(up & rows, averaging.window_mean(state.history, state.window, i + 1), y_step)
         gain = jnp.where(up, jnp.minimum(gain, sn.gain), sn.gain)
-        # the window opens once the damped approach from y_next has decayed (by e^-2)
-        state = restart_window(state, up, i + 1 + jnp.ceil(2.0 / gain).astype(jnp.int32))
+        # with settle > 0 the window opens once the damped approach from y_next has decayed
+        state = restart_window(state, up, i + 1 + jnp.ceil(self.settle / gain).astype(jnp.int32))
         sn = StepNoise(var=jnp.where(up, jnp.zeros_like(sn.var), sn.var), count=jnp.where(up, 0, sn.count),
                        pairs=jnp.where(up, pairs, sn.pairs), gain=gain)
         return dataclasses.replace(state, step_noise=sn), y_next

@@ -133,6 +133,10 @@ def setting(v: str):
     return v
 
 
+def shown(v) -> str:
+    return v if isinstance(v, str) else f"{v:g}"
+
+
 def parse(argv):
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--kind", choices=sorted(KINDS), default="grey")
@@ -178,7 +182,7 @@ def main(argv=None):
     path = a.out / (
         f"fit_bias_{a.kind}_{a.size}"
         + ("" if a.max_depth == 24 else f"_d{a.max_depth}")
-        + "".join(f"_{k}_{v:g}" if not isinstance(v, str) else f"_{k}_{v}" for k, v in a.settings.items())
+        + "".join(f"_{k}_{shown(v)}" for k, v in a.settings.items())
         + ("" if set(a.protocols) == set(PROTOCOLS) else "_" + "_".join(a.protocols))
         + ".json"
     )
@@ -280,7 +284,7 @@ def markdown(a, summary: dict, runs: list, truth: dict) -> str:
         + (f", photographed at exposure {EXPOSURE}" if a.kind == "exposure" else "")
         + f"; fitted: {', '.join(params)}. Every key fits its own {a.target_spp}-spp free-flight target, "
         + protocols_text(a, params, truth)
-        + "".join(f"; the solver's {k} {v:g}" for k, v in a.settings.items())
+        + "".join(f"; the solver's {k} {shown(v)}" for k, v in a.settings.items())
         + ". Errors are relative (g: absolute); channels r/g/b.",
         "",
         "Command: " + "; then ".join(f"`{r['command'].strip()}` (commit {r['commit']})" for r in runs) + ".",

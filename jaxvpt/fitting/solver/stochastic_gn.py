@@ -79,12 +79,12 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
     tol), so the lean stays a fixed fraction of ``tol`` (undamped, the grey fit leans
     +0.15%: ``experiments/results/fit_bias_grey_32_step_noise_1_truth.md``).
-    ``average``: what the estimate is the mean of, ``"iterates"`` (their Monte Carlo
-    error takes ``1 - a`` as the least lag-1 autocorrelation) or ``"landing"`` (the
-    points the whole Gauss-Newton steps land on: free of the damped approach, but they
-    carry the full noise of each step's normal matrix: grey error bars came out 2-3x
-    larger).  ``settle``: after a change of damping or pairs, the window opens
-    ``settle / a`` steps later (0: at once; 2: once the approach has decayed by e^-2).
+    ``average``: what the estimate is the mean of, ``"landing"`` (the points the whole
+    Gauss-Newton steps land on: free of the damped approach to the fixed point, which
+    leaned coloured fits from a far start toward it) or ``"iterates"`` (their Monte
+    Carlo error then takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``:
+    after a change of damping or pairs, the window opens ``settle / a`` steps later,
+    once the approach from the restart has decayed by ``e^-settle`` (0: at once).
     """
 
     rtol: float = 0.0
@@ -107,8 +107,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     max_pairs: int = 32
     pairs_after: int = 4
     min_gain: float = 0.125
-    average: str = eqx.field(static=True, default="iterates")
-    settle: float = 0.0
+    average: str = eqx.field(static=True, default="landing")
+    settle: float = 2.0
 
     def __check_init__(self):
         if self.average not in ("landing", "iterates"):

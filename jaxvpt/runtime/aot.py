@@ -2,9 +2,9 @@
 
 JAX's persistent compilation cache (:mod:`jaxvpt.runtime.cache`) spares a new
 process the XLA compilation, not the tracing and lowering that compute its key
-(seconds for a fit's step: ``experiments/results/bench_e2e.md``).  :func:`compiled` compiles a function of array pytrees
-the first time (in this process, or when its file is missing), stores the
-serialized executable in the cache directory and later loads it, untraced.
+(seconds for a fit's step: ``experiments/results/bench_e2e.md``).  :func:`compiled` compiles a
+function of array pytrees the first time (in this process, or when its file is missing), stores
+the serialized executable in the cache directory and later loads it, untraced.
 The file name hashes the static structure of the arguments, their shapes and
 dtypes, jaxvpt's source, the JAX version, the backend and its device count, so a change of any
 of them compiles anew.  Without a cache directory (``JAXVPT_CACHE_DIR=off``)
@@ -46,11 +46,9 @@ def _source_hash() -> str:
     """Hash of jaxvpt's own source (a change of the code exports anew)."""
     global _SOURCE
     if _SOURCE is None:
-        h = hashlib.sha256()
-        root = Path(__file__).resolve().parents[1]
+        h, root = hashlib.sha256(), Path(__file__).resolve().parents[1]
         for p in source_files():
-            h.update(p.relative_to(root).as_posix().encode())
-            h.update(p.read_bytes())
+            h.update(p.relative_to(root).as_posix().encode() + p.read_bytes())
         _SOURCE = h.hexdigest()[:16]
     return _SOURCE
 

@@ -79,12 +79,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
     tol), so the lean stays a fixed fraction of ``tol`` (undamped, the grey fit leans
     +0.15%: ``experiments/results/fit_bias_grey_32_step_noise_1_truth.md``).
-    ``average``: what the estimate is the mean of, ``"landing"`` (the points the whole
-    Gauss-Newton steps land on: free of the damped approach to the fixed point, which
-    leaned coloured fits from a far start toward it) or ``"iterates"`` (their Monte
-    Carlo error then takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``:
-    after a change of damping or pairs, the window opens ``settle / a`` steps later,
-    once the approach from the restart has decayed by ``e^-settle`` (0: at once).
+    ``average``: the estimate is the mean of the points the whole steps land on
+    (``"landing"``: free of the damped approach) or of the iterates (``"iterates"``, whose
+    Monte Carlo error takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``: after a
+    change of damping or pairs, the window opens ``settle / a`` steps later (0: at once).
     """
 
     rtol: float = 0.0
@@ -288,9 +286,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         """Drift check, the estimate, its Monte Carlo error and the stopping test."""
         hi, lo = i + 1, state.window
         averaging_on = state.start <= i
-        landing = self.average == "landing"
-        rows = state.landing if landing else state.history
-        rho_min = 0.0 if landing else 1.0 - state.gain
+        rows, rho_min = (state.landing, 0.0) if self.average == "landing" else (state.history, 1.0 - state.gain)
         T = jax.jacfwd(coords.physical)(averaging.window_mean(rows, lo, hi))
         se, drift, se_late = averaging.window(rows, lo, hi, T, self.min_average, self.drift_z, rho_min)
         drift = averaging_on & drift

@@ -5,12 +5,11 @@ process the XLA compilation, not the tracing and lowering that compute its key
 (seconds for a fit's step: ``experiments/results/bench_e2e.md``).  :func:`compiled` compiles a
 function of array pytrees the first time (in this process, or when its file is missing), stores
 the serialized executable in the cache directory and later loads it, untraced.
-The file name hashes the static structure of the arguments, their shapes and
-dtypes, jaxvpt's source, the JAX version, the backend and its device count, so a change of any
-of them compiles anew.  Without a cache directory (``JAXVPT_CACHE_DIR=off``)
-the executables are compiled the same way and kept in memory only.  A
-serialized executable is code: the files are the user's alone, in the cache's
-private directory.
+The file name hashes the static structure of the arguments, their shapes and dtypes, all of
+jaxvpt's source, the JAX version, the backend and its device count, so a change of any of them
+compiles anew.  Without a cache directory (``JAXVPT_CACHE_DIR=off``) the executables are compiled
+the same way and kept in memory only.  A serialized executable is code: the files are the
+user's alone, in the cache's private directory.
 """
 
 from __future__ import annotations
@@ -46,10 +45,9 @@ def _source_hash() -> str:
     """Hash of jaxvpt's own source (a change of the code exports anew)."""
     global _SOURCE
     if _SOURCE is None:
-        h, root = hashlib.sha256(), Path(__file__).resolve().parents[1]
-        for p in source_files():
-            h.update(p.relative_to(root).as_posix().encode() + p.read_bytes())
-        _SOURCE = h.hexdigest()[:16]
+        root = Path(__file__).resolve().parents[1]
+        data = b"".join(p.relative_to(root).as_posix().encode() + p.read_bytes() for p in source_files())
+        _SOURCE = hashlib.sha256(data).hexdigest()[:16]
     return _SOURCE
 
 

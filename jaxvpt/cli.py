@@ -207,9 +207,10 @@ def build_parser() -> argparse.ArgumentParser:
                                   "of a coloured medium sigma_t=9e-4/1.3e-3/1.8e-3")
     settings.add_flags(f.add_argument_group("the fit's render settings (docs/fitting.md)"), FIT_FLAGS, help=FIT_HELP)
     f.add_argument("--solver", choices=SOLVERS, default="gn",
-                   help="gn: stochastic Gauss-Newton with averaging (default; no bias measurable in grey fog, "
-                        "where its error bars are calibrated; coloured fits from a far-off start lean toward it "
-                        "by up to 0.8%%: docs/fitting.md, 'Bias and calibration, measured'); lm, bfgs, adam: "
+                   help="gn: stochastic Gauss-Newton with averaging (default; no bias measurable in grey, "
+                        "coloured, forward-scattering or unknown-exposure fog, error bars calibrated except g's "
+                        "after a fixed number of iterations, up to 2x too large: docs/fitting.md, 'Bias and "
+                        "calibration, measured'); lm, bfgs, adam: "
                         "optimistix on one fixed-key objective (biased at low spp, for comparison)")
     f.add_argument("--tol", type=float, default=0.005,
                    help="gn: stop when the Monte Carlo error of the estimate is below this fraction (default 0.005)")

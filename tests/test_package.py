@@ -4,6 +4,7 @@ importing jaxvpt changes no global JAX setting."""
 
 import json
 import os
+import shutil
 import subprocess
 import sys
 import venv
@@ -19,8 +20,13 @@ SCENES = sorted(p.name for p in (ROOT / "jaxvpt" / "scene" / "bundled").glob("*.
 
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory):
-    out = tmp_path_factory.mktemp("wheel")
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(ROOT)],
+    """Built from a private copy of the sources: setuptools builds in the source tree, and
+    test workers building the checkout at once race for its ``build/``."""
+    out, src = tmp_path_factory.mktemp("wheel"), tmp_path_factory.mktemp("src")
+    for name in ("pyproject.toml", "README.md"):
+        shutil.copy(ROOT / name, src / name)
+    shutil.copytree(ROOT / "jaxvpt", src / "jaxvpt", ignore=shutil.ignore_patterns("__pycache__"))
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(out), str(src)],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     (whl,) = out.glob("jaxvpt-*.whl")

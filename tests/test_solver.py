@@ -126,6 +126,26 @@ def test_landing_average_does_not_lean_toward_where_a_damped_window_opened():
     assert lean.mean() > 5.0, lean.mean(0)
 
 
+@pytest.mark.parametrize("need, restarts", [(7, False), (13, True)])
+def test_a_rise_in_pairs_restarts_the_window_only_where_it_halves_the_spread(need, restarts):
+    """Damped steps at 6 pairs whose measured noise asks for ``need``: the pairs rise either
+    way, but only a rise that cuts the iterates' variance by ``restart`` (2) drops the
+    window (a rise from 6 to 7 late in a fit would otherwise drop most of it)."""
+    solver = StochasticGaussNewton(tol=0.0, history=96, step_noise=0.1)
+    fn = lambda y, a: (linear_residual(y, a), None)  # noqa: E731
+    y0 = jnp.asarray(Y_STAR)
+    args = (jax.random.key(3), problem())
+    least = solver.min_gain / (2.0 - solver.min_gain)
+    var = (need - 0.5) * solver.step_noise**2 / least  # one pair's step variance asking for ``need``
+    state = solver.init(fn, y0, args, OPTIONS, jax.ShapeDtypeStruct((2, N), jnp.float32), None, frozenset())
+    sn = dataclasses.replace(state.step_noise, var=jnp.full((P,), 1000 * var, jnp.float32),
+                             count=jnp.int32(1000), pairs=jnp.int32(6), gain=jnp.float32(solver.min_gain))
+    state = dataclasses.replace(state, start=jnp.int32(0), window=jnp.int32(0), step=jnp.int32(20), step_noise=sn)
+    _, after, _ = solver.step(fn, y0, args, OPTIONS, state, frozenset())
+    assert int(after.step_noise.pairs) == need
+    assert int(after.window) == (21 + int(np.ceil(solver.settle / solver.min_gain)) if restarts else 0)
+
+
 def test_pairs_rise_only_when_one_pairs_step_is_too_noisy():
     loud = solve(StochasticGaussNewton(tol=0.0, history=48, step_noise=1e-6, max_pairs=3), jax.random.key(1))
     quiet = solve(StochasticGaussNewton(tol=0.0, history=48, step_noise=1e6, max_pairs=3), jax.random.key(1))

@@ -13,9 +13,22 @@ independent of both replicas (the window's mean, from earlier iterations),
 from __future__ import annotations
 
 import itertools
+from typing import Any
 
+import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
+
+
+class Measured(eqx.Module):
+    """What one step of :class:`.StochasticGaussNewton` measured."""
+
+    white: Any  # the whitening factor used
+    residual: Any
+    jacobian_x: Any  # the replicas' Jacobians in physical coordinates
+    step: Any  # the whole Gauss-Newton step
+    half_diff: Any  # half the difference of the replicas' steps (its noise)
+    loss: Any
 
 
 def solve_small(A, b):

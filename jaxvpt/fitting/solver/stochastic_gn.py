@@ -23,7 +23,7 @@ residual's mismatch at each and go on from the best.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Callable, Optional
+from typing import Callable, Optional
 
 import equinox as eqx
 import jax
@@ -34,18 +34,7 @@ from . import averaging, noise
 from .coordinates import Coordinates
 from .replicas import eval_point, replica_pairs
 from .state import BurnIn, GNState, StepNoise, WindowSums, initial_state, restart_window
-from .steps import bounded_step, cross_step_terms, denoised, flat, inverse_small, solve_small, window_step_terms
-
-
-class _Step(eqx.Module):
-    """What one step measured (internal to :meth:`StochasticGaussNewton.step`)."""
-
-    white: Any  # the whitening factor used
-    residual: Any
-    jacobian_x: Any
-    step: Any
-    half_diff: Any
-    loss: Any
+from .steps import Measured, bounded_step, cross_step_terms, denoised, flat, inverse_small, solve_small, window_step_terms
 
 
 class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
@@ -82,7 +71,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     ``average``: the estimate is the mean of the points the whole steps land on
     (``"landing"``: free of the damped approach) or of the iterates (``"iterates"``, whose
     Monte Carlo error takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``: after a
-    change of damping or pairs, the window opens ``settle / a`` steps later (0: at once).
+    change of damping or pairs, the window opens ``settle / a`` steps later (0: at once);
+    ``restart``: only a change that cuts the iterates' variance by this factor restarts it
+    (a late rise of a few pairs would drop most of a window: ``docs/fitting.md``).
     """
 
     rtol: float = 0.0
@@ -107,6 +98,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     min_gain: float = 0.125
     average: str = eqx.field(static=True, default="landing")
     settle: float = 2.0
+    restart: float = 2.0
 
     def __check_init__(self):
         if self.average not in ("landing", "iterates"):
@@ -172,7 +164,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
 
     # ------------------------------------------------------------------ pieces of a step
 
-    def _measure(self, renders, y, options, state, coords) -> _Step:
+    def _measure(self, renders, y, options, state, coords) -> Measured:
         """Whiten the step's renders at ``y`` and form the Gauss-Newton step."""
         dt = y.dtype
         r, J = renders  # (2, *f), (2, p, *f)
@@ -197,7 +189,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         half = 0.5 * solve_small(jnp.where(ok, H, 0.0), ga - gb)
         Jx = jnp.einsum("rj...,jk->rk...", J, inverse_small(T))  # Jacobians in physical coordinates
         loss = 0.25 * (ra @ ra + rb @ rb)
-        return _Step(L, r, Jx, s, half, loss)
+        return Measured(L, r, Jx, s, half, loss)
 
     def _probe(self, state, m, probing, i, n_probe):
         """Record a presearch candidate's mismatch ``sum(r_a r_b) / 2`` (unbiased for
@@ -273,11 +265,13 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         room = i + 1 + 2 * self.min_average <= self.history
         measured = (state.start <= i) & (sn.count >= self.pairs_after) & room
         up = measured & (((need > sn.pairs) & (sn.pairs < self.max_pairs)) | (gain < 0.5 * sn.gain))
-        rows = i >= state.window
-        y_next = jnp.where(up & rows, averaging.window_mean(state.history, state.window, i + 1), y_step)
         gain = jnp.where(up, jnp.minimum(gain, sn.gain), sn.gain)
+        spread = lambda a, k: a / ((2.0 - a) * k.astype(dt))  # noqa: E731  (the iterates' variance, relative)
+        restart = up & (self.restart * spread(gain, pairs) <= spread(sn.gain, sn.pairs))
+        y_next = jnp.where(restart & (i >= state.window),
+                           averaging.window_mean(state.history, state.window, i + 1), y_step)
         # with settle > 0 the window opens once the damped approach from y_next has decayed
-        state = restart_window(state, up, i + 1 + jnp.ceil(self.settle / gain).astype(jnp.int32))
+        state = restart_window(state, restart, i + 1 + jnp.ceil(self.settle / gain).astype(jnp.int32))
         sn = StepNoise(var=jnp.where(up, jnp.zeros_like(sn.var), sn.var), count=jnp.where(up, 0, sn.count),
                        pairs=jnp.where(up, pairs, sn.pairs), gain=gain)
         return dataclasses.replace(state, step_noise=sn), y_next

@@ -49,7 +49,7 @@ def fingerprints() -> dict:
     key = jax.random.key(3)
     out = {}
     out["nofog"] = digest(jaxvpt.render(load("nofog"), key=key))
-    for name in ("cornell_fog", "droplet_fog", "haze_rgb"):
+    for name in ("cornell_fog", "droplet_fog", "haze_rgb", "height_fog"):
         for est in ESTIMATORS:
             out[f"{name}/{est}"] = digest(*jaxvpt.render_stats(load(name, estimator=est), key=key)[:2])
         d = jaxvpt.render_derivatives(load(name, estimator="freeflight+equiangular"), key=key)

@@ -50,6 +50,8 @@ AD_VALUES = (
     ("boxes_albedo", lambda s: s.boxes.albedo),
     ("radiance", lambda s: s.lights.radiance),
     ("g", lambda s: s.medium.g),
+    ("scale_height", lambda s: getattr(s.medium, "scale_height", None)),
+    ("base_y", lambda s: getattr(s.medium, "base", None)),
     ("exposure", lambda s: s.camera.exposure),
 )
 

@@ -21,8 +21,11 @@ class Relayed(Medium):
     def segment(self, o, d, t_end):
         return self.inner.segment(o, d, t_end)
 
-    def sample_event(self, estimator, a, length, u_branch, u_dist):
-        return self.inner.sample_event(estimator, a, length, u_branch, u_dist)
+    def sample_event(self, estimator, o, d, a, length, u_branch, u_dist):
+        return self.inner.sample_event(estimator, o, d, a, length, u_branch, u_dist)
+
+    def medium_length(self, o, d, a, s):
+        return self.inner.medium_length(o, d, a, s)
 
     def shadow_length(self, o, d, dist):
         return self.inner.shadow_length(o, d, dist)
@@ -30,11 +33,11 @@ class Relayed(Medium):
     def transmittance(self, length):
         return self.inner.transmittance(length)
 
-    def freeflight_pdf(self, s):
-        return self.inner.freeflight_pdf(s)
+    def freeflight_pdf(self, o, d, a, s):
+        return self.inner.freeflight_pdf(o, d, a, s)
 
-    def scattering(self):
-        return self.inner.scattering()
+    def scattering(self, x):
+        return self.inner.scattering(x)
 
     @property
     def chromatic(self):

@@ -298,6 +298,10 @@ def test_only_requested_effects_are_compiled():
     assert strat.get("scope:stratified", 0) > 0 and strat.get("cond", 0) == ff.get("cond", 0) + 1
     thin = _primitive_counts(load("cornell_fog", thin_depth=1, **kw))
     assert thin.get("scope:thinning", 0) > 0
+    height = _primitive_counts(load("height_fog", **kw))
+    assert height.get("scope:height_fog", 0) > 20
+    for c in (ff, eq, rr, thin, nofog):
+        assert c.get("scope:height_fog", 0) == 0
     for c in (ff, eq, rr, nofog):
         assert c.get("scope:thinning", 0) == 0 and c.get("scope:stratified", 0) == 0
 

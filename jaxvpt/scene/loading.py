@@ -18,12 +18,14 @@ import numpy as np
 from .camera import Camera
 from .geometry import AABB, Boxes, Quads
 from .light import QuadLights
+from .media.height import HeightFog
 from .media.homogeneous import HomogeneousMedium
 from .scene import Scene
 from .settings import DEFAULTS, NAMES, check_names, check_settings
 from .validate import SceneError, area, fail, inside_box, number, table, vec3
 
 TOP_KEYS = NAMES + ("name", "camera", "quad", "box", "light", "medium")
+MAX_LOG_DENSITY = 80.0  # height fog: the densest point of its box, in e-folds over the base (float32 holds e^88)
 
 
 def bundled_scenes() -> tuple:
@@ -110,7 +112,7 @@ def _lights(where, lights):
 
 
 def _medium(where, medium):
-    m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max", "g"),
+    m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max", "g", "scale_height", "base_y"),
               ("sigma_s", "sigma_t", "box_min", "box_max"))
     st, ss = _coefficient(where, "medium.sigma_t", m["sigma_t"]), _coefficient(where, "medium.sigma_s", m["sigma_s"])
     if np.ndim(st) != np.ndim(ss):  # one chromatic, one grey: the grey one holds for every channel
@@ -124,8 +126,23 @@ def _medium(where, medium):
         fail(where, f"medium.box_min {lo.tolist()} must be below medium.box_max {hi.tolist()} in every axis")
     g = number(where, "medium.g", m.get("g", 0.0), lo=-1, hi=1, lo_open=True, hi_open=True)
     # g = 0 (or absent) compiles the isotropic phase function
-    return HomogeneousMedium(_f32(ss), _f32(st), AABB(_f32(lo), _f32(hi)),
-                             g=None if g == 0 else jnp.float32(g))
+    g = None if g == 0 else jnp.float32(g)
+    if "scale_height" not in m:
+        if "base_y" in m:
+            fail(where, "medium.base_y is where height fog has its sigma_s and sigma_t; it needs medium.scale_height "
+                        "(without it the fog is homogeneous)")
+        return HomogeneousMedium(_f32(ss), _f32(st), AABB(_f32(lo), _f32(hi)), g=g)
+    return _height_fog(where, m, ss, st, lo, hi, g)
+
+
+def _height_fog(where, m, ss, st, lo, hi, g):
+    scale = number(where, "medium.scale_height", m["scale_height"], lo=0, lo_open=True)
+    base = number(where, "medium.base_y", m.get("base_y", float(lo[1])))
+    if (base - lo[1]) / scale > MAX_LOG_DENSITY:
+        fail(where, f"medium.base_y = {base:g} is {(base - lo[1]) / scale:.3g} scale heights above the floor of the "
+                    f"fog's box (medium.box_min y = {lo[1]:g}), where the fog would be over e^{MAX_LOG_DENSITY:g} "
+                    "times as dense as at base_y: lower medium.base_y or raise medium.scale_height")
+    return HeightFog(_f32(ss), _f32(st), AABB(_f32(lo), _f32(hi)), jnp.float32(scale), jnp.float32(base), g=g)
 
 
 def _coefficient(where, field, v):

@@ -169,7 +169,7 @@ def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_l
 def _segment_event(scene, o, d, t_surface, u_branch, u_dist):
     """The medium part ``(a, length)`` of the segment and the sampled event on it."""
     a, length = scene.medium.segment(o, d, t_surface)
-    return a, length, scene.medium.sample_event(scene.estimator, a, length, u_branch, u_dist)
+    return a, length, scene.medium.sample_event(scene.estimator, o, d, a, length, u_branch, u_dist)
 
 
 def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool) -> PathState:
@@ -198,14 +198,14 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         t_event = jnp.where(in_medium, ev.t, hit.t)
         beta_segment = beta
         beta = beta * ev.weight
-        travelled = jnp.where(in_medium, ev.t - a, length)  # medium length up to the event
+        travelled = scene.medium.medium_length(o, d, a, jnp.where(in_medium, ev.t - a, length))  # up to the event
 
     at_surface = alive & ~in_medium & has_surface
     in_medium = alive & in_medium
     w_hit = emitter_hit_weight(scene.mis, scene.lights, scene.quads.count, hit, d, pdf_dir)
     w_hit = jnp.where(first, 1.0, w_hit)
     emitted = beta * hit.emitted * w_hit
-    acc = derivatives.add(acc, at_surface & hit.is_light, emitted, *((ell + length, n_sc, score) if derivs else ()))
+    acc = derivatives.add(acc, at_surface & hit.is_light, emitted, *((ell + travelled, n_sc, score) if derivs else ()))
 
     if not scatter:
         return state._replace(throughput=beta, gathered=acc, alive=jnp.zeros_like(alive))

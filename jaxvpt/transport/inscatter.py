@@ -27,8 +27,8 @@ def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True, with_leng
     weight against free flight's medium sample (``equiangular``: weight 1).
     The distance pdf does not depend on sigma, so nothing here needs a
     detached sample.  The grey factor is one stage (:mod:`jaxvpt.numerics.stage`).
-    With ``with_length``, also returns the medium length behind the estimate,
-    ``(t - a) + shadow length``, and its phase score (None when isotropic;
+    With ``with_length``, also returns the medium length behind the estimate
+    (to ``t`` and on to the light), and its phase score (None when isotropic;
     :mod:`jaxvpt.transport.derivatives`).
     """
     lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
@@ -48,18 +48,19 @@ def _equiangular_factor(scene, o, d, a, length, u, lp, with_length):
     blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, geometry.MISS, lp.pick)
     ok = nonempty & (pdf_t > 0) & ~blocked
     shadow = med.shadow_length(x, wi, dist)
-    tr = med.transmittance((t - a) + shadow)
+    ell = med.medium_length(o, d, a, t - a) + shadow
+    tr = med.transmittance(ell)
     if scene.estimator == "equiangular":
         inv_pdf = 1.0 / jnp.where(ok, pdf_t, 1.0)
     else:  # MIS weight / pdf
-        p_ff = med.freeflight_pdf(t - a)
+        p_ff = med.freeflight_pdf(o, d, a, t - a)
         inv_pdf = mis_weight(scene.mis, pdf_t, p_ff) / jnp.where(ok, pdf_t, 1.0)
     cos_phase = dot(d, wi) if med.anisotropic else t  # (isotropic: any array of the batch shape)
-    factor = select(ok, med.scattering() * med.phase(cos_phase) * geom * tr * inv_pdf, 0.0)  # (per channel)
+    factor = select(ok, med.scattering(x) * med.phase(cos_phase) * geom * tr * inv_pdf, 0.0)  # (per channel)
     if not with_length:
         return factor
     score = jnp.where(ok, med.phase_score(cos_phase), 0.0) if med.anisotropic else None
-    return factor, (t - a) + shadow, score
+    return factor, ell, score
 
 
 def freeflight_nee_weight(scene, o, d, a, length, t, lp):
@@ -70,5 +71,5 @@ def freeflight_nee_weight(scene, o, d, a, length, t, lp):
         return jnp.zeros_like(t)
     a2, b2 = light_mod.front_segment(lp, o, d, a, a + length)
     p_eq = sampling.pdf_equiangular(o, d, lp.point, a2, jnp.maximum(a2, b2), t)
-    p_ff = scene.medium.freeflight_pdf(t - a)
+    p_ff = scene.medium.freeflight_pdf(o, d, a, t - a)
     return mis_weight(scene.mis, p_ff, p_eq)

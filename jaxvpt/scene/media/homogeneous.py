@@ -84,8 +84,11 @@ class HomogeneousMedium(Medium):
     def segment(self, o, d, t_end):
         return medium_segment(self, o, d, t_end)
 
-    def sample_event(self, estimator, a, length, u_branch, u_dist) -> Event:
+    def sample_event(self, estimator, o, d, a, length, u_branch, u_dist) -> Event:
         return sample_event(estimator, self, a, length, u_branch, u_dist)
+
+    def medium_length(self, o, d, a, s):
+        return s
 
     def shadow_length(self, o, d, dist):
         return shadow_length(self, o, d, dist)
@@ -93,10 +96,10 @@ class HomogeneousMedium(Medium):
     def transmittance(self, length):
         return transmittance(self, length)
 
-    def freeflight_pdf(self, s):
+    def freeflight_pdf(self, o, d, a, s):
         return freeflight_pdf(self, s)
 
-    def scattering(self):
+    def scattering(self, x):
         return spectrum(self.sigma_s)
 
     @property

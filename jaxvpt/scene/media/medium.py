@@ -6,10 +6,11 @@ not know which medium it walks through; the scene's static structure (which
 ``[0, t_end]`` of a ray meets the medium on ``[a, a + length]`` (:meth:`segment`);
 :meth:`sample_event` chooses the surface at its end or a medium point on it, with
 the Monte Carlo weight of that choice; a light sample's shadow ray is attenuated by
-``transmittance(shadow_length(...))``.  Lengths are medium path lengths: what
-transmittance, the distance pdf and the one-pass derivatives
-(:mod:`jaxvpt.transport.derivatives`: ``dc / dsigma_t = -l c``) are functions of in a
-medium whose coefficients do not vary along the path.
+``transmittance(shadow_length(...))``.  The coefficients are ``sigma rho(x)``: ``sigma``
+the medium's values, ``rho`` a density that is 1 in a homogeneous medium.  *Medium
+lengths* are integrals of ``rho`` along a path (its length where ``rho = 1``): what
+transmittance (``exp(-sigma_t l)``) and the one-pass derivatives
+(:mod:`jaxvpt.transport.derivatives`: ``dc / dsigma_t = -l c``) are functions of.
 """
 
 from __future__ import annotations
@@ -37,9 +38,14 @@ class Medium(eqx.Module):
         """``(a, length)``: where the ray segment ``[0, t_end]`` is inside the medium."""
 
     @abc.abstractmethod
-    def sample_event(self, estimator: str, a, length, u_branch, u_dist) -> Event:
-        """The surface at the segment's end or a medium point on ``[a, a + length]``,
-        chosen by the (static) ``estimator``, and its weight."""
+    def sample_event(self, estimator: str, o: V3, d: V3, a, length, u_branch, u_dist) -> Event:
+        """The surface at the segment's end or a medium point on ``[a, a + length]`` of the
+        ray ``o + t d``, chosen by the (static) ``estimator``, and its weight."""
+
+    @abc.abstractmethod
+    def medium_length(self, o: V3, d: V3, a, s):
+        """The medium length of ``[a, a + s]`` on the ray ``o + t d`` (``s`` in a homogeneous
+        medium; ``a`` may be inf where ``s`` is 0)."""
 
     @abc.abstractmethod
     def shadow_length(self, o: V3, d: V3, dist):
@@ -50,13 +56,13 @@ class Medium(eqx.Module):
         """The transmittance of a medium length (per channel for a chromatic medium)."""
 
     @abc.abstractmethod
-    def freeflight_pdf(self, s):
-        """The density (per unit length, detached) of free flight's medium event at ``s``
-        past the medium's entry: what MIS against another distance sampler needs."""
+    def freeflight_pdf(self, o: V3, d: V3, a, s):
+        """The density (per unit distance, detached) of free flight's medium event at ``s``
+        past the medium's entry ``a``: what MIS against another distance sampler needs."""
 
     @abc.abstractmethod
-    def scattering(self):
-        """The scattering coefficient as the renderer multiplies it (an array, or a
+    def scattering(self, x: V3):
+        """The scattering coefficient at ``x`` as the renderer multiplies it (an array, or a
         :class:`~jaxvpt.numerics.vec.V3` of channels)."""
 
     @property

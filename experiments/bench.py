@@ -34,6 +34,8 @@ CONFIGS = [
     ("cornell_fog", "transmittance-branch"),
     ("cornell_fog", "equiangular"),
     ("cornell_fog", "freeflight+equiangular"),
+    ("height_fog", "freeflight"),
+    ("height_fog", "freeflight+equiangular"),
     ("nofog", "freeflight"),
     ("nofog", "seed"),
 ]

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import optimistix as optx
 import pytest
-from helpers import DENSE4, FIT_CONFIG, SCENES, load, with_values
+from helpers import DENSE4, FIT_CONFIG, FIT_SIZE, SCENES, load, with_values
 
 import jaxvpt
 from jaxvpt import io
@@ -239,3 +239,17 @@ def test_weights_leave_out_the_pixels_own_target():
     assert np.allclose(w3, w) and w3[0, 3].sum() == 0
     flat, _ = relative_weights(np.full((4, 4, 3), 2.0), np.ones((4, 4, 3)), 0.1)
     assert np.allclose(flat, 1.0 / 2.2)
+
+
+def test_the_fit_says_when_its_model_cannot_explain_the_target(scene, fitted):
+    """A homogeneous model fitted to height fog (its density 9x lower at the ceiling than at
+    the floor) ends with a misfit many of its standard deviations above 1 and a warning that
+    says so; the matching model's fit (the session's) stays within ``misfit_z`` of 1, silent."""
+    height = load("height_fog", width=FIT_SIZE, height=FIT_SIZE)
+    target = np.asarray(jaxvpt.render(height, key=jax.random.key(98), spp=512, max_depth=FIT_CONFIG.max_depth))
+    wrong = jaxvpt.fit(scene, target, init=DENSE4, config=FIT_CONFIG, key=jax.random.key(2), max_steps=64)
+    assert wrong.misfit > 1.0 + 2 * FIT_CONFIG.misfit_z * wrong.misfit_sd, (wrong.misfit, wrong.misfit_sd)
+    assert any("does not explain the target" in w for w in wrong.warnings)
+    assert "misfit" in wrong.table() and wrong.to_json()["misfit"] == wrong.misfit
+    assert abs(fitted.misfit - 1.0) < FIT_CONFIG.misfit_z * fitted.misfit_sd, (fitted.misfit, fitted.misfit_sd)
+    assert not any("does not explain" in w for w in fitted.warnings)

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 
+from jaxvpt.fitting import goodness
 from jaxvpt.fitting.solver import uncertainty
 
 
@@ -58,3 +59,20 @@ def test_gauss_newton_covariance_matches_least_squares_theory():
     assert np.all(np.abs(np.mean(rep, 0) / np.var(est, 0) - 1) < 0.15)
     J[1] = 0
     assert uncertainty.gauss_newton_covariance(J, r, 432)[1]
+
+
+@pytest.mark.parametrize("shape,masked", [((16, 16, 3), False), ((48, 40, 3), True)])
+def test_misfit_of_independent_pixel_noise_is_one_with_the_stated_spread(shape, masked):
+    """Over 400 draws of independent Gaussian residuals (with a third of the pixels masked
+    off in one case) the misfit has mean 1 and the standard deviation it reports; a smooth
+    gradient of 0.6 noise sd from top to bottom raises it by many of them."""
+    rng = np.random.default_rng(1)
+    valid = np.ones(shape, bool)
+    if masked:
+        valid[:, : shape[1] // 3] = False
+    draws = np.array([goodness.misfit(rng.normal(size=shape) * rng.uniform(0.5, 2.0), valid, 2) for _ in range(400)])
+    m, sd = draws[:, 0], draws[0, 1]
+    assert abs(m.mean() - 1.0) < 4 * sd / np.sqrt(len(m)), m.mean()
+    assert 0.85 < m.std() / sd < 1.15, (m.std(), sd)
+    ramp = np.linspace(-1.0, 1.0, shape[0])[:, None, None] * np.ones(shape)
+    assert goodness.misfit(rng.normal(size=shape) + 0.6 * ramp, valid, 2)[0] > 1.0 + 5 * sd

@@ -11,6 +11,7 @@ import numpy as np
 from .build import dof
 from .params import FitError
 from .result import FitResult
+from . import goodness
 from .solver import noise, uncertainty
 
 
@@ -83,12 +84,14 @@ def _errors(gn, s, state):
     target = None
     if not singular and n_res >= 2:
         target = np.diag(uncertainty.target_covariance(Jw, rw, L, cov_one, 2 * n_res * pairs))
-    return cov, singular, target, params
+    valid = (np.asarray(s.mask) > 0) & (np.asarray(s.args[1].weight) > 0)
+    fit = goodness.misfit(rw, np.broadcast_to(valid, rw.shape), s.config.misfit_radius)
+    return cov, singular, target, params, fit
 
 
 def finish(gn, s, run, timer, t0) -> FitResult:
     state, hist = run["state"], run["history"]
-    cov, singular, target, params = _errors(gn, s, state)
+    cov, singular, target, params, (misfit, misfit_sd) = _errors(gn, s, state)
     coords = s.coordinates
     se = np.sqrt(np.diag(cov))  # (flat, in coords.labels() order)
     est = hist["estimates"][-1]
@@ -102,6 +105,12 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     correlation = uncertainty.correlation(cov).tolist()
     warnings = _warnings(gn, s, state, run, est, coords.group(se), singular, step_sd, len(hist["loss"]))
     warnings += [] if singular else correlation_warnings(coords.labels(), correlation)
+    if misfit > 1.0 + s.config.misfit_z * misfit_sd:
+        warnings.append(f"the model does not explain the target: the residual varies smoothly over the image "
+                        f"(misfit {misfit:.3g}, where a matching model gives 1 +- {misfit_sd:.2g}), so the values "
+                        "and their error bars describe the best compromise, not the fog; the fog may vary in space "
+                        "(height fog), scatter otherwise (g), or the exposure or light may differ from the scene's "
+                        "(docs/fitting.md, choosing a model)")
     timings = timer.report()
     for k, v in run["programs"].items():  # (wall seconds of the step's programs, compiled concurrently)
         timings[k] = timings.get(k, 0.0) + v
@@ -119,7 +128,7 @@ def finish(gn, s, run, timer, t0) -> FitResult:
         estimate_history=hist["estimates"], time_history=hist["time"], mc_stderr=mc, pairs=int(state.pairs),
         pairs_history=hist["pairs"], step_sd=step_sd, gain=float(state.gain),
         averaged=max(int(state.step) - int(state.window), 0),
-        interrupted=run["interrupted"], warnings=warnings,
+        interrupted=run["interrupted"], warnings=warnings, misfit=misfit, misfit_sd=misfit_sd,
     )
 
 

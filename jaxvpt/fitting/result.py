@@ -24,7 +24,9 @@ class FitResult:
     per iteration; ``step_sd``: the standard deviation of one step at the final
     pair count, in log sigma_t and log albedo (where the solver measures it); ``gain``: the
     fraction of each Gauss-Newton step taken at the end (below 1 where the steps were noisy); ``averaged``:
-    iterates in the final averaging window.
+    iterates in the final averaging window.  ``misfit``: how much of the whitened residual varies
+    smoothly over the image rather than from pixel to pixel (:mod:`.goodness`; about 1, within
+    ``misfit_sd``, where the model explains the target; larger where it does not, with a warning).
     ``result``: "successful" when the tolerance was met.
     ``value_history``: the iterates; ``estimate_history``: the estimate after
     each iteration (``gn``: the window's mean once averaging has begun);
@@ -61,6 +63,8 @@ class FitResult:
     averaged: int = 0
     interrupted: bool = False
     warnings: list = dataclasses.field(default_factory=list)
+    misfit: Optional[float] = None
+    misfit_sd: Optional[float] = None
 
     @property
     def success(self) -> bool:
@@ -101,5 +105,7 @@ class FitResult:
             + f", {t['total']:.2f} s (solve {t['solve']:.2f} s, compile {t['compile']:.2f} s, "
             f"trace {t['trace'] + t['lower']:.2f} s), {self.result}" + (", interrupted" if self.interrupted else "")
         )
+        if self.misfit is not None:
+            rows.append(f"misfit {self.misfit:.3g} (a model that explains the target: 1 +- {self.misfit_sd:.2g})")
         rows += [f"warning: {w}" for w in self.warnings]
         return "\n".join(rows)

@@ -232,18 +232,24 @@ def test_a_very_large_scale_height_renders_the_homogeneous_image(small_height_fo
 
 
 @pytest.mark.xdist_group("height-ad")  # (the hard cases' programs)
-def test_one_pass_derivatives_are_forward_mode_ad_in_height_fog():
-    """The sigma derivatives from the same pass (medium lengths weighted by the density)
-    equal AD's along a direction in (sigma_s, sigma_t), per pixel, equiangular NEE included."""
-    scene = helpers.tiny("height_fog", estimator="freeflight+equiangular")
+@pytest.mark.parametrize("estimator", ["freeflight+equiangular", "transmittance-branch"])
+def test_one_pass_derivatives_are_forward_mode_ad_in_height_fog(estimator):
+    """The derivatives from the same pass (medium lengths weighted by the density, and the
+    height score for ``scale_height``) equal AD's along a direction in (sigma_s, sigma_t,
+    scale_height), per pixel, equiangular NEE included, and ``dI / dscale_height`` alone too."""
+    scene = helpers.tiny("height_fog", estimator=estimator)
     key = jax.random.key(3)
-    t = (0.6, -0.8)
-    img, jvp = helpers.image_jvp(scene, key, helpers.along(scene, sigma_s=t[0], sigma_t=t[1]))
+    t = (0.6, -0.8, 0.3)
+    img, jvp = helpers.image_jvp(scene, key, helpers.along(scene, sigma_s=t[0], sigma_t=t[1], scale_height=t[2]))
     d = jaxvpt.render_derivatives(scene, key=key)
-    one_pass = t[0] * np.asarray(d.d_log_sigma_s) / float(scene.medium.sigma_s) + t[1] * np.asarray(d.d_sigma_t)
+    one_pass = (t[0] * np.asarray(d.d_log_sigma_s) / float(scene.medium.sigma_s) + t[1] * np.asarray(d.d_sigma_t)
+                + t[2] * np.asarray(d.d_scale_height))
     np.testing.assert_allclose(np.asarray(d.image), np.asarray(img), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(one_pass, np.asarray(jvp), atol=3e-6 * np.abs(np.asarray(jvp)).max())
-    assert np.abs(np.asarray(jvp)).max() > 0
+    _, jvp_h = helpers.image_jvp(scene, key, helpers.along(scene, scale_height=1.0))
+    np.testing.assert_allclose(np.asarray(d.d_scale_height), np.asarray(jvp_h), atol=3e-6 * np.abs(np.asarray(jvp_h)).max())
+    assert np.abs(np.asarray(jvp_h)).max() > 0
+    assert jaxvpt.render_derivatives(helpers.tiny(), key=key).d_scale_height is None  # (homogeneous: none)
 
 
 def test_scale_height_gradient_matches_finite_differences_of_the_mean_image():

@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, Float
 
 from ..runtime.devices import local_copy, spread
-from ..transport.bounce import anisotropic
+from ..transport.bounce import anisotropic, height_profile
 from . import tallies
 from .accumulate import n_paths, path_seeds, range_sums
 from .images import spread_devices
@@ -27,12 +27,13 @@ class Derivatives(NamedTuple):
     d_sigma_t: Float[Array, "*g h w 3"]  # dI / dsigma_t
     d_log_sigma_s: Float[Array, "*g h w 3"]  # sigma_s dI / dsigma_s (= dI / dlog sigma_s)
     d_g: Optional[Float[Array, "*g h w 3"]] = None  # dI / dg (Henyey-Greenstein media; None: isotropic)
+    d_scale_height: Optional[Float[Array, "*g h w 3"]] = None  # dI / dscale_height (height fog; None: others)
 
 
 def render_derivatives(scene, *, key: jax.Array, groups: int = 1, devices=None) -> Derivatives:
     """The image and its derivatives with respect to ``scene.medium``'s sigma_t and
-    log sigma_s (and ``g``, if the medium has a Henyey-Greenstein phase function)
-    in one pass, at about the cost of :func:`render`.
+    log sigma_s (and ``g``, if the medium has a Henyey-Greenstein phase function, and
+    ``scale_height`` in height fog) in one pass, at about the cost of :func:`render`.
 
     They equal ``jax.jacfwd`` of :func:`render` with the same key (to float
     rounding), without tracing a derivative of the bounce.  ``groups > 1``
@@ -56,7 +57,9 @@ def render_derivatives(scene, *, key: jax.Array, groups: int = 1, devices=None) 
 def _render_derivatives(scene, key, groups: int, devices: tuple):
     hw = scene.width * scene.height
     per_group = scene.spp // groups
-    quantities = 4 if anisotropic(scene) else 3  # image, dI/dsigma_t, dI/dlog sigma_s (, dI/dg)
+    names = ("image", "d_sigma_t", "d_log_sigma_s") + ("d_g",) * anisotropic(scene) \
+        + ("d_scale_height",) * height_profile(scene)
+    quantities = len(names)
     tally = tallies.with_derivatives(groups, per_group)
 
     def sums(start, count, scene, key):
@@ -65,5 +68,5 @@ def _render_derivatives(scene, key, groups: int, devices: tuple):
 
     s = spread(sums, devices, n_paths(scene), scene, key) / per_group
     s = s.reshape(groups, scene.height, scene.width, quantities, 3)
-    out = Derivatives(*(s[..., q, :] for q in range(quantities)))  # (quantity, channel) per pixel
+    out = Derivatives(**{n: s[..., q, :] for q, n in enumerate(names)})  # (quantity, channel) per pixel
     return jax.tree.map(lambda x: x[0], out) if groups == 1 else out

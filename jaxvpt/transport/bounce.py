@@ -88,21 +88,39 @@ class PathState(NamedTuple):
     prim: Int[Array, " n"]  # primitive the ray leaves from (MISS: none)
     pdf: Float[Array, " n"]  # solid-angle pdf of the direction (0: its emitter hits count nothing)
     # with derivatives (:mod:`jaxvpt.transport.derivatives`): medium length travelled and medium scatterings so far,
-    # and with a Henyey-Greenstein medium the phase score of the sampled directions
+    # with a Henyey-Greenstein medium the phase score of the sampled directions, and in height fog
+    # the scale-height derivative of the medium length and the sum of d log rho / dH at the scatterings
     length: Optional[Float[Array, " n"]] = None
     scatters: Optional[Float[Array, " n"]] = None
     score: Optional[Float[Array, " n"]] = None
+    length_h: Optional[Float[Array, " n"]] = None
+    density_h: Optional[Float[Array, " n"]] = None
 
 
-def initial_state(origin: V3, direction: V3, derivatives_on: bool = False, phase_on: bool = False) -> PathState:
-    """Paths at the camera; ``phase_on`` (with ``derivatives_on``): also ``dI / dg``."""
+def initial_state(origin: V3, direction: V3, derivatives_on: bool = False, phase_on: bool = False,
+                  height_on: bool = False) -> PathState:
+    """Paths at the camera; with ``derivatives_on``, ``phase_on``: also ``dI / dg``, ``height_on``:
+    also ``dI / dscale_height``."""
     n = jnp.shape(direction.x)
     one, zero = jnp.ones_like(direction.x), jnp.zeros_like(direction.x)
-    extra = (zero, zero, zero if phase_on else None) if derivatives_on else (None, None, None)
+    on = derivatives_on
+    extra = (zero, zero, zero if phase_on else None) if on else (None, None, None)
+    height = (zero, zero) if on and height_on else (None, None)
     return PathState(
-        origin, direction, V3(one, one, one), derivatives.empty(zero, derivatives_on, phase_on),
-        jnp.ones(n, bool), jnp.full(n, geometry.MISS, jnp.int32), zero, *extra,
+        origin, direction, V3(one, one, one), derivatives.empty(zero, on, phase_on, on and height_on),
+        jnp.ones(n, bool), jnp.full(n, geometry.MISS, jnp.int32), zero, *extra, *height,
     )
+
+
+def initial_paths(scene, origin: V3, direction: V3, derivatives_on: bool) -> PathState:
+    """:func:`initial_state` with the derivatives this scene's structure has."""
+    return initial_state(origin, direction, derivatives_on, derivatives_on and anisotropic(scene),
+                         derivatives_on and height_profile(scene))
+
+
+def height_profile(scene) -> bool:
+    """Static: the scene's medium is height fog (the derivatives include ``dI / dscale_height``)."""
+    return scene.medium is not None and scene.medium.height_profile
 
 
 def next_event(scene, x: V3, d: V3, hit: geometry.Hit, in_medium, u1, u2, mis_off, go=True,
@@ -181,8 +199,9 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     ``length`` set also gathers the sigma derivatives (and with ``score`` set the
     g derivative: :mod:`jaxvpt.transport.derivatives`).
     """
-    o, d, beta, acc, alive, prim, pdf_dir, ell, n_sc, score = state
+    o, d, beta, acc, alive, prim, pdf_dir, ell, n_sc, score, ell_h, rho_h = state
     derivs = ell is not None
+    heights = ell_h is not None
     first = depth == 0
     go = depth >= 0
     hit = geometry.closest_hit(scene.quads, scene.boxes, scene.lights, o, d, prim, go)
@@ -199,13 +218,17 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         beta_segment = beta
         beta = beta * ev.weight
         travelled = scene.medium.medium_length(o, d, a, jnp.where(in_medium, ev.t - a, length))  # up to the event
+        if heights:
+            ell_h = ell_h + scene.medium.d_medium_length(o, d, a, jnp.where(in_medium, ev.t - a, length))
 
     at_surface = alive & ~in_medium & has_surface
     in_medium = alive & in_medium
     w_hit = emitter_hit_weight(scene.mis, scene.lights, scene.quads.count, hit, d, pdf_dir)
     w_hit = jnp.where(first, 1.0, w_hit)
     emitted = beta * hit.emitted * w_hit
-    acc = derivatives.add(acc, at_surface & hit.is_light, emitted, *((ell + travelled, n_sc, score) if derivs else ()))
+    h_score = (lambda x, lh, dh: scene.medium.height_score(x, lh, dh)) if heights else (lambda *_: None)
+    acc = derivatives.add(acc, at_surface & hit.is_light, emitted, *((ell + travelled, n_sc, score) if derivs else ()),
+                          h_score(o, ell_h, rho_h))
 
     if not scatter:
         return state._replace(throughput=beta, gathered=acc, alive=jnp.zeros_like(alive))
@@ -220,6 +243,10 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     nee_score = _plus(score, nee_score[0] if nee_score else None)
     if derivs:
         ell_v, n_v = ell + travelled, n_sc + in_medium.astype(ell.dtype)  # at the vertex
+    if heights:
+        rho_h = rho_h + jnp.where(in_medium, scene.medium.d_log_density(x), 0.0)
+        wi_light, dist_light, _ = light_mod.connect(x, lp)
+        nee_h = h_score(x, ell_h + scene.medium.d_shadow_length(x, wi_light, dist_light), rho_h)
     if uses_equiangular(scene):
         with jax.named_scope("equiangular"):
             a = jnp.where(length > 0, a, 0.0)  # a is inf where the ray misses the fog box
@@ -227,10 +254,12 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
             w = stage(go, lambda *args: freeflight_nee_weight(scene, *args), o, d, a, length, t_safe, lp)
             nee = where(in_medium, nee * w, nee)
             eq = equiangular_next_event(scene, o, d, a, length, u[6:9], go, with_length=derivs)
-            eq, eq_len, eq_score = eq if derivs else (eq, None, None)
+            eq, eq_len, eq_score, *eq_h = eq if derivs else (eq, None, None)
             acc = derivatives.add(acc, alive & (length > 0), beta_segment * eq,
-                                  *((ell + eq_len, n_sc + 1.0, _plus(score, eq_score)) if derivs else ()))
-    acc = derivatives.add(acc, vertex, beta * nee, *((ell_v + shadow, n_v, nee_score) if derivs else ()))
+                                  *((ell + eq_len, n_sc + 1.0, _plus(score, eq_score)) if derivs else ()),
+                                  h_score(o, state.length_h + eq_h[0], state.density_h + eq_h[1]) if heights else None)
+    acc = derivatives.add(acc, vertex, beta * nee, *((ell_v + shadow, n_v, nee_score) if derivs else ()),
+                          nee_h if heights else None)
 
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
     pdf_wo = sampling.pdf_cosine_hemisphere(dot(hit.normal, wo))
@@ -251,6 +280,8 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         vertex = vertex & (keep | ~roulette)
     new_prim = jnp.where(in_medium, geometry.MISS, hit.prim)
     new = PathState(x, wo, beta, acc, vertex, new_prim, pdf_wo)
+    if heights:
+        new = new._replace(length_h=ell_h, density_h=rho_h)
     return new._replace(length=ell_v, scatters=n_v, score=score) if derivs else new
 
 

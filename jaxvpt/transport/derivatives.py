@@ -26,6 +26,13 @@ a detached ``g``, and the NEE or equiangular connection), so
 
 and a path that carries that sum (its *score*) adds ``score c`` as ``dI / dg``.
 The exposure scales every contribution, so ``dI / dlog exposure = I``.
+
+In height fog (``rho(x) = exp(-(x_y - y0) / H)``) ``l`` is the medium length (the
+integral of ``rho``) and ``K`` holds ``rho`` at every medium scattering point, so
+
+    dc / dH = c (sum_i d log rho(x_i) / dH - sigma_t sum_j d l_j / dH),
+
+and a path that carries both sums (its *height score*) adds ``score_H c`` as ``dI / dH``.
 """
 
 from __future__ import annotations
@@ -46,21 +53,28 @@ class Gathered(NamedTuple):
     d_sigma_t: Optional[V3] = None
     d_log_sigma_s: Optional[V3] = None
     d_g: Optional[V3] = None
+    d_scale_height: Optional[V3] = None
 
 
-def empty(like, derivatives: bool, phase: bool = False) -> Gathered:
-    """Nothing gathered, for lanes shaped like ``like`` (``phase``: with ``dI / dg``)."""
+def empty(like, derivatives: bool, phase: bool = False, height: bool = False) -> Gathered:
+    """Nothing gathered, for lanes shaped like ``like`` (``phase``: with ``dI / dg``;
+    ``height``: with ``dI / dscale_height``)."""
     zero = jnp.zeros_like(like)
     black = V3(zero, zero, zero)
     if not derivatives:
         return Gathered(black)
-    return Gathered(black, black, black, black if phase else None)
+    return Gathered(black, black, black, black if phase else None, black if height else None)
 
 
-def add(g: Gathered, mask, c: V3, length=None, scatters=None, score=None) -> Gathered:
-    """``g`` plus the contribution ``c`` where ``mask``; ``length``, ``scatters`` and
-    ``score`` are its ``l``, ``n`` and phase score (needed only with derivatives on;
-    the score only with ``dI / dg``)."""
+def _finite(x):
+    return x.map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0)) if isinstance(x, V3) else \
+        jnp.where(jnp.isfinite(x), x, 0.0)
+
+
+def add(g: Gathered, mask, c: V3, length=None, scatters=None, score=None, height_score=None) -> Gathered:
+    """``g`` plus the contribution ``c`` where ``mask``; ``length``, ``scatters``, ``score``
+    and ``height_score`` are its ``l``, ``n``, phase score and height score (needed only
+    with derivatives on; the scores only with ``dI / dg`` and ``dI / dscale_height``)."""
     c = where(mask, c, 0.0)
     if g.d_sigma_t is None:
         return Gathered(g.radiance + c)
@@ -70,11 +84,13 @@ def add(g: Gathered, mask, c: V3, length=None, scatters=None, score=None) -> Gat
     d_g = None
     if g.d_g is not None:
         d_g = g.d_g + c * jnp.where(jnp.isfinite(score), score, 0.0)
-    return Gathered(g.radiance + c, g.d_sigma_t - c * length, g.d_log_sigma_s + c * scatters, d_g)
+    d_h = None if g.d_scale_height is None else g.d_scale_height + c * _finite(height_score)
+    return Gathered(g.radiance + c, g.d_sigma_t - c * length, g.d_log_sigma_s + c * scatters, d_g, d_h)
 
 
 def stack(g: Gathered, axis: int = -1):
     """The gathered quantities as one array, channels along ``axis``: 3 (radiance),
-    9 (radiance, ``dI / dsigma_t``, ``sigma_s dI / dsigma_s``) or 12 (and ``dI / dg``)."""
+    9 (radiance, ``dI / dsigma_t``, ``sigma_s dI / dsigma_s``), and 3 more for each of
+    ``dI / dg`` and ``dI / dscale_height`` that is gathered."""
     parts = [v for v in g if v is not None]
     return jnp.concatenate([v.stack(axis=axis) for v in parts], axis=axis)

@@ -29,12 +29,13 @@ def equiangular_next_event(scene, o: V3, d: V3, a, length, u, go=True, with_leng
     detached sample.  The grey factor is one stage (:mod:`jaxvpt.numerics.stage`).
     With ``with_length``, also returns the medium length behind the estimate
     (to ``t`` and on to the light), and its phase score (None when isotropic;
-    :mod:`jaxvpt.transport.derivatives`).
+    :mod:`jaxvpt.transport.derivatives`); in height fog also the scale-height derivatives
+    of that medium length and of ``log rho`` at ``t``.
     """
     lp = light_mod.sample_light_point(scene.lights, u[0], u[1])
     out = stage(go, lambda *args: _equiangular_factor(scene, *args, with_length), o, d, a, length, u[2], lp)
     if with_length:
-        return lp.radiance * out[0], out[1], out[2]
+        return (lp.radiance * out[0], *out[1:])
     return lp.radiance * out
 
 
@@ -60,7 +61,11 @@ def _equiangular_factor(scene, o, d, a, length, u, lp, with_length):
     if not with_length:
         return factor
     score = jnp.where(ok, med.phase_score(cos_phase), 0.0) if med.anisotropic else None
-    return factor, ell, score
+    if not med.height_profile:
+        return factor, ell, score
+    # height fog: the scale-height derivatives of the medium lengths and of log rho at t
+    ell_h = med.d_medium_length(o, d, a, t - a) + med.d_shadow_length(x, wi, dist)
+    return factor, ell, score, ell_h, med.d_log_density(x)
 
 
 def freeflight_nee_weight(scene, o, d, a, length, t, lp):

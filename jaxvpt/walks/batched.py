@@ -6,7 +6,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..transport.bounce import anisotropic, bounce, initial_state, stratified
+from ..transport.bounce import bounce, initial_paths, stratified
 from .thinning import THIN_FACTOR, choice, group_number, thin, thinning_depths
 from .uniforms import bounce_uniforms
 
@@ -36,9 +36,8 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
         state, counters, buf, buf_counters, bank = c
         first = t < t0
         q, k = jnp.minimum(t // d, f - 1), jnp.where(first, t % d, t - t0 + d)
-        fresh = initial_state(jax.tree.map(lambda x: cut(x, q, b), origin),
-                              jax.tree.map(lambda x: cut(x, q, b), direction),
-                              derivatives, derivatives and anisotropic(scene))
+        fresh = initial_paths(scene, jax.tree.map(lambda x: cut(x, q, b), origin),
+                              jax.tree.map(lambda x: cut(x, q, b), direction), derivatives)
         state = choose(first & (k == 0), fresh, choose(t == t0, buf, state))
         counters = jnp.where(first & (k == 0), cut(index, q, b), jnp.where(t == t0, buf_counters, counters))
         u = bounce_uniforms(scene, seeds[k], counters, k, stratified(scene))
@@ -54,8 +53,8 @@ def trace_batched(scene, origin, direction, seeds, index, derivatives: bool = Fa
         c = jax.lax.cond(first & (k == d - 1), thin_batch, lambda c: c, (state, counters, buf, buf_counters, bank))
         return c, None
 
-    empty = initial_state(jax.tree.map(lambda x: x[:b], origin), jax.tree.map(lambda x: x[:b], direction), derivatives,
-                          derivatives and anisotropic(scene))
+    empty = initial_paths(scene, jax.tree.map(lambda x: x[:b], origin), jax.tree.map(lambda x: x[:b], direction),
+                          derivatives)
     bank = jax.tree.map(lambda x: jnp.zeros((n,), x.dtype), empty.gathered)
     c = (empty, index[:b], empty, index[:b], bank)
     (state, _, _, _, bank), _ = jax.lax.scan(step, c, jnp.arange(t0 + steps - d))

@@ -21,7 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..transport.bounce import anisotropic, bounce, initial_state, stratified
+from ..transport.bounce import bounce, initial_paths, stratified
 from .thinning import thin_in_place, thinning_depths
 from .uniforms import bounce_uniforms
 
@@ -63,7 +63,7 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
     steps = max(scene.max_depth, 1)
     scatter = scene.max_depth > 0
     dtype = jnp.result_type(direction.x)
-    state = initial_state(origin, direction, derivatives, derivatives and anisotropic(scene))
+    state = initial_paths(scene, origin, direction, derivatives)
 
     blocks = jnp.arange(n // b)
     cuts = jnp.asarray(thinning_depths(scene, n) or (-1,), jnp.int32)  # the bounces before which paths are thinned

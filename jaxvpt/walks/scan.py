@@ -7,7 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from ..numerics.vec import V3
-from ..transport.bounce import anisotropic, bounce, initial_state, stratified
+from ..transport.bounce import bounce, initial_paths, stratified
 from .thinning import scatter_back, thin, thinning_depths
 from .uniforms import bounce_uniforms
 
@@ -37,7 +37,7 @@ def trace_scan(scene, origin: V3, direction: V3, seeds, index, record: bool = Fa
             step = jax.checkpoint(step)
         return jax.lax.scan(step, state, (jnp.arange(k0, k1), seeds[k0:k1]))
 
-    state = initial_state(origin, direction, derivatives, derivatives and anisotropic(scene))
+    state = initial_paths(scene, origin, direction, derivatives)
     cuts = () if record else thinning_depths(scene, jnp.shape(index)[0])
 
     def deeper(state, lanes, level):

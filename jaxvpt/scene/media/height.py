@@ -64,6 +64,25 @@ class HeightFog(Medium):
         """The detached distance past ``a`` at which the medium length reaches ``ell``."""
         return sg(exponential.distance(o.y, d.y, a, ell, self.scale_height, self.base))
 
+    @property
+    def height_profile(self) -> bool:
+        return True
+
+    def d_medium_length(self, o, d, a, s):
+        a = jnp.where(s > 0, a, 0.0)
+        f = lambda H: exponential.medium_length(o.y, d.y, a, s, H, self.base)  # noqa: E731
+        return jax.jvp(f, (self.scale_height,), (jnp.ones_like(self.scale_height),))[1]
+
+    def d_shadow_length(self, o, d, dist):
+        a, length = medium_segment(self, o, d, dist)
+        return self.d_medium_length(o, d, a, length)
+
+    def d_log_density(self, x):
+        return (x.y - self.base) / (self.scale_height * self.scale_height)
+
+    def height_score(self, x, length_h, density_h):
+        return density_h - spectrum(self.sigma_t) * length_h
+
     def sample_event(self, estimator, o, d, a, length, u_branch, u_dist) -> Event:
         return sample_event(estimator, self, o, d, a, length, u_branch, u_dist)
 

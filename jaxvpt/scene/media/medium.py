@@ -66,6 +66,30 @@ class Medium(eqx.Module):
         :class:`~jaxvpt.numerics.vec.V3` of channels)."""
 
     @property
+    def height_profile(self) -> bool:
+        """Static: the density falls with height (height fog), so the one-pass derivatives
+        include ``dI / dscale_height`` through the three methods below."""
+        return False
+
+    def d_medium_length(self, o: V3, d: V3, a, s):
+        """``d medium_length(o, d, a, s) / d scale_height`` (height fog only)."""
+        raise NotImplementedError
+
+    def d_shadow_length(self, o: V3, d: V3, dist):
+        """``d shadow_length(o, d, dist) / d scale_height`` (height fog only)."""
+        raise NotImplementedError
+
+    def height_score(self, x: V3, length_h, density_h):
+        """``d log c / d scale_height`` of a contribution whose medium lengths have the
+        derivative ``length_h`` and whose scattering points' ``d log rho`` sum to ``density_h``
+        (per channel for a chromatic medium; height fog only)."""
+        raise NotImplementedError
+
+    def d_log_density(self, x: V3):
+        """``d log rho(x) / d scale_height`` (height fog only)."""
+        raise NotImplementedError
+
+    @property
     @abc.abstractmethod
     def chromatic(self) -> bool:
         """Static: the coefficients are given per channel."""

@@ -52,7 +52,7 @@ def main(argv=None) -> int:
     model = jaxvpt.load_scene("cornell_fog")
     cases = [("cornell_fog (homogeneous)", target("cornell_fog", a.size, key=11))]
     cases += [(f"height_fog, scale height {h:g} mm", target("height_fog", a.size, float(h), key=12 + i))
-              for i, h in enumerate(a.heights.split(","))]
+              for i, h in enumerate(float(x) for x in a.heights.split(","))]
     rows = []
     for name, tgt in cases:
         for k in range(a.keys):

@@ -261,6 +261,17 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
     acc = derivatives.add(acc, vertex, beta * nee, *((ell_v + shadow, n_v, nee_score) if derivs else ()),
                           nee_h if heights else None)
 
+    wo, beta, pdf_wo, vertex, score = _continuation(scene, hit, d, u, in_medium, vertex, beta, score, depth)
+    new_prim = jnp.where(in_medium, geometry.MISS, hit.prim)
+    new = PathState(x, wo, beta, acc, vertex, new_prim, pdf_wo)
+    if heights:
+        new = new._replace(length_h=ell_h, density_h=rho_h)
+    return new._replace(length=ell_v, scatters=n_v, score=score) if derivs else new
+
+
+def _continuation(scene, hit, d, u, in_medium, vertex, beta, score, depth):
+    """The direction a path goes on in (BSDF or phase sampling), its weight and pdf, the
+    vertices that go on (roulette) and the phase score with the continuation's."""
     wo, w = bsdf.sample_lambert(hit.albedo, hit.normal, u[4], u[5])
     pdf_wo = sampling.pdf_cosine_hemisphere(dot(hit.normal, wo))
     if scene.medium is not None:
@@ -278,11 +289,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         roulette = depth + 1 >= scene.rr_depth
         beta = where(roulette, beta_rr, beta)
         vertex = vertex & (keep | ~roulette)
-    new_prim = jnp.where(in_medium, geometry.MISS, hit.prim)
-    new = PathState(x, wo, beta, acc, vertex, new_prim, pdf_wo)
-    if heights:
-        new = new._replace(length_h=ell_h, density_h=rho_h)
-    return new._replace(length=ell_v, scatters=n_v, score=score) if derivs else new
+    return wo, beta, pdf_wo, vertex, score
 
 
 def _plus(a, b):

@@ -197,14 +197,15 @@ def build_parser() -> argparse.ArgumentParser:
     _distributed_flags(r)
     r.set_defaults(func=_render)
 
-    f = sub.add_parser("fit", help="fit sigma_s, sigma_t (and g, exposure) of a scene to a target EXR")
+    f = sub.add_parser("fit", help="fit sigma_s, sigma_t (and g, exposure, scale_height) of a scene to a target EXR")
     f.add_argument("target", help="target image (.exr, linear RGB); the fit renders at its size")
     f.add_argument("--scene", required=True, help="scene TOML or bundled scene's name (its medium values are the "
                                                   "default start)")
     f.add_argument("--params", default="sigma_s,sigma_t",
-                   help="comma list of sigma_s, sigma_t, g, exposure (default sigma_s,sigma_t)")
+                   help="comma list of sigma_s, sigma_t, g, exposure, scale_height (default sigma_s,sigma_t)")
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3,g=0.3,exposure=1.5; per channel "
-                                  "of a coloured medium sigma_t=9e-4/1.3e-3/1.8e-3")
+                                  "of a coloured medium sigma_t=9e-4/1.3e-3/1.8e-3; scale_height=300 fits "
+                                  "homogeneous fog as height fog")
     settings.add_flags(f.add_argument_group("the fit's render settings (docs/fitting.md)"), FIT_FLAGS, help=FIT_HELP)
     f.add_argument("--solver", choices=SOLVERS, default="gn",
                    help="gn: stochastic Gauss-Newton with averaging (default; no bias measurable in grey, "

@@ -241,15 +241,40 @@ def test_weights_leave_out_the_pixels_own_target():
     assert np.allclose(flat, 1.0 / 2.2)
 
 
-def test_the_fit_says_when_its_model_cannot_explain_the_target(scene, fitted):
+HEIGHT_TRUTH = {"sigma_s": 1.2e-3, "sigma_t": 1.5e-3, "scale_height": 250.0}  # height_fog's
+
+
+@pytest.fixture(scope="module")
+def height_target():
+    """A 512-spp render of height_fog at the fit tests' size and depth (key 98)."""
+    height = load("height_fog", width=FIT_SIZE, height=FIT_SIZE)
+    return np.asarray(jaxvpt.render(height, key=jax.random.key(98), spp=512, max_depth=FIT_CONFIG.max_depth))
+
+
+def test_the_fit_says_when_its_model_cannot_explain_the_target(scene, fitted, height_target):
     """A homogeneous model fitted to height fog (its density 9x lower at the ceiling than at
     the floor) ends with a misfit many of its standard deviations above 1 and a warning that
     says so; the matching model's fit (the session's) stays within ``misfit_z`` of 1, silent."""
-    height = load("height_fog", width=FIT_SIZE, height=FIT_SIZE)
-    target = np.asarray(jaxvpt.render(height, key=jax.random.key(98), spp=512, max_depth=FIT_CONFIG.max_depth))
-    wrong = jaxvpt.fit(scene, target, init=DENSE4, config=FIT_CONFIG, key=jax.random.key(2), max_steps=64)
+    wrong = jaxvpt.fit(scene, height_target, init=DENSE4, config=FIT_CONFIG, key=jax.random.key(2), max_steps=64)
     assert wrong.misfit > 1.0 + 2 * FIT_CONFIG.misfit_z * wrong.misfit_sd, (wrong.misfit, wrong.misfit_sd)
     assert any("does not explain the target" in w for w in wrong.warnings)
     assert "misfit" in wrong.table() and wrong.to_json()["misfit"] == wrong.misfit
     assert abs(fitted.misfit - 1.0) < FIT_CONFIG.misfit_z * fitted.misfit_sd, (fitted.misfit, fitted.misfit_sd)
     assert not any("does not explain" in w for w in fitted.warnings)
+
+
+def test_homogeneous_fog_is_fitted_as_height_fog_from_a_start_scale_height(scene, height_target):
+    """``init scale_height`` makes cornell_fog's fit height fog: from sigma 2x too dense and
+    the scale height 2x too large, sigma_s, sigma_t and scale_height land within 4 of their
+    reported errors of height_fog's, and the misfit is that of a matching model."""
+    start = {"sigma_s": 2.4e-3, "sigma_t": 3e-3, "scale_height": 500.0}
+    r = jaxvpt.fit(scene, height_target, params=("sigma_s", "sigma_t", "scale_height"), init=start,
+                   config=FIT_CONFIG, key=jax.random.key(4), max_steps=64)
+    for p, truth in HEIGHT_TRUTH.items():
+        assert abs(r.values[p] - truth) < 4 * r.total_stderr[p], (p, r.values[p], r.total_stderr[p])
+    assert r.total_stderr["scale_height"] < 0.2 * HEIGHT_TRUTH["scale_height"]  # (the test has power)
+    assert abs(r.misfit - 1.0) < FIT_CONFIG.misfit_z * r.misfit_sd
+    with pytest.raises(jaxvpt.FitError, match="fitting scale_height needs a start for it"):
+        jaxvpt.fit(scene, height_target, params=("sigma_t", "scale_height"), config=FIT_CONFIG)
+    with pytest.raises(jaxvpt.FitError, match="init scale_height = -5 must be > 0"):
+        jaxvpt.fit(scene, height_target, init={"scale_height": -5.0}, config=FIT_CONFIG)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any, Callable, NamedTuple, Optional, Sequence
 
@@ -10,6 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..scene.media.height import HeightFog
 from ..scene.media.homogeneous import chromatic
 from .checks import check_init, check_mask, load_target, relative_weights
 from .config import FitConfig
@@ -105,12 +107,18 @@ def setup(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] 
 
 def _with_fitted_effects(scene, params, start, dtype):
     """A fitted ``g`` needs the Henyey-Greenstein program and a fitted ``exposure`` a traced
-    exposure, even where the scene has neither (isotropic, exposure 1)."""
+    exposure, even where the scene has neither (isotropic, exposure 1); a start's
+    ``scale_height`` makes homogeneous fog height fog (based at the fog box's floor)."""
     if "g" in params and scene.medium.g is None:
         scene = eqx.tree_at(lambda s: s.medium.g, scene, jnp.asarray(start["g"], dtype), is_leaf=lambda x: x is None)
     if "exposure" in params and scene.camera.exposure is None:
         scene = eqx.tree_at(lambda s: s.camera.exposure, scene, jnp.asarray(start["exposure"], dtype),
                             is_leaf=lambda x: x is None)
+    m = scene.medium
+    if start["scale_height"] is not None and not m.height_profile:  # homogeneous fog fitted as height fog
+        scene = dataclasses.replace(scene, medium=HeightFog(
+            m.sigma_s, m.sigma_t, m.bounds, jnp.asarray(start["scale_height"], dtype), m.bounds.lo[1],
+            sigma_sample=m.sigma_sample, g=m.g))
     return scene
 
 

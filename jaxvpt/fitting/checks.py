@@ -85,13 +85,15 @@ def _coefficient(k, v, channels):
 
 
 def check_init(init, scene, params, channels: int = 1) -> dict:
-    """``sigma_s``, ``sigma_t``, ``g`` and ``exposure`` to start from: the scene's (g 0 and
-    exposure 1 where it has none), with ``init`` applied; a chromatic medium's coefficients
-    as lists of ``channels``."""
+    """``sigma_s``, ``sigma_t``, ``g``, ``exposure`` and ``scale_height`` to start from: the
+    scene's (g 0, exposure 1 and scale_height None where it has none), with ``init`` applied; a
+    chromatic medium's coefficients as lists of ``channels``.  An ``init`` scale height makes a
+    homogeneous scene's fit height fog."""
     med, exposure = scene.medium, scene.camera.exposure
     as_host = lambda x: float(x) if channels == 1 else [float(a) for a in np.asarray(x)]  # noqa: E731
     start = dict(sigma_s=as_host(med.sigma_s), sigma_t=as_host(med.sigma_t), g=0.0 if med.g is None else float(med.g),
-                 exposure=1.0 if exposure is None else float(exposure))
+                 exposure=1.0 if exposure is None else float(exposure),
+                 scale_height=float(med.scale_height) if med.height_profile else None)
     init = dict(init or {})
     unknown = set(init) - set(PARAMS)
     if unknown:
@@ -112,6 +114,11 @@ def check_init(init, scene, params, channels: int = 1) -> dict:
         raise FitError(f"init g = {start['g']:g} must be between -1 and 1 (exclusive)")
     if start["exposure"] <= 0:
         raise FitError(f"init exposure = {start['exposure']:g} must be > 0 (the fit works with log exposure)")
+    if start["scale_height"] is None and "scale_height" in params:
+        raise FitError("fitting scale_height needs a start for it: the scene's fog is homogeneous, so give one "
+                       "(init scale_height=300, or --init scale_height=300 on the command line, in the scene's units)")
+    if start["scale_height"] is not None and not start["scale_height"] > 0:
+        raise FitError(f"init scale_height = {start['scale_height']:g} must be > 0 (the fit works with its log)")
     return start
 
 

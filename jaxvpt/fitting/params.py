@@ -9,7 +9,8 @@ A fit recovers any subset of ``PARAMS`` (the others are held at the start).
   alone ``log(sigma_t - sigma_s)`` (``sigma_s`` held); ``sigma_s`` alone
   ``logit(sigma_s / sigma_t)`` (``sigma_t`` held);
 * ``g``: ``atanh(g)``, so ``-1 < g < 1``;
-* ``exposure``: ``log exposure``.
+* ``exposure``: ``log exposure``;
+* ``scale_height`` (height fog): ``log scale_height``.
 
 The logs are clipped (``LOG_SIGMA_T_MIN``... ``LOG_EXPOSURE_BOUND``) so that no
 step can reach inf or ``|g| = 1``, and a step keeps the logit within
@@ -29,12 +30,13 @@ from jaxtyping import Array, Float
 
 from .solver.coordinates import Coordinates
 
-PARAMS = ("sigma_s", "sigma_t", "g", "exposure")
+PARAMS = ("sigma_s", "sigma_t", "g", "exposure", "scale_height")
 SIGMA = ("sigma_s", "sigma_t")
 LOG_SIGMA_T_MIN, LOG_SIGMA_T_MAX = -40.0, 5.0
 LOGIT_BOUND = 12.0
 ATANH_G_BOUND = 3.8  # |g| <= 0.999
 LOG_EXPOSURE_BOUND = 30.0
+LOG_SCALE_HEIGHT_MIN, LOG_SCALE_HEIGHT_MAX = -10.0, 40.0
 
 
 class FitError(ValueError):
@@ -52,8 +54,9 @@ def check_params(params) -> tuple:
 class FogCoordinates(Coordinates):
     """``theta`` of the fitted ``params`` and the values it stands for.
 
-    ``fixed``: ``(sigma_s, sigma_t, g, exposure)`` of the start, the held
-    values, flat (``channels`` entries each for the coefficients).
+    ``fixed``: ``(sigma_s, sigma_t, g, exposure, scale_height)`` of the start, the held
+    values, flat (``channels`` entries each for the coefficients; ``scale_height`` 0 in
+    homogeneous fog).
     ``physical(theta)`` is the fitted values in scene units, flat in
     ``params`` order (:meth:`labels` names them); ``logit_step`` and
     ``max_logit_step`` let a step of the logit grow with its distance from 0
@@ -77,7 +80,7 @@ class FogCoordinates(Coordinates):
         c, sp = self.channels, self.sigma_params
         sig = {SIGMA: (("log sigma_t", c), ("logit", c)), ("sigma_t",): (("log sigma_a", c),),
                ("sigma_s",): (("logit", c),), (): ()}[sp]
-        return sig + tuple((p, 1) for p in ("g", "exposure") if p in self.params)
+        return sig + tuple((p, 1) for p in ("g", "exposure", "scale_height") if p in self.params)
 
     def _split(self, theta) -> dict:
         out, i = {}, 0
@@ -103,19 +106,21 @@ class FogCoordinates(Coordinates):
         return out[:, 0] if c == 1 else out
 
     def values(self, theta) -> Float[Array, " n"]:
-        """``(sigma_s, sigma_t, g, exposure)`` from theta (traced), flat like ``fixed``."""
+        """``(sigma_s, sigma_t, g, exposure, scale_height)`` from theta (traced), flat like ``fixed``."""
         c, b = self.channels, self._split(theta)
-        g, e = self.fixed[2 * c:2 * c + 1], self.fixed[2 * c + 1:]
+        g, e, h = self.fixed[2 * c:2 * c + 1], self.fixed[2 * c + 1:2 * c + 2], self.fixed[2 * c + 2:]
         if "g" in b:
             g = jnp.tanh(jnp.clip(b["g"], -ATANH_G_BOUND, ATANH_G_BOUND))
         if "exposure" in b:
             e = jnp.exp(jnp.clip(b["exposure"], -LOG_EXPOSURE_BOUND, LOG_EXPOSURE_BOUND))
-        return jnp.concatenate([self.sigma(theta).reshape(-1), g, e])
+        if "scale_height" in b:
+            h = jnp.exp(jnp.clip(b["scale_height"], LOG_SCALE_HEIGHT_MIN, LOG_SCALE_HEIGHT_MAX))
+        return jnp.concatenate([self.sigma(theta).reshape(-1), g, e, h])
 
     def _slices(self) -> dict:
         c = self.channels
         return {"sigma_s": slice(0, c), "sigma_t": slice(c, 2 * c), "g": slice(2 * c, 2 * c + 1),
-                "exposure": slice(2 * c + 1, 2 * c + 2)}
+                "exposure": slice(2 * c + 1, 2 * c + 2), "scale_height": slice(2 * c + 2, 2 * c + 3)}
 
     def physical(self, theta):
         v, sl = self.values(theta), self._slices()
@@ -135,17 +140,17 @@ class FogCoordinates(Coordinates):
     def noise(self, theta):
         """``log sigma_t`` and ``log albedo`` of the fitted coefficients (the image is about as
         curved in log albedo at any albedo, and near albedo 1 it hardly changes with the
-        logit), ``g`` and ``log exposure``."""
+        logit), ``g``, ``log exposure`` and ``log scale_height``."""
         v, sl = self.values(theta), self._slices()
         log_t, log_a = jnp.log(v[sl["sigma_t"]]), jnp.log(v[sl["sigma_s"]]) - jnp.log(v[sl["sigma_t"]])
         part = {"log sigma_t": log_t, "logit": log_a, "log sigma_a": log_t, "g": v[sl["g"]],
-                "exposure": jnp.log(v[sl["exposure"]])}
+                "exposure": jnp.log(v[sl["exposure"]]), "scale_height": jnp.log(v[sl["scale_height"]])}
         return jnp.concatenate([part[name] for name, _ in self._blocks()])
 
     def noise_names(self) -> tuple:
         """The names of :meth:`noise`'s coordinates, for messages."""
         name = {"log sigma_t": "log sigma_t", "logit": "log albedo", "log sigma_a": "log sigma_t", "g": "g",
-                "exposure": "log exposure"}
+                "exposure": "log exposure", "scale_height": "log scale_height"}
         return tuple(name[b] + (f"[{ch}]" if n > 1 else "") for b, n in self._blocks()
                      for ch in ("rgb" if n > 1 else "-"))
 
@@ -178,7 +183,8 @@ class FogCoordinates(Coordinates):
         a = np.clip(ss / st, albedo_clip, 1 - albedo_clip)
         block = {"log sigma_t": lambda: np.log(st), "logit": lambda: np.log(a / (1 - a)),
                  "log sigma_a": lambda: np.log(st - ss), "g": lambda: [math.atanh(min(max(start["g"], -0.999), 0.999))],
-                 "exposure": lambda: [math.log(start["exposure"])]}
+                 "exposure": lambda: [math.log(start["exposure"])],
+                 "scale_height": lambda: [math.log(start["scale_height"])]}
         out = [np.asarray(block[name](), np.float64) for name, _ in self._blocks()]
         return np.concatenate(out).astype(np.float32) if out else np.zeros((0,), np.float32)
 
@@ -196,7 +202,7 @@ class FogCoordinates(Coordinates):
 def flat_values(start: dict, channels: int) -> np.ndarray:
     """:class:`FogCoordinates`' ``fixed`` for the values ``start`` (by name)."""
     parts = [np.broadcast_to(np.asarray(start[p], np.float64), (channels,)) for p in SIGMA]
-    return np.concatenate(parts + [[start["g"]], [start["exposure"]]])
+    return np.concatenate(parts + [[start["g"]], [start["exposure"]], [start.get("scale_height") or 0.0]])
 
 
 def named(coords: FogCoordinates, v) -> dict:

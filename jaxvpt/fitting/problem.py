@@ -91,9 +91,9 @@ def _channels(scene) -> int:
 
 
 def _with_values(scene, v, proposal):
-    """The scene at ``v = (sigma_s, sigma_t, g, exposure)`` (flat, a coefficient per channel
-    of a chromatic medium); ``g`` and ``exposure`` only where the scene has them (the
-    fit's scene has them when they are fitted).  A chromatic medium samples by spectral
+    """The scene at ``v = (sigma_s, sigma_t, g, exposure, scale_height)`` (flat, a coefficient
+    per channel of a chromatic medium); ``g``, ``exposure`` and ``scale_height`` only where the
+    scene has them (the fit's scene has them when they are fitted).  A chromatic medium samples by spectral
     MIS at the (detached) current coefficients instead of the grey proposal."""
     c = _channels(scene)
     ss, st = (v[0], v[1]) if c == 1 else (v[:c], v[c:2 * c])
@@ -104,6 +104,8 @@ def _with_values(scene, v, proposal):
         scene = eqx.tree_at(lambda s: s.medium.g, scene, v[2 * c])
     if scene.camera.exposure is not None:
         scene = eqx.tree_at(lambda s: s.camera.exposure, scene, v[2 * c + 1])
+    if scene.medium.height_profile:
+        scene = eqx.tree_at(lambda s: s.medium.scale_height, scene, v[2 * c + 2])
     return scene
 
 
@@ -140,6 +142,8 @@ def _fog_images_jvp(primals, tangents):
         out = out + d.d_g * dv[2 * c]
     if problem.scene.camera.exposure is not None:  # the image is linear in the exposure
         out = out + d.image * (dv[2 * c + 1] / v[2 * c + 1])
+    if d.d_scale_height is not None:
+        out = out + d.d_scale_height * dv[2 * c + 2]
     return d.image, out
 
 

@@ -49,6 +49,7 @@ def main(argv=None) -> int:
     p.add_argument("--keys", type=int, default=1, help="fit keys per target")
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
+    commit = head_commit()  # (the code that runs, whatever is committed while it runs)
     model = jaxvpt.load_scene("cornell_fog")
     cases = [("cornell_fog (homogeneous)", target("cornell_fog", a.size, key=11))]
     cases += [(f"height_fog, scale height {h:g} mm", target("height_fog", a.size, float(h), key=12 + i))
@@ -65,7 +66,7 @@ def main(argv=None) -> int:
                   f"misfit {r.misfit:.3g} (1 +- {r.misfit_sd:.2g}) warned {rows[-1]['warned']}", flush=True)
     command = "python experiments/fit_misfit.py " + " ".join(sys.argv[1:] if argv is None else argv)
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "fit_misfit.json").write_text(json.dumps(dict(command=command, commit=head_commit(), rows=rows), indent=1))
+    (a.out / "fit_misfit.json").write_text(json.dumps(dict(command=command, commit=commit, rows=rows), indent=1))
     lines = [
         "# Does the fit say when its model cannot explain the target?",
         "",
@@ -74,7 +75,7 @@ def main(argv=None) -> int:
         "1.5e-3 and sigma_s 1.2e-3 per mm at the floor. The misfit is about 1 (within its standard deviation) "
         "where the model explains the target; the fit warns above 1 + 5 sd.",
         "",
-        f"Command: `{command.strip()}` (commit {head_commit()}).",
+        f"Command: `{command.strip()}` (commit {commit}).",
         "",
         "| target | key | fitted sigma_s | fitted sigma_t | misfit | its sd (matching model) | warned | iterations |",
         "|---|---|---|---|---|---|---|---|",

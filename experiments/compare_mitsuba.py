@@ -7,7 +7,8 @@
 Builds the jaxvpt scene in Mitsuba (``volpath``): walls and blocks two-sided
 diffuse, the light a one-sided ``area`` emitter on a black rectangle, the fog
 a ``homogeneous`` medium (isotropic phase, or ``hg`` with the scene's ``g``:
-Mitsuba's ``g > 0`` also scatters forward) attached as interior and exterior of every
+Mitsuba's ``g > 0`` also scatters forward; height fog: a ``heterogeneous`` medium whose
+``sigma_t`` is a 1 x 1024 x 1 ``gridvolume`` of its profile along y) attached as interior and exterior of every
 shape and as the sensor's medium, bounded by a null-BSDF box around the fog
 region (0.5 units outside the walls, so that its faces never coincide with a
 wall).  jaxvpt's max_depth D (scattering events) is Mitsuba's max_depth D + 1;
@@ -100,6 +101,18 @@ def _frame(mi, corner, e1, e2):
     return mi.ScalarTransform4f(m.tolist())
 
 
+def height_grid(mi, med, sigma_t, lo, hi, n: int = 1024):
+    """Height fog as Mitsuba's ``gridvolume``: ``sigma_t exp(-(y - base) / H)`` at the centres
+    of ``n`` cells along y over ``[lo, hi]`` (1 x n x 1, per channel), trilinear; the
+    interpolation's relative error is about ``(h / H)^2 / 8`` for cells of height ``h``
+    (6e-7 at 0.54 mm and H = 250 mm)."""
+    y = lo[1] + (np.arange(n) + 0.5) / n * (hi[1] - lo[1])
+    rho = np.exp(-(y - float(med.base)) / float(med.scale_height))
+    grid = (rho[:, None] * np.asarray(sigma_t, np.float64)[None, :]).astype(np.float32).reshape(1, n, 1, 3)
+    T = mi.ScalarTransform4f().translate(lo.tolist()) @ mi.ScalarTransform4f().scale((hi - lo).tolist())
+    return {"type": "gridvolume", "grid": mi.VolumeGrid(grid), "to_world": T}
+
+
 def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
     """The jaxvpt Scene (values read back from its leaves) as a Mitsuba scene dict."""
     med = scene.medium
@@ -111,6 +124,7 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
         st, ss = (np.broadcast_to(np.asarray(x, np.float64), (3,)) for x in (med.sigma_t, med.sigma_s))
         albedo = [float(s / t) if t > 0 else 0.0 for s, t in zip(ss, st)]
         sigma_t = float(st[0]) if np.ndim(med.sigma_t) == 0 else {"type": "rgb", "value": st.tolist()}
+        lo, hi = np.asarray(med.bounds.lo, np.float64) - pad, np.asarray(med.bounds.hi, np.float64) + pad
         d["fog"] = {
             "type": "homogeneous",
             "sigma_t": sigma_t,
@@ -118,8 +132,9 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
             "phase": {"type": "isotropic"} if med.g is None else {"type": "hg", "g": float(med.g)},
             "scale": 1.0,
         }
+        if med.height_profile:  # a heterogeneous medium whose sigma_t is a grid along y
+            d["fog"] |= {"type": "heterogeneous", "sigma_t": height_grid(mi, med, st, lo, hi)}
         medium_ref = {"type": "ref", "id": "fog"}
-        lo, hi = np.asarray(med.bounds.lo, np.float64) - pad, np.asarray(med.bounds.hi, np.float64) + pad
         m = np.eye(4)
         m[:3, :3] = np.diag(0.5 * (hi - lo))
         m[:3, 3] = 0.5 * (hi + lo)

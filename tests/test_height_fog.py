@@ -306,3 +306,17 @@ def test_a_base_height_that_makes_the_floor_overflow_is_refused():
         jaxvpt.scene_from_dict(d, "height_fog.toml")
     d["medium"]["base_y"] = 50.0  # 50 e-folds: dense, but a float32 holds it
     assert float(jaxvpt.scene_from_dict(d, "height_fog.toml").medium.base) == 50.0
+
+
+@pytest.mark.xdist_group("height-ad")
+def test_coloured_height_fog_with_a_channel_without_fog_is_finite():
+    """Coloured height fog (haze_rgb's coefficients, scale height 250 mm) whose blue channel has
+    no fog at all: image and forward-mode derivatives in every value finite (spectral MIS
+    samples from the two channels that have fog)."""
+    d = helpers.scene_dict("haze_rgb")
+    d["medium"] |= dict(scale_height=250.0, sigma_t=[0.9e-3, 1.3e-3, 0.0], sigma_s=[0.7e-3, 1.1e-3, 0.0])
+    scene = jaxvpt.scene_from_dict(d, "haze_rgb.toml", **helpers.TINY, estimator="freeflight+equiangular")
+    key = jax.random.key(0)
+    img, jvp = helpers.image_jvp(scene, key, helpers.generic_tangents(scene))
+    assert np.all(np.isfinite(np.asarray(img))) and np.all(np.isfinite(np.asarray(jvp)))
+    assert np.asarray(img)[..., :2].mean() > 0

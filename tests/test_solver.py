@@ -129,9 +129,9 @@ def test_landing_average_does_not_lean_toward_where_a_damped_window_opened():
 @pytest.mark.parametrize("need, restarts", [(7, False), (13, True)])
 def test_a_rise_in_pairs_restarts_the_window_only_where_it_halves_the_spread(need, restarts):
     """Damped steps at 6 pairs whose measured noise asks for ``need``: the pairs rise either
-    way, but only a rise that cuts the iterates' variance by ``restart`` (2) drops the
-    window (a rise from 6 to 7 late in a fit would otherwise drop most of it)."""
-    solver = StochasticGaussNewton(tol=0.0, history=96, step_noise=0.1)
+    way, but with ``restart = 2`` only a rise that halves the iterates' variance drops the
+    window (a rise from 6 to 7 late in a fit drops most of it with the default, 1)."""
+    solver = StochasticGaussNewton(tol=0.0, history=96, step_noise=0.1, restart=2.0)
     fn = lambda y, a: (linear_residual(y, a), None)  # noqa: E731
     y0 = jnp.asarray(Y_STAR)
     args = (jax.random.key(3), problem())
@@ -144,6 +144,9 @@ def test_a_rise_in_pairs_restarts_the_window_only_where_it_halves_the_spread(nee
     _, after, _ = solver.step(fn, y0, args, OPTIONS, state, frozenset())
     assert int(after.step_noise.pairs) == need
     assert int(after.window) == (21 + int(np.ceil(solver.settle / solver.min_gain)) if restarts else 0)
+    default = StochasticGaussNewton(tol=0.0, history=96, step_noise=0.1)
+    _, every, _ = default.step(fn, y0, args, OPTIONS, state, frozenset())
+    assert int(every.window) == 21 + int(np.ceil(solver.settle / solver.min_gain))  # (restart = 1: always)
 
 
 def test_pairs_rise_only_when_one_pairs_step_is_too_noisy():

@@ -72,8 +72,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     (``"landing"``: free of the damped approach) or of the iterates (``"iterates"``, whose
     Monte Carlo error takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``: after a
     change of damping or pairs, the window opens ``settle / a`` steps later (0: at once);
-    ``restart``: only a change that cuts the iterates' variance by this factor restarts it
-    (a late rise of a few pairs would drop most of a window: ``docs/fitting.md``).
+    ``restart``: only a change that cuts the iterates' variance by this factor restarts it (1:
+    every change; 2 keeps a window through a late rise of a few pairs, which calibrates the
+    error bars of g better but lets coloured fits lean toward their start: ``docs/fitting.md``).
     """
 
     rtol: float = 0.0
@@ -98,7 +99,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     min_gain: float = 0.125
     average: str = eqx.field(static=True, default="landing")
     settle: float = 2.0
-    restart: float = 2.0
+    restart: float = 1.0
 
     def __check_init__(self):
         if self.average not in ("landing", "iterates"):

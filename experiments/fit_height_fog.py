@@ -55,7 +55,8 @@ def row(r, truth: dict, case: str, start: str, wall: float) -> dict:
     err = {p: r.values[p] / truth[p] - 1 for p in r.params}
     z = {p: (r.values[p] - truth[p]) / r.total_stderr[p] for p in r.params}
     labels = list(r.labels)
-    corr = {f"{labels[i]}/{labels[j]}": r.correlation[i][j] for i in range(len(labels)) for j in range(i + 1, len(labels))
+    n = len(labels)
+    corr = {f"{labels[i]}/{labels[j]}": r.correlation[i][j] for i in range(n) for j in range(i + 1, n)
             if "scale_height" in (labels[i], labels[j])}
     return dict(case=case, start=start, values=r.values, error=err, z=z, correlation=corr, misfit=r.misfit,
                 misfit_sd=r.misfit_sd, warned=any("does not explain" in w for w in r.warnings),

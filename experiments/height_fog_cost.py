@@ -95,7 +95,8 @@ def main(argv=None) -> int:
         h, f = speed[("cornell_fog", e)], speed[("height_fog", e)]
         lines.append(f"| {e} | {' / '.join(f'{x:.3f}' for x in h)} | {' / '.join(f'{x:.3f}' for x in f)} | "
                      f"{' / '.join(f'{y / x:.2f}x' for x, y in zip(h, f))} |")
-    lines += ["", "| cold `jaxvpt fit` (64x64) | wall s (per repeat) | iterations | misfit | values |", "|---|---|---|---|---|"]
+    lines += ["", "| cold `jaxvpt fit` (64x64) | wall s (per repeat) | iterations | misfit | values |",
+              "|---|---|---|---|---|"]
     for k, rs in fits.items():
         v = rs[-1]["values"]
         walls = " / ".join(f"{r['wall_s']:.1f}" for r in rs)

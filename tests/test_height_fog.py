@@ -247,7 +247,8 @@ def test_one_pass_derivatives_are_forward_mode_ad_in_height_fog(estimator):
     np.testing.assert_allclose(np.asarray(d.image), np.asarray(img), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(one_pass, np.asarray(jvp), atol=3e-6 * np.abs(np.asarray(jvp)).max())
     _, jvp_h = helpers.image_jvp(scene, key, helpers.along(scene, scale_height=1.0))
-    np.testing.assert_allclose(np.asarray(d.d_scale_height), np.asarray(jvp_h), atol=3e-6 * np.abs(np.asarray(jvp_h)).max())
+    jvp_h = np.asarray(jvp_h)
+    np.testing.assert_allclose(np.asarray(d.d_scale_height), jvp_h, atol=3e-6 * np.abs(jvp_h).max())
     assert np.abs(np.asarray(jvp_h)).max() > 0
     assert jaxvpt.render_derivatives(helpers.tiny(), key=key).d_scale_height is None  # (homogeneous: none)
 

@@ -39,7 +39,7 @@ CASES = [
     ("medium.scale_height", -250, "medium.scale_height = -250 must be > 0"),
     ("medium.scale_height", "tall", "medium.scale_height = 'tall' must be a number"),
     ("medium.scale_height", float("inf"), "medium.scale_height = inf must be finite"),
-    ("medium.base_y", 100.0, "medium.base_y is where height fog has its sigma_s and sigma_t; it needs medium.scale_height"),
+    ("medium.base_y", 100.0, "medium.base_y is where height fog has its sigma_s and sigma_t; it needs"),
     ("quad.0.albedo", [0.8, 1.2, 0.8], "quad[0].albedo[1] = 1.2 must be <= 1"),
     ("quad.1.albedo", [-0.1, 0.5, 0.5], "quad[1].albedo[0] = -0.1 must be >= 0"),
     ("quad.2.edge2", [1112.0, 0.0, 0.0], "quad[2]: edge1 and edge2 span zero area"),

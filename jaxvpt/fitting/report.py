@@ -8,10 +8,10 @@ import time
 import equinox as eqx
 import numpy as np
 
+from . import goodness
 from .build import dof
 from .params import FitError
 from .result import FitResult
-from . import goodness
 from .solver import noise, uncertainty
 
 

@@ -30,11 +30,11 @@ import jax
 import jax.numpy as jnp
 import optimistix as optx
 
-from . import averaging, noise
+from . import averaging, noise, steps
 from .coordinates import Coordinates
 from .replicas import eval_point, replica_pairs
 from .state import BurnIn, GNState, StepNoise, WindowSums, initial_state, restart_window
-from .steps import Measured, bounded_step, cross_step_terms, denoised, flat, inverse_small, solve_small, window_step_terms
+from .steps import bounded_step, cross_step_terms, denoised, flat, inverse_small, solve_small, window_step_terms
 
 
 class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
@@ -165,7 +165,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
 
     # ------------------------------------------------------------------ pieces of a step
 
-    def _measure(self, renders, y, options, state, coords) -> Measured:
+    def _measure(self, renders, y, options, state, coords) -> steps.Measured:
         """Whiten the step's renders at ``y`` and form the Gauss-Newton step."""
         dt = y.dtype
         r, J = renders  # (2, *f), (2, p, *f)
@@ -190,7 +190,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         half = 0.5 * solve_small(jnp.where(ok, H, 0.0), ga - gb)
         Jx = jnp.einsum("rj...,jk->rk...", J, inverse_small(T))  # Jacobians in physical coordinates
         loss = 0.25 * (ra @ ra + rb @ rb)
-        return Measured(L, r, Jx, s, half, loss)
+        return steps.Measured(L, r, Jx, s, half, loss)
 
     def _probe(self, state, m, probing, i, n_probe):
         """Record a presearch candidate's mismatch ``sum(r_a r_b) / 2`` (unbiased for

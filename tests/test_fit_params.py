@@ -19,10 +19,11 @@ TRUTH = {"sigma_s": 0.8e-3, "sigma_t": 1e-3}
 
 
 @pytest.mark.parametrize("params", [("g",), ("exposure",), ("sigma_s", "g"), ("sigma_t", "exposure"),
-                                    ("sigma_s", "sigma_t", "g", "exposure")])
+                                    ("sigma_s", "sigma_t", "g", "exposure"), ("scale_height",),
+                                    ("sigma_s", "sigma_t", "g", "exposure", "scale_height")])
 def test_coordinates_map_back_to_the_start(params):
     """theta of a start gives the start back; held values stay at the start."""
-    start = {"sigma_s": 0.7e-3, "sigma_t": 1.2e-3, "g": -0.4, "exposure": 2.5}
+    start = {"sigma_s": 0.7e-3, "sigma_t": 1.2e-3, "g": -0.4, "exposure": 2.5, "scale_height": 300.0}
     c = FogCoordinates(jnp.asarray([start[p] for p in PARAMS], jnp.float32), params)
     theta = c.theta(start)
     back = named(c, c.values(jnp.asarray(theta)))

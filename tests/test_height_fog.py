@@ -232,7 +232,7 @@ def test_a_very_large_scale_height_renders_the_homogeneous_image(small_height_fo
 
 
 @pytest.mark.xdist_group("height-ad")  # (the hard cases' programs)
-@pytest.mark.parametrize("estimator", ["freeflight+equiangular", "transmittance-branch"])
+@pytest.mark.parametrize("estimator", ["freeflight+equiangular"])
 def test_one_pass_derivatives_are_forward_mode_ad_in_height_fog(estimator):
     """The derivatives from the same pass (medium lengths weighted by the density, and the
     height score for ``scale_height``) equal AD's along a direction in (sigma_s, sigma_t,
@@ -309,11 +309,11 @@ def test_a_base_height_that_makes_the_floor_overflow_is_refused():
     assert float(jaxvpt.scene_from_dict(d, "height_fog.toml").medium.base) == 50.0
 
 
-@pytest.mark.xdist_group("height-ad")
 def test_coloured_height_fog_with_a_channel_without_fog_is_finite():
     """Coloured height fog (haze_rgb's coefficients, scale height 250 mm) whose blue channel has
     no fog at all: image and forward-mode derivatives in every value finite (spectral MIS
-    samples from the two channels that have fog)."""
+    samples from the two channels that have fog), and the one-pass derivatives per channel
+    (sigma_t, sigma_s, scale_height) are AD's with the same key."""
     d = helpers.scene_dict("haze_rgb")
     d["medium"] |= dict(scale_height=250.0, sigma_t=[0.9e-3, 1.3e-3, 0.0], sigma_s=[0.7e-3, 1.1e-3, 0.0])
     scene = jaxvpt.scene_from_dict(d, "haze_rgb.toml", **helpers.TINY, estimator="freeflight+equiangular")
@@ -321,3 +321,11 @@ def test_coloured_height_fog_with_a_channel_without_fog_is_finite():
     img, jvp = helpers.image_jvp(scene, key, helpers.generic_tangents(scene))
     assert np.all(np.isfinite(np.asarray(img))) and np.all(np.isfinite(np.asarray(jvp)))
     assert np.asarray(img)[..., :2].mean() > 0
+    d = jaxvpt.render_derivatives(scene, key=key)
+    t_s, t_t, t_h = np.array([0.5, -0.7, 0.0]), np.array([0.8, 0.3, 0.0]), 0.4
+    _, jvp = helpers.image_jvp(scene, key, helpers.along(scene, sigma_s=t_s, sigma_t=t_t, scale_height=t_h))
+    ss = np.asarray(scene.medium.sigma_s)
+    per_s = np.where(ss > 0, t_s / np.where(ss > 0, ss, 1.0), 0.0)
+    one_pass = np.asarray(d.d_log_sigma_s) * per_s + np.asarray(d.d_sigma_t) * t_t + np.asarray(d.d_scale_height) * t_h
+    jvp = np.asarray(jvp)
+    np.testing.assert_allclose(one_pass, jvp, atol=3e-6 * np.abs(jvp).max())

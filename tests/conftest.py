@@ -77,7 +77,13 @@ SLOW = {
         "test_real_fog_study_runs_at_a_tiny_size",
         "test_recovery_and_bias_studies_run_at_a_tiny_size",
     },
+    "test_height_fog.py": {
+        "test_coloured_height_fog_with_a_channel_without_fog_is_finite",
+        "test_height_fog_is_finite_in_hard_cases",
+        "test_one_pass_derivatives_are_forward_mode_ad_in_height_fog",
+    },
     "test_fit.py": {
+        "test_homogeneous_fog_is_fitted_as_height_fog_from_a_start_scale_height",
         "test_a_step_too_noisy_at_the_most_pairs_is_reported",
         "test_adam_baseline_runs_and_reports",
         "test_fixed_key_baselines_decrease_their_objective",

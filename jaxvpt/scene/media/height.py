@@ -28,15 +28,14 @@ from ...numerics.sampling import sample_exponential, sample_transmittance_branch
 from ...numerics.vec import V3, select
 from ..geometry import AABB
 from ..settings import EQUIANGULAR, ESTIMATORS
-from . import exponential
-from . import phase as phase_fn
-from .homogeneous import _exp, _mean, _mixture, chromatic, is_mixture, medium_segment, spectrum
-from .medium import Event, Medium
+from . import exponential, homogeneous
+from .homogeneous import BoxMedium, _exp, _mean, _mixture, chromatic, is_mixture, medium_segment, spectrum
+from .medium import Event
 
 sg = jax.lax.stop_gradient
 
 
-class HeightFog(Medium):
+class HeightFog(BoxMedium):
     """Exponential height fog in a box: ``sigma_s``, ``sigma_t`` (grey or per channel) at
     the height ``base``, falling by ``e`` every ``scale_height`` upward; ``sigma_sample`` and
     ``g`` as in :class:`~.homogeneous.HomogeneousMedium` (a proposal extinction at density 1)."""
@@ -48,9 +47,6 @@ class HeightFog(Medium):
     base: Float[Array, ""]
     sigma_sample: Optional[Float[Array, "*3"]] = None
     g: Optional[Float[Array, ""]] = None
-
-    def segment(self, o, d, t_end):
-        return medium_segment(self, o, d, t_end)
 
     def log_density(self, x: V3):
         """``log rho`` at the point ``x``."""
@@ -90,47 +86,13 @@ class HeightFog(Medium):
         a, length = medium_segment(self, o, d, dist)
         return self.medium_length(o, d, jnp.where(length > 0, a, 0.0), length)
 
-    def transmittance(self, length):
-        return _exp(-spectrum(self.sigma_t) * length)
-
     def freeflight_pdf(self, o, d, a, s):
-        return sg(_proposal_density(self, self.medium_length(o, d, a, s)) * jnp.exp(self.log_density(o + d * (a + s))))
+        per_length = homogeneous.freeflight_pdf(self, sg(self.medium_length(o, d, a, s)))  # (detached)
+        return sg(per_length * jnp.exp(self.log_density(o + d * (a + s))))
 
     def scattering(self, x):
         return spectrum(self.sigma_s) * jnp.exp(self.log_density(x))
 
-    @property
-    def chromatic(self) -> bool:
-        return chromatic(self)
-
-    @property
-    def anisotropic(self) -> bool:
-        return phase_fn.anisotropic(self)
-
-    def phase(self, cos_theta):
-        return phase_fn.eval_phase(self, cos_theta)
-
-    def phase_pdf(self, cos_theta):
-        return phase_fn.phase_pdf(self, cos_theta)
-
-    def sample_phase(self, d, u1, u2, with_score: bool = False):
-        return phase_fn.sample_phase(self, d, u1, u2, with_score)
-
-    def phase_score(self, cos_theta):
-        return phase_fn.hg_score(self.g, cos_theta)
-
-
-def _proposal_density(m: HeightFog, ell):
-    """Free flight's density per unit medium length at medium length ``ell`` (detached)."""
-    ell = sg(ell)
-    if chromatic(m):
-        st0 = sg(spectrum(m.sigma_t))
-        return _mean(st0 * _exp(st0 * (-ell)))
-    if is_mixture(m):
-        sa, sb, eps = _mixture(m)
-        return eps * sa * jnp.exp(-sa * ell) + (1 - eps) * sb * jnp.exp(-sb * ell)
-    st0 = sg(m.sigma_t if m.sigma_sample is None else m.sigma_sample)
-    return st0 * jnp.exp(-st0 * ell)
 
 
 def _point(m: HeightFog, o, d, a, s):

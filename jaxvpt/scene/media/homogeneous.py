@@ -59,7 +59,39 @@ from . import phase as phase_fn
 from .medium import Event, Medium
 
 
-class HomogeneousMedium(Medium):
+class BoxMedium(Medium):
+    """What every medium of coefficients ``sigma_s``, ``sigma_t`` (grey or per channel) in the
+    box ``bounds``, with the phase function of ``g``, does alike: the segment in the box,
+    transmittance of a medium length, and the phase function (:mod:`.phase`)."""
+
+    def segment(self, o, d, t_end):
+        return medium_segment(self, o, d, t_end)
+
+    def transmittance(self, length):
+        return transmittance(self, length)
+
+    @property
+    def chromatic(self) -> bool:
+        return chromatic(self)
+
+    @property
+    def anisotropic(self) -> bool:
+        return phase_fn.anisotropic(self)
+
+    def phase(self, cos_theta):
+        return phase_fn.eval_phase(self, cos_theta)
+
+    def phase_pdf(self, cos_theta):
+        return phase_fn.phase_pdf(self, cos_theta)
+
+    def sample_phase(self, d, u1, u2, with_score: bool = False):
+        return phase_fn.sample_phase(self, d, u1, u2, with_score)
+
+    def phase_score(self, cos_theta):
+        return phase_fn.hg_score(self.g, cos_theta)
+
+
+class HomogeneousMedium(BoxMedium):
     """Constant coefficients in a box (the :class:`~.medium.Medium` methods below call
     this module's functions).
 
@@ -81,9 +113,6 @@ class HomogeneousMedium(Medium):
     sigma_sample: Optional[Float[Array, "*3"]] = None
     g: Optional[Float[Array, ""]] = None  # Henyey-Greenstein asymmetry (None: isotropic; :mod:`.phase`)
 
-    def segment(self, o, d, t_end):
-        return medium_segment(self, o, d, t_end)
-
     def sample_event(self, estimator, o, d, a, length, u_branch, u_dist) -> Event:
         return sample_event(estimator, self, a, length, u_branch, u_dist)
 
@@ -93,34 +122,11 @@ class HomogeneousMedium(Medium):
     def shadow_length(self, o, d, dist):
         return shadow_length(self, o, d, dist)
 
-    def transmittance(self, length):
-        return transmittance(self, length)
-
     def freeflight_pdf(self, o, d, a, s):
         return freeflight_pdf(self, s)
 
     def scattering(self, x):
         return spectrum(self.sigma_s)
-
-    @property
-    def chromatic(self) -> bool:
-        return chromatic(self)
-
-    @property
-    def anisotropic(self) -> bool:
-        return phase_fn.anisotropic(self)
-
-    def phase(self, cos_theta):
-        return phase_fn.eval_phase(self, cos_theta)
-
-    def phase_pdf(self, cos_theta):
-        return phase_fn.phase_pdf(self, cos_theta)
-
-    def sample_phase(self, d, u1, u2, with_score: bool = False):
-        return phase_fn.sample_phase(self, d, u1, u2, with_score)
-
-    def phase_score(self, cos_theta):
-        return phase_fn.hg_score(self.g, cos_theta)
 
 
 def chromatic(medium) -> bool:

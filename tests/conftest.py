@@ -81,6 +81,7 @@ SLOW = {
         "test_coloured_height_fog_with_a_channel_without_fog_is_finite",
         "test_height_fog_is_finite_in_hard_cases",
         "test_one_pass_derivatives_are_forward_mode_ad_in_height_fog",
+        "test_scale_height_gradient_matches_finite_differences_of_the_mean_image",
     },
     "test_fit.py": {
         "test_homogeneous_fog_is_fitted_as_height_fog_from_a_start_scale_height",

@@ -253,23 +253,28 @@ def test_one_pass_derivatives_are_forward_mode_ad_in_height_fog(estimator):
     assert jaxvpt.render_derivatives(helpers.tiny(), key=key).d_scale_height is None  # (homogeneous: none)
 
 
+@pytest.mark.xdist_group("height-ad")  # (the one-pass test's programs)
 def test_scale_height_gradient_matches_finite_differences_of_the_mean_image():
     """Forward-mode AD of the image in ``scale_height`` (sampling detached, the density in
-    the weights), averaged over 48 keys, against central differences of independent renders."""
-    scene = jaxvpt.load_scene("height_fog", width=8, height=8, spp=32, max_depth=3)
-    H0, h = 250.0, 25.0
-    img = jax.jit(lambda H, k: jaxvpt.render(eqx.tree_at(lambda s: s.medium.scale_height, scene, H), key=k))
-    jac = jax.jit(jax.jacfwd(img))
-    keys = jax.random.split(jax.random.key(31), 48)
-    ad = np.stack([np.asarray(jac(jnp.float32(H0), k), np.float64) for k in keys])
-    fd = np.stack([(np.asarray(img(jnp.float32(H0 + h), k), np.float64)
-                    - np.asarray(img(jnp.float32(H0 - h), jax.random.fold_in(k, 1)), np.float64)) / (2 * h)
+    the weights), averaged over 256 keys, against central differences of independent renders
+    over H = 250 +- 125 mm; AD is taken at the two Gauss-Legendre points of that interval, whose
+    mean is the difference quotient's exact expectation up to the profile's fourth derivative."""
+    scene = helpers.tiny("height_fog", estimator="freeflight+equiangular")
+    H0, h = 250.0, 125.0
+    at = lambda H: eqx.tree_at(lambda s: s.medium.scale_height, scene, jnp.float32(H))  # noqa: E731
+    tangent = helpers.along(scene, scale_height=1.0)
+    jvp = lambda H, k: np.asarray(helpers.image_jvp(at(H), k, tangent), np.float64)  # noqa: E731  (image, d/dH)
+    keys = jax.random.split(jax.random.key(31), 256)
+    node = h / math.sqrt(3.0)
+    ad = np.stack([0.5 * (jvp(H0 - node, jax.random.fold_in(k, 3))[1] + jvp(H0 + node, jax.random.fold_in(k, 4))[1])
+                   for k in keys])
+    fd = np.stack([(jvp(H0 + h, jax.random.fold_in(k, 1))[0] - jvp(H0 - h, jax.random.fold_in(k, 2))[0]) / (2 * h)
                    for k in keys])
     se = lambda x: x.std(0, ddof=1) / np.sqrt(len(x))  # noqa: E731
     helpers.assert_agree(ad.mean(0), se(ad), fd.mean(0), se(fd), what="d image / d scale_height: AD vs FD")
     tot_ad, tot_fd = ad.sum(axis=(1, 2, 3)), fd.sum(axis=(1, 2, 3))
     helpers.assert_agree(tot_ad.mean(), se(tot_ad), tot_fd.mean(), se(tot_fd), what="d total / d scale_height")
-    assert abs(tot_ad.mean()) > 5 * se(tot_ad)  # the scale height matters to this image
+    assert np.hypot(se(tot_ad), se(tot_fd)) < 0.2 * abs(tot_ad.mean())  # power: a derivative 40% off fails
 
 
 HARD = {

@@ -34,12 +34,12 @@ def window_mean(history, lo, hi):
     return jnp.where(k > 0, mean, history[jnp.clip(lo, 0, history.shape[0] - 1)])
 
 
-def mc_stderr(values, mask, rho_min=0.0):
+def mc_stderr(values, mask, rho_min=0.0, rho_max=0.9):
     """The mean of the rows of ``values`` ``(n, q)`` where ``mask`` and the standard
     error of that mean for autocorrelated rows: ``sd / sqrt(K)`` inflated by
     ``(1 + rho) / (1 - rho)``, ``rho`` the lag-1 autocorrelation corrected for its
     small-sample bias (``+ (1 + 3 rho) / K``, Kendall's approximation) and clipped to
-    ``[rho_min, max(0.9, rho_min)]`` (``rho_min``: the autocorrelation the rows are known
+    ``[rho_min, max(rho_max, rho_min)]`` (``rho_min``: the autocorrelation the rows are known
     to have, ``1 - a`` for iterates of steps of a fraction ``a``, which a short window
     underestimates); inf for fewer than 3 rows."""
     m = mask.astype(values.dtype)[:, None]
@@ -50,7 +50,7 @@ def mc_stderr(values, mask, rho_min=0.0):
     var = ss / jnp.maximum(k - 1.0, 1.0)
     lag = jnp.sum(x[1:] * x[:-1], 0)  # (rows outside the mask are 0)
     rho = jnp.where(ss > 0, lag / jnp.where(ss > 0, ss, 1.0), 0.0)
-    rho = jnp.clip(rho + (1.0 + 3.0 * rho) / jnp.maximum(k, 1.0), rho_min, jnp.maximum(0.9, rho_min))
+    rho = jnp.clip(rho + (1.0 + 3.0 * rho) / jnp.maximum(k, 1.0), rho_min, jnp.maximum(rho_max, rho_min))
     se = jnp.sqrt(var / jnp.maximum(k, 1.0) * (1.0 + rho) / (1.0 - rho))
     return mean, jnp.where(k >= 3, se, jnp.inf)
 
@@ -73,3 +73,21 @@ def window(history, lo, hi, jacobian_of_map, min_rows: int, z: float, rho_min=0.
     late, se_late = mc_stderr(v, _mask(n, mid, hi), rho_min)
     drift = (hi - lo >= min_rows) & jnp.any(jnp.abs(late - early) > z * jnp.hypot(se_early, se_late))
     return se, drift, se_late
+
+
+def landing_stderr_from_iterates(history, lo, hi, jacobian_of_map, gain):
+    """The Monte Carlo error of the mean of the landing rows ``lo..hi-1``, from the iterates:
+    that mean is the mean of the iterates the steps start from plus
+    ``(history[hi-1] - history[lo-1]) / (a K)`` (``K`` rows, gain ``a`` constant over the
+    window), so its error is about the iterates' mean's (lag-1 autocorrelation measured, not
+    assumed) and the end term's.  Where a noisy normal matrix makes the steps overshoot, the landing
+    rows scatter more than their mean errs, and this is the smaller, right one."""
+    n = history.shape[0]
+    v = history @ jacobian_of_map.T
+    m = _mask(n, lo, hi)
+    _, se_mean = mc_stderr(v, m, 0.0, 0.98)
+    k = jnp.maximum(jnp.sum(m.astype(v.dtype)), 1.0)
+    w = m.astype(v.dtype)[:, None]
+    mean = jnp.sum(v * w, 0) / k
+    var = jnp.sum(((v - mean) * w) ** 2, 0) / jnp.maximum(k - 1.0, 1.0)
+    return jnp.sqrt(se_mean**2 + 2.0 * var / (gain * k) ** 2)

@@ -75,6 +75,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     ``restart``: only a change that cuts the iterates' variance by this factor restarts it (1:
     every change; 2 keeps a window through a late rise of a few pairs, which calibrates the
     error bars of g better but lets coloured fits lean toward their start: ``docs/fitting.md``).
+    ``error``: the Monte Carlo error of the landing rows' mean from their own scatter
+    (``"rows"``) or rebuilt from the iterates (``"iterates"``, :func:`.averaging.landing_stderr_from_iterates`:
+    smaller where damped steps of g overshoot, ``experiments/results/fit_window_hg.md``).
     """
 
     rtol: float = 0.0
@@ -100,10 +103,13 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     average: str = eqx.field(static=True, default="landing")
     settle: float = 2.0
     restart: float = 1.0
+    error: str = eqx.field(static=True, default="rows")
 
     def __check_init__(self):
         if self.average not in ("landing", "iterates"):
             raise ValueError(f"StochasticGaussNewton: average must be 'landing' or 'iterates' (got {self.average!r})")
+        if self.error not in ("rows", "iterates"):
+            raise ValueError(f"StochasticGaussNewton: error must be 'rows' or 'iterates' (got {self.error!r})")
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> GNState:
         if f_struct.shape[0] != 2:
@@ -284,6 +290,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         rows, rho_min = (state.landing, 0.0) if self.average == "landing" else (state.history, 1.0 - state.gain)
         T = jax.jacfwd(coords.physical)(averaging.window_mean(rows, lo, hi))
         se, drift, se_late = averaging.window(rows, lo, hi, T, self.min_average, self.drift_z, rho_min)
+        if self.error == "iterates" and self.average == "landing":
+            se = averaging.landing_stderr_from_iterates(state.history, lo, hi, T, state.gain)
+            se_late = averaging.landing_stderr_from_iterates(state.history, lo + (hi - lo) // 2, hi, T, state.gain)
         drift = averaging_on & drift
         state = restart_window(state, drift, lo + (hi - lo) // 2)
         lo = state.window

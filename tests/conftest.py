@@ -77,6 +77,9 @@ SLOW = {
         "test_real_fog_study_runs_at_a_tiny_size",
         "test_recovery_and_bias_studies_run_at_a_tiny_size",
     },
+    "test_tracking.py": {
+        "test_hard_grids_stay_finite",
+    },
     "test_height_fog.py": {
         "test_coloured_height_fog_with_a_channel_without_fog_is_finite",
         "test_height_fog_is_finite_in_hard_cases",

@@ -58,26 +58,22 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     each replica's Jacobian ``(p, *f)`` in burn-in, where one render's Jacobian
     is noisy (a blur biases it, which slows the approach to the fixed point but
     not the fixed point; after burn-in the window's unsmoothed mean is used).
-    ``step_noise``: where one pair's step has a larger sd
-    than this in the noise coordinates (``Coordinates.noise``; measured from
-    ``pairs_after`` steps with the window's Jacobian on), later steps are damped
-    (a fraction of the step, at least ``min_gain``; 1: never) and, where that is
-    not enough, average more pairs, at most ``max_pairs``: the mean of noisy
-    iterates leans where the image is curved, by about their variance times the
-    curvature, and damping shrinks that variance at no cost in the mean's error.  None
-    (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default
-    tol), so the lean stays a fixed fraction of ``tol`` (undamped, the grey fit leans
-    +0.15%: ``experiments/results/fit_bias_grey_32_step_noise_1_truth.md``).
+    ``step_noise``: where one pair's step has a larger sd than this in the noise coordinates
+    (``Coordinates.noise``; measured from ``pairs_after`` steps with the window's Jacobian on),
+    later steps are damped (a fraction of the step, at least ``min_gain``; 1: never) and, where
+    that is not enough, average more pairs, at most ``max_pairs``: the mean of noisy iterates
+    leans where the image is curved, by about their variance times the curvature, and damping
+    shrinks that variance at no cost in the mean's error.  None (default): ``0.28 sqrt(tol)``
+    within ``[0.02, 0.06]`` (0.02 at the default tol), so the lean stays a fixed fraction of
+    ``tol`` (undamped, the grey fit leans +0.15%: ``fit_bias_grey_32_step_noise_1_truth.md``).
     ``average``: the estimate is the mean of the points the whole steps land on
     (``"landing"``: free of the damped approach) or of the iterates (``"iterates"``, whose
     Monte Carlo error takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``: after a
     change of damping or pairs, the window opens ``settle / a`` steps later (0: at once);
-    ``restart``: only a change that cuts the iterates' variance by this factor restarts it (1:
-    every change; 2 keeps a window through a late rise of a few pairs, which calibrates the
-    error bars of g better but lets coloured fits lean toward their start: ``docs/fitting.md``).
-    ``error``: the Monte Carlo error of the landing rows' mean from their own scatter
-    (``"rows"``) or rebuilt from the iterates (``"iterates"``, :func:`.averaging.landing_stderr_from_iterates`:
-    smaller where damped steps of g overshoot, ``experiments/results/fit_window_hg.md``).
+    ``restart``: only a change that cuts the iterates' variance by this factor restarts it (1: every
+    change; 2 calibrates g's error bars better but lets coloured fits lean: ``docs/fitting.md``).
+    ``error``: the landing mean's Monte Carlo error from the rows' scatter (``"rows"``) or from the
+    iterates (``"iterates"``: too small for g from a 2x start, ``docs/fitting.md``).
     """
 
     rtol: float = 0.0
@@ -106,10 +102,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     error: str = eqx.field(static=True, default="rows")
 
     def __check_init__(self):
-        if self.average not in ("landing", "iterates"):
-            raise ValueError(f"StochasticGaussNewton: average must be 'landing' or 'iterates' (got {self.average!r})")
-        if self.error not in ("rows", "iterates"):
-            raise ValueError(f"StochasticGaussNewton: error must be 'rows' or 'iterates' (got {self.error!r})")
+        for name, allowed in (("average", ("landing", "iterates")), ("error", ("rows", "iterates"))):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"StochasticGaussNewton: {name} must be '{allowed[0]}' or '{allowed[1]}' "
+                                 f"(got {getattr(self, name)!r})")
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> GNState:
         if f_struct.shape[0] != 2:

@@ -80,6 +80,13 @@ SLOW = {
     "test_tracking.py": {
         "test_hard_grids_stay_finite",
     },
+    "test_grid_medium.py": {
+        "test_a_constant_coloured_grid_renders_the_homogeneous_image",
+        "test_a_constant_grid_renders_the_homogeneous_image",
+        "test_forward_mode_derivatives_match_the_homogeneous_ones",
+        "test_hard_grids_render_finite",
+        "test_single_scattering_in_a_graded_grid_matches_quadrature",
+    },
     "test_height_fog.py": {
         "test_coloured_height_fog_with_a_channel_without_fog_is_finite",
         "test_height_fog_is_finite_in_hard_cases",

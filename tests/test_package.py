@@ -16,6 +16,7 @@ from helpers import ROOT
 
 PACKAGES = sorted(p.parent.relative_to(ROOT).as_posix() for p in (ROOT / "jaxvpt").rglob("__init__.py"))
 SCENES = sorted(p.name for p in (ROOT / "jaxvpt" / "scene" / "bundled").glob("*.toml"))
+GRIDS = sorted(p.name for p in (ROOT / "jaxvpt" / "scene" / "bundled").glob("*.npy"))  # the scenes' density files
 
 
 @pytest.fixture(scope="module")
@@ -38,6 +39,7 @@ def test_the_wheel_holds_every_subpackage_and_the_bundled_scenes(wheel):
     missing = [p for p in PACKAGES if f"{p}/__init__.py" not in names]
     assert not missing, f"subpackages missing from the wheel: {missing}"
     assert len(SCENES) >= 7 and all(f"jaxvpt/scene/bundled/{s}" in names for s in SCENES)
+    assert GRIDS and all(f"jaxvpt/scene/bundled/{g}" in names for g in GRIDS)
     assert not any(n.startswith(("tests/", "experiments/")) for n in names)
 
 
@@ -56,12 +58,14 @@ def test_the_installed_wheel_renders_a_bundled_scene_from_another_directory(whee
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "XLA_FLAGS")} | {"JAXVPT_CACHE_DIR": "off"}
     code = ("import json, jax, jaxvpt; s = jaxvpt.load_scene('cornell_fog', width=4, height=3, spp=2, max_depth=2); "
             "i = jaxvpt.render(s, key=jax.random.key(0)); "
-            "print(json.dumps([jaxvpt.__file__, list(jaxvpt.bundled_scenes()), list(i.shape), bool((i > 0).any())]))")
+            "g = jaxvpt.load_scene('blobs').medium.density; "  # (its grid file is package data too)
+            "print(json.dumps([jaxvpt.__file__, list(jaxvpt.bundled_scenes()), list(i.shape), bool((i > 0).any()), "
+            "list(g.shape)]))")
     r = subprocess.run([str(py), "-c", code], cwd=work, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
-    where, names, shape, lit = json.loads(r.stdout.strip().splitlines()[-1])
+    where, names, shape, lit, grid = json.loads(r.stdout.strip().splitlines()[-1])
     assert Path(where).resolve().is_relative_to(env_dir.resolve()), f"imported {where}, not the installed wheel"
-    assert names == [s[:-5] for s in SCENES] and shape == [3, 4, 3] and lit
+    assert names == [s[:-5] for s in SCENES] and shape == [3, 4, 3] and lit and grid == [16, 16, 16]
     r = subprocess.run([str(env_dir / "bin" / "jaxvpt"), "render", "nofog", "--width", "4", "--height", "3",
                         "--spp", "1", "--max-depth", "1", "-q", "-o", "out.exr"], cwd=work, env=env,
                        capture_output=True, text=True)

@@ -46,13 +46,21 @@ def _optical_depth(values, sigma_t, d, t0, t, n=40001, cumulative=False):
     return sigma_t * np.trapezoid(rho, s)
 
 
-def _run(fn, values, majorants, sigma_t, keys, t1=None):
+def _seeds(key, n):
+    return jax.random.bits(jax.random.key(key), (n,), jnp.uint32)
+
+
+def _distance(values, majorants, sigma_t, *ray):
+    return tracking.sample_distance(values, majorants, sigma_t, sigma_t, *ray)
+
+
+def _run(fn, values, majorants, sigma_t, seeds, t1=None):
     d, t0, t_end = _ray()
     t1 = t_end if t1 is None else t1
-    f = jax.jit(jax.vmap(lambda k: fn(values, majorants, jnp.float32(sigma_t), BOX_MIN, BOX_MAX,
+    f = jax.jit(jax.vmap(lambda k: fn(values, majorants, jnp.asarray(sigma_t, jnp.float32), BOX_MIN, BOX_MAX,
                                       tuple(map(jnp.float32, EYE)), tuple(map(jnp.float32, d)), jnp.float32(t0),
                                       jnp.float32(t1), k)))
-    return f(keys)
+    return f(seeds)
 
 
 CASES = [("smooth", (3, 2, 4), 0.05), ("smooth", (6, 5, 8), 0.05), ("smooth", (12, 10, 16), 0.05),
@@ -65,7 +73,7 @@ def test_ratio_tracking_transmittance_is_exp_minus_tau(kind, maj_shape, sigma_t)
     maj = grid.majorant_grid(values, maj_shape)
     d, t0, t1 = _ray()
     expected = np.exp(-_optical_depth(np.asarray(values), sigma_t, d, t0, t1))
-    T = np.asarray(_run(tracking.transmittance, values, maj, sigma_t, jax.random.split(jax.random.key(1), 20000)),
+    T = np.asarray(_run(tracking.transmittance, values, maj, sigma_t, _seeds(1, 20000)),
                    np.float64)
     se = T.std(ddof=1) / np.sqrt(T.size)
     assert abs(T.mean() - expected) < 4 * se + 1e-6, (T.mean(), expected, se)
@@ -81,8 +89,8 @@ def test_delta_tracking_distances_follow_the_true_density(kind, maj_shape, sigma
     maj = grid.majorant_grid(values, maj_shape)
     d, t0, t1 = _ray()
     n = 20000
-    t, hit = (np.asarray(a) for a in _run(tracking.sample_distance, values, maj, sigma_t,
-                                          jax.random.split(jax.random.key(2), n)))
+    t, w, hit = (np.asarray(a) for a in _run(_distance, values, maj, sigma_t, _seeds(2, n)))
+    assert np.allclose(w, 1.0, atol=1e-5)  # (sigma_s = sigma_t: every weight is 1 in value)
     s = np.linspace(t0, t1, 40001)
     tau = _optical_depth(np.asarray(values), sigma_t, d, t0, t1, cumulative=True)
     cdf = 1 - np.exp(-tau)
@@ -100,11 +108,11 @@ def test_hard_grids_stay_finite():
     ray gives a finite transmittance near 0; forward-mode derivatives of ratio tracking in
     sigma_t and every voxel are finite and, for the constant one-cell grid, average to
     ``-tau / sigma_t exp(-tau)``."""
-    keys = jax.random.split(jax.random.key(3), 4000)
+    keys = _seeds(3, 4000)
     zero = jnp.zeros((4, 3, 5), jnp.float32)
     T = np.asarray(_run(tracking.transmittance, zero, grid.majorant_grid(zero, (2, 2, 2)), 0.05, keys))
     assert np.all(T == 1.0)
-    _, hit = _run(tracking.sample_distance, zero, grid.majorant_grid(zero, (2, 2, 2)), 0.05, keys)
+    _, _, hit = _run(_distance, zero, grid.majorant_grid(zero, (2, 2, 2)), 0.05, keys)
     assert not np.any(np.asarray(hit))
     one = jnp.full((1, 1, 1), 1.0, jnp.float32)
     d, t0, t1 = _ray()
@@ -123,3 +131,20 @@ def test_hard_grids_stay_finite():
     assert np.all(np.isfinite(ds)) and np.all(np.isfinite(dv))
     expected = -(t1 - t0) * np.exp(-1.0)
     assert abs(ds.mean() - expected) < 4 * ds.std() / np.sqrt(ds.size), (ds.mean(), expected)
+
+
+def test_coloured_tracking_is_unbiased_per_channel():
+    """Coloured extinction: ratio tracking's mean is each channel's ``exp(-tau_c)``, and delta
+    tracking's weights (spectral tracking) give each channel's escape and collision
+    probabilities, ``T_c`` and ``1 - T_c`` (with ``sigma_s = sigma_t``)."""
+    values = jnp.asarray(_grid("smooth", None), jnp.float32)
+    maj = grid.majorant_grid(values, (3, 2, 4))
+    sigma_t = np.array([0.02, 0.05, 0.1])
+    d, t0, t1 = _ray()
+    expected = np.exp(-np.array([_optical_depth(np.asarray(values), s, d, t0, t1) for s in sigma_t]))
+    T = np.asarray(_run(tracking.transmittance, values, maj, sigma_t, _seeds(4, 20000)), np.float64)
+    _, w, hit = (np.asarray(a, np.float64) for a in _run(_distance, values, maj, sigma_t, _seeds(5, 20000)))
+    for est, want in ((T, expected), (w * (1 - hit[:, None]), expected), (w * hit[:, None], 1 - expected)):
+        se = est.std(axis=0, ddof=1) / np.sqrt(est.shape[0])
+        assert np.all(np.abs(est.mean(axis=0) - want) < 4 * se), (est.mean(axis=0), want, se)
+        assert np.all(se < 0.03 * want)  # (a test with power)

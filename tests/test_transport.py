@@ -304,6 +304,10 @@ def test_only_requested_effects_are_compiled():
         assert c.get("scope:height_fog", 0) == 0
     for c in (ff, eq, rr, nofog):
         assert c.get("scope:thinning", 0) == 0 and c.get("scope:stratified", 0) == 0
+    grid = _primitive_counts(load("blobs", **kw))
+    assert grid.get("scope:density_grid", 0) > 20 and grid.get("scope:height_fog", 0) == 0
+    for c in (ff, eq, rr, thin, nofog, height):
+        assert c.get("scope:density_grid", 0) == 0
 
 
 # ----------------------------------------------------------------------------- determinism and compilation

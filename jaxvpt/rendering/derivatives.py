@@ -47,6 +47,9 @@ def render_derivatives(scene, *, key: jax.Array, groups: int = 1, devices=None) 
     """
     if scene.medium is None:
         raise ValueError("render_derivatives: the scene has no medium, so there is nothing to differentiate")
+    if scene.medium.tracked:
+        raise ValueError("render_derivatives: a density grid medium has no one-pass derivatives; differentiate "
+                         "render(scene, key=...) with jax.jvp instead")
     if groups < 1 or scene.spp % groups:
         raise ValueError(f"render_derivatives: spp = {scene.spp} must be a multiple of groups = {groups}")
     return local_copy(_render_derivatives(dataclasses.replace(scene, strata_groups=groups), key, groups,

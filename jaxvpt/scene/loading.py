@@ -16,9 +16,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera
+from .density import load_density
 from .geometry import AABB, Boxes, Quads
 from .light import QuadLights
 from .media.height import HeightFog
+from .media.heterogeneous import GridMedium
 from .media.homogeneous import HomogeneousMedium
 from .scene import Scene
 from .settings import DEFAULTS, NAMES, check_names, check_settings
@@ -111,9 +113,9 @@ def _lights(where, lights):
     return lc, l1, l2, lr
 
 
-def _medium(where, medium):
-    m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max", "g", "scale_height", "base_y"),
-              ("sigma_s", "sigma_t", "box_min", "box_max"))
+def _medium(where, medium, base_dir=None, estimator="freeflight"):
+    m = table(where, "medium", medium, ("sigma_s", "sigma_t", "box_min", "box_max", "g", "scale_height", "base_y",
+                                        "density"), ("sigma_s", "sigma_t", "box_min", "box_max"))
     st, ss = _coefficient(where, "medium.sigma_t", m["sigma_t"]), _coefficient(where, "medium.sigma_s", m["sigma_s"])
     if np.ndim(st) != np.ndim(ss):  # one chromatic, one grey: the grey one holds for every channel
         st, ss = np.broadcast_to(st, (3,)), np.broadcast_to(ss, (3,))
@@ -127,6 +129,8 @@ def _medium(where, medium):
     g = number(where, "medium.g", m.get("g", 0.0), lo=-1, hi=1, lo_open=True, hi_open=True)
     # g = 0 (or absent) compiles the isotropic phase function
     g = None if g == 0 else jnp.float32(g)
+    if "density" in m:
+        return _grid(where, m, ss, st, lo, hi, g, base_dir, estimator)
     if "scale_height" not in m:
         if "base_y" in m:
             fail(where, "medium.base_y is where height fog has its sigma_s and sigma_t; it needs medium.scale_height "
@@ -145,6 +149,18 @@ def _height_fog(where, m, ss, st, lo, hi, g):
     return HeightFog(_f32(ss), _f32(st), AABB(_f32(lo), _f32(hi)), jnp.float32(scale), jnp.float32(base), g=g)
 
 
+def _grid(where, m, ss, st, lo, hi, g, base_dir, estimator):
+    for k in ("scale_height", "base_y"):
+        if k in m:
+            fail(where, f"medium.density and medium.{k} exclude each other: a density grid holds any height "
+                        "profile itself")
+    if estimator != "freeflight":
+        fail(where, f"estimator = {estimator!r}: a density grid medium is rendered with estimator = 'freeflight' "
+                    "(delta and ratio tracking)")
+    rho = load_density(where, m["density"], base_dir)
+    return GridMedium(_f32(ss), _f32(st), AABB(_f32(lo), _f32(hi)), _f32(rho), g=g)
+
+
 def _coefficient(where, field, v):
     """A number (grey) or ``[r, g, b]`` (chromatic: a static choice), each >= 0."""
     if isinstance(v, (list, tuple)):
@@ -152,8 +168,9 @@ def _coefficient(where, field, v):
     return np.float64(number(where, field, v, lo=0))
 
 
-def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
-    """Validate a scene description (the TOML's dict) and build the Scene."""
+def scene_from_dict(data: dict, where: str = "<scene>", base_dir=None, **overrides) -> Scene:
+    """Validate a scene description (the TOML's dict) and build the Scene (``base_dir``: the
+    folder that relative file paths in it, such as ``medium.density``, are relative to)."""
     table(where, "<top>", data, TOP_KEYS, ("camera", "light"))
     settings = dict(DEFAULTS)
     settings.update({k: data[k] for k in NAMES if k in data})
@@ -164,7 +181,7 @@ def scene_from_dict(data: dict, where: str = "<scene>", **overrides) -> Scene:
     qc, q1, q2, qa = _quads(where, data.get("quad", []))
     bc, bs, by, ba = _boxes(where, data.get("box", []), eye)
     lc, l1, l2, lr = _lights(where, data["light"])
-    medium = _medium(where, data["medium"]) if "medium" in data else None
+    medium = _medium(where, data["medium"], base_dir, settings["estimator"]) if "medium" in data else None
 
     def stack(rows, shape):
         return _f32(np.array(rows).reshape(shape))
@@ -197,8 +214,9 @@ def load_scene(scene: str | Path, **overrides: Any) -> Scene:
         if name not in bundled_scenes():
             raise SceneError(f"{scene}: no such scene file, and no bundled scene of that name (bundled: "
                              f"{', '.join(bundled_scenes())})")
-        return scene_from_dict(tomllib.loads(_bundled().joinpath(name + ".toml").read_text()), name + ".toml",
-                               **overrides)
+        bundled = _bundled()
+        return scene_from_dict(tomllib.loads(bundled.joinpath(name + ".toml").read_text()), name + ".toml",
+                               base_dir=bundled, **overrides)
     where = path.name
     try:
         text = path.read_text()
@@ -209,7 +227,7 @@ def load_scene(scene: str | Path, **overrides: Any) -> Scene:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{where}: not valid TOML ({e})") from None
-    return scene_from_dict(data, where, **overrides)
+    return scene_from_dict(data, where, base_dir=path.parent, **overrides)
 
 
 def _is_name(text: str) -> bool:

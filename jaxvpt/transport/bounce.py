@@ -142,7 +142,7 @@ def next_event(scene, x: V3, d: V3, hit: geometry.Hit, in_medium, u1, u2, mis_of
     lp = light_mod.sample_light_point(scene.lights, u1, u2)
     d = d if anisotropic(scene) else None  # (isotropic scenes' programs do not take it)
     out = stage(go, lambda *args: _next_event_factor(scene, *args, with_length),
-                x, d, hit.normal, hit.prim, in_medium, mis_off, lp)
+                x, d, hit.normal, hit.prim, in_medium, mis_off, lp, u1, u2)
     grey, shadow, score = out if with_length else (out, None, None)
     albedo = hit.albedo
     if scene.medium is not None:
@@ -156,9 +156,10 @@ def anisotropic(scene) -> bool:
     return scene.medium is not None and scene.medium.anisotropic
 
 
-def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_length):
+def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, u1, u2, with_length):
     """``f G V T w / pdf`` of NEE at ``x`` without the albedo and radiance
-    (and the shadow ray's medium length and the phase score, with ``with_length``)."""
+    (and the shadow ray's medium length and the phase score, with ``with_length``);
+    ``u1``, ``u2``: the light sample's uniforms (a tracked medium's shadow walk's seed)."""
     wi, dist, geom = light_mod.connect(x, lp)
     f = bsdf.lambert_cosine(normal, wi)
     exclude = prim
@@ -169,7 +170,9 @@ def _next_event_factor(scene, x, d, normal, prim, in_medium, mis_off, lp, with_l
     blocked = geometry.occluded(scene.quads, scene.boxes, scene.lights, x, wi, dist, exclude, lp.pick)
     g = jnp.where(blocked, 0.0, geom)
     shadow = None
-    if scene.medium is not None:
+    if scene.medium is not None and scene.medium.tracked:  # (blocked rays walk no distance)
+        g = g * scene.medium.shadow_transmittance(x, wi, jnp.where(blocked, 0.0, dist), u1, u2)
+    elif scene.medium is not None:
         shadow = scene.medium.shadow_length(x, wi, dist)
         g = g * scene.medium.transmittance(shadow)
     # MIS against sampling the BSDF / phase function toward the light (off where mis_off)
@@ -217,7 +220,7 @@ def bounce(scene, state: PathState, u: Float[Array, "d n"], depth, scatter: bool
         t_event = jnp.where(in_medium, ev.t, hit.t)
         beta_segment = beta
         beta = beta * ev.weight
-        travelled = scene.medium.medium_length(o, d, a, jnp.where(in_medium, ev.t - a, length))  # up to the event
+        travelled = scene.medium.medium_length(o, d, a, jnp.where(in_medium, ev.t - a, length)) if derivs else 0.0
         if heights:
             ell_h = ell_h + scene.medium.d_medium_length(o, d, a, jnp.where(in_medium, ev.t - a, length))
 

@@ -66,6 +66,18 @@ class Medium(eqx.Module):
         :class:`~jaxvpt.numerics.vec.V3` of channels)."""
 
     @property
+    def tracked(self) -> bool:
+        """Static: transmittance is estimated by tracking (:meth:`shadow_transmittance`), with no
+        medium lengths (so no one-pass derivatives)."""
+        return False
+
+    def shadow_transmittance(self, o: V3, d: V3, dist, u1, u2):
+        """The transmittance (or an unbiased estimate of it) of the shadow ray from ``o`` along
+        the unit ``d`` to ``dist``; ``u1``, ``u2``: the light sample's uniforms, which seed a
+        tracked medium's walk."""
+        return self.transmittance(self.shadow_length(o, d, dist))
+
+    @property
     def height_profile(self) -> bool:
         """Static: the density falls with height (height fog), so the one-pass derivatives
         include ``dI / dscale_height`` through the three methods below."""

@@ -1,21 +1,25 @@
 """Delta and ratio tracking along one ray through a density grid, with majorants walked cell by cell.
 
-The medium has coefficients ``sigma_t rho(x)`` (``rho``: :func:`.grid.density`).  A
-majorant grid (:func:`.grid.majorant_grid`) bounds ``rho`` per cell; the walk visits
-its cells along the ray in order (a 3D DDA) and, inside each, draws tentative
-collisions at the rate ``mu = sigma_t * majorant`` (pbrt-v4's ``SampleT_maj``):
+The medium has coefficients ``sigma_t rho(x)`` (``rho``: :func:`.grid.density`; ``sigma_t``
+grey or per channel).  A majorant grid (:func:`.grid.majorant_grid`) bounds ``rho`` per
+cell; the walk visits its cells along the ray in order (a 3D DDA) and, inside each, draws
+tentative collisions at the rate ``mu = max(sigma_t) * majorant`` (pbrt-v4's ``SampleT_maj``).
+At a tentative collision at ``x`` let ``a = sigma_t rho(x) / mu`` (per channel, at most 1):
 
-* delta tracking (:func:`sample_distance`): a tentative collision at ``x`` is real
-  with probability ``rho(x) sigma_t / mu``; the first real one is distributed as
-  free flight in the true medium, ``T(t) sigma_t rho``;
-* ratio tracking (:func:`transmittance`): every tentative collision multiplies the
-  weight by ``1 - sigma_t rho / mu``; its mean is ``exp(-tau)`` exactly.
+* delta tracking (:func:`sample_distance`): the collision is real with probability
+  ``p = mean(a)`` (detached); a null one multiplies the weight by ``(1 - a) / (1 - p)``, a
+  real one by ``sigma_s rho / (mu p)``.  Grey, the weights are 1 and ``sigma_s / sigma_t`` in
+  value, and the first real collision is distributed as free flight in the true medium;
+  coloured, every channel is unbiased (spectral tracking).  The weights are attached, so
+  their derivatives are those of differential delta tracking (Nimier-David et al. 2022).
+* ratio tracking (:func:`transmittance`): every tentative collision multiplies the weight
+  by ``1 - a``; its mean is ``exp(-tau)`` exactly, per channel.
 
 Neither truncates: each runs in a ``lax.while_loop`` until the ray leaves the segment
 (or a real collision), so the count of null collisions has no bound and no bias.  The
-``n``-th random number of a walk is ``fold_in(key, n)``: a walk can be replayed from its
-key.  Sampling uses detached values; ratio tracking's weights hold the attached density,
-so forward-mode derivatives are unbiased (a ``while_loop`` has no reverse mode).
+``n``-th random number of a walk is ``hash(seed, n)`` (:func:`jaxvpt.numerics.rng.hash_uniform`):
+a walk replays from its 32-bit seed.  Distances use detached values; forward-mode
+derivatives are unbiased (a ``while_loop`` has no reverse mode).
 """
 
 from __future__ import annotations
@@ -23,13 +27,23 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ...numerics.rng import hash_bits, hash_uniform
 from . import grid
 
 sg = jax.lax.stop_gradient
+STREAM = 0x2545F491  # mixed into a tracking seed made of a path's uniforms
 
 
-def _uniform(key, n):
-    return jax.random.uniform(jax.random.fold_in(key, n), dtype=jnp.float32)
+def seed_from_uniforms(u1, u2, stream: int = 0):
+    """A 32-bit walk seed from two of a path's 24-bit uniforms (``stream`` tells the walks of
+    one vertex apart)."""
+    b1 = (u1 * 16777216.0).astype(jnp.uint32)
+    b2 = (u2 * 16777216.0).astype(jnp.uint32)
+    return hash_bits(b1 ^ jnp.uint32(STREAM ^ stream), b2 << 8)
+
+
+def _uniform(seed, n):
+    return hash_uniform(seed, n.astype(jnp.uint32))
 
 
 def _cells(o, d, t0, box_min, box_max, shape):
@@ -51,59 +65,70 @@ def _cells(o, d, t0, box_min, box_max, shape):
     return jnp.stack(cell), jnp.stack(t_next), jnp.stack(t_delta), jnp.stack(step)
 
 
-def _walk(values, majorants, sigma_t, box_min, box_max, o, d, t0, t1, key, ratio: bool):
-    """The tracking loop: ``(t, weight, hit)`` (``hit``: a real collision at ``t`` for delta
-    tracking; ``weight``: ratio tracking's product)."""
+def _walk(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio: bool):
+    """The tracking loop's final state: ``t``, ``weight`` (the walk's product, shaped like
+    ``sigma_t``), ``hit`` (a real collision at ``t``: delta tracking) and ``steps`` (cells
+    entered and tentative collisions)."""
     shape = majorants.shape
     cell, t_next, t_delta, step = _cells(o, d, t0, box_min, box_max, shape)
-    tau = -jnp.log1p(-_uniform(key, 0))
+    peak = sg(jnp.max(sigma_t))
+    table = grid.corner_table(values)
 
     def cond(c):
         return ~c["done"]
 
+    @jax.named_scope("density_grid")
     def body(c):
         cz, cy, cx = c["cell"][0], c["cell"][1], c["cell"][2]
-        mu = sg(sigma_t) * majorants[cz, cy, cx]
+        mu = peak * majorants[cz, cy, cx]
+        mu_safe = jnp.where(mu > 0, mu, 1.0)
         t_exit = jnp.minimum(jnp.min(c["t_next"]), t1)
         span = jnp.maximum(t_exit - c["t"], 0.0)
         collide = mu * span >= c["tau"]  # a tentative collision inside this cell
-        t_c = c["t"] + c["tau"] / jnp.where(mu > 0, mu, 1.0)
-        x = [o[k] + t_c * d[k] for k in range(3)]
-        rho = grid.density(values, box_min, box_max, *x)
-        p_real = sigma_t * rho / jnp.where(mu > 0, mu, 1.0)
-        u = _uniform(key, c["n"])
-        real = jnp.zeros_like(collide) if ratio else collide & (u < sg(p_real))
-        weight = jnp.where(collide, c["weight"] * (1.0 - p_real), c["weight"]) if ratio else c["weight"]
+        t_c = c["t"] + c["tau"] / mu_safe
+        rho = grid.lookup(table, values.shape, box_min, box_max, *(o[k] + t_c * d[k] for k in range(3)))
+        a = sigma_t * rho / mu_safe  # per channel
+        if ratio:
+            real = jnp.zeros_like(collide)
+            weight = jnp.where(collide, c["weight"] * (1.0 - a), c["weight"])
+        else:
+            p = sg(jnp.mean(a))
+            real = collide & (_uniform(seed, c["n"]) < p)
+            null = (1.0 - a) / jnp.where(p < 1.0, 1.0 - p, 1.0)
+            scatter = sigma_s * rho / jnp.where(p > 0, mu * p, 1.0)
+            weight = jnp.where(collide, c["weight"] * jnp.where(real, scatter, null), c["weight"])
         # no collision: the next cell (the axis whose boundary comes first), or the segment's end
-        axis = jnp.argmin(c["t_next"])
-        moved = c["cell"].at[axis].add(step[axis])
+        first = c["t_next"] == jnp.min(c["t_next"])
+        first = first & ~(jnp.cumsum(first) > 1)  # (one axis where two tie; a one-hot mask, not a scatter)
+        moved = c["cell"] + jnp.where(first, step, 0)
         outside = jnp.any((moved < 0) | (moved >= jnp.asarray(shape)))
         leave = ~collide & ((t_exit >= t1) | outside)
         return dict(
             t=jnp.where(collide, t_c, t_exit),
-            tau=jnp.where(collide, -jnp.log1p(-_uniform(key, c["n"] + 1)), c["tau"] - mu * span),
+            tau=jnp.where(collide, -jnp.log1p(-_uniform(seed, c["n"] + 1)), c["tau"] - mu * span),
             cell=jnp.where(collide, c["cell"], moved),
-            t_next=jnp.where(collide, c["t_next"], c["t_next"].at[axis].add(t_delta[axis])),
+            t_next=jnp.where(collide | ~first, c["t_next"], c["t_next"] + t_delta),
             n=c["n"] + jnp.where(collide, 2, 0),
             weight=weight, hit=real, done=real | leave,  # (a zero weight goes on: its tangent need not be 0)
+            steps=c["steps"] + 1,
         )
 
-    init = dict(t=jnp.asarray(t0, jnp.float32), tau=tau, cell=cell, t_next=t_next, n=jnp.int32(1),
-                weight=jnp.ones((), jnp.result_type(sigma_t, values)), hit=jnp.array(False),
-                done=jnp.asarray(t1 <= t0))
-    out = jax.lax.while_loop(cond, body, init)
-    return out["t"], out["weight"], out["hit"]
+    dtype = jnp.result_type(sigma_t, sigma_s, values)
+    init = dict(t=jnp.asarray(t0, jnp.float32), tau=-jnp.log1p(-_uniform(seed, jnp.uint32(0))), cell=cell,
+                t_next=t_next, n=jnp.int32(1), weight=jnp.ones(jnp.shape(sigma_t), dtype), hit=jnp.array(False),
+                done=jnp.asarray(t1 <= t0), steps=jnp.int32(0))
+    return jax.lax.while_loop(cond, body, init)
 
 
-def sample_distance(values, majorants, sigma_t, box_min, box_max, o, d, t0, t1, key):
-    """Delta tracking from ``t0``: ``(t, hit)``, the first real collision before ``t1`` (``hit``)
-    or ``t1``.  Values are detached: the caller weights the sample."""
-    t, _, hit = _walk(sg(values), sg(majorants), sg(sigma_t), box_min, box_max, o, d, t0, t1, key, ratio=False)
-    return jnp.where(hit, t, t1), hit
+def sample_distance(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed):
+    """Delta tracking from ``t0``: ``(t, weight, hit)``, the first real collision before ``t1``
+    (``hit``) or ``t1``, and the walk's Monte Carlo weight (attached; see the module docstring)."""
+    out = _walk(values, sg(majorants), sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio=False)
+    return jnp.where(out["hit"], out["t"], t1), out["weight"], out["hit"]
 
 
-def transmittance(values, majorants, sigma_t, box_min, box_max, o, d, t0, t1, key):
-    """Ratio tracking over ``[t0, t1]``: an unbiased estimate of ``exp(-sigma_t int rho dt)``,
-    attached to ``values`` and ``sigma_t``."""
-    _, weight, _ = _walk(values, sg(majorants), sigma_t, box_min, box_max, o, d, t0, t1, key, ratio=True)
-    return weight
+def transmittance(values, majorants, sigma_t, box_min, box_max, o, d, t0, t1, seed):
+    """Ratio tracking over ``[t0, t1]``: an unbiased estimate of ``exp(-sigma_t int rho dt)``
+    (per channel), attached to ``values`` and ``sigma_t``."""
+    return _walk(values, sg(majorants), sigma_t, jnp.zeros_like(sigma_t), box_min, box_max, o, d, t0, t1, seed,
+                 ratio=True)["weight"]

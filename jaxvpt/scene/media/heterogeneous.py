@@ -1,0 +1,125 @@
+"""A density grid medium: coefficients ``sigma rho(x)`` with ``rho`` a voxel grid, tracked.
+
+``sigma_s`` and ``sigma_t`` (grey or per channel) hold where the density is 1, so the
+albedo is the same everywhere; ``density`` is a ``(nz, ny, nx)`` array over the medium box
+(:mod:`.grid`: Mitsuba 3's ``gridvolume`` convention).  The optical depth has no closed
+form, so distances are sampled by delta tracking and shadow rays attenuated by ratio
+tracking against a majorant grid (:mod:`.tracking`), both unbiased in every channel and
+without truncation.  ``majorant_cells`` (static) splits the box for the majorants (None: a
+quarter of the voxels per axis, 1 to 8: on ``blobs`` at 16^3 the 4^3 cells render 1.1x faster
+than 8^3 and 2.1x faster than one global majorant or 16^3, ``experiments/grid_cost.py``);
+``headroom`` scales them above the density's bound, so that no tentative collision is
+certainly real (the null-collision weights' derivatives need ``1 - sigma_t rho / mu > 0``).
+
+A walk's random numbers are hashed from the path's own uniforms (two per walk: the
+distance's and the light sample's), so the image is a deterministic function of the key
+and each walk replays from its seed.  Only ``estimator = "freeflight"`` is defined here,
+and only forward-mode derivatives (``jax.jvp``): the one-pass derivatives of
+:func:`jaxvpt.render_derivatives` need medium lengths, which a grid does not have.
+"""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+from jaxtyping import Array, Float
+
+from ...numerics.vec import V3
+from ..geometry import AABB
+from . import grid, tracking
+from .homogeneous import BoxMedium, spectrum
+from .medium import Event
+
+sg = jax.lax.stop_gradient
+SHADOW_STREAM = 1  # tells a vertex's shadow walk from its distance walk
+
+
+def refuse(what: str):
+    raise ValueError(f"a density grid medium has no {what}: it is rendered with estimator = 'freeflight' "
+                     "(delta and ratio tracking), differentiated with jax.jvp")
+
+
+class GridMedium(BoxMedium):
+    """Coefficients ``sigma_s rho``, ``sigma_t rho`` with ``rho`` the trilinear density of the
+    grid ``density`` over the box ``bounds`` (see the module docstring)."""
+
+    sigma_s: Float[Array, "*3"]
+    sigma_t: Float[Array, "*3"]
+    bounds: AABB
+    density: Float[Array, "nz ny nx"]
+    g: Optional[Float[Array, ""]] = None
+    majorant_cells: Optional[tuple] = eqx.field(static=True, default=None)
+    headroom: float = eqx.field(static=True, default=1.1)
+    sigma_sample: None = None  # (no proposal: tracking samples the current sigma_t)
+
+    @property
+    def tracked(self) -> bool:
+        return True
+
+    def majorants(self):
+        """The detached majorant grid (``headroom`` times the density's bound per cell)."""
+        cells = self.majorant_cells or tuple(min(max(n // 4, 1), 8) for n in self.density.shape)
+        cells = tuple(min(m, n) for m, n in zip(cells, self.density.shape))
+        return sg(grid.majorant_grid(self.density, cells)) * self.headroom
+
+    def _lims(self):
+        return tuple(self.bounds.lo[k] for k in range(3)), tuple(self.bounds.hi[k] for k in range(3))
+
+    def sample_event(self, estimator, o, d, a, length, u_branch, u_dist) -> Event:
+        if estimator != "freeflight":
+            raise ValueError(f"a density grid medium is rendered with estimator = 'freeflight' (delta tracking); "
+                             f"got estimator = {estimator!r}")
+        a0 = jnp.where(length > 0, a, 0.0)
+        seed = tracking.seed_from_uniforms(u_branch, u_dist)
+        lo, hi, maj = *self._lims(), self.majorants()
+
+        def one(ox, oy, oz, dx, dy, dz, t0, t1, s):
+            return tracking.sample_distance(self.density, maj, self.sigma_t, self.sigma_s, lo, hi, (ox, oy, oz),
+                                            (dx, dy, dz), t0, t1, s)
+
+        t, w, hit = _batched(one, o, d, a0, a0 + length, seed)
+        return Event(hit, t, _channels(w, self.chromatic))
+
+    def shadow_transmittance(self, o, d, dist, u1, u2):
+        a, length = self.segment(o, d, dist)
+        a0 = jnp.where(length > 0, a, 0.0)
+        seed = tracking.seed_from_uniforms(u1, u2, SHADOW_STREAM)
+        lo, hi, maj = *self._lims(), self.majorants()
+
+        def one(ox, oy, oz, dx, dy, dz, t0, t1, s):
+            return tracking.transmittance(self.density, maj, self.sigma_t, lo, hi, (ox, oy, oz), (dx, dy, dz),
+                                          t0, t1, s)
+
+        return _channels(_batched(one, o, d, a0, a0 + length, seed), self.chromatic)
+
+    def scattering(self, x):
+        lo, hi = self._lims()
+        return spectrum(self.sigma_s) * grid.density(self.density, lo, hi, x.x, x.y, x.z)
+
+    def transmittance(self, length):
+        refuse("closed-form transmittance")
+
+    def medium_length(self, o, d, a, s):
+        refuse("medium length")
+
+    def shadow_length(self, o, d, dist):
+        refuse("medium length")
+
+    def freeflight_pdf(self, o, d, a, s):
+        refuse("free-flight density for MIS (equiangular estimators)")
+
+
+def _batched(one, o: V3, d: V3, t0, t1, seed):
+    """``one`` over every ray of a batch (any shape), as a vmap."""
+    shape = jnp.shape(t0)
+    args = [jnp.broadcast_to(v, shape).reshape(-1) for v in (o.x, o.y, o.z, d.x, d.y, d.z, t0, t1, seed)]
+    out = jax.vmap(one)(*args)
+    return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
+
+
+def _channels(w, chromatic: bool):
+    """A walk's weight as the renderer multiplies it: the array (grey) or a :class:`V3`."""
+    return V3(w[..., 0], w[..., 1], w[..., 2]) if chromatic else w

@@ -1,0 +1,194 @@
+"""Density grid media in the renderer: a constant grid renders the homogeneous image (grey and
+coloured, in a fog box smaller than the room with the camera outside it), single scattering in a
+graded grid matches quadrature, forward-mode derivatives match the homogeneous one-pass ones,
+hard grids stay finite, and bad grid files get named errors."""
+
+import math
+
+import equinox as eqx
+import helpers
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvpt
+
+BOX = ([40.0, 0.0, 0.0], [516.0, 548.8, 559.2])  # inside the room; the camera (z = -900) is outside
+SIZE = dict(width=8, height=8, spp=256, max_depth=4)
+
+
+def _dict(sigma_t, sigma_s, density=None, tmp=None):
+    d = helpers.scene_dict("cornell_fog")
+    d["medium"] = dict(sigma_t=sigma_t, sigma_s=sigma_s, box_min=BOX[0], box_max=BOX[1])
+    if density is not None:
+        path = tmp / "density.npy"
+        np.save(path, np.asarray(density, np.float32))
+        d["medium"]["density"] = str(path)
+    return d
+
+
+def _with_density(scene, values):
+    return eqx.tree_at(lambda s: s.medium.density, scene, jnp.asarray(values, jnp.float32))
+
+
+@pytest.fixture(scope="module")
+def grey(tmp_path_factory):
+    """(grid scene: density 2 and half cornell_fog's doubled coefficients; the homogeneous scene)."""
+    tmp = tmp_path_factory.mktemp("grid")
+    g = jaxvpt.scene_from_dict(_dict(1e-3, 0.8e-3, np.full((4, 4, 4), 2.0), tmp), "grid", **SIZE)
+    h = jaxvpt.scene_from_dict(_dict(2e-3, 1.6e-3), "homogeneous", **SIZE)
+    return g, h
+
+
+def test_a_constant_grid_renders_the_homogeneous_image(grey):
+    g, h = grey
+    m, se = helpers.stats(g, 1)
+    m2, se2 = helpers.stats(h, 2)
+    helpers.assert_agree(m, se, m2, se2, alpha=1e-3, what="constant grid vs homogeneous")
+    helpers.assert_agree(m.sum(), np.sqrt((se**2).sum()), m2.sum(), np.sqrt((se2**2).sum()), what="image totals")
+    assert np.sqrt((se**2).sum()) < 0.06 * m.sum()  # (a test with power: the totals to 6%)
+
+
+def test_hard_grids_render_finite(grey):
+    """An all-zero grid renders the fog-free room; one voxel 1000x its neighbours and a grid
+    of optical depth ~100 across the room render finite images (the same program)."""
+    g, _ = grey
+    zero = helpers.stats(_with_density(g, np.zeros((4, 4, 4))), 3)
+    nofog = jaxvpt.scene_from_dict({k: v for k, v in _dict(0, 0).items() if k != "medium"}, "nofog", **SIZE)
+    helpers.assert_agree(*zero, *helpers.stats(nofog, 4), alpha=1e-3, what="zero grid vs no fog")
+    spike = np.full((4, 4, 4), 0.1)
+    spike[2, 2, 1] = 100.0
+    for values in (spike, np.full((4, 4, 4), 200.0)):
+        m, se = helpers.stats(_with_density(g, values), 5)
+        assert np.all(np.isfinite(m)) and np.all(np.isfinite(se)) and np.all(m >= 0)
+
+
+def test_a_constant_coloured_grid_renders_the_homogeneous_image(tmp_path):
+    st, ss = [0.9e-3, 1.3e-3, 1.8e-3], [0.7e-3, 1.1e-3, 1.6e-3]  # haze_rgb's
+    half = lambda v: [x / 2 for x in v]  # noqa: E731
+    g = jaxvpt.scene_from_dict(_dict(half(st), half(ss), np.full((2, 3, 2), 2.0), tmp_path), "grid", **SIZE)
+    h = jaxvpt.scene_from_dict(_dict(st, ss), "homogeneous", **SIZE)
+    m, se = helpers.stats(g, 6)
+    helpers.assert_agree(m, se, *helpers.stats(h, 7), alpha=1e-3, what="coloured constant grid vs homogeneous")
+
+
+def test_forward_mode_derivatives_match_the_homogeneous_ones(grey):
+    """``dI / dsigma_t`` of the grid (differential delta and ratio tracking, by ``jax.jvp``)
+    equals the homogeneous one-pass ``dI / dsigma_t`` times 1/2 (the grid's sigma_t is half),
+    and scaling every voxel, ``dI / drho . rho``, equals ``sigma_t dI / dsigma_t + dI / dlog
+    sigma_s`` (a denser grid is more of both), per pixel over 24 keys."""
+    g, h = grey
+    g = g.replace(spp=32)
+
+    @jax.jit
+    def tangents(key):
+        def f(st, rho):
+            return jaxvpt.render(eqx.tree_at(lambda s: (s.medium.sigma_t, s.medium.density), g, (st, rho)), key=key)
+        st, rho = g.medium.sigma_t, g.medium.density
+        return (jax.jvp(f, (st, rho), (jnp.ones_like(st), jnp.zeros_like(rho)))[1],
+                jax.jvp(f, (st, rho), (jnp.zeros_like(st), rho))[1])
+
+    keys = jax.random.split(jax.random.key(8), 24)
+    dst, drho = (np.stack(a).astype(np.float64) for a in zip(*(tangents(k) for k in keys)))
+    ref = [jaxvpt.render_derivatives(h.replace(spp=32), key=k) for k in jax.random.split(jax.random.key(9), 24)]
+    ref_st = np.stack([np.asarray(r.d_sigma_t) for r in ref]) * 2.0  # d / d(sigma_t / 2)
+    ref_rho = np.stack([np.asarray(2e-3 * r.d_sigma_t + r.d_log_sigma_s) for r in ref])
+    mse = lambda a: (a.mean(0), a.std(0, ddof=1) / math.sqrt(len(a)))  # noqa: E731
+    helpers.assert_agree(*mse(dst), *mse(ref_st), alpha=1e-3, what="dI/dsigma_t: grid vs homogeneous")
+    helpers.assert_agree(*mse(drho), *mse(ref_rho), alpha=1e-3, what="dI/drho.rho: grid vs homogeneous")
+    assert np.abs(ref_st.mean(0)).sum() > 5 * np.sqrt((mse(ref_st)[1] ** 2).sum())  # (a test with power)
+
+
+# ----------------------------------------------------------------------------- single scattering
+
+LIGHT_Y, FOG_TOP, ST, SS = 100.0, 80.0, 4e-3, 3e-3
+LE = np.array([2.0, 1.0, 0.5])
+O1, D1 = np.array([0.0, -100.0, -300.0]), np.array([0.0, 100.0, 300.0]) / math.hypot(100.0, 300.0)
+RHO_Y = np.array([3.0, 2.2, 0.4, 1.5, 0.8, 0.1, 2.5, 1.0])  # a density graded in y only, (1, 8, 1)
+CENTRES = -200.0 + (np.arange(8) + 0.5) * 280.0 / 8  # the voxel centres' heights (the box is y -200..80)
+
+
+def _rho(y):
+    return np.interp(y, CENTRES, RHO_Y)  # trilinear in y, clamped beyond the outer centres
+
+
+def _single_scatter_reference():
+    """``int T_cam sigma_s rho p int_light Le cos_l / r^2 T_shadow dA dt`` by quadrature over
+    the camera segment and the light, each optical depth integrated along its line."""
+    xt, wt = np.polynomial.legendre.leggauss(400)
+    xl, wl = np.polynomial.legendre.leggauss(24)
+    xs, ws = np.polynomial.legendre.leggauss(200)
+    ta, tb = 100.0 / D1[2], 500.0 / D1[2]  # z from -200 to 200
+    t, wt = ta + (xt + 1) * (tb - ta) / 2, wt * (tb - ta) / 2
+    lx, wl = (xl + 1) * 50 - 50, wl * 50
+    y = O1[1] + t * D1[1]
+    cam = np.array([np.sum(ws * (ti - ta) / 2 * _rho(O1[1] + (ta + (xs + 1) * (ti - ta) / 2) * D1[1])) for ti in t])
+    z = O1[2] + t * D1[2]
+    Y, Z, LX, LZ = (a[..., None, None] if a.ndim == 1 else a for a in (y, z, *np.meshgrid(lx, lx, indexing="ij")))
+    r2 = LX**2 + (LIGHT_Y - Y) ** 2 + (LZ - Z) ** 2
+    r = np.sqrt(r2)
+    frac = np.clip((FOG_TOP - Y) / (LIGHT_Y - Y), 0, 1)  # the shadow ray's part in the fog
+    shadow = np.sum(ws[:, None, None, None] * _rho(Y[None] + (xs[:, None, None, None] + 1) / 2 * (FOG_TOP - Y[None]))
+                    / 2, axis=0) * frac * r
+    W = wt[:, None, None] * wl[None, :, None] * wl[None, None, :]
+    inside = Y < FOG_TOP
+    val = np.sum(W * inside * np.exp(-ST * cam)[:, None, None] * SS * _rho(Y) / (4 * np.pi) * (LIGHT_Y - Y) / r / r2
+                 * np.exp(-ST * shadow))
+    return val * LE
+
+
+def test_single_scattering_in_a_graded_grid_matches_quadrature(tmp_path):
+    """One ray rising through a grid whose density varies in y (piecewise linear between the
+    voxel centres, so the quadrature integrates it exactly per piece) under a square light."""
+    np.save(tmp_path / "rho.npy", RHO_Y.reshape(1, 8, 1).astype(np.float32))
+    d = dict(width=1, height=1, spp=1, max_depth=1,
+             camera=dict(eye=[0.0, 0.0, -300.0], look_at=[0.0, 0.0, 0.0], fov=10.0),
+             light=dict(corner=[-50.0, LIGHT_Y, -50.0], edge1=[100.0, 0.0, 0.0], edge2=[0.0, 0.0, 100.0],
+                        radiance=LE.tolist()),
+             medium=dict(sigma_t=ST, sigma_s=SS, box_min=[-200.0, -200.0, -200.0], box_max=[200.0, FOG_TOP, 200.0],
+                         density="rho.npy"))
+    scene = jaxvpt.scene_from_dict(d, "grid_single_scatter", base_dir=tmp_path)
+    m, se = helpers.trace_ray(scene, tuple(O1), tuple(D1), 1 << 18, jax.random.key(21))
+    ref = _single_scatter_reference()
+    z = (m - ref) / se
+    assert np.all(np.abs(z) < 4.0), (m, ref, z)
+    assert np.all(se < 0.02 * ref)  # the test has power: 2% resolution
+
+
+# ----------------------------------------------------------------------------- errors
+
+BAD = {
+    "missing": (None, "no such file"),
+    "float64": (np.ones((2, 2, 2)), "save it as float32"),
+    "rank 2": (np.ones((2, 2), np.float32), "three non-empty axes"),
+    "negative": (np.array([[[1.0, -0.5]]], np.float32), "negative values"),
+    "nan": (np.array([[[1.0, np.nan]]], np.float32), "non-finite values"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD))
+def test_bad_density_files_get_named_errors(tmp_path, case):
+    values, message = BAD[case]
+    d = _dict(1e-3, 0.8e-3)
+    d["medium"]["density"] = "rho.npy"
+    if values is not None:
+        np.save(tmp_path / "rho.npy", values)
+    with pytest.raises(jaxvpt.SceneError, match=message):
+        jaxvpt.scene_from_dict(d, "grid.toml", base_dir=tmp_path)
+
+
+def test_grid_scenes_refuse_what_they_do_not_support(tmp_path):
+    d = _dict(1e-3, 0.8e-3, np.ones((2, 2, 2)), tmp_path)
+    for k, v in (("scale_height", 100.0), ("base_y", 0.0)):
+        bad = helpers.deep(d)
+        bad["medium"][k] = v
+        with pytest.raises(jaxvpt.SceneError, match="exclude each other"):
+            jaxvpt.scene_from_dict(bad, "grid.toml")
+    with pytest.raises(jaxvpt.SceneError, match="rendered with estimator = 'freeflight'"):
+        jaxvpt.scene_from_dict(d, "grid.toml", estimator="equiangular")
+    scene = jaxvpt.scene_from_dict(d, "grid.toml", **helpers.TINY)
+    with pytest.raises(ValueError, match="jax.jvp"):
+        jaxvpt.render_derivatives(scene, key=jax.random.key(0))
+    with pytest.raises(jaxvpt.FitError, match="density grid"):
+        jaxvpt.fit(scene, np.ones((8, 8, 3), np.float32))

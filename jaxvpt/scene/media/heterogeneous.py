@@ -6,8 +6,8 @@ albedo is the same everywhere; ``density`` is a ``(nz, ny, nx)`` array over the 
 form, so distances are sampled by delta tracking and shadow rays attenuated by ratio
 tracking against a majorant grid (:mod:`.tracking`), both unbiased in every channel and
 without truncation.  ``majorant_cells`` (static) splits the box for the majorants (None: a
-quarter of the voxels per axis, 1 to 8: on ``blobs`` at 16^3 the 4^3 cells render 1.1x faster
-than 8^3 and 2.1x faster than one global majorant or 16^3, ``experiments/grid_cost.py``);
+quarter of the voxels per axis, 1 to 8: on ``blobs``' 16^3 grid, 4^3 and 8^3 cells render within
+15% of each other and 1.7-2.8x faster than one global majorant or 16^3 cells, ``grid_cost.md``);
 ``headroom`` scales them above the density's bound, so that no tentative collision is
 certainly real (the null-collision weights' derivatives need ``1 - sigma_t rho / mu > 0``).
 

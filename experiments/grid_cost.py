@@ -28,8 +28,9 @@ import jax.numpy as jnp
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 sys.path.insert(0, str(HERE))
-import jaxvpt  # noqa: E402
 from provenance import head_commit  # noqa: E402
+
+import jaxvpt  # noqa: E402
 
 CELLS = (1, 2, 4, 8, 16)
 

@@ -19,7 +19,7 @@ run and reports:
     error from ``--mi-passes`` independent passes);
 (b) paths/s of each (compile/JIT warm-up excluded: each is timed on its
     second render) and the relative RMSE of each at equal time against a
-    high-spp jaxvpt reference (``freeflight+equiangular``).
+    high-spp jaxvpt reference (``freeflight+equiangular``; ``freeflight`` in a density grid).
 
 Mitsuba's ``llvm_ad_rgb`` variant needs a libLLVM newer than Debian's LLVM 15.
 Dr.Jit takes one from ``DRJIT_LIBLLVM_PATH``; if that is unset this script
@@ -46,6 +46,9 @@ ROOT = HERE.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
 from provenance import head_commit, stored_commit  # noqa: E402
+
+
+GRID_SCENES = ("blobs",)  # scenes with a density grid (rendered by free flight only)
 
 
 def libllvm_candidates():
@@ -113,6 +116,15 @@ def height_grid(mi, med, sigma_t, lo, hi, n: int = 1024):
     return {"type": "gridvolume", "grid": mi.VolumeGrid(grid), "to_world": T}
 
 
+def density_grid(mi, med, sigma_t, lo, hi):
+    """A density grid as Mitsuba's ``gridvolume`` of ``sigma_t`` times the same array over the
+    same box (both index [z, y, x], values at cell centres, trilinear, clamped)."""
+    rho = np.asarray(med.density, np.float64)
+    grid = (rho[..., None] * np.asarray(sigma_t, np.float64)).astype(np.float32)
+    T = mi.ScalarTransform4f().translate(lo.tolist()) @ mi.ScalarTransform4f().scale((hi - lo).tolist())
+    return {"type": "gridvolume", "grid": mi.VolumeGrid(grid), "to_world": T}
+
+
 def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
     """The jaxvpt Scene (values read back from its leaves) as a Mitsuba scene dict."""
     med = scene.medium
@@ -124,6 +136,7 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
         st, ss = (np.broadcast_to(np.asarray(x, np.float64), (3,)) for x in (med.sigma_t, med.sigma_s))
         albedo = [float(s / t) if t > 0 else 0.0 for s, t in zip(ss, st)]
         sigma_t = float(st[0]) if np.ndim(med.sigma_t) == 0 else {"type": "rgb", "value": st.tolist()}
+        pad = 0.0 if med.tracked else pad  # (a grid's box is its own: Mitsuba would clamp the grid into a pad)
         lo, hi = np.asarray(med.bounds.lo, np.float64) - pad, np.asarray(med.bounds.hi, np.float64) + pad
         d["fog"] = {
             "type": "homogeneous",
@@ -134,6 +147,8 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
         }
         if med.height_profile:  # a heterogeneous medium whose sigma_t is a grid along y
             d["fog"] |= {"type": "heterogeneous", "sigma_t": height_grid(mi, med, st, lo, hi)}
+        elif med.tracked:  # the same density grid
+            d["fog"] |= {"type": "heterogeneous", "sigma_t": density_grid(mi, med, st, lo, hi)}
         medium_ref = {"type": "ref", "id": "fog"}
         m = np.eye(4)
         m[:3, :3] = np.diag(0.5 * (hi - lo))
@@ -199,8 +214,9 @@ def mitsuba_scene(mi, scene, spp, max_depth, pad=0.5):
             "pixel_format": "rgb",
         },
     }
-    if medium_ref is not None:
-        sensor["medium"] = medium_ref
+    eye = np.asarray(cam.eye, np.float64)
+    if medium_ref is not None and np.all((eye > np.asarray(med.bounds.lo)) & (eye < np.asarray(med.bounds.hi))):
+        sensor["medium"] = medium_ref  # (a camera outside the fog box sees through vacuum up to it)
     d["sensor"] = sensor
     d["integrator"] = {
         "type": "volpath" if med is not None else "path",
@@ -224,7 +240,8 @@ def parse_args(argv=None):
     p.add_argument("--max-depth", type=int, default=8)
     p.add_argument("--mi-passes", type=int, default=32, help="independent Mitsuba passes (for its per-pixel stderr)")
     p.add_argument("--variant", default="llvm_ad_rgb", help="llvm_ad_rgb (falls back to scalar_rgb) or scalar_rgb")
-    p.add_argument("--estimator", default="freeflight+equiangular", help="jaxvpt estimator")
+    p.add_argument("--estimator", default=None,
+                   help="jaxvpt estimator (default: freeflight+equiangular; freeflight in a density grid)")
     p.add_argument("--ref-spp", type=int, default=4096)
     p.add_argument("--j-repeats", type=int, default=5, help="jaxvpt renders timed (median; the first is compared)")
     p.add_argument("--out", type=Path, default=HERE / "results")
@@ -236,6 +253,8 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
+    if args.estimator is None:
+        args.estimator = "freeflight" if args.scene in GRID_SCENES else "freeflight+equiangular"
     if args.report_only:
         path = args.out / f"{result_stem(args.scene, args.estimator)}.json"
         print(write_report(json.loads(path.read_text()), path))
@@ -292,9 +311,9 @@ def main(argv=None):
     sidak = 1 - (1 - 1e-3) ** (1 / max(n, 1))
 
     # equal-time error against a converged jaxvpt reference
-    ref_scene = jaxvpt.load_scene(
-        ROOT / "scenes" / f"{args.scene}.toml", spp=args.ref_spp, estimator="freeflight+equiangular", **kw
-    )
+    ref_estimator = "freeflight" if scene.medium is not None and scene.medium.tracked else "freeflight+equiangular"
+    ref_scene = jaxvpt.load_scene(ROOT / "scenes" / f"{args.scene}.toml", spp=args.ref_spp, estimator=ref_estimator,
+                                  **kw)
     ref = jaxvpt.render_progressive(ref_scene, key=jax.random.key(4242), progress=True)
     rm, rvar = np.asarray(ref.mean, np.float64), float(np.mean(np.asarray(ref.stderr, np.float64) ** 2))
 

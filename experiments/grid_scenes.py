@@ -15,7 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-BOX_MIN, BOX_MAX = (1.0, 1.0, 1.0), (555.0, 547.8, 558.2)  # blobs.toml's medium box (1 mm inside the walls)
+# blobs.toml's medium box: 1 mm inside the walls, 0.1 mm below the ceiling (the light, 0.3 mm below it, is in the fog)
+BOX_MIN, BOX_MAX = (1.0, 1.0, 1.0), (555.0, 548.7, 558.2)
 BLOBS = (((180.0, 320.0, 250.0), 70.0, 1.0), ((390.0, 420.0, 380.0), 55.0, 0.8))  # centre, radius (sd), peak
 LAYER = (0.3, 60.0)  # the floor layer: density at the floor and its e-fold height
 

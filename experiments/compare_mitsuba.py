@@ -47,7 +47,6 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(HERE))
 from provenance import head_commit, stored_commit  # noqa: E402
 
-
 GRID_SCENES = ("blobs",)  # scenes with a density grid (rendered by free flight only)
 
 

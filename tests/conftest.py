@@ -85,6 +85,7 @@ SLOW = {
         "test_a_constant_grid_renders_the_homogeneous_image",
         "test_forward_mode_derivatives_match_the_homogeneous_ones",
         "test_hard_grids_render_finite",
+        "test_reverse_mode_is_forward_mode_through_the_render",
         "test_single_scattering_in_a_graded_grid_matches_quadrature",
     },
     "test_height_fog.py": {

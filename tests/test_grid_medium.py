@@ -3,6 +3,7 @@ coloured, in a fog box smaller than the room with the camera outside it), single
 graded grid matches quadrature, forward-mode derivatives match the homogeneous one-pass ones,
 hard grids stay finite, and bad grid files get named errors."""
 
+import dataclasses
 import math
 
 import equinox as eqx
@@ -73,6 +74,14 @@ def test_a_constant_coloured_grid_renders_the_homogeneous_image(tmp_path):
     helpers.assert_agree(m, se, *helpers.stats(h, 7), alpha=1e-3, what="coloured constant grid vs homogeneous")
 
 
+@eqx.filter_jit
+def _tangent(scene, key, t_sigma_t, t_density):
+    """``jax.jvp`` of the render along ``(t_sigma_t, t_density)`` (one program for the tests)."""
+    def f(st, rho):
+        return jaxvpt.render(eqx.tree_at(lambda s: (s.medium.sigma_t, s.medium.density), scene, (st, rho)), key=key)
+    return jax.jvp(f, (scene.medium.sigma_t, scene.medium.density), (t_sigma_t, t_density))[1]
+
+
 def test_forward_mode_derivatives_match_the_homogeneous_ones(grey):
     """``dI / dsigma_t`` of the grid (differential delta and ratio tracking, by ``jax.jvp``)
     equals the homogeneous one-pass ``dI / dsigma_t`` times 1/2 (the grid's sigma_t is half),
@@ -80,17 +89,10 @@ def test_forward_mode_derivatives_match_the_homogeneous_ones(grey):
     sigma_s`` (a denser grid is more of both), per pixel over 24 keys."""
     g, h = grey
     g = g.replace(spp=32)
-
-    @jax.jit
-    def tangents(key):
-        def f(st, rho):
-            return jaxvpt.render(eqx.tree_at(lambda s: (s.medium.sigma_t, s.medium.density), g, (st, rho)), key=key)
-        st, rho = g.medium.sigma_t, g.medium.density
-        return (jax.jvp(f, (st, rho), (jnp.ones_like(st), jnp.zeros_like(rho)))[1],
-                jax.jvp(f, (st, rho), (jnp.zeros_like(st), rho))[1])
-
     keys = jax.random.split(jax.random.key(8), 24)
-    dst, drho = (np.stack(a).astype(np.float64) for a in zip(*(tangents(k) for k in keys)))
+    one, rho = jnp.ones_like(g.medium.sigma_t), g.medium.density
+    dst = np.stack([_tangent(g, k, one, jnp.zeros_like(rho)) for k in keys]).astype(np.float64)
+    drho = np.stack([_tangent(g, k, 0 * one, rho) for k in keys]).astype(np.float64)
     ref = [jaxvpt.render_derivatives(h.replace(spp=32), key=k) for k in jax.random.split(jax.random.key(9), 24)]
     ref_st = np.stack([np.asarray(r.d_sigma_t) for r in ref]) * 2.0  # d / d(sigma_t / 2)
     ref_rho = np.stack([np.asarray(2e-3 * r.d_sigma_t + r.d_log_sigma_s) for r in ref])
@@ -98,6 +100,29 @@ def test_forward_mode_derivatives_match_the_homogeneous_ones(grey):
     helpers.assert_agree(*mse(dst), *mse(ref_st), alpha=1e-3, what="dI/dsigma_t: grid vs homogeneous")
     helpers.assert_agree(*mse(drho), *mse(ref_rho), alpha=1e-3, what="dI/drho.rho: grid vs homogeneous")
     assert np.abs(ref_st.mean(0)).sum() > 5 * np.sqrt((mse(ref_st)[1] ** 2).sum())  # (a test with power)
+
+
+def test_reverse_mode_is_forward_mode_through_the_render(grey):
+    """With ``gradients = "reverse"`` (walks replayed in the backward pass) the render is the
+    same image, and ``jax.grad`` of a weighted image sum dotted with random tangents (every
+    voxel and sigma_t) equals ``jax.jvp`` of the forward-mode render with the same key."""
+    g = grey[0].replace(spp=32)
+    rev = dataclasses.replace(g, medium=dataclasses.replace(g.medium, gradients="reverse"))
+    rng = np.random.default_rng(3)
+    c = jnp.asarray(rng.normal(size=(8, 8, 3)), jnp.float32)
+    key = jax.random.key(12)
+
+    def loss(st, rho):
+        scene = eqx.tree_at(lambda s: (s.medium.sigma_t, s.medium.density), rev, (st, rho))
+        return jnp.sum(c * jaxvpt.render(scene, key=key))
+
+    grads = jax.jit(jax.grad(loss, argnums=(0, 1)))(rev.medium.sigma_t, rev.medium.density)
+    t_st, t_rho = jnp.float32(1e-4), jnp.asarray(rng.normal(size=(4, 4, 4)), jnp.float32)
+    forward = float(jnp.sum(c * _tangent(g, key, t_st, t_rho)))
+    reverse = float(grads[0] * t_st + jnp.sum(grads[1] * t_rho))
+    assert abs(forward) > 1e-2 and np.isclose(reverse, forward, rtol=1e-4), (reverse, forward)
+    with pytest.raises(ValueError, match="gradients must be"):
+        dataclasses.replace(g.medium, gradients="backward")
 
 
 # ----------------------------------------------------------------------------- single scattering

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from jaxvpt.scene.media import grid, tracking
+from jaxvpt.scene.media import grid, replay, tracking
 
 BOX_MIN, BOX_MAX = (0.0, 0.0, 0.0), (40.0, 20.0, 30.0)
 EYE = (-5.0, 3.0, 2.0)
@@ -148,3 +148,79 @@ def test_coloured_tracking_is_unbiased_per_channel():
         se = est.std(axis=0, ddof=1) / np.sqrt(est.shape[0])
         assert np.all(np.abs(est.mean(axis=0) - want) < 4 * se), (est.mean(axis=0), want, se)
         assert np.all(se < 0.03 * want)  # (a test with power)
+
+
+@pytest.mark.parametrize("colour", [False, True], ids=["grey", "coloured"])
+@pytest.mark.parametrize("ratio", [True, False], ids=["ratio", "delta"])
+def test_replayed_reverse_mode_is_forward_mode(ratio, colour):
+    """``jax.grad`` through :func:`replay.walks` (the walks replayed from their seeds in the
+    backward pass) dotted with random tangents equals ``jax.jvp`` of the plain walks, for every
+    voxel, ``sigma_t`` and ``sigma_s``, 512 rays; the forward values are the same bits."""
+    rng = np.random.default_rng(7)
+    values = jnp.asarray(rng.random((5, 4, 6)) + 0.2, jnp.float32)
+    maj = grid.majorant_grid(values, (2, 2, 3)) * 1.1
+    _, t0, t1 = _ray()
+    n = 512
+    o = jnp.asarray(np.tile(EYE, (n, 1)), jnp.float32)
+    dirs = np.array(END) + rng.normal(scale=3.0, size=(n, 3)) - np.array(EYE)
+    dirs = jnp.asarray(dirs / np.linalg.norm(dirs, axis=1, keepdims=True), jnp.float32)
+    a, b = jnp.full(n, t0, jnp.float32), jnp.full(n, t1, jnp.float32)
+    seeds = _seeds(6, n)
+    sigma_t = jnp.asarray([0.05, 0.08, 0.12], jnp.float32) if colour else jnp.float32(0.08)
+    c = jnp.asarray(rng.normal(size=(n,) + sigma_t.shape), jnp.float32)
+
+    def plain(v, st, ss):
+        def one(o_, d_, s):
+            if ratio:
+                return tracking.transmittance(v, maj, st, BOX_MIN, BOX_MAX, tuple(o_), tuple(d_), a[0], b[0], s)
+            return tracking.sample_distance(v, maj, st, ss, BOX_MIN, BOX_MAX, tuple(o_), tuple(d_), a[0], b[0], s)[1]
+        return jnp.sum(c * jax.vmap(one)(o, dirs, seeds))
+
+    def replayed(v, st, ss):
+        ss = jnp.zeros_like(st) if ratio else ss
+        return jnp.sum(c * replay.walks(ratio, v, st, ss, maj, BOX_MIN, BOX_MAX, o, dirs, a, b, seeds)[1])
+
+    args = (values, sigma_t, 0.7 * sigma_t)
+    assert float(plain(*args)) == float(replayed(*args))
+    grads = jax.jit(jax.grad(replayed, argnums=(0, 1, 2)))(*args)
+    tangents = (jnp.asarray(rng.normal(size=values.shape), jnp.float32), 0.3 * jnp.ones_like(sigma_t),
+                0.2 * jnp.ones_like(sigma_t))
+    forward = jax.jit(lambda: jax.jvp(plain, args, tangents)[1])()
+    reverse = sum(jnp.sum(g * t) for g, t in zip(grads, tangents))
+    assert abs(float(forward)) > 1.0
+    assert np.isclose(float(reverse), float(forward), rtol=2e-5), (float(reverse), float(forward))
+    assert not ratio or float(jnp.abs(grads[2]).max()) == 0.0  # (ratio tracking has no sigma_s)
+
+
+@pytest.mark.parametrize("ratio", [True, False], ids=["ratio", "delta"])
+def test_voxel_derivatives_of_transmittance_match_quadrature(ratio):
+    """Forward-mode ``dT / dv_j`` for every voxel ``j`` of a 3 x 3 x 4 grid, averaged over 20000
+    walks (ratio tracking's weight; delta tracking's weight where the ray escapes), against
+    ``-T d tau / dv_j`` with ``tau`` by quadrature of the trilinear field, differentiated."""
+    rng = np.random.default_rng(8)
+    values = jnp.asarray(rng.random((3, 3, 4)) + 0.3, jnp.float32)
+    maj = grid.majorant_grid(values, (2, 2, 2)) * 1.1
+    sigma_t = 0.04
+    d, t0, t1 = _ray()
+
+    def estimate(v, seed):
+        ray = (BOX_MIN, BOX_MAX, tuple(map(jnp.float32, EYE)), tuple(map(jnp.float32, d)), jnp.float32(t0),
+               jnp.float32(t1), seed)
+        if ratio:
+            return tracking.transmittance(v, maj, jnp.float32(sigma_t), *ray)
+        _, w, hit = tracking.sample_distance(v, maj, jnp.float32(sigma_t), jnp.float32(sigma_t), *ray)
+        return jnp.where(hit, 0.0, w)
+
+    jac = np.asarray(jax.jit(jax.vmap(jax.jacfwd(estimate), in_axes=(None, 0)))(values, _seeds(9, 20000)),
+                     np.float64).reshape(20000, -1)
+    s = jnp.linspace(t0, t1, 20001)
+    pts = [jnp.asarray(EYE[k] + s * d[k], jnp.float32) for k in range(3)]
+    tau = lambda v: sigma_t * jnp.trapezoid(grid.density(v, BOX_MIN, BOX_MAX, *pts), s)  # noqa: E731
+    T = np.exp(-float(tau(values)))
+    expected = -T * np.asarray(jax.grad(tau)(values), np.float64).ravel()
+    se = jac.std(0, ddof=1) / np.sqrt(jac.shape[0])
+    off = se == 0  # voxels the ray's lookups never touch
+    assert np.all(jac.mean(0)[off] == 0) and np.allclose(expected[off], 0, atol=1e-7)
+    z = (jac.mean(0)[~off] - expected[~off]) / se[~off]
+    assert np.all(np.abs(z) < 4.5), (z, jac.mean(0), expected)
+    assert np.sum(np.abs(expected) > 5 * se) >= 10  # (a test with power: most voxels' derivatives are resolved)

@@ -60,6 +60,24 @@ def lookup(table, shape: tuple, box_min, box_max, x, y, z):
     return c[..., 0] * (1 - wz) + c[..., 1] * wz
 
 
+def corner_weights(shape: tuple, box_min, box_max, x, y, z):
+    """The flat indices into the grid's ``values`` of the 8 voxels a trilinear lookup at
+    ``(x, y, z)`` blends and their weights, each ``(..., 8)`` in :func:`corner_table`'s order
+    (``sum(w * values.ravel()[idx], -1)`` is :func:`density`)."""
+    nz, ny, nx = shape
+    fx, fy, fz = ((c - lo) / (hi - lo) for c, lo, hi in zip((x, y, z), box_min, box_max))
+    ix = _corners(voxel_coordinates(fx, nx), nx)
+    iy = _corners(voxel_coordinates(fy, ny), ny)
+    iz = _corners(voxel_coordinates(fz, nz), nz)
+    idx, w = [], []
+    for a in (0, 1):
+        for b in (0, 1):
+            for c in (0, 1):
+                idx.append((iz[a] * ny + iy[b]) * nx + ix[c])
+                w.append((iz[2] if a else 1 - iz[2]) * (iy[2] if b else 1 - iy[2]) * (ix[2] if c else 1 - ix[2]))
+    return jnp.stack(idx, -1), jnp.stack(w, -1)
+
+
 def density(values, box_min, box_max, x, y, z):
     """The trilinear density at points ``(x, y, z)`` (any matching shapes) in the box
     ``box_min``..``box_max`` (3-sequences), clamped beyond the outermost cell centres."""

@@ -13,9 +13,11 @@ certainly real (the null-collision weights' derivatives need ``1 - sigma_t rho /
 
 A walk's random numbers are hashed from the path's own uniforms (two per walk: the
 distance's and the light sample's), so the image is a deterministic function of the key
-and each walk replays from its seed.  Only ``estimator = "freeflight"`` is defined here,
-and only forward-mode derivatives (``jax.jvp``): the one-pass derivatives of
-:func:`jaxvpt.render_derivatives` need medium lengths, which a grid does not have.
+and each walk replays from its seed.  Only ``estimator = "freeflight"`` is defined here.
+``gradients`` (static) picks the derivative mode: ``"forward"`` (plain loops: ``jax.jvp``,
+``jax.jacfwd``) or ``"reverse"`` (:mod:`.replay`: ``jax.grad`` with respect to every voxel,
+the walks replayed in the backward pass); both render the same numbers.  The one-pass
+derivatives of :func:`jaxvpt.render_derivatives` need medium lengths, which a grid does not have.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from jaxtyping import Array, Float
 
 from ...numerics.vec import V3
 from ..geometry import AABB
-from . import grid, tracking
+from . import grid, replay, tracking
 from .homogeneous import BoxMedium, spectrum
 from .medium import Event
 
@@ -53,7 +55,13 @@ class GridMedium(BoxMedium):
     g: Optional[Float[Array, ""]] = None
     majorant_cells: Optional[tuple] = eqx.field(static=True, default=None)
     headroom: float = eqx.field(static=True, default=1.1)
+    gradients: str = eqx.field(static=True, default="forward")
     sigma_sample: None = None  # (no proposal: tracking samples the current sigma_t)
+
+    def __check_init__(self):
+        if self.gradients not in ("forward", "reverse"):
+            raise ValueError(f"GridMedium: gradients must be 'forward' (jax.jvp) or 'reverse' (jax.grad), "
+                             f"got {self.gradients!r}")
 
     @property
     def tracked(self) -> bool:
@@ -65,38 +73,45 @@ class GridMedium(BoxMedium):
         cells = tuple(min(m, n) for m, n in zip(cells, self.density.shape))
         return sg(grid.majorant_grid(self.density, cells)) * self.headroom
 
-    def _lims(self):
-        return tuple(self.bounds.lo[k] for k in range(3)), tuple(self.bounds.hi[k] for k in range(3))
-
     def sample_event(self, estimator, o, d, a, length, u_branch, u_dist) -> Event:
         if estimator != "freeflight":
             raise ValueError(f"a density grid medium is rendered with estimator = 'freeflight' (delta tracking); "
                              f"got estimator = {estimator!r}")
         a0 = jnp.where(length > 0, a, 0.0)
-        seed = tracking.seed_from_uniforms(u_branch, u_dist)
-        lo, hi, maj = *self._lims(), self.majorants()
-
-        def one(ox, oy, oz, dx, dy, dz, t0, t1, s):
-            return tracking.sample_distance(self.density, maj, self.sigma_t, self.sigma_s, lo, hi, (ox, oy, oz),
-                                            (dx, dy, dz), t0, t1, s)
-
-        t, w, hit = _batched(one, o, d, a0, a0 + length, seed)
+        t, w, hit = self._walks(False, o, d, a0, a0 + length, tracking.seed_from_uniforms(u_branch, u_dist))
         return Event(hit, t, _channels(w, self.chromatic))
 
     def shadow_transmittance(self, o, d, dist, u1, u2):
         a, length = self.segment(o, d, dist)
         a0 = jnp.where(length > 0, a, 0.0)
-        seed = tracking.seed_from_uniforms(u1, u2, SHADOW_STREAM)
-        lo, hi, maj = *self._lims(), self.majorants()
+        _, w, _ = self._walks(True, o, d, a0, a0 + length, tracking.seed_from_uniforms(u1, u2, SHADOW_STREAM))
+        return _channels(w, self.chromatic)
 
-        def one(ox, oy, oz, dx, dy, dz, t0, t1, s):
-            return tracking.transmittance(self.density, maj, self.sigma_t, lo, hi, (ox, oy, oz), (dx, dy, dz),
-                                          t0, t1, s)
-
-        return _channels(_batched(one, o, d, a0, a0 + length, seed), self.chromatic)
+    def _walks(self, ratio: bool, o: V3, d: V3, t0, t1, seed):
+        """``(t, weight, hit)`` of a batch of walks (any batch shape): plain loops (forward mode)
+        or :func:`.replay.walks` (reverse mode), the same numbers either way."""
+        lo = tuple(self.bounds.lo[k] for k in range(3))
+        hi = tuple(self.bounds.hi[k] for k in range(3))
+        maj = self.majorants()
+        sigma_s = jnp.zeros_like(self.sigma_t) if ratio else self.sigma_s
+        shape = jnp.shape(t0)
+        flat = [jnp.broadcast_to(v, shape).reshape(-1) for v in (o.x, o.y, o.z, d.x, d.y, d.z, t0, t1, seed)]
+        if self.gradients == "reverse":
+            out = replay.walks(ratio, self.density, self.sigma_t, sigma_s, maj, lo, hi, jnp.stack(flat[:3], -1),
+                               jnp.stack(flat[3:6], -1), *flat[6:])
+        else:
+            def one(ox, oy, oz, dx, dy, dz, a, b, s):
+                if ratio:
+                    w = tracking.transmittance(self.density, maj, self.sigma_t, lo, hi, (ox, oy, oz), (dx, dy, dz),
+                                               a, b, s)
+                    return b, w, jnp.array(False)
+                return tracking.sample_distance(self.density, maj, self.sigma_t, sigma_s, lo, hi, (ox, oy, oz),
+                                                (dx, dy, dz), a, b, s)
+            out = jax.vmap(one)(*flat)
+        return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
     def scattering(self, x):
-        lo, hi = self._lims()
+        lo, hi = tuple(self.bounds.lo[k] for k in range(3)), tuple(self.bounds.hi[k] for k in range(3))
         return spectrum(self.sigma_s) * grid.density(self.density, lo, hi, x.x, x.y, x.z)
 
     def transmittance(self, length):
@@ -110,14 +125,6 @@ class GridMedium(BoxMedium):
 
     def freeflight_pdf(self, o, d, a, s):
         refuse("free-flight density for MIS (equiangular estimators)")
-
-
-def _batched(one, o: V3, d: V3, t0, t1, seed):
-    """``one`` over every ray of a batch (any shape), as a vmap."""
-    shape = jnp.shape(t0)
-    args = [jnp.broadcast_to(v, shape).reshape(-1) for v in (o.x, o.y, o.z, d.x, d.y, d.z, t0, t1, seed)]
-    out = jax.vmap(one)(*args)
-    return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
 
 def _channels(w, chromatic: bool):

@@ -24,6 +24,8 @@ derivatives are unbiased (a ``while_loop`` has no reverse mode).
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -65,59 +67,94 @@ def _cells(o, d, t0, box_min, box_max, shape):
     return jnp.stack(cell), jnp.stack(t_next), jnp.stack(t_delta), jnp.stack(step)
 
 
+class Medium(NamedTuple):
+    """What every walk through one grid reads (closed over, not batched)."""
+
+    table: jax.Array  # the density's corner table (:func:`.grid.corner_table`)
+    shape: tuple  # the density grid's (nz, ny, nx), static
+    majorants: jax.Array  # detached
+    peak: jax.Array  # the largest channel's sigma_t, detached
+    sigma_t: jax.Array
+    sigma_s: jax.Array
+    box_min: tuple
+    box_max: tuple
+
+
+class Ray(NamedTuple):
+    """One walk's ray and its DDA constants."""
+
+    o: tuple
+    d: tuple
+    t1: jax.Array
+    seed: jax.Array
+    t_delta: jax.Array
+    step: jax.Array
+
+
+def medium(values, majorants, sigma_t, sigma_s, box_min, box_max) -> Medium:
+    return Medium(grid.corner_table(values), values.shape, majorants, sg(jnp.max(sigma_t)), sigma_t, sigma_s,
+                  box_min, box_max)
+
+
+def start(m: Medium, o, d, t0, t1, seed):
+    """``(ray, state)``: a walk over ``[t0, t1]`` before its first step."""
+    cell, t_next, t_delta, step = _cells(o, d, t0, m.box_min, m.box_max, m.majorants.shape)
+    dtype = jnp.result_type(m.sigma_t, m.sigma_s, m.table)
+    state = dict(t=jnp.asarray(t0, jnp.float32), tau=-jnp.log1p(-_uniform(seed, jnp.uint32(0))), cell=cell,
+                 t_next=t_next, n=jnp.int32(1), weight=jnp.ones(jnp.shape(m.sigma_t), dtype), hit=jnp.array(False),
+                 done=jnp.asarray(t1 <= t0), steps=jnp.int32(0))
+    return Ray(o, d, t1, seed, t_delta, step), state
+
+
+@jax.named_scope("density_grid")
+def step(m: Medium, r: Ray, c: dict, ratio: bool):
+    """One step of a walk: a tentative collision in the current majorant cell, or the move to
+    the next cell (or the end).  Returns the new state and the step's event: ``collide``,
+    ``real``, the point ``x``, ``rho``, ``mu``, ``a`` and ``p`` (what replay differentiates)."""
+    cz, cy, cx = c["cell"][0], c["cell"][1], c["cell"][2]
+    mu = m.peak * m.majorants[cz, cy, cx]
+    mu_safe = jnp.where(mu > 0, mu, 1.0)
+    t_exit = jnp.minimum(jnp.min(c["t_next"]), r.t1)
+    span = jnp.maximum(t_exit - c["t"], 0.0)
+    collide = mu * span >= c["tau"]  # a tentative collision inside this cell
+    t_c = c["t"] + c["tau"] / mu_safe
+    x = tuple(r.o[k] + t_c * r.d[k] for k in range(3))
+    rho = grid.lookup(m.table, m.shape, m.box_min, m.box_max, *x)
+    a = m.sigma_t * rho / mu_safe  # per channel
+    if ratio:
+        real, p = jnp.zeros_like(collide), jnp.zeros_like(mu)
+        weight = jnp.where(collide, c["weight"] * (1.0 - a), c["weight"])
+    else:
+        p = sg(jnp.mean(a))
+        real = collide & (_uniform(r.seed, c["n"]) < p)
+        null = (1.0 - a) / jnp.where(p < 1.0, 1.0 - p, 1.0)
+        scatter = m.sigma_s * rho / jnp.where(p > 0, mu * p, 1.0)
+        weight = jnp.where(collide, c["weight"] * jnp.where(real, scatter, null), c["weight"])
+    # no collision: the next cell (the axis whose boundary comes first), or the segment's end
+    first = c["t_next"] == jnp.min(c["t_next"])
+    first = first & ~(jnp.cumsum(first) > 1)  # (one axis where two tie; a one-hot mask, not a scatter)
+    moved = c["cell"] + jnp.where(first, r.step, 0)
+    outside = jnp.any((moved < 0) | (moved >= jnp.asarray(m.majorants.shape)))
+    leave = ~collide & ((t_exit >= r.t1) | outside)
+    new = dict(
+        t=jnp.where(collide, t_c, t_exit),
+        tau=jnp.where(collide, -jnp.log1p(-_uniform(r.seed, c["n"] + 1)), c["tau"] - mu * span),
+        cell=jnp.where(collide, c["cell"], moved),
+        t_next=jnp.where(collide | ~first, c["t_next"], c["t_next"] + r.t_delta),
+        n=c["n"] + jnp.where(collide, 2, 0),
+        weight=weight, hit=real, done=real | leave,  # (a zero weight goes on: its tangent need not be 0)
+        steps=c["steps"] + 1,
+    )
+    return new, dict(collide=collide, real=real, x=x, rho=rho, mu=mu_safe, a=a, p=p)
+
+
 def _walk(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio: bool):
     """The tracking loop's final state: ``t``, ``weight`` (the walk's product, shaped like
     ``sigma_t``), ``hit`` (a real collision at ``t``: delta tracking) and ``steps`` (cells
     entered and tentative collisions)."""
-    shape = majorants.shape
-    cell, t_next, t_delta, step = _cells(o, d, t0, box_min, box_max, shape)
-    peak = sg(jnp.max(sigma_t))
-    table = grid.corner_table(values)
-
-    def cond(c):
-        return ~c["done"]
-
-    @jax.named_scope("density_grid")
-    def body(c):
-        cz, cy, cx = c["cell"][0], c["cell"][1], c["cell"][2]
-        mu = peak * majorants[cz, cy, cx]
-        mu_safe = jnp.where(mu > 0, mu, 1.0)
-        t_exit = jnp.minimum(jnp.min(c["t_next"]), t1)
-        span = jnp.maximum(t_exit - c["t"], 0.0)
-        collide = mu * span >= c["tau"]  # a tentative collision inside this cell
-        t_c = c["t"] + c["tau"] / mu_safe
-        rho = grid.lookup(table, values.shape, box_min, box_max, *(o[k] + t_c * d[k] for k in range(3)))
-        a = sigma_t * rho / mu_safe  # per channel
-        if ratio:
-            real = jnp.zeros_like(collide)
-            weight = jnp.where(collide, c["weight"] * (1.0 - a), c["weight"])
-        else:
-            p = sg(jnp.mean(a))
-            real = collide & (_uniform(seed, c["n"]) < p)
-            null = (1.0 - a) / jnp.where(p < 1.0, 1.0 - p, 1.0)
-            scatter = sigma_s * rho / jnp.where(p > 0, mu * p, 1.0)
-            weight = jnp.where(collide, c["weight"] * jnp.where(real, scatter, null), c["weight"])
-        # no collision: the next cell (the axis whose boundary comes first), or the segment's end
-        first = c["t_next"] == jnp.min(c["t_next"])
-        first = first & ~(jnp.cumsum(first) > 1)  # (one axis where two tie; a one-hot mask, not a scatter)
-        moved = c["cell"] + jnp.where(first, step, 0)
-        outside = jnp.any((moved < 0) | (moved >= jnp.asarray(shape)))
-        leave = ~collide & ((t_exit >= t1) | outside)
-        return dict(
-            t=jnp.where(collide, t_c, t_exit),
-            tau=jnp.where(collide, -jnp.log1p(-_uniform(seed, c["n"] + 1)), c["tau"] - mu * span),
-            cell=jnp.where(collide, c["cell"], moved),
-            t_next=jnp.where(collide | ~first, c["t_next"], c["t_next"] + t_delta),
-            n=c["n"] + jnp.where(collide, 2, 0),
-            weight=weight, hit=real, done=real | leave,  # (a zero weight goes on: its tangent need not be 0)
-            steps=c["steps"] + 1,
-        )
-
-    dtype = jnp.result_type(sigma_t, sigma_s, values)
-    init = dict(t=jnp.asarray(t0, jnp.float32), tau=-jnp.log1p(-_uniform(seed, jnp.uint32(0))), cell=cell,
-                t_next=t_next, n=jnp.int32(1), weight=jnp.ones(jnp.shape(sigma_t), dtype), hit=jnp.array(False),
-                done=jnp.asarray(t1 <= t0), steps=jnp.int32(0))
-    return jax.lax.while_loop(cond, body, init)
+    m = medium(values, majorants, sigma_t, sigma_s, box_min, box_max)
+    ray, state = start(m, o, d, t0, t1, seed)
+    return jax.lax.while_loop(lambda c: ~c["done"], lambda c: step(m, ray, c, ratio)[0], state)
 
 
 def sample_distance(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed):

@@ -1,0 +1,97 @@
+"""Reverse-mode derivatives of delta and ratio tracking, by replaying each walk from its seed.
+
+A walk's weight is a product of factors, one per tentative collision
+(:mod:`.tracking`): ``1 - a`` (ratio tracking), ``(1 - a) / (1 - p)`` (a null collision of
+delta tracking, ``p`` detached) or ``sigma_s rho / (mu p)`` (its real collision), with
+``a = sigma_t rho / mu``.  Its derivative with respect to ``rho`` at a collision is the
+weight times that factor's log-derivative (``-(sigma_t / mu) / (1 - a)`` for a null one), and
+``rho`` is a trilinear blend of 8 voxels.  The backward pass keeps nothing of the forward
+walk but its inputs and final weight: it walks again from the same seed (the same events,
+bit for bit), and every collision adds its 8 voxels' share to one grid-shaped cotangent
+(a scatter-add over the batch), so memory does not grow with the number of collisions.
+:func:`walks` is a ``jax.custom_vjp`` over a batch of rays: ``jax.grad`` works through it,
+``jax.jvp`` does not (use the plain walks of :mod:`.tracking` for forward mode).  The
+majorants need headroom (``a < 1``): a null factor's log-derivative divides by ``1 - a``.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from . import grid, tracking
+
+
+def _forward(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
+    m = tracking.medium(values, majorants, sigma_t, sigma_s, box_min, box_max)
+
+    def one(o_, d_, a, b, s):
+        ray, state = tracking.start(m, tuple(o_), tuple(d_), a, b, s)
+        return jax.lax.while_loop(lambda c: ~c["done"], lambda c: tracking.step(m, ray, c, ratio)[0], state)
+
+    out = jax.vmap(one)(o, d, t0, t1, seed)
+    return jnp.where(out["hit"], out["t"], t1), out["weight"], out["hit"]
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(0,))
+def walks(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
+    """``(t, weight, hit)`` of a batch of walks (``o``, ``d``: ``(n, 3)``; ``t0``, ``t1``, ``seed``:
+    ``(n,)``): ratio tracking (``ratio``) or delta tracking, as :func:`.tracking.sample_distance`
+    and :func:`.tracking.transmittance`, differentiable in reverse mode with respect to
+    ``values``, ``sigma_t`` and ``sigma_s``."""
+    return _forward(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed)
+
+
+def _fwd(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
+    out = _forward(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed)
+    return out, (values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed, out[1])
+
+
+def _bwd(ratio, res, cts):
+    values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed, weight = res
+    ct = cts[1]  # (the distances and hits are detached)
+    m = tracking.medium(values, majorants, sigma_t, sigma_s, box_min, box_max)
+    begin = jax.vmap(lambda o_, d_, a, b, s: tracking.start(m, tuple(o_), tuple(d_), a, b, s))
+    rays, states = begin(o, d, t0, t1, seed)
+    step = jax.vmap(lambda r, c: tracking.step(m, r, c, ratio))
+    zero = dict(values=jnp.zeros(values.size, values.dtype), sigma_t=jnp.zeros_like(sigma_t),
+                sigma_s=jnp.zeros_like(sigma_s))
+
+    lanes = (lambda v: v[None]) if jnp.ndim(sigma_t) else (lambda v: v)  # a coefficient against (n, 3) weights
+    st, ss = lanes(sigma_t), lanes(sigma_s)
+
+    def body(carry):
+        c, run, g = carry
+        new, ev = step(rays, c)
+        live = ev["collide"] & ~c["done"]
+        chan = lambda v: v if jnp.ndim(sigma_t) == 0 else v[:, None]  # noqa: E731  (a per-ray value per channel)
+        if ratio:
+            null, real = live, jnp.zeros_like(live)
+        else:
+            null, real = live & ~ev["real"], live & ev["real"]
+        one_minus = 1.0 - ev["a"]
+        inv = jnp.where(one_minus > 0, 1.0 / jnp.where(one_minus > 0, one_minus, 1.0), 0.0)
+        mu, rho = chan(ev["mu"]), chan(ev["rho"])
+        mp = chan(jnp.where(ev["p"] > 0, ev["mu"] * ev["p"], 1.0))
+        d_rho = jnp.where(chan(null), -weight * st / mu * inv, 0.0) + jnp.where(chan(real), run * ss / mp, 0.0)
+        d_st = jnp.where(chan(null), -weight * rho / mu * inv, 0.0)
+        d_ss = jnp.where(chan(real), run * rho / mp, 0.0)
+        g_rho = jnp.sum(ct * d_rho, axis=-1) if jnp.ndim(sigma_t) else ct * d_rho
+        idx, w = grid.corner_weights(values.shape, box_min, box_max, *ev["x"])
+        g = dict(values=g["values"].at[idx.reshape(-1)].add((g_rho[:, None] * w).reshape(-1)),
+                 sigma_t=g["sigma_t"] + jnp.sum(ct * d_st, axis=0), sigma_s=g["sigma_s"] + jnp.sum(ct * d_ss, axis=0))
+        if not ratio:  # the null factors so far (a real collision's derivative needs them)
+            factor = one_minus / chan(jnp.where(ev["p"] < 1.0, 1.0 - ev["p"], 1.0))
+            run = jnp.where(chan(null), run * factor, run)
+        c = jax.tree.map(lambda a, b: jnp.where(c["done"].reshape((-1,) + (1,) * (a.ndim - 1)), a, b), c, new)
+        return c, run, g
+
+    _, _, g = jax.lax.while_loop(lambda carry: jnp.any(~carry[0]["done"]), body, (states, jnp.ones_like(weight), zero))
+    none = lambda x: jax.tree.map(jnp.zeros_like, x)  # noqa: E731
+    return (g["values"].reshape(values.shape), g["sigma_t"], g["sigma_s"], none(majorants), none(box_min),
+            none(box_max), none(o), none(d), none(t0), none(t1), None)
+
+
+walks.defvjp(_fwd, _bwd)

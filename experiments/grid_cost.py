@@ -1,14 +1,16 @@
 """What a density grid costs: render speed of ``blobs`` by majorant-grid size against
 homogeneous fog, and one forward-mode derivative against its render, same run.
 
-    python experiments/grid_cost.py              # ~3 min on 2 cores
+    python experiments/grid_cost.py              # ~5 min on 2 cores
     python experiments/grid_cost.py --repeats 5 --size 32
 
 Renders ``blobs`` (16^3 density grid) with majorant grids of 1, 2, 4, 8 and 16 cells per
 axis and ``cornell_fog`` (homogeneous) at ``--size``^2, ``--spp``, ``max_depth`` 8, each
 compiled once (trace and compile timed apart) and then rendered ``--repeats`` times,
 interleaved across configurations.  The derivative row is ``jax.jvp`` of the ``blobs``
-render (default majorants) along every voxel at once.  Writes ``--out/grid_cost.{md,json,png}``.
+render (default majorants) along every voxel at once, the gradient row ``jax.grad`` of the
+image's sum with respect to every voxel (``gradients = "reverse"``: walks replayed).
+Writes ``--out/grid_cost.{md,json,png}``.
 """
 
 from __future__ import annotations
@@ -51,7 +53,22 @@ def programs(size: int, spp: int):
                                       key=k)
         return jax.jvp(f, (s.medium.density,), (jnp.ones_like(s.medium.density),))
     out["blobs, jvp along every voxel"] = (jvp, blobs)
+    rev = dataclasses.replace(blobs, medium=dataclasses.replace(blobs.medium, gradients="reverse"))
+
+    def grad(s, k):  # the gradient of the image's sum with respect to every voxel, by replay
+        f = lambda rho: jaxvpt.render(dataclasses.replace(s, medium=dataclasses.replace(s.medium, density=rho)),  # noqa: E731
+                                      key=k).sum()
+        return jax.grad(f)(s.medium.density)
+    out["blobs, reverse-mode gradient in every voxel"] = (grad, rev)
     return out
+
+
+def program_memory(exe) -> float:
+    """XLA's plan for the program's memory: temporaries, arguments and outputs (MB)."""
+    m = exe.memory_analysis()
+    if m is None:
+        return float("nan")
+    return (m.temp_size_in_bytes + m.argument_size_in_bytes + m.output_size_in_bytes) / 2**20
 
 
 def main(argv=None) -> int:
@@ -68,7 +85,8 @@ def main(argv=None) -> int:
         lowered = jax.jit(fn).lower(scene, jax.random.key(0))
         t1 = time.perf_counter()
         compiled[name] = (lowered.compile(), scene)
-        rows[name] = dict(trace_s=t1 - t0, compile_s=time.perf_counter() - t1, run_s=[])
+        rows[name] = dict(trace_s=t1 - t0, compile_s=time.perf_counter() - t1, run_s=[],
+                          memory_mb=program_memory(compiled[name][0]))
         print(name, f"traced in {rows[name]['trace_s']:.1f} s, compiled in {rows[name]['compile_s']:.1f} s", flush=True)
     for i in range(a.repeats + 1):  # (the first round warms up and is dropped)
         for name, (exe, scene) in compiled.items():
@@ -83,13 +101,13 @@ def main(argv=None) -> int:
     lines = ["# What a density grid costs", "",
              f"Command: `{command.strip()}` (commit {commit}); {os.cpu_count()} cores, {jax.devices()[0].platform}; "
              f"{a.size}x{a.size}, {a.spp} spp, max_depth 8; run times are medians of {a.repeats} interleaved repeats.",
-             "", "| program | trace s | compile s | run s | M paths/s | run / homogeneous | run / grid render |",
-             "|---|---|---|---|---|---|---|"]
+             "", "| program | trace s | compile s | run s | M paths/s | run / homogeneous | run / grid render | "
+             "memory MB (XLA's plan) |", "|---|---|---|---|---|---|---|---|"]
     for name, r in rows.items():
         t = statistics.median(r["run_s"])
         r["median_s"] = t
         lines.append(f"| {name} | {r['trace_s']:.2f} | {r['compile_s']:.1f} | {t:.3f} | {paths / t / 1e6:.3f} | "
-                     f"{t / homog:.1f}x | {t / render:.2f}x |")
+                     f"{t / homog:.1f}x | {t / render:.2f}x | {r['memory_mb']:.0f} |")
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "grid_cost.md").write_text("\n".join(lines) + "\n")
     (a.out / "grid_cost.json").write_text(json.dumps(dict(command=command, commit=commit, size=a.size, spp=a.spp,

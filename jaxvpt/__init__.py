@@ -8,7 +8,18 @@ directory (the command line does so).  The implementation lives in subpackages:
 solver core in ``fitting.solver``), ``runtime`` and ``io``.
 """
 
-from .fitting import FitConfig, FitError, FitResult, StochasticGaussNewton, fit, fog_residual, image_solver
+from .fitting import (
+    DensityAdam,
+    FitConfig,
+    FitError,
+    FitResult,
+    StochasticGaussNewton,
+    VolumeConfig,
+    VolumeFit,
+    fit,
+    fog_residual,
+    image_solver,
+)
 from .fitting import setup as fit_setup
 from .rendering import (
     Derivatives,
@@ -24,9 +35,9 @@ from .runtime.cache import enable as enable_compilation_cache
 from .scene import Scene, SceneError, bundled_scenes, load_scene, scene_from_dict
 
 __all__ = [
-    "Derivatives", "FitConfig", "FitError", "FitResult", "RenderStats", "Scene", "SceneError",
+    "DensityAdam", "Derivatives", "FitConfig", "FitError", "FitResult", "RenderStats", "Scene", "SceneError",
     "StochasticGaussNewton", "bundled_scenes", "enable_compilation_cache", "fit", "fit_setup", "fog_residual",
     "image_solver",
     "load_scene", "render", "render_allocated", "render_depths", "render_derivatives", "render_progressive",
-    "render_stats", "scene_from_dict",
+    "render_stats", "scene_from_dict", "VolumeConfig", "VolumeFit",
 ]

@@ -98,6 +98,14 @@ def _fit(args) -> None:
         if main:
             print(f"[{time.perf_counter() - t0:5.1f} s] {msg}", flush=True)
 
+    default = "density" if args.views else "sigma_s,sigma_t"
+    params = tuple(p.strip() for p in (args.params or default).split(",") if p.strip())
+    if args.views or "density" in params:
+        return _fit_volume(args, params, main, say)
+    if len(args.target) > 1:
+        raise ValueError(f"{len(args.target)} target images: several images are fitted as views of a density grid "
+                         "(--views VIEWS.toml --params density); a coefficient fit takes one")
+    args.target = args.target[0]
     say(f"loading {args.scene} and {args.target}")
     import jax
 
@@ -107,7 +115,6 @@ def _fit(args) -> None:
 
     given = {k: v for k, v in settings.from_flags(args, FIT_FLAGS).items() if v is not None}
     scene = load_scene(args.scene, **{k: v for k, v in given.items() if k in ("width", "height")})
-    params = tuple(p.strip() for p in args.params.split(",") if p.strip())
     config = FitConfig(**{k: v for k, v in given.items() if k not in ("width", "height")})
     solver = image_solver(tol=args.tol) if args.solver == "gn" else args.solver
     json_path = Path(args.json) if args.json else None
@@ -143,6 +150,61 @@ def _fit(args) -> None:
 
         plot_fit(result, args.plot)
         print(f"wrote {args.plot}")
+    if result.interrupted:
+        raise KeyboardInterrupt
+
+
+def _fit_volume(args, params, main, say) -> None:
+    """``jaxvpt fit V0.exr V1.exr ... --views VIEWS.toml --params density``: a density-grid fit."""
+    if not args.views:
+        raise ValueError("--params density fits a density grid from several views: give --views VIEWS.toml (one "
+                         "[[view]] table with eye and look_at per target image)")
+    say(f"loading {args.scene}, {len(args.target)} target image(s) and {args.views}")
+    import jax
+    import numpy as np
+
+    from .fitting import fit
+    from .fitting.volume import DensityAdam, VolumeConfig
+    from .io import files as io
+    from .scene import load_scene
+
+    given = {k: v for k, v in settings.from_flags(args, FIT_FLAGS).items() if v is not None}
+    scene = load_scene(args.scene, **{k: v for k, v in given.items() if k in ("width", "height")})
+    config = VolumeConfig(**{k: given[k] for k in ("spp", "max_depth") if k in given})
+    defaults = DensityAdam()
+    solver = DensityAdam(learning_rate=args.learning_rate or defaults.learning_rate,
+                         smoothness=defaults.smoothness if args.smoothness is None else args.smoothness,
+                         max_steps=args.max_steps or defaults.max_steps)
+    json_path = Path(args.json) if args.json else None
+    out = Path(args.out_density) if args.out_density else None
+    if out is not None and out.suffix != ".npy":
+        raise ValueError(f"--out-density {out}: the grid is written as a NumPy .npy file")
+    history = []
+
+    def progress(info):
+        history.append(info["loss"])
+        if main and args.verbose:
+            print(f"iter {info['iteration']:3d}  loss {info['loss']:.6g}  prior {info['prior']:.4g}", flush=True)
+        if main and json_path is not None:
+            io.write_json(json_path, {"status": "running", **info, "history": {"loss": history}})
+
+    result = fit(scene, list(args.target), views=args.views, params=params, solver=solver, config=config,
+                 key=jax.random.key(args.seed), callback=progress, status=say,
+                 progress=main and not (args.no_progress or args.verbose))
+    if not main:
+        return
+    say("interrupted: keeping the last grid" if result.interrupted else "done")
+    print(result.table())
+    if out is not None and result.density is not None:
+        with io.atomic_path(out) as tmp:
+            with open(tmp, "wb") as f:
+                np.save(f, result.density)
+        print(f"wrote {out}")
+    if json_path is not None:
+        io.write_json(json_path, {"status": "interrupted" if result.interrupted else "done",
+                                  "targets": [str(t) for t in args.target], "scene": str(args.scene),
+                                  "views": str(args.views), **result.to_json()})
+        print(f"wrote {json_path}")
     if result.interrupted:
         raise KeyboardInterrupt
 
@@ -197,12 +259,15 @@ def build_parser() -> argparse.ArgumentParser:
     _distributed_flags(r)
     r.set_defaults(func=_render)
 
-    f = sub.add_parser("fit", help="fit sigma_s, sigma_t (and g, exposure, scale_height) of a scene to a target EXR")
-    f.add_argument("target", help="target image (.exr, linear RGB); the fit renders at its size")
+    f = sub.add_parser("fit", help="fit sigma_s, sigma_t (and g, exposure, scale_height) of a scene to a target EXR, "
+                                   "or a density grid to EXRs from several views")
+    f.add_argument("target", nargs="+", help="target image (.exr, linear RGB); the fit renders at its size. With "
+                                             "--views: one image per view, in the views file's order")
     f.add_argument("--scene", required=True, help="scene TOML or bundled scene's name (its medium values are the "
                                                   "default start)")
-    f.add_argument("--params", default="sigma_s,sigma_t",
-                   help="comma list of sigma_s, sigma_t, g, exposure, scale_height (default sigma_s,sigma_t)")
+    f.add_argument("--params", default=None,
+                   help="comma list of sigma_s, sigma_t, g, exposure, scale_height (default sigma_s,sigma_t); with "
+                        "--views: density (the default) and optionally sigma_s (the albedo), g")
     f.add_argument("--init", help="start values, e.g. sigma_s=2e-4,sigma_t=5e-3,g=0.3,exposure=1.5; per channel "
                                   "of a coloured medium sigma_t=9e-4/1.3e-3/1.8e-3; scale_height=300 fits "
                                   "homogeneous fog as height fog")
@@ -223,6 +288,15 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--plot", help="convergence plot (.png/.pdf)")
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
     f.add_argument("-v", "--verbose", action="store_true", help="one line per iteration instead of the bar")
+    v = f.add_argument_group("density grids from several views (docs/fitting.md, 'Density grids')")
+    v.add_argument("--views", help="TOML file with one [[view]] table (eye, look_at, optionally up and fov) per "
+                                   "target; the scene's medium.density grid is the start and sets the grid's shape")
+    v.add_argument("--out-density", help="write the fitted grid here (.npy, float32 (nz, ny, nx); also when "
+                                         "interrupted)")
+    v.add_argument("--smoothness", type=float, default=None,
+                   help="weight of the smoothness prior on the density (default: DensityAdam's)")
+    v.add_argument("--learning-rate", type=float, default=None,
+                   help="Adam's first step size in log density (default: DensityAdam's)")
     _distributed_flags(f)
     f.set_defaults(func=_fit)
 

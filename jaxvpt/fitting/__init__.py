@@ -1,5 +1,6 @@
 """Inverse rendering: recover sigma_s, sigma_t (per channel for coloured fog), g and the
-exposure from a target image.
+exposure from a target image; a density grid (and its albedo and g) from images of several views
+(:mod:`.volume`).
 
 ``fit`` drives :class:`StochasticGaussNewton` (an optimistix least-squares
 solver) over the residual :func:`fog_residual`; :func:`setup` builds what
@@ -15,9 +16,10 @@ from .problem import BoxBlur, FogProblem, Proposal, camera_fog_length, fog_resid
 from .result import FitResult
 from .solver.coordinates import Coordinates
 from .solver.stochastic_gn import GNState, StochasticGaussNewton
+from .volume import DensityAdam, VolumeConfig, VolumeFit
 
 __all__ = [
-    "BoxBlur", "Coordinates", "FitConfig", "FitError", "FitResult", "FitSetup", "FogCoordinates", "FogProblem",
+    "BoxBlur", "Coordinates", "DensityAdam", "FitConfig", "FitError", "FitResult", "FitSetup", "FogCoordinates", "FogProblem",
     "GNState", "PARAMS", "Proposal", "SIGMA", "SOLVERS", "StochasticGaussNewton", "camera_fog_length", "fit",
-    "fog_residual", "image_solver", "setup",
+    "fog_residual", "image_solver", "setup", "VolumeConfig", "VolumeFit",
 ]

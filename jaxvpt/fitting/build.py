@@ -73,8 +73,9 @@ def setup(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] 
     if scene.medium is None:
         raise FitError("the scene has no [medium]: there are no fog coefficients to fit")
     if scene.medium.tracked:
-        raise FitError("the scene's medium is a density grid, which jaxvpt.fit does not fit yet: fit a scene "
-                       "without medium.density")
+        raise FitError("the scene's medium is a density grid: fit it from images of several views (jaxvpt.fit with "
+                       "views= and params=('density',); on the command line jaxvpt fit ... --views VIEWS.toml "
+                       "--params density)")
     params = check_params(params)
     tgt, where = load_target(target, scene)
     h, w = tgt.shape[:2]

@@ -10,6 +10,7 @@ compiled concurrently once per image size and settings and cached on disk
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Callable, Optional, Sequence
 
@@ -70,8 +71,15 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
         config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None,
         max_steps: Optional[int] = None,
         callback: Optional[Callable[[dict], None]] = None, status: Optional[Callable[[str], None]] = None,
-        progress: bool = False) -> FitResult:
+        progress: bool = False, views=None):
     """Fit the fog of ``scene`` so that its render matches ``target``.
+
+    With ``views`` (a list of ``{"eye", "look_at"[, "up", "fov"]}`` dicts or a views TOML
+    file's path) or ``"density"`` in ``params``: a density-grid fit from several images,
+    ``target`` a list of one image per view (:func:`.volume.reconstruct`: ``params`` any of
+    ``density``, ``sigma_s``, ``g``; ``solver`` a :class:`.volume.DensityAdam`, ``config`` a
+    :class:`.volume.VolumeConfig`, ``max_steps`` overrides the solver's), returning a
+    :class:`.volume.VolumeFit` whose ``density`` is the grid.
 
     ``target``: ``(h, w, 3)`` linear radiance or an EXR path; the fit renders
     at its size, which must have the scene camera's aspect.  ``params``: the
@@ -97,6 +105,10 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
     begins (compiling, fitting); ``progress``: a progress bar.  Ctrl-C stops
     the fit and returns the estimate so far with ``interrupted=True``.
     """
+    if views is not None or (not isinstance(params, str) and "density" in params) or params == "density":
+        params = ("density",) if params is SIGMA else params  # (the default, with views: the grid)
+        return _volume(scene, target, views, params, solver, config, key, mask, max_steps, callback, status,
+                       progress)
     if max_steps is None:
         max_steps = (config or FitConfig()).steps(params)
     if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
@@ -117,6 +129,25 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
     if baseline:
         return baselines.finish(s, run, timer, t0)
     return report.finish(gn, s, run, timer, t0)
+
+
+def _volume(scene, targets, views, params, solver, config, key, mask, max_steps, callback, status, progress):
+    from . import volume
+
+    solver = volume.DensityAdam() if isinstance(solver, str) and solver == "gn" else solver
+    if not isinstance(solver, volume.DensityAdam):
+        raise FitError(f"solver = {solver!r}: a density-grid fit takes a jaxvpt.fitting.volume.DensityAdam")
+    if max_steps is not None:
+        if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
+            raise FitError(f"max_steps = {max_steps!r} must be a positive integer")
+        solver = dataclasses.replace(solver, max_steps=max_steps)
+    if config is not None and not isinstance(config, volume.VolumeConfig):
+        raise FitError("config: a density-grid fit takes a jaxvpt.fitting.volume.VolumeConfig (spp, rr_depth, "
+                       "max_depth)")
+    if views is None:
+        raise FitError("params includes density: give views (one eye and look_at per target image)")
+    return volume.reconstruct(scene, targets, views, params=params, solver=solver, config=config, key=key,
+                              mask=mask, callback=callback, status=status, progress=progress)
 
 
 def _run(gn, s, max_steps, callback, status, progress, t0, timer) -> dict:

@@ -39,7 +39,8 @@ def _bundled():
     return resources.files("jaxvpt.scene").joinpath("bundled")
 
 
-def _camera(where, cam):
+def parse_camera(where, cam):
+    """``(eye, look_at, up, fov, exposure)`` of a ``[camera]`` table, validated."""
     cam = table(where, "camera", cam, ("eye", "look_at", "up", "fov", "exposure"), ("eye", "look_at", "fov"))
     eye = vec3(where, "camera.eye", cam["eye"])
     look = vec3(where, "camera.look_at", cam["look_at"])
@@ -177,7 +178,7 @@ def scene_from_dict(data: dict, where: str = "<scene>", base_dir=None, **overrid
     check_names(where, overrides)
     settings.update({k: v for k, v in overrides.items() if v is not None})
     settings = check_settings(where, settings)
-    eye, look, up, fov, exposure = _camera(where, data["camera"])
+    eye, look, up, fov, exposure = parse_camera(where, data["camera"])
     qc, q1, q2, qa = _quads(where, data.get("quad", []))
     bc, bs, by, ba = _boxes(where, data.get("box", []), eye)
     lc, l1, l2, lr = _lights(where, data["light"])

@@ -1,0 +1,199 @@
+"""Recovery study: a density grid reconstructed from 4 views, checked on a 5th held out.
+
+    python experiments/density_recovery.py                       # 64x64, 16^3 and 8^3 grids
+    python experiments/density_recovery.py --size 32 --depth 8 --steps 40 --grids 8   # a quick look
+
+The truth is ``grid_scenes.py``'s smooth field (two blobs over a thin floor layer) on a
+32^3 grid over the room, finer than any fitted one; targets are rendered at depth
+``--depth`` with ``--target-spp`` from 4 views outside the room's open side and a 5th,
+held out (cached in ``--out``).  For each fitted grid size the study first fits the best
+homogeneous fog (a 1^3 grid: one density), then the grid from that constant start, and
+reports for both: the held-out view's relative RMS error with both images' Monte Carlo
+noise removed (``sqrt(mean (I - T)^2 - se_I^2 - se_T^2) / mean T``, ``I`` at
+``--eval-spp``), the density's relative L2 error against the truth at the grid's voxel
+centres, the wall time and the peak memory (``ru_maxrss``).  Writes
+``--out/density_recovery.{md,json,png}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import resource
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parent))
+sys.path.insert(0, str(HERE))
+import grid_scenes  # noqa: E402
+from provenance import head_commit  # noqa: E402
+
+import jaxvpt  # noqa: E402
+from jaxvpt.fitting.volume import DensityAdam, VolumeConfig, reconstruct  # noqa: E402
+from jaxvpt.fitting.volume.views import view_cameras  # noqa: E402
+
+CENTRE, RADIUS = np.array([278.0, 273.0, 280.0]), 1180.0
+# (azimuth, elevation) in degrees about the room's centre, from in front of its open side (z < 0)
+VIEWS = ((-20.0, 5.0), (-7.0, -6.0), (7.0, 8.0), (20.0, -4.0))
+HELD_OUT = (0.0, 2.0)
+
+
+def view(az: float, el: float) -> dict:
+    a, e = math.radians(az), math.radians(el)
+    eye = CENTRE + RADIUS * np.array([math.sin(a) * math.cos(e), math.sin(e), -math.cos(a) * math.cos(e)])
+    return {"eye": eye.round(3).tolist(), "look_at": CENTRE.tolist()}
+
+
+def with_density(scene, rho):
+    return dataclasses.replace(scene, medium=dataclasses.replace(scene.medium, density=jnp.asarray(rho, jnp.float32)))
+
+
+def views_toml() -> str:
+    rows = []
+    for az, el in VIEWS:
+        v = view(az, el)
+        rows.append(f"[[view]]  # azimuth {az:g}, elevation {el:g} degrees\neye = {v['eye']}\nlook_at = {v['look_at']}\n")
+    return "\n".join(rows)
+
+
+def render_stats(scene, camera, spp, key):
+    s = dataclasses.replace(scene, camera=camera)
+    st = jaxvpt.render_stats(s, key=key, spp=spp)
+    return np.asarray(st.mean), np.asarray(st.stderr)
+
+
+def targets(a, scene):
+    """The 5 views' images and standard errors (4 fitted, the held-out last), cached."""
+    path = a.out / f"density_recovery_targets_{a.size}_{a.depth}_{a.target_spp}.npz"
+    if path.exists():
+        z = np.load(path)
+        return z["mean"], z["stderr"]
+    truth = with_density(scene, grid_scenes.grid(32)).replace(max_depth=a.depth, rr_depth=a.rr_depth)
+    cams = view_cameras(scene, [view(*v) for v in VIEWS + (HELD_OUT,)], a.size, a.size)
+    out = [render_stats(truth, c, a.target_spp, jax.random.key(1000 + i)) for i, c in enumerate(cams)]
+    mean, se = np.stack([m for m, _ in out]), np.stack([s for _, s in out])
+    np.savez(path, mean=mean, stderr=se)
+    return mean, se
+
+
+def held_out_error(scene, rho, target, target_se, a):
+    cam = view_cameras(scene, [view(*HELD_OUT)], a.size, a.size)[0]
+    s = with_density(scene, rho).replace(max_depth=a.depth, rr_depth=a.rr_depth)
+    img, se = render_stats(s, cam, a.eval_spp, jax.random.key(77))
+    mse = np.mean((img - target) ** 2) - np.mean(se ** 2) - np.mean(target_se ** 2)
+    return float(math.sqrt(max(mse, 0.0)) / target.mean()), img
+
+
+def density_error(rho):
+    truth = grid_scenes.grid(shape=rho.shape)
+    return float(np.linalg.norm(rho - truth) / np.linalg.norm(truth))
+
+
+def upsample(rho, shape):
+    """A grid resampled at another grid's voxel centres (trilinear, clamped: the renderer's
+    interpretation of the coarse grid)."""
+    from jaxvpt.scene.media import grid
+
+    axes = [(np.arange(n) + 0.5) / n for n in shape]
+    z, y, x = np.meshgrid(*axes, indexing="ij")
+    f = grid.density(jnp.asarray(rho), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), jnp.asarray(x), jnp.asarray(y),
+                     jnp.asarray(z))
+    return np.asarray(f, np.float32)
+
+
+def fit_one(scene, tg, start, a, steps, lr, smoothness, key):
+    t = time.perf_counter()
+    r = reconstruct(with_density(scene, start), list(tg[:4]), [view(*v) for v in VIEWS],
+                    solver=DensityAdam(learning_rate=lr, smoothness=smoothness, max_steps=steps),
+                    config=VolumeConfig(spp=a.spp, rr_depth=a.rr_depth, max_depth=a.depth), key=key, progress=True)
+    return r, time.perf_counter() - t
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--size", type=int, default=64)
+    p.add_argument("--depth", type=int, default=64)
+    p.add_argument("--rr-depth", type=int, default=3)
+    p.add_argument("--target-spp", type=int, default=256)
+    p.add_argument("--eval-spp", type=int, default=256)
+    p.add_argument("--spp", type=int, default=4, help="the fit's spp per render (2 renders per view and step)")
+    p.add_argument("--grids", type=int, nargs="+", default=[16, 8])
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--homogeneous-steps", type=int, default=60)
+    p.add_argument("--lr", type=float, default=DensityAdam().learning_rate)
+    p.add_argument("--smoothness", type=float, nargs="+", default=[DensityAdam().smoothness])
+    p.add_argument("--out", type=Path, default=HERE / "results")
+    a = p.parse_args(argv)
+    a.out.mkdir(parents=True, exist_ok=True)
+    scene = jaxvpt.load_scene("blobs", width=a.size, height=a.size)
+    t0 = time.perf_counter()
+    tg, tse = targets(a, scene)
+    print(f"targets: {time.perf_counter() - t0:.0f} s", flush=True)
+    rows, images = [], {"target": tg[4]}
+    homog, ht = fit_one(scene, tg, np.full((1, 1, 1), 0.1, np.float32), a, a.homogeneous_steps, 0.1, 0.0,
+                        jax.random.key(5))
+    c = float(homog.density.ravel()[0])
+    h_err, images["homogeneous"] = held_out_error(scene, homog.density, tg[4], tse[4], a)
+    rows.append(dict(fit="homogeneous (1^3)", grid=1, smoothness=0.0, steps=homog.iterations, held_out=h_err,
+                     density_error=density_error(np.full((16, 16, 16), c, np.float32)), seconds=ht,
+                     compile_s=homog.compile_s, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    print(rows[-1], flush=True)
+    for n in a.grids:
+        for sm in a.smoothness:
+            start = np.full((n, n, n), c, np.float32)
+            r, secs = fit_one(scene, tg, start, a, a.steps, a.lr, sm, jax.random.key(6))
+            err, img = held_out_error(scene, r.density, tg[4], tse[4], a)
+            images[f"{n}^3, smoothness {sm:g}"] = img
+            rows.append(dict(fit=f"grid {n}^3", grid=n, smoothness=sm, steps=r.iterations, held_out=err,
+                             held_out_vs_homogeneous=err / h_err, density_error=density_error(r.density),
+                             start_density_error=density_error(start), seconds=secs, compile_s=r.compile_s,
+                             peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                             loss=r.history["loss"]))
+            np.save(a.out / f"density_recovery_{n}_{sm:g}.npy", r.density)
+            print({k: v for k, v in rows[-1].items() if k != "loss"}, flush=True)
+    write(a, rows, images)
+
+
+def write(a, rows, images):
+    cmd = "python experiments/density_recovery.py " + " ".join(sys.argv[1:])
+    head = (f"# Density-grid recovery from 4 views\n\n`{cmd}` at {head_commit()}: blobs, {a.size}x{a.size}, "
+            f"depth {a.depth} (Russian roulette after {a.rr_depth}), targets {a.target_spp} spp from a 32^3 truth; "
+            f"the fit {a.spp} spp x 2 renders per view and step; held-out error at {a.eval_spp} spp with both "
+            f"images' noise removed.\n\n")
+    table = ["| fit | smoothness | steps | held-out rel. RMS error | vs homogeneous | density rel. L2 error "
+             "(start) | wall s | first iteration s | peak RSS MB |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        table.append(f"| {r['fit']} | {r['smoothness']:g} | {r['steps']} | {r['held_out']:.4f} | "
+                     f"{r.get('held_out_vs_homogeneous', 1.0):.2f} | {r['density_error']:.3f} "
+                     f"({r.get('start_density_error', r['density_error']):.3f}) | {r['seconds']:.0f} | "
+                     f"{r['compile_s']:.0f} | {r['peak_mb']:.0f} |")
+    (a.out / "density_recovery.md").write_text(head + "\n".join(table) + "\n")
+    (a.out / "density_recovery.json").write_text(json.dumps(dict(command=cmd, commit=head_commit(), rows=rows),
+                                                            indent=1))
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(1, len(images), figsize=(3 * len(images), 3.2))
+    scale = np.percentile(images["target"], 99)
+    for axis, (name, img) in zip(np.atleast_1d(ax), images.items()):
+        axis.imshow(np.clip(img / scale, 0, 1) ** (1 / 2.2))
+        axis.set_title(name, fontsize=8)
+        axis.axis("off")
+    fig.suptitle("held-out view: target, best homogeneous fit, grid fits", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(a.out / "density_recovery.png", dpi=120)
+    print((a.out / "density_recovery.md").read_text())
+
+
+if __name__ == "__main__":
+    main()

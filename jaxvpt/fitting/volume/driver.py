@@ -1,0 +1,166 @@
+"""``reconstruct``: fit a density grid (and optionally its albedo and g) to images from
+several views, stepping :class:`.solver.DensityAdam` from the host.
+
+Each iteration renders every view twice (:func:`.objective.view_terms`, one compiled
+program for all views: a camera is a value) with the views spread over the local devices,
+sums their losses and gradients, and updates (a second, small program).  Progress, the
+callback and Ctrl-C act between iterations; an interrupted fit returns its last grid.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable, Optional, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..checks import check_mask, load_target
+from ..params import FitError
+from . import objective
+from .result import VolumeFit
+from .solver import DensityAdam
+from .views import load_views, view_cameras
+
+
+class VolumeConfig(eqx.Module):
+    """The fit's render settings: ``spp`` of the differentiated render, ``weight_spp`` of the
+    independent render that weights its derivative (None: 4x ``spp``; the derivative costs
+    about 5 renders, so 4x the weighting paths cost 1.5x the time and cut the gradient's
+    variance about 5x on the test scene), Russian roulette after ``rr_depth`` bounces (0: off;
+    it keeps depth 64 affordable and is unbiased), ``max_depth`` (None: the scene's, which
+    should be the targets')."""
+
+    spp: int = 4
+    weight_spp: Optional[int] = None
+    rr_depth: int = 3
+    max_depth: Optional[int] = None
+
+    def __check_init__(self):
+        for k in ("spp", "weight_spp", "rr_depth", "max_depth"):
+            v = getattr(self, k)
+            if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < (0 if k != "spp" else 1)):
+                raise ValueError(f"VolumeConfig: {k} = {v!r} must be a {'positive' if k == 'spp' else 'non-negative'} "
+                                 "integer")
+
+    @property
+    def weighting_spp(self) -> int:
+        return self.weight_spp or 4 * self.spp
+
+
+@eqx.filter_jit
+def _view(scene, theta, camera, target, weight, key, weight_spp):
+    return objective.view_terms(scene, theta, camera, target, weight, key, weight_spp)
+
+
+@eqx.filter_jit
+def _update(solver, theta, state, loss, grad):
+    theta, state = solver.step(theta, state, loss, grad)
+    return theta, state, solver.terminate(state)
+
+
+def check_volume_params(params) -> tuple:
+    params = (params,) if isinstance(params, str) else tuple(params)
+    bad = [p for p in params if p not in objective.VOLUME_PARAMS]
+    if bad or not params or len(set(params)) != len(params):
+        raise FitError(f"params = {params!r}: a density-grid fit takes any of {', '.join(objective.VOLUME_PARAMS)} "
+                       "(sigma_t is held: the density scales it)")
+    return params
+
+
+def prepare(scene, targets, views, params, config, mask):
+    """The checked inputs: ``(fit scene, targets (n, h, w, 3), weights, cameras, where)``."""
+    if scene.medium is None or not scene.medium.tracked:
+        raise FitError("a density fit needs a scene whose [medium] has a density grid (medium.density = FILE.npy); "
+                       "its grid is the start and sets the grid's shape")
+    if isinstance(targets, (str, np.ndarray)) or not isinstance(targets, Sequence) and not hasattr(targets, "shape"):
+        targets = [targets]
+    if isinstance(views, (str, bytes)) or hasattr(views, "__fspath__"):
+        views = load_views(views)
+    if views is None or len(views) != len(targets):
+        raise FitError(f"{len(targets)} target image(s) but {0 if views is None else len(views)} view(s): give one "
+                       "view (eye, look_at) per target, in the same order")
+    loaded = [load_target(t, scene) for t in targets]
+    shapes = {t.shape for t, _ in loaded}
+    if len(shapes) > 1:
+        raise FitError(f"the target images have different sizes {sorted(shapes)}; render every view at one size")
+    imgs = np.stack([t for t, _ in loaded])
+    h, w = imgs.shape[1:3]
+    m = check_mask(mask, imgs.shape[1:])
+    norm = float(sum((t * t * m).sum() for t in imgs))
+    if norm <= 0:
+        raise FitError("the targets are black where the mask selects pixels: check their exposure and the light")
+    fit_scene = scene.replace(width=w, height=h, spp=config.spp, rr_depth=config.rr_depth,
+                              max_depth=config.max_depth)
+    med = dataclasses.replace(fit_scene.medium, gradients="reverse")
+    if "g" in params and med.g is None:
+        med = dataclasses.replace(med, g=jnp.zeros((), med.sigma_t.dtype))
+    fit_scene = dataclasses.replace(fit_scene, medium=med)
+    cams = view_cameras(scene, views, w, h)
+    return fit_scene, imgs, np.broadcast_to(m / norm, imgs.shape[1:]).astype(np.float32), cams, \
+        [where for _, where in loaded]
+
+
+def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), solver: Optional[DensityAdam] = None,
+                config: Optional[VolumeConfig] = None, key: Optional[jax.Array] = None, mask=None,
+                callback: Optional[Callable[[dict], None]] = None, status: Optional[Callable[[str], None]] = None,
+                progress: bool = False) -> VolumeFit:
+    """Fit ``scene``'s density grid so that its renders from ``views`` match ``targets``
+    (see :func:`jaxvpt.fit`, which calls this where ``views`` are given)."""
+    t0 = time.perf_counter()
+    solver, config = solver or DensityAdam(), config or VolumeConfig()
+    params = check_volume_params(params)
+    fit_scene, imgs, weight, cams, _ = prepare(scene, targets, views, params, config, mask)
+    key = jax.random.key(0x5EED) if key is None else key
+    devices = jax.local_devices()
+    placed = [jax.device_put((c, jnp.asarray(t), jnp.asarray(weight)), devices[i % len(devices)])
+              for i, (c, t) in enumerate(zip(cams, imgs))]
+    theta = objective.start(fit_scene.medium, params)
+    state = solver.init(theta)
+    hist = {"loss": [], "prior": [], "time": []}
+    if status:
+        h, w = imgs.shape[1:3]
+        status(f"compiling the fit's view program ({w}x{h}, {config.spp} + {config.weighting_spp} spp, max_depth {fit_scene.max_depth}, "
+               f"{len(cams)} views on {min(len(devices), len(cams))} device(s); once per size and settings)")
+    interrupted, bar, compile_s = False, None, None
+    try:
+        for i in range(solver.max_steps):
+            step_key = jax.random.fold_in(key, i)
+            terms = [_view(fit_scene, jax.device_put(theta, devices[v % len(devices)]), *placed[v],
+                           jax.random.fold_in(step_key, v), config.weighting_spp) for v in range(len(cams))]
+            home = devices[0]
+            loss = sum(jax.device_put(t[0], home) for t in terms)
+            grad = jax.tree.map(lambda *g: sum(g), *[jax.device_put(t[1], home) for t in terms])
+            theta, state, done = _update(solver, theta, state, loss, grad)
+            loss, prior = float(state.loss), float(state.prior)
+            if i == 0:
+                compile_s = time.perf_counter() - t0
+                if status:
+                    status("fitting")
+                if progress:
+                    from tqdm.auto import tqdm
+
+                    bar = tqdm(total=solver.max_steps, unit="it", leave=False)
+            for k, v in (("loss", loss), ("prior", prior), ("time", time.perf_counter() - t0)):
+                hist[k].append(v)
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix_str(f"loss {loss:.4g}", refresh=False)
+            if callback is not None:
+                callback(dict(iteration=i + 1, loss=loss, prior=prior, time=hist["time"][-1]))
+            if bool(done):
+                break
+    except KeyboardInterrupt:
+        interrupted = True
+    finally:
+        if bar is not None:
+            bar.close()
+    if not hist["loss"]:
+        raise KeyboardInterrupt  # interrupted before the first iterate: nothing to return
+    vals = jax.device_get(solver.postprocess(fit_scene.medium, theta))
+    return VolumeFit(values={k: np.asarray(v) for k, v in vals.items()}, params=params, history=hist,
+                     iterations=len(hist["loss"]), interrupted=interrupted, compile_s=compile_s,
+                     total_s=time.perf_counter() - t0, views=len(cams))

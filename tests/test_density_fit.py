@@ -1,0 +1,159 @@
+"""Density-grid fits from several views (:mod:`jaxvpt.fitting.volume`): one view's gradient is
+the pullback of one render weighted by an independent one; the mean gradient over keys is zero
+at the truth (z-tests); a fit recovers a density from the
+command line and from Python, keeps its grid when interrupted, and bad input gets named errors."""
+
+import dataclasses
+import json
+
+import equinox as eqx
+import helpers
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxvpt
+from jaxvpt import cli
+from jaxvpt.fitting.volume import objective
+from jaxvpt.fitting.volume.driver import prepare
+from jaxvpt.io import files as io
+
+CONFIG = jaxvpt.VolumeConfig(spp=4, max_depth=3)  # every fit here: one view program (the CLI's --spp 4 --max-depth 3)
+SIZE = 16
+GRID = (1, 1, 1)  # a constant density
+VIEWS = [dict(eye=[278.0, 273.0, -900.0], look_at=[278.0, 273.0, 330.0]),
+         dict(eye=[600.0, 350.0, -800.0], look_at=[278.0, 250.0, 300.0])]
+TRUTH = 0.6  # the constant density of the targets (blobs' coefficients)
+
+
+def _scene(rho):
+    s = helpers.load("blobs", width=SIZE, height=SIZE)
+    return eqx.tree_at(lambda s: s.medium.density, s, jnp.asarray(rho, jnp.float32))
+
+
+def _targets(rho, spp):
+    """The views' images of ``_scene(rho)`` at ``CONFIG``'s depth."""
+    s = _scene(rho).replace(max_depth=CONFIG.max_depth, spp=spp)
+    cams = jaxvpt.fitting.volume.views.view_cameras(s, VIEWS, SIZE, SIZE)
+    return np.stack([np.asarray(jaxvpt.render(dataclasses.replace(s, camera=c), key=jax.random.key(50 + i)))
+                     for i, c in enumerate(cams)])
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """(the fit's scene at the truth, targets at the truth (2048 spp), weights, cameras)."""
+    start = np.full(GRID, TRUTH, np.float32)
+    tg = _targets(start, 2048)
+    s, imgs, w, cams, _ = prepare(_scene(start), list(tg), VIEWS, ("density",), CONFIG, None)
+    return s, imgs, w, cams
+
+
+def _gradients(setup, theta, keys):
+    s, imgs, w, cams = setup
+    run = jax.jit(lambda th, c, t, k: objective.view_terms(s, th, c, t, w, k, CONFIG.weighting_spp))
+    out = []
+    for k in keys:
+        terms = [run(theta, c, jnp.asarray(t), jax.random.fold_in(jax.random.key(k), v))
+                 for v, (c, t) in enumerate(zip(cams, imgs))]
+        out.append(np.asarray(sum(t[1]["density"] for t in terms)).ravel())
+    return np.stack(out)
+
+
+def test_a_views_gradient_is_the_second_renders_pullback_weighted_by_the_first(setup):
+    s, imgs, w, cams = setup
+    theta = {"density": jnp.log(jnp.full(GRID, 0.9 * TRUTH, jnp.float32))}
+    key = jax.random.key(3)
+    loss, grad, image_a = objective.view_terms(s, theta, cams[0], jnp.asarray(imgs[0]), jnp.asarray(w), key,
+                                               CONFIG.weighting_spp)
+    key_a, key_b = jax.random.split(key)
+    seen = dataclasses.replace(s, camera=cams[0])
+    fwd = dataclasses.replace(seen, medium=dataclasses.replace(seen.medium, gradients="forward"))
+    direct_a = jaxvpt.render(objective.fitted(fwd, theta), key=key_a, spp=CONFIG.weighting_spp)
+    np.testing.assert_allclose(image_a, direct_a, rtol=1e-5, atol=1e-9)  # the weighting render: key_a's
+    v = {"density": jnp.asarray(np.random.default_rng(0).normal(size=GRID), jnp.float32)}
+    image_b, tangent = jax.jvp(lambda th: jaxvpt.render(objective.fitted(fwd, th), key=key_b), (theta,), (v,))
+    r = w * (direct_a - imgs[0])
+    np.testing.assert_allclose(float(jnp.vdot(grad["density"], v["density"])), float(jnp.sum(2 * r * tangent)),
+                               rtol=2e-4)
+    np.testing.assert_allclose(float(loss), float(jnp.sum(r * (image_b - imgs[0]))), rtol=1e-5)
+
+
+def test_the_mean_gradient_is_zero_at_the_truth(setup):
+    """With one render for both the weight and the derivative, the mean gradient would be
+    ``2 sum w Cov(I, dI)``, not 0 (the target's own noise, at 2048 spp, shifts it by a small
+    fraction of the standard error); the fit below shows that it points to the truth."""
+    keys = range(48)
+    at = _gradients(setup, {"density": jnp.log(jnp.full(GRID, TRUTH, jnp.float32))}, keys)[:, 0]
+    z = at.mean() / (at.std(ddof=1) / np.sqrt(len(keys)))
+    assert abs(z) < 3.3, z  # (0.1% two-sided)
+
+
+def _views_file(tmp_path):
+    text = "\n".join(f"[[view]]\neye = {v['eye']}\nlook_at = {v['look_at']}\n" for v in VIEWS)
+    (tmp_path / "views.toml").write_text(text)
+    return tmp_path / "views.toml"
+
+
+def test_the_command_line_recovers_a_constant_density_and_writes_grid_and_history(tmp_path, capsys):
+    tg = _targets(np.full(GRID, TRUTH), 1024)
+    names = []
+    for i, t in enumerate(tg):
+        io.write_exr(tmp_path / f"v{i}.exr", t)
+        names.append(str(tmp_path / f"v{i}.exr"))
+    np.save(tmp_path / "start.npy", np.full(GRID, 2 * TRUTH, np.float32))  # a start 2x too dense
+    text = (helpers.SCENES / "blobs.toml").read_text().replace('density = "blobs.npy"', 'density = "start.npy"')
+    (tmp_path / "scene.toml").write_text(text)
+    out, js = tmp_path / "fitted.npy", tmp_path / "fit.json"
+    rc = cli.main(["fit", *names, "--scene", str(tmp_path / "scene.toml"), "--views", str(_views_file(tmp_path)),
+                   "--params", "density", "--spp", "4", "--max-depth", "3", "--max-steps", "60",
+                   "--out-density", str(out), "--json", str(js), "--no-progress"])
+    assert rc == 0
+    rho = np.load(out)
+    assert rho.shape == GRID and rho.dtype == np.float32
+    # at least half of the way from 2x (in log density); a gradient of the wrong sign ends above the start
+    assert abs(np.log(float(rho.ravel()[0]) / TRUTH)) < 0.5 * np.log(2.0), rho
+    report = json.loads(js.read_text())
+    assert report["status"] == "done" and report["iterations"] == 60 and len(report["history"]["loss"]) == 60
+    assert "density-grid fit" in capsys.readouterr().out
+
+
+def test_an_interrupted_fit_returns_its_last_grid(setup):
+    s, imgs, *_ = setup
+
+    def stop(info):
+        if info["iteration"] == 3:
+            raise KeyboardInterrupt
+
+    r = jaxvpt.fit(s, list(imgs), views=VIEWS, params=("density",), config=CONFIG, callback=stop,
+                   solver=jaxvpt.DensityAdam(max_steps=10))
+    assert r.interrupted and r.iterations == 3 and len(r.history["loss"]) == 3
+    assert r.density.shape == GRID and np.all(np.isfinite(r.density)) and np.all(r.density > 0)
+
+
+def test_bad_input_gets_named_errors(setup, tmp_path):
+    s, imgs, *_ = setup
+    fit = lambda **kw: jaxvpt.fit(**({"scene": s, "target": list(imgs), "views": VIEWS, "config": CONFIG} | kw))  # noqa: E731
+    with pytest.raises(jaxvpt.FitError, match="2 target image.*1 view"):
+        fit(views=VIEWS[:1])
+    with pytest.raises(jaxvpt.FitError, match="different sizes"):
+        fit(target=[imgs[0], imgs[1][:8, :8]])
+    with pytest.raises(jaxvpt.FitError, match="takes any of density, sigma_s, g"):
+        fit(params=("density", "sigma_t"))
+    with pytest.raises(jaxvpt.FitError, match="view 1 has no look_at"):
+        fit(views=[VIEWS[0], {"eye": [0.0, 0.0, -900.0]}])
+    with pytest.raises(jaxvpt.FitError, match="unknown key 'target'"):
+        fit(views=[VIEWS[0], {**VIEWS[1], "target": [0, 0, 0]}])
+    with pytest.raises(jaxvpt.FitError, match="view 0: look_at equals eye"):
+        fit(views=[{"eye": [1.0, 2.0, -900.0], "look_at": [1.0, 2.0, -900.0]}, VIEWS[1]])
+    with pytest.raises(jaxvpt.FitError, match="needs a scene whose \\[medium\\] has a density grid"):
+        jaxvpt.fit(helpers.tiny(), list(imgs), views=VIEWS, params=("density",))
+    with pytest.raises(jaxvpt.FitError, match="DensityAdam"):
+        fit(solver=jaxvpt.StochasticGaussNewton())
+    (tmp_path / "bad.toml").write_text("[[camera]]\neye = [0, 0, 0]\n")
+    with pytest.raises(jaxvpt.FitError, match="only \\[\\[view\\]\\] tables"):
+        fit(views=str(tmp_path / "bad.toml"))
+    with pytest.raises(ValueError, match="smoothness must be >= 0"):
+        jaxvpt.DensityAdam(smoothness=-1.0)
+    assert cli.main(["fit", "a.exr", "--scene", "blobs", "--params", "density"]) == 2  # no --views
+    assert cli.main(["fit", "a.exr", "b.exr", "--scene", "cornell_fog"]) == 2  # two targets, no views

@@ -1,14 +1,14 @@
 """Recovery study: a density grid reconstructed from 4 views, checked on a 5th held out.
 
     python experiments/density_recovery.py                       # 64x64, 16^3 and 8^3 grids
-    python experiments/density_recovery.py --size 32 --depth 8 --steps 40 --grids 8   # a quick look
+    python experiments/density_recovery.py --size 32 --depth 8 --steps 40 --fits 8:0   # a quick look
 
 The truth is ``grid_scenes.py``'s smooth field (two blobs over a thin floor layer) on a
 32^3 grid over the room, finer than any fitted one; targets are rendered at depth
 ``--depth`` with ``--target-spp`` from 4 views outside the room's open side and a 5th,
 held out (cached in ``--out``).  For each fitted grid size the study first fits the best
 homogeneous fog (a 1^3 grid: one density), then the grid from that constant start, and
-reports for both: the held-out view's relative RMS error with both images' Monte Carlo
+reports for both: a fitted view's and the held-out view's relative RMS error with both images' Monte Carlo
 noise removed (``sqrt(mean (I - T)^2 - se_I^2 - se_T^2) / mean T``, ``I`` at
 ``--eval-spp``), the density's relative L2 error against the truth at the grid's voxel
 centres, the wall time and the peak memory (``ru_maxrss``).  Writes
@@ -21,6 +21,7 @@ import argparse
 import dataclasses
 import json
 import math
+import os
 import resource
 import sys
 import time
@@ -60,7 +61,8 @@ def views_toml() -> str:
     rows = []
     for az, el in VIEWS:
         v = view(az, el)
-        rows.append(f"[[view]]  # azimuth {az:g}, elevation {el:g} degrees\neye = {v['eye']}\nlook_at = {v['look_at']}\n")
+        rows.append(f"[[view]]  # azimuth {az:g}, elevation {el:g} degrees\neye = {v['eye']}\n"
+                    f"look_at = {v['look_at']}\n")
     return "\n".join(rows)
 
 
@@ -84,29 +86,23 @@ def targets(a, scene):
     return mean, se
 
 
-def held_out_error(scene, rho, target, target_se, a):
-    cam = view_cameras(scene, [view(*HELD_OUT)], a.size, a.size)[0]
+def evaluate(scene, rho, tg, tse, a):
+    """``(held-out error, fitted view 0's error, [view 0's render, the held-out one])``: the
+    relative RMS errors with both images' noise removed."""
+    cams = view_cameras(scene, [view(*VIEWS[0]), view(*HELD_OUT)], a.size, a.size)
     s = with_density(scene, rho).replace(max_depth=a.depth, rr_depth=a.rr_depth)
-    img, se = render_stats(s, cam, a.eval_spp, jax.random.key(77))
-    mse = np.mean((img - target) ** 2) - np.mean(se ** 2) - np.mean(target_se ** 2)
-    return float(math.sqrt(max(mse, 0.0)) / target.mean()), img
+    errs, imgs = [], []
+    for cam, t, t_se in zip(cams, (tg[0], tg[4]), (tse[0], tse[4])):
+        img, se = render_stats(s, cam, a.eval_spp, jax.random.key(77))
+        mse = np.mean((img - t) ** 2) - np.mean(se ** 2) - np.mean(t_se ** 2)
+        errs.append(float(math.sqrt(max(mse, 0.0)) / t.mean()))
+        imgs.append(img)
+    return errs[1], errs[0], imgs
 
 
 def density_error(rho):
     truth = grid_scenes.grid(shape=rho.shape)
     return float(np.linalg.norm(rho - truth) / np.linalg.norm(truth))
-
-
-def upsample(rho, shape):
-    """A grid resampled at another grid's voxel centres (trilinear, clamped: the renderer's
-    interpretation of the coarse grid)."""
-    from jaxvpt.scene.media import grid
-
-    axes = [(np.arange(n) + 0.5) / n for n in shape]
-    z, y, x = np.meshgrid(*axes, indexing="ij")
-    f = grid.density(jnp.asarray(rho), (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), jnp.asarray(x), jnp.asarray(y),
-                     jnp.asarray(z))
-    return np.asarray(f, np.float32)
 
 
 def fit_one(scene, tg, start, a, steps, lr, smoothness, key):
@@ -117,6 +113,39 @@ def fit_one(scene, tg, start, a, steps, lr, smoothness, key):
     return r, time.perf_counter() - t
 
 
+def end_to_end(a, tg, c):
+    """``jaxvpt fit`` of the 4 views from a constant 16^3 start, each in a fresh process with an
+    empty compilation cache (cold) and then again (warm), ``--e2e-steps`` iterations."""
+    import tempfile
+
+    from bench import timed_command
+
+    from jaxvpt.io import files as io
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        names = []
+        for i in range(4):
+            io.write_exr(tmp / f"v{i}.exr", tg[i])
+            names.append(str(tmp / f"v{i}.exr"))
+        np.save(tmp / "start.npy", np.full((16, 16, 16), c, np.float32))
+        text = (HERE.parent / "scenes" / "blobs.toml").read_text()
+        (tmp / "scene.toml").write_text(text.replace('density = "blobs.npy"', 'density = "start.npy"')
+                                        .replace("max_depth = 8", f"max_depth = {a.depth}"))
+        (tmp / "views.toml").write_text(views_toml())
+        env = {**os.environ, "JAXVPT_CACHE_DIR": str(tmp / "cache")}
+        cmd = ["jaxvpt", "fit", *names, "--scene", str(tmp / "scene.toml"), "--views", str(tmp / "views.toml"),
+               "--max-steps", str(a.e2e_steps), "--spp", str(a.spp), "--out-density", str(tmp / "fitted.npy"),
+               "--json", str(tmp / "fit.json"), "--no-progress"]
+        for state in ("cold", "warm"):
+            wall, rss, _ = timed_command(cmd, env)
+            first = json.loads((tmp / "fit.json").read_text())["compile_s"]
+            rows.append(dict(cache=state, steps=a.e2e_steps, wall_s=wall, first_iteration_s=first, peak_rss_mb=rss))
+            print(rows[-1], flush=True)
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--size", type=int, default=64)
@@ -125,73 +154,96 @@ def main(argv=None):
     p.add_argument("--target-spp", type=int, default=256)
     p.add_argument("--eval-spp", type=int, default=256)
     p.add_argument("--spp", type=int, default=4, help="the fit's spp per render (2 renders per view and step)")
-    p.add_argument("--grids", type=int, nargs="+", default=[16, 8])
+    p.add_argument("--fits", nargs="+", default=["16:0", "16:0.05", "8:0.05"],
+                   help="grid fits as VOXELS:SMOOTHNESS (voxels per axis, the prior's weight)")
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--homogeneous-steps", type=int, default=60)
     p.add_argument("--lr", type=float, default=DensityAdam().learning_rate)
-    p.add_argument("--smoothness", type=float, nargs="+", default=[DensityAdam().smoothness])
+    p.add_argument("--e2e-steps", type=int, default=20, help="iterations of the command-line runs (0: none)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "density_recovery_views.toml").write_text(views_toml())  # the 4 fitted views, for jaxvpt fit --views
     scene = jaxvpt.load_scene("blobs", width=a.size, height=a.size)
     t0 = time.perf_counter()
     tg, tse = targets(a, scene)
     print(f"targets: {time.perf_counter() - t0:.0f} s", flush=True)
-    rows, images = [], {"target": tg[4]}
+    rows, images = [], {"target": (tg[0], tg[4], grid_scenes.grid(32))}
     homog, ht = fit_one(scene, tg, np.full((1, 1, 1), 0.1, np.float32), a, a.homogeneous_steps, 0.1, 0.0,
                         jax.random.key(5))
     c = float(homog.density.ravel()[0])
-    h_err, images["homogeneous"] = held_out_error(scene, homog.density, tg[4], tse[4], a)
+    h_err, h_fitted, imgs = evaluate(scene, homog.density, tg, tse, a)
+    images["homogeneous"] = (*imgs, np.full((16, 16, 16), c, np.float32))
     rows.append(dict(fit="homogeneous (1^3)", grid=1, smoothness=0.0, steps=homog.iterations, held_out=h_err,
+                     fitted_view=h_fitted, density=c,
                      density_error=density_error(np.full((16, 16, 16), c, np.float32)), seconds=ht,
                      compile_s=homog.compile_s, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
     print(rows[-1], flush=True)
-    for n in a.grids:
-        for sm in a.smoothness:
+    for spec in a.fits:
+        n, sm = int(spec.split(":")[0]), float(spec.split(":")[1])
+        if True:
             start = np.full((n, n, n), c, np.float32)
             r, secs = fit_one(scene, tg, start, a, a.steps, a.lr, sm, jax.random.key(6))
-            err, img = held_out_error(scene, r.density, tg[4], tse[4], a)
-            images[f"{n}^3, smoothness {sm:g}"] = img
+            err, fitted, imgs = evaluate(scene, r.density, tg, tse, a)
+            images[f"{n}^3, smoothness {sm:g}"] = (*imgs, r.density)
             rows.append(dict(fit=f"grid {n}^3", grid=n, smoothness=sm, steps=r.iterations, held_out=err,
+                             fitted_view=fitted,
                              held_out_vs_homogeneous=err / h_err, density_error=density_error(r.density),
                              start_density_error=density_error(start), seconds=secs, compile_s=r.compile_s,
                              peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                              loss=r.history["loss"]))
             np.save(a.out / f"density_recovery_{n}_{sm:g}.npy", r.density)
             print({k: v for k, v in rows[-1].items() if k != "loss"}, flush=True)
-    write(a, rows, images)
+    e2e = end_to_end(a, tg, c) if a.e2e_steps else []
+    write(a, rows, images, e2e)
 
 
-def write(a, rows, images):
+def write(a, rows, images, e2e):
     cmd = "python experiments/density_recovery.py " + " ".join(sys.argv[1:])
     head = (f"# Density-grid recovery from 4 views\n\n`{cmd}` at {head_commit()}: blobs, {a.size}x{a.size}, "
             f"depth {a.depth} (Russian roulette after {a.rr_depth}), targets {a.target_spp} spp from a 32^3 truth; "
             f"the fit {a.spp} spp x 2 renders per view and step; held-out error at {a.eval_spp} spp with both "
             f"images' noise removed.\n\n")
-    table = ["| fit | smoothness | steps | held-out rel. RMS error | vs homogeneous | density rel. L2 error "
-             "(start) | wall s | first iteration s | peak RSS MB |", "|---|---|---|---|---|---|---|---|---|"]
+    table = ["| fit | smoothness | steps | fitted view 0 rel. RMS error | held-out rel. RMS error | vs homogeneous "
+             "| density rel. L2 error (start) | wall s | first iteration s | peak RSS MB |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        table.append(f"| {r['fit']} | {r['smoothness']:g} | {r['steps']} | {r['held_out']:.4f} | "
+        table.append(f"| {r['fit']} | {r['smoothness']:g} | {r['steps']} | {r['fitted_view']:.4f} | "
+                     f"{r['held_out']:.4f} | "
                      f"{r.get('held_out_vs_homogeneous', 1.0):.2f} | {r['density_error']:.3f} "
                      f"({r.get('start_density_error', r['density_error']):.3f}) | {r['seconds']:.0f} | "
                      f"{r['compile_s']:.0f} | {r['peak_mb']:.0f} |")
+    if e2e:
+        table += ["", f"`jaxvpt fit` of the 4 views at {a.size}x{a.size} from a constant 16^3 start, each in a fresh "
+                  "process (wall from process start to the grid written; compilation cache empty for 'cold', "
+                  "filled by the run before for 'warm'):", "",
+                  "| cache | iterations | wall s | first iteration s | peak RSS MB |",
+                  "|---|---|---|---|---|"]
+        table += [f"| {r['cache']} | {r['steps']} | {r['wall_s']:.1f} | {r['first_iteration_s']:.1f} | "
+                  f"{r['peak_rss_mb'] or 0:.0f} |" for r in e2e]
     (a.out / "density_recovery.md").write_text(head + "\n".join(table) + "\n")
-    (a.out / "density_recovery.json").write_text(json.dumps(dict(command=cmd, commit=head_commit(), rows=rows),
-                                                            indent=1))
+    (a.out / "density_recovery.json").write_text(json.dumps(dict(command=cmd, commit=head_commit(), rows=rows,
+                                                                 end_to_end=e2e), indent=1))
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(1, len(images), figsize=(3 * len(images), 3.2))
-    scale = np.percentile(images["target"], 99)
-    for axis, (name, img) in zip(np.atleast_1d(ax), images.items()):
-        axis.imshow(np.clip(img / scale, 0, 1) ** (1 / 2.2))
-        axis.set_title(name, fontsize=8)
-        axis.axis("off")
-    fig.suptitle("held-out view: target, best homogeneous fit, grid fits", fontsize=9)
+    fig, ax = plt.subplots(3, len(images), figsize=(2.6 * len(images), 8.0), squeeze=False)
+    scale = np.percentile(images["target"][1], 99)
+    for col, (name, (fitted, held, rho)) in enumerate(images.items()):
+        for row, img in enumerate((fitted, held)):
+            ax[row, col].imshow(np.clip(img / scale, 0, 1) ** (1 / 2.2))
+        k = min(int(300.0 / 558.2 * rho.shape[0]), rho.shape[0] - 1)  # the slice z = 300 mm, between the blobs
+        ax[2, col].imshow(rho[k], origin="lower", vmin=0, vmax=1.0, cmap="magma")
+        ax[0, col].set_title(name, fontsize=8)
+        for row in range(3):
+            ax[row, col].axis("off")
+    for row, label in enumerate(("fitted view 0", "held-out view", "density at z = 300 mm")):
+        ax[row, 0].text(-0.08, 0.5, label, transform=ax[row, 0].transAxes, rotation=90, va="center", ha="right",
+                        fontsize=8)
     fig.tight_layout()
-    fig.savefig(a.out / "density_recovery.png", dpi=120)
+    fig.savefig(a.out / "density_recovery.png", dpi=110)
     print((a.out / "density_recovery.md").read_text())
 
 

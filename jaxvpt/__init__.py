@@ -19,6 +19,7 @@ from .fitting import (
     fit,
     fog_residual,
     image_solver,
+    with_view,
 )
 from .fitting import setup as fit_setup
 from .rendering import (
@@ -40,4 +41,5 @@ __all__ = [
     "image_solver",
     "load_scene", "render", "render_allocated", "render_depths", "render_derivatives", "render_progressive",
     "render_stats", "scene_from_dict", "VolumeConfig", "VolumeFit",
+    "with_view",
 ]

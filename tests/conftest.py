@@ -80,6 +80,13 @@ SLOW = {
     "test_tracking.py": {
         "test_hard_grids_stay_finite",
     },
+    "test_density_fit.py": {
+        "test_a_views_gradient_is_the_second_renders_pullback_weighted_by_the_first",
+        "test_an_interrupted_fit_returns_its_last_grid",
+        "test_bad_input_gets_named_errors",
+        "test_the_command_line_recovers_a_constant_density_and_writes_grid_and_history",
+        "test_the_mean_gradient_is_zero_at_the_truth",
+    },
     "test_grid_medium.py": {
         "test_a_constant_coloured_grid_renders_the_homogeneous_image",
         "test_a_constant_grid_renders_the_homogeneous_image",

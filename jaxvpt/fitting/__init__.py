@@ -16,10 +16,12 @@ from .problem import BoxBlur, FogProblem, Proposal, camera_fog_length, fog_resid
 from .result import FitResult
 from .solver.coordinates import Coordinates
 from .solver.stochastic_gn import GNState, StochasticGaussNewton
-from .volume import DensityAdam, VolumeConfig, VolumeFit
+from .volume import DensityAdam, VolumeConfig, VolumeFit, with_view
 
 __all__ = [
-    "BoxBlur", "Coordinates", "DensityAdam", "FitConfig", "FitError", "FitResult", "FitSetup", "FogCoordinates", "FogProblem",
+    "BoxBlur", "Coordinates", "DensityAdam", "FitConfig", "FitError", "FitResult", "FitSetup", "FogCoordinates",
+    "FogProblem",
     "GNState", "PARAMS", "Proposal", "SIGMA", "SOLVERS", "StochasticGaussNewton", "camera_fog_length", "fit",
-    "fog_residual", "image_solver", "setup", "VolumeConfig", "VolumeFit",
+    "fog_residual", "image_solver", "setup",
+    "VolumeConfig", "VolumeFit", "with_view",
 ]

@@ -71,7 +71,7 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
         config: Optional[FitConfig] = None, key: Optional[jax.Array] = None, mask=None,
         max_steps: Optional[int] = None,
         callback: Optional[Callable[[dict], None]] = None, status: Optional[Callable[[str], None]] = None,
-        progress: bool = False, views=None):
+        progress: bool = False, views=None) -> FitResult:
     """Fit the fog of ``scene`` so that its render matches ``target``.
 
     With ``views`` (a list of ``{"eye", "look_at"[, "up", "fov"]}`` dicts or a views TOML
@@ -79,7 +79,7 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
     ``target`` a list of one image per view (:func:`.volume.reconstruct`: ``params`` any of
     ``density``, ``sigma_s``, ``g``; ``solver`` a :class:`.volume.DensityAdam`, ``config`` a
     :class:`.volume.VolumeConfig`, ``max_steps`` overrides the solver's), returning a
-    :class:`.volume.VolumeFit` whose ``density`` is the grid.
+    :class:`.volume.VolumeFit` whose ``density`` is the grid instead of a :class:`FitResult`.
 
     ``target``: ``(h, w, 3)`` linear radiance or an EXR path; the fit renders
     at its size, which must have the scene camera's aspect.  ``params``: the

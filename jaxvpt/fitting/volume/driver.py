@@ -123,8 +123,9 @@ def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), 
     hist = {"loss": [], "prior": [], "time": []}
     if status:
         h, w = imgs.shape[1:3]
-        status(f"compiling the fit's view program ({w}x{h}, {config.spp} + {config.weighting_spp} spp, max_depth {fit_scene.max_depth}, "
-               f"{len(cams)} views on {min(len(devices), len(cams))} device(s); once per size and settings)")
+        status(f"compiling the fit's view program ({w}x{h}, {config.spp} + {config.weighting_spp} spp, max_depth "
+               f"{fit_scene.max_depth}, {len(cams)} views on {min(len(devices), len(cams))} device(s); once per size "
+               "and settings)")
     interrupted, bar, compile_s = False, None, None
     try:
         for i in range(solver.max_steps):

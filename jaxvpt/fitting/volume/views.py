@@ -61,3 +61,9 @@ def view_cameras(scene, views, width: int, height: int, where: str = "views") ->
         out.append(dataclasses.replace(cam, eye=f32(eye), look_at=f32(look), up=f32(up), fov=jnp.float32(fov),
                                        width=width, height=height))
     return out
+
+
+def with_view(scene, view: dict):
+    """``scene`` seen from ``view`` (``eye``, ``look_at``, optionally ``up`` and ``fov``), at its
+    size: e.g. to render a multi-view fit's targets, ``jaxvpt.render(with_view(scene, v), ...)``."""
+    return dataclasses.replace(scene, camera=view_cameras(scene, [view], scene.width, scene.height)[0])

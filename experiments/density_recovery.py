@@ -86,18 +86,25 @@ def targets(a, scene):
     return mean, se
 
 
+def rms_error(img, se, t, t_se, keep):
+    """RMS of ``img - t`` over the pixels ``keep``, both images' noise removed, over the mean of ``t``."""
+    mse = np.mean(((img - t) ** 2 - se ** 2 - t_se ** 2)[keep])
+    return float(math.sqrt(max(mse, 0.0)) / t[keep].mean())
+
+
 def evaluate(scene, rho, tg, tse, a):
-    """``(held-out error, fitted view 0's error, [view 0's render, the held-out one])``: the
-    relative RMS errors with both images' noise removed."""
+    """``({"fitted": ..., "held_out": ..., "held_out_fog": ...}, [view 0's render, the held-out
+    one])``: relative RMS errors with both images' noise removed (``_fog``: without the pixels
+    that see the light, whose target exceeds 1 and which hold most of the sum of squares)."""
     cams = view_cameras(scene, [view(*VIEWS[0]), view(*HELD_OUT)], a.size, a.size)
     s = with_density(scene, rho).replace(max_depth=a.depth, rr_depth=a.rr_depth)
-    errs, imgs = [], []
-    for cam, t, t_se in zip(cams, (tg[0], tg[4]), (tse[0], tse[4])):
+    errs, imgs = {}, []
+    for name, cam, t, t_se in zip(("fitted", "held_out"), cams, (tg[0], tg[4]), (tse[0], tse[4])):
         img, se = render_stats(s, cam, a.eval_spp, jax.random.key(77))
-        mse = np.mean((img - t) ** 2) - np.mean(se ** 2) - np.mean(t_se ** 2)
-        errs.append(float(math.sqrt(max(mse, 0.0)) / t.mean()))
+        errs[name] = rms_error(img, se, t, t_se, np.ones(t.shape, bool))
+        errs[name + "_fog"] = rms_error(img, se, t, t_se, np.broadcast_to(t.mean(-1, keepdims=True) < 1.0, t.shape))
         imgs.append(img)
-    return errs[1], errs[0], imgs
+    return errs, imgs
 
 
 def density_error(rho):
@@ -172,10 +179,9 @@ def main(argv=None):
     homog, ht = fit_one(scene, tg, np.full((1, 1, 1), 0.1, np.float32), a, a.homogeneous_steps, 0.1, 0.0,
                         jax.random.key(5))
     c = float(homog.density.ravel()[0])
-    h_err, h_fitted, imgs = evaluate(scene, homog.density, tg, tse, a)
+    h_err, imgs = evaluate(scene, homog.density, tg, tse, a)
     images["homogeneous"] = (*imgs, np.full((16, 16, 16), c, np.float32))
-    rows.append(dict(fit="homogeneous (1^3)", grid=1, smoothness=0.0, steps=homog.iterations, held_out=h_err,
-                     fitted_view=h_fitted, density=c,
+    rows.append(dict(fit="homogeneous (1^3)", grid=1, smoothness=0.0, steps=homog.iterations, **h_err, density=c,
                      density_error=density_error(np.full((16, 16, 16), c, np.float32)), seconds=ht,
                      compile_s=homog.compile_s, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
     print(rows[-1], flush=True)
@@ -184,11 +190,12 @@ def main(argv=None):
         if True:
             start = np.full((n, n, n), c, np.float32)
             r, secs = fit_one(scene, tg, start, a, a.steps, a.lr, sm, jax.random.key(6))
-            err, fitted, imgs = evaluate(scene, r.density, tg, tse, a)
+            err, imgs = evaluate(scene, r.density, tg, tse, a)
             images[f"{n}^3, smoothness {sm:g}"] = (*imgs, r.density)
-            rows.append(dict(fit=f"grid {n}^3", grid=n, smoothness=sm, steps=r.iterations, held_out=err,
-                             fitted_view=fitted,
-                             held_out_vs_homogeneous=err / h_err, density_error=density_error(r.density),
+            rows.append(dict(fit=f"grid {n}^3", grid=n, smoothness=sm, steps=r.iterations, **err,
+                             held_out_vs_homogeneous=err["held_out"] / h_err["held_out"],
+                             fog_vs_homogeneous=err["held_out_fog"] / h_err["held_out_fog"],
+                             density_error=density_error(r.density),
                              start_density_error=density_error(start), seconds=secs, compile_s=r.compile_s,
                              peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
                              loss=r.history["loss"]))
@@ -202,15 +209,17 @@ def write(a, rows, images, e2e):
     cmd = "python experiments/density_recovery.py " + " ".join(sys.argv[1:])
     head = (f"# Density-grid recovery from 4 views\n\n`{cmd}` at {head_commit()}: blobs, {a.size}x{a.size}, "
             f"depth {a.depth} (Russian roulette after {a.rr_depth}), targets {a.target_spp} spp from a 32^3 truth; "
-            f"the fit {a.spp} spp x 2 renders per view and step; held-out error at {a.eval_spp} spp with both "
-            f"images' noise removed.\n\n")
-    table = ["| fit | smoothness | steps | fitted view 0 rel. RMS error | held-out rel. RMS error | vs homogeneous "
-             "| density rel. L2 error (start) | wall s | first iteration s | peak RSS MB |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+            f"the fit {a.spp} + {4 * a.spp} spp per view and step; errors at {a.eval_spp} spp with both images' "
+            f"noise removed, relative to the target's mean, over all pixels and over the fog's (the pixels that "
+            f"see the light, whose target exceeds 1, left out).\n\n")
+    table = ["| fit | smoothness | steps | fitted view 0: error (fog pixels) | held-out: error (fog pixels) | "
+             "held-out vs homogeneous (fog pixels) | density rel. L2 error (start) | wall s | first iteration s | "
+             "peak RSS MB |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
-        table.append(f"| {r['fit']} | {r['smoothness']:g} | {r['steps']} | {r['fitted_view']:.4f} | "
-                     f"{r['held_out']:.4f} | "
-                     f"{r.get('held_out_vs_homogeneous', 1.0):.2f} | {r['density_error']:.3f} "
+        table.append(f"| {r['fit']} | {r['smoothness']:g} | {r['steps']} | {r['fitted']:.4f} ({r['fitted_fog']:.4f}) | "
+                     f"{r['held_out']:.4f} ({r['held_out_fog']:.4f}) | "
+                     f"{r.get('held_out_vs_homogeneous', 1.0):.2f} ({r.get('fog_vs_homogeneous', 1.0):.2f}) | "
+                     f"{r['density_error']:.3f} "
                      f"({r.get('start_density_error', r['density_error']):.3f}) | {r['seconds']:.0f} | "
                      f"{r['compile_s']:.0f} | {r['peak_mb']:.0f} |")
     if e2e:

@@ -51,11 +51,11 @@ def setup():
 
 def _gradients(setup, theta, keys):
     s, imgs, w, cams = setup
-    run = jax.jit(lambda th, c, t, k: objective.view_terms(s, th, c, t, w, k, CONFIG.weighting_spp))
+    run = jax.jit(lambda th, c, t, wv, k: objective.view_terms(s, th, c, t, wv, k, CONFIG.weighting_spp))
     out = []
     for k in keys:
-        terms = [run(theta, c, jnp.asarray(t), jax.random.fold_in(jax.random.key(k), v))
-                 for v, (c, t) in enumerate(zip(cams, imgs))]
+        terms = [run(theta, c, jnp.asarray(t), jnp.asarray(wv), jax.random.fold_in(jax.random.key(k), v))
+                 for v, (c, t, wv) in enumerate(zip(cams, imgs, w))]
         out.append(np.asarray(sum(t[1]["density"] for t in terms)).ravel())
     return np.stack(out)
 
@@ -64,7 +64,7 @@ def test_a_views_gradient_is_the_second_renders_pullback_weighted_by_the_first(s
     s, imgs, w, cams = setup
     theta = {"density": jnp.log(jnp.full(GRID, 0.9 * TRUTH, jnp.float32))}
     key = jax.random.key(3)
-    loss, grad, image_a = objective.view_terms(s, theta, cams[0], jnp.asarray(imgs[0]), jnp.asarray(w), key,
+    loss, grad, image_a = objective.view_terms(s, theta, cams[0], jnp.asarray(imgs[0]), jnp.asarray(w[0]), key,
                                                CONFIG.weighting_spp)
     key_a, key_b = jax.random.split(key)
     seen = dataclasses.replace(s, camera=cams[0])
@@ -73,7 +73,7 @@ def test_a_views_gradient_is_the_second_renders_pullback_weighted_by_the_first(s
     np.testing.assert_allclose(image_a, direct_a, rtol=1e-5, atol=1e-9)  # the weighting render: key_a's
     v = {"density": jnp.asarray(np.random.default_rng(0).normal(size=GRID), jnp.float32)}
     image_b, tangent = jax.jvp(lambda th: jaxvpt.render(objective.fitted(fwd, th), key=key_b), (theta,), (v,))
-    r = w * (direct_a - imgs[0])
+    r = w[0] * (direct_a - imgs[0])
     np.testing.assert_allclose(float(jnp.vdot(grad["density"], v["density"])), float(jnp.sum(2 * r * tangent)),
                                rtol=2e-4)
     np.testing.assert_allclose(float(loss), float(jnp.sum(r * (image_b - imgs[0]))), rtol=1e-5)

@@ -24,6 +24,7 @@ TINY = {"render": ["--width", N, "--height", N, "--spp", "4", "--max-depth", "8"
         "fit": ["--max-steps", "2", "--no-progress", "--spp", str(FIT_CONFIG.spp),
                 "--max-depth", str(FIT_CONFIG.max_depth)]}
 SHRINK = [(r"width=\d+", f"width={N}"), (r"height=\d+", f"height={N}"), (r"max_steps=\d+", "max_steps=2"),
+          (r"max_depth=64, rr_depth=3", "max_depth=3"), (r"spp=256", "spp=8"),
           (r"jaxvpt\.fit\(scene, target, ", "jaxvpt.fit(scene, target, max_steps=2, config=FIT_CONFIG, "),
           (r"jaxvpt\.fit_setup\(scene, target, ", "jaxvpt.fit_setup(scene, target, config=FIT_CONFIG, ")]
 
@@ -95,3 +96,4 @@ def test_readme_shell_and_python_run(workdir, monkeypatch):
     assert set(namespace["photo"].values) == {"sigma_s", "sigma_t", "exposure"}
     assert len(namespace["rgb"].values["sigma_t"]) == 3
     assert float(namespace["sigma_t"]) > 0
+    assert namespace["smoke"].density.shape == (16, 16, 16) and len(namespace["smoke"].history["loss"]) == 2

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..checks import check_mask, load_target
+from ..checks import check_mask, load_target, relative_weights
 from ..params import FitError
 from . import objective
 from .result import VolumeFit
@@ -38,6 +38,7 @@ class VolumeConfig(eqx.Module):
     weight_spp: Optional[int] = None
     rr_depth: int = 3
     max_depth: Optional[int] = None
+    relative_floor: float = 0.1  # the residuals' weights' floor, relative to a view's mean (objective.py)
 
     def __check_init__(self):
         for k in ("spp", "weight_spp", "rr_depth", "max_depth"):
@@ -72,7 +73,7 @@ def check_volume_params(params) -> tuple:
 
 
 def prepare(scene, targets, views, params, config, mask):
-    """The checked inputs: ``(fit scene, targets (n, h, w, 3), weights, cameras, where)``."""
+    """The checked inputs: ``(fit scene, targets (n, h, w, 3), weights (n, h, w, 3), cameras, where)``."""
     if scene.medium is None or not scene.medium.tracked:
         raise FitError("a density fit needs a scene whose [medium] has a density grid (medium.density = FILE.npy); "
                        "its grid is the start and sets the grid's shape")
@@ -89,10 +90,10 @@ def prepare(scene, targets, views, params, config, mask):
         raise FitError(f"the target images have different sizes {sorted(shapes)}; render every view at one size")
     imgs = np.stack([t for t, _ in loaded])
     h, w = imgs.shape[1:3]
-    m = check_mask(mask, imgs.shape[1:])
-    norm = float(sum((t * t * m).sum() for t in imgs))
-    if norm <= 0:
-        raise FitError("the targets are black where the mask selects pixels: check their exposure and the light")
+    m = np.broadcast_to(check_mask(mask, imgs.shape[1:]), imgs.shape[1:])
+    if m.sum() <= 0 or any(float((t * m).sum()) <= 0 for t in imgs):
+        raise FitError("a target is black where the mask selects pixels: check its exposure and the light")
+    weights = np.stack([relative_weights(t, m, config.relative_floor)[0] ** 2 for t in imgs]) / (len(imgs) * m.sum())
     fit_scene = scene.replace(width=w, height=h, spp=config.spp, rr_depth=config.rr_depth,
                               max_depth=config.max_depth)
     med = dataclasses.replace(fit_scene.medium, gradients="reverse")
@@ -100,8 +101,7 @@ def prepare(scene, targets, views, params, config, mask):
         med = dataclasses.replace(med, g=jnp.zeros((), med.sigma_t.dtype))
     fit_scene = dataclasses.replace(fit_scene, medium=med)
     cams = view_cameras(scene, views, w, h)
-    return fit_scene, imgs, np.broadcast_to(m / norm, imgs.shape[1:]).astype(np.float32), cams, \
-        [where for _, where in loaded]
+    return fit_scene, imgs, weights.astype(np.float32), cams, [where for _, where in loaded]
 
 
 def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), solver: Optional[DensityAdam] = None,
@@ -116,8 +116,8 @@ def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), 
     fit_scene, imgs, weight, cams, _ = prepare(scene, targets, views, params, config, mask)
     key = jax.random.key(0x5EED) if key is None else key
     devices = jax.local_devices()
-    placed = [jax.device_put((c, jnp.asarray(t), jnp.asarray(weight)), devices[i % len(devices)])
-              for i, (c, t) in enumerate(zip(cams, imgs))]
+    placed = [jax.device_put((c, jnp.asarray(t), jnp.asarray(wv)), devices[i % len(devices)])
+              for i, (c, t, wv) in enumerate(zip(cams, imgs, weight))]
     theta = objective.start(fit_scene.medium, params)
     state = solver.init(theta)
     hist = {"loss": [], "prior": [], "time": []}

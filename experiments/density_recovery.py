@@ -112,10 +112,10 @@ def density_error(rho):
     return float(np.linalg.norm(rho - truth) / np.linalg.norm(truth))
 
 
-def fit_one(scene, tg, start, a, steps, lr, smoothness, key):
+def fit_one(scene, tg, start, a, steps, lr, smoothness, key, levels=0):
     t = time.perf_counter()
     r = reconstruct(with_density(scene, start), list(tg[:4]), [view(*v) for v in VIEWS],
-                    solver=DensityAdam(learning_rate=lr, smoothness=smoothness, max_steps=steps),
+                    solver=DensityAdam(learning_rate=lr, smoothness=smoothness, max_steps=steps, coarse_levels=levels),
                     config=VolumeConfig(spp=a.spp, rr_depth=a.rr_depth, max_depth=a.depth), key=key, progress=True)
     return r, time.perf_counter() - t
 
@@ -161,8 +161,9 @@ def main(argv=None):
     p.add_argument("--target-spp", type=int, default=256)
     p.add_argument("--eval-spp", type=int, default=256)
     p.add_argument("--spp", type=int, default=4, help="the fit's spp per render (2 renders per view and step)")
-    p.add_argument("--fits", nargs="+", default=["16:0", "16:0.05", "8:0.05"],
-                   help="grid fits as VOXELS:SMOOTHNESS (voxels per axis, the prior's weight)")
+    p.add_argument("--fits", nargs="+", default=["16:0", "16:0:2", "8:0:1"],
+                   help="grid fits as VOXELS:SMOOTHNESS[:LEVELS] (voxels per axis, the prior's weight, coarse-to-fine "
+                        "levels)")
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--homogeneous-steps", type=int, default=60)
     p.add_argument("--lr", type=float, default=DensityAdam().learning_rate)
@@ -186,21 +187,22 @@ def main(argv=None):
                      compile_s=homog.compile_s, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
     print(rows[-1], flush=True)
     for spec in a.fits:
-        n, sm = int(spec.split(":")[0]), float(spec.split(":")[1])
-        if True:
-            start = np.full((n, n, n), c, np.float32)
-            r, secs = fit_one(scene, tg, start, a, a.steps, a.lr, sm, jax.random.key(6))
-            err, imgs = evaluate(scene, r.density, tg, tse, a)
-            images[f"{n}^3, smoothness {sm:g}"] = (*imgs, r.density)
-            rows.append(dict(fit=f"grid {n}^3", grid=n, smoothness=sm, steps=r.iterations, **err,
-                             held_out_vs_homogeneous=err["held_out"] / h_err["held_out"],
-                             fog_vs_homogeneous=err["held_out_fog"] / h_err["held_out_fog"],
-                             density_error=density_error(r.density),
-                             start_density_error=density_error(start), seconds=secs, compile_s=r.compile_s,
-                             peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-                             loss=r.history["loss"]))
-            np.save(a.out / f"density_recovery_{n}_{sm:g}.npy", r.density)
-            print({k: v for k, v in rows[-1].items() if k != "loss"}, flush=True)
+        n, sm, levels = (list(map(float, spec.split(":"))) + [0])[:3]
+        n, levels = int(n), int(levels)
+        start = np.full((n, n, n), c, np.float32)
+        r, secs = fit_one(scene, tg, start, a, a.steps, a.lr, sm, jax.random.key(6), levels)
+        err, imgs = evaluate(scene, r.density, tg, tse, a)
+        name = f"{n}^3" + (f" from {n >> levels}^3" if levels else "") + (f", smoothness {sm:g}" if sm else "")
+        images[name] = (*imgs, r.density)
+        rows.append(dict(fit=f"grid {name}", grid=n, smoothness=sm, coarse_levels=levels, steps=r.iterations, **err,
+                         held_out_vs_homogeneous=err["held_out"] / h_err["held_out"] if h_err["held_out"] else math.nan,
+                         fog_vs_homogeneous=err["held_out_fog"] / h_err["held_out_fog"],
+                         density_error=density_error(r.density),
+                         start_density_error=density_error(start), seconds=secs, compile_s=r.compile_s,
+                         peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                         loss=r.history["loss"]))
+        np.save(a.out / f"density_recovery_{n}_{sm:g}_{levels}.npy", r.density)
+        print({k: v for k, v in rows[-1].items() if k != "loss"}, flush=True)
     e2e = end_to_end(a, tg, c) if a.e2e_steps else []
     write(a, rows, images, e2e)
 

@@ -253,6 +253,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the smoothness prior on the density (default: DensityAdam's)")
     v.add_argument("--learning-rate", type=float, default=None,
                    help="Adam's first step size in log density (default: DensityAdam's)")
+    v.add_argument("--coarse-levels", type=int, default=None,
+                   help="coarse to fine: fit grids of 1/2, 1/4, ... the voxels per axis first (default: DensityAdam's)")
     _distributed_flags(f)
     f.set_defaults(func=_fit)
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from pathlib import Path
 from typing import Callable, Optional, Sequence
 
 import equinox as eqx
@@ -18,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ...scene.media import grid
 from ..checks import check_mask, load_target, relative_weights
 from ..params import FitError
 from . import objective
@@ -77,8 +79,9 @@ def prepare(scene, targets, views, params, config, mask):
     if scene.medium is None or not scene.medium.tracked:
         raise FitError("a density fit needs a scene whose [medium] has a density grid (medium.density = FILE.npy); "
                        "its grid is the start and sets the grid's shape")
-    if isinstance(targets, (str, np.ndarray)) or not isinstance(targets, Sequence) and not hasattr(targets, "shape"):
-        targets = [targets]
+    if isinstance(targets, (str, Path)) or (hasattr(targets, "shape") and np.ndim(targets) == 3):
+        targets = [targets]  # (one image)
+    targets = list(targets)
     if isinstance(views, (str, bytes)) or hasattr(views, "__fspath__"):
         views = load_views(views)
     if views is None or len(views) != len(targets):
@@ -109,7 +112,9 @@ def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), 
                 callback: Optional[Callable[[dict], None]] = None, status: Optional[Callable[[str], None]] = None,
                 progress: bool = False) -> VolumeFit:
     """Fit ``scene``'s density grid so that its renders from ``views`` match ``targets``
-    (see :func:`jaxvpt.fit`, which calls this where ``views`` are given)."""
+    (see :func:`jaxvpt.fit`, which calls this where ``views`` are given).  ``callback(info)``
+    after every iteration, with ``iteration``, ``loss``, ``prior`` (the smoothness term),
+    ``time`` and ``values`` (the current grid and other fitted values, NumPy)."""
     t0 = time.perf_counter()
     solver, config = solver or DensityAdam(), config or VolumeConfig()
     params = check_volume_params(params)
@@ -119,49 +124,78 @@ def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), 
     placed = [jax.device_put((c, jnp.asarray(t), jnp.asarray(wv)), devices[i % len(devices)])
               for i, (c, t, wv) in enumerate(zip(cams, imgs, weight))]
     theta = objective.start(fit_scene.medium, params)
-    state = solver.init(theta)
     hist = {"loss": [], "prior": [], "time": []}
-    if status:
-        h, w = imgs.shape[1:3]
-        status(f"compiling the fit's view program ({w}x{h}, {config.spp} + {config.weighting_spp} spp, max_depth "
-               f"{fit_scene.max_depth}, {len(cams)} views on {min(len(devices), len(cams))} device(s); once per size "
-               "and settings)")
-    interrupted, bar, compile_s = False, None, None
+    run = dict(t0=t0, hist=hist, bar=None, compile_s=None, interrupted=False, devices=devices, placed=placed,
+               callback=callback, status=status, progress=progress, total=solver.max_steps)
+    shapes = solver.stages(fit_scene.medium.density.shape) if "density" in params else [None]
     try:
-        for i in range(solver.max_steps):
-            step_key = jax.random.fold_in(key, i)
-            terms = [_view(fit_scene, jax.device_put(theta, devices[v % len(devices)]), *placed[v],
-                           jax.random.fold_in(step_key, v), config.weighting_spp) for v in range(len(cams))]
-            home = devices[0]
-            loss = sum(jax.device_put(t[0], home) for t in terms)
-            grad = jax.tree.map(lambda *g: sum(g), *[jax.device_put(t[1], home) for t in terms])
-            theta, state, done = _update(solver, theta, state, loss, grad)
-            loss, prior = float(state.loss), float(state.prior)
-            if i == 0:
-                compile_s = time.perf_counter() - t0
-                if status:
-                    status("fitting")
-                if progress:
-                    from tqdm.auto import tqdm
-
-                    bar = tqdm(total=solver.max_steps, unit="it", leave=False)
-            for k, v in (("loss", loss), ("prior", prior), ("time", time.perf_counter() - t0)):
-                hist[k].append(v)
-            if bar is not None:
-                bar.update(1)
-                bar.set_postfix_str(f"loss {loss:.4g}", refresh=False)
-            if callback is not None:
-                callback(dict(iteration=i + 1, loss=loss, prior=prior, time=hist["time"][-1]))
-            if bool(done):
-                break
+        for k, (shape, steps) in enumerate(zip(shapes, solver.stage_steps(len(shapes)))):
+            if shape is not None:  # (coarse to fine: the last stage's grid resampled at this one's voxel centres)
+                theta = _resampled(theta, shape)
+                fit_scene = dataclasses.replace(fit_scene, medium=dataclasses.replace(
+                    fit_scene.medium, density=jnp.exp(theta["density"])))
+            if status:
+                h, w = imgs.shape[1:3]
+                what = "" if shape is None or len(shapes) == 1 else f", grid {'x'.join(map(str, shape))}"
+                status(f"compiling the fit's view program ({w}x{h}, {config.spp} + {config.weighting_spp} spp, "
+                       f"max_depth {fit_scene.max_depth}, {len(cams)} views on {min(len(devices), len(cams))} "
+                       f"device(s){what}; once per size and settings)")
+            theta = _stage(dataclasses.replace(solver, max_steps=steps, coarse_levels=0), fit_scene, theta, config,
+                           key if k == 0 else jax.random.fold_in(key, 1_000_003 + k), run)
     except KeyboardInterrupt:
-        interrupted = True
+        run["interrupted"] = True
     finally:
-        if bar is not None:
-            bar.close()
+        if run["bar"] is not None:
+            run["bar"].close()
+    interrupted, compile_s = run["interrupted"], run["compile_s"]
     if not hist["loss"]:
         raise KeyboardInterrupt  # interrupted before the first iterate: nothing to return
+    theta = run.get("theta", theta)
+    if shapes[-1] is not None and theta["density"].shape != shapes[-1]:  # (interrupted in a coarse stage)
+        theta = _resampled(theta, shapes[-1])
     vals = jax.device_get(solver.postprocess(fit_scene.medium, theta))
     return VolumeFit(values={k: np.asarray(v) for k, v in vals.items()}, params=params, history=hist,
                      iterations=len(hist["loss"]), interrupted=interrupted, compile_s=compile_s,
                      total_s=time.perf_counter() - t0, views=len(cams))
+
+
+def _resampled(theta: dict, shape: tuple) -> dict:
+    rho = grid.resample(jnp.exp(theta["density"]), shape)
+    return {**theta, "density": jnp.log(jnp.maximum(rho, np.exp(objective.LOG_DENSITY_MIN)))}
+
+
+def _stage(solver, scene, theta, config, key, run) -> dict:
+    """One grid size's iterations (``solver.max_steps``); ``run`` holds what the stages share
+    (history, progress bar, callback) and, after every step, the last ``theta``."""
+    devices, placed, hist = run["devices"], run["placed"], run["hist"]
+    state = solver.init(theta)
+    for i in range(solver.max_steps):
+        step_key = jax.random.fold_in(key, i)
+        terms = [_view(scene, jax.device_put(theta, devices[v % len(devices)]), *placed[v],
+                       jax.random.fold_in(step_key, v), config.weighting_spp) for v in range(len(placed))]
+        home = devices[0]
+        loss = sum(jax.device_put(t[0], home) for t in terms)
+        grad = jax.tree.map(lambda *g: sum(g), *[jax.device_put(t[1], home) for t in terms])
+        theta, state, done = _update(solver, theta, state, loss, grad)
+        run["theta"] = theta
+        loss, prior = float(state.loss), float(state.prior)
+        if run["compile_s"] is None:
+            run["compile_s"] = time.perf_counter() - run["t0"]
+            if run["status"]:
+                run["status"]("fitting")
+            if run["progress"]:
+                from tqdm.auto import tqdm
+
+                run["bar"] = tqdm(total=run["total"], unit="it", leave=False)
+        for k, v in (("loss", loss), ("prior", prior), ("time", time.perf_counter() - run["t0"])):
+            hist[k].append(v)
+        if run["bar"] is not None:
+            run["bar"].update(1)
+            run["bar"].set_postfix_str(f"loss {loss:.4g}", refresh=False)
+        if run["callback"] is not None:
+            vals = jax.device_get(solver.postprocess(scene.medium, theta))
+            run["callback"](dict(iteration=len(hist["loss"]), loss=loss, prior=prior, time=hist["time"][-1],
+                                 values={k: np.asarray(v) for k, v in vals.items()}))
+        if bool(done):
+            break
+    return theta

@@ -5,12 +5,14 @@ Parameters (a dict with the fitted names only): ``density`` is the log of the gr
 stays positive), ``sigma_s`` the logit of the albedo (``sigma_t`` is held: the density
 scales it), ``g`` the atanh of the Henyey-Greenstein asymmetry.
 
-The loss is the mean squared relative error ``sum_v sum_px w (I_v - T_v)^2`` with weights
+The loss is the mean squared relative error ``sum_v sum_px w (I_v - T_v)^2``, weights
 ``w = (mask / (local T + floor mean T))^2 / (views * pixels)``, the local brightness that of
 the pixel's neighbours (:func:`jaxvpt.fitting.checks.relative_weights`: independent of the
 pixel's own noise); a plain squared error would be all emitter pixels, which hold 95-99%
-of the sum of squares in ``blobs``' views and say almost nothing of the fog.  One render ``I`` gives a biased gradient of it
-(``E[(I - T) dI] != (E[I] - T) E[dI]``: the noise correlates with its own derivative), so
+of the sum of squares in ``blobs``' views and say almost nothing of the fog.
+
+One render ``I`` gives a biased gradient of the loss (``E[(I - T) dI] != (E[I] - T) E[dI]``:
+the noise correlates with its own derivative), so
 each view renders twice with independent keys: ``I_a`` (values only) weights the
 reverse-mode derivative of ``I_b``, and the loss is estimated by ``w (I_a - T)(I_b - T)``;
 both are unbiased (up to the target's own noise, a constant in the loss).

@@ -36,6 +36,9 @@ class DensityAdam(eqx.Module):
     eps: float = 1e-8
     smoothness: float = 0.0  # weight of the roughness term against the relative image loss
     max_steps: int = eqx.field(static=True, default=200)
+    # coarse to fine: fit grids of 1/2^k the voxels per axis first, k = coarse_levels .. 1, each
+    # stage resampled onto the next and given an equal share of max_steps (its own cosine)
+    coarse_levels: int = eqx.field(static=True, default=0)
 
     def __check_init__(self):
         if not (self.learning_rate > 0 and 0 < self.final_rate <= 1):
@@ -45,6 +48,17 @@ class DensityAdam(eqx.Module):
             raise ValueError(f"DensityAdam: smoothness must be >= 0, got {self.smoothness}")
         if self.max_steps < 1:
             raise ValueError(f"DensityAdam: max_steps must be >= 1, got {self.max_steps}")
+        if self.coarse_levels < 0 or self.max_steps < self.coarse_levels + 1:
+            raise ValueError(f"DensityAdam: coarse_levels must be >= 0 and below max_steps, got {self.coarse_levels}")
+
+    def stages(self, shape: tuple) -> list:
+        """The grid shapes fitted one after another, coarsest first, ending with ``shape``."""
+        return [tuple(max(n >> k, 1) for n in shape) for k in range(self.coarse_levels, -1, -1)]
+
+    def stage_steps(self, n: int) -> list:
+        """``max_steps`` split between ``n`` stages (the last ones get the remainder)."""
+        q, r = divmod(self.max_steps, n)
+        return [q + (1 if k >= n - r else 0) for k in range(n)]
 
     def rate(self, step):
         """The learning rate of iteration ``step`` (0-based): a cosine from ``learning_rate``

@@ -84,6 +84,14 @@ def density(values, box_min, box_max, x, y, z):
     return lookup(corner_table(values), values.shape, box_min, box_max, x, y, z)
 
 
+def resample(values, shape: tuple):
+    """The trilinear density of ``values`` at the voxel centres of a ``shape`` grid over the
+    same box (coarse to fine: the coarse grid's field, as the renderer sees it)."""
+    axes = [(jnp.arange(n, dtype=values.dtype) + 0.5) / n for n in shape]
+    z, y, x = jnp.meshgrid(*axes, indexing="ij")
+    return density(values, (0.0, 0.0, 0.0), (1.0, 1.0, 1.0), x, y, z)
+
+
 def footprint(n: int, m: int) -> np.ndarray:
     """``(m, w)`` voxel indices along an axis of ``n`` voxels whose trilinear weights can be
     non-zero somewhere in each of ``m`` equal majorant cells (rows padded by repeating their

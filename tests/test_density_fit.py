@@ -18,6 +18,7 @@ from jaxvpt import cli
 from jaxvpt.fitting.volume import objective
 from jaxvpt.fitting.volume.driver import prepare
 from jaxvpt.io import files as io
+from jaxvpt.scene.media import grid
 
 CONFIG = jaxvpt.VolumeConfig(spp=4, max_depth=3)  # every fit here: one view program (the CLI's --spp 4 --max-depth 3)
 SIZE = 16
@@ -157,3 +158,22 @@ def test_bad_input_gets_named_errors(setup, tmp_path):
         jaxvpt.DensityAdam(smoothness=-1.0)
     assert cli.main(["fit", "a.exr", "--scene", "blobs", "--params", "density"]) == 2  # no --views
     assert cli.main(["fit", "a.exr", "b.exr", "--scene", "cornell_fog"]) == 2  # two targets, no views
+
+
+def test_coarse_to_fine_splits_the_steps_and_resamples_the_field():
+    solver = jaxvpt.DensityAdam(max_steps=10, coarse_levels=2)
+    assert solver.stages((16, 8, 4)) == [(4, 2, 1), (8, 4, 2), (16, 8, 4)]
+    assert solver.stage_steps(3) == [3, 3, 4]
+    rng = np.random.default_rng(1)
+    coarse = jnp.asarray(rng.uniform(0.1, 2.0, (3, 4, 5)), jnp.float32)
+    np.testing.assert_allclose(grid.resample(coarse, (3, 4, 5)), coarse, rtol=1e-6)  # the same centres
+    x = (np.arange(4) + 0.5) / 4  # a field linear in x is resampled exactly between the outermost centres
+    linear = jnp.asarray(np.broadcast_to(1.0 + 3.0 * x, (2, 2, 4)), jnp.float32)
+    fine = np.asarray(grid.resample(linear, (2, 2, 8)))
+    xf = (np.arange(8) + 0.5) / 8
+    inside = (xf >= x[0]) & (xf <= x[-1])
+    np.testing.assert_allclose(fine[0, 0, inside], 1.0 + 3.0 * xf[inside], rtol=1e-6)
+    np.testing.assert_allclose(fine[0, 0, ~inside], np.where(xf[~inside] < 0.5, 1.0 + 3.0 * x[0], 1.0 + 3.0 * x[-1]),
+                               rtol=1e-6)  # clamped beyond them
+    with pytest.raises(ValueError, match="coarse_levels"):
+        jaxvpt.DensityAdam(max_steps=2, coarse_levels=2)

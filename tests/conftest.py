@@ -85,6 +85,7 @@ SLOW = {
         "test_an_interrupted_fit_returns_its_last_grid",
         "test_bad_input_gets_named_errors",
         "test_the_command_line_recovers_a_constant_density_and_writes_grid_and_history",
+        "test_the_albedo_and_g_are_fitted_with_the_density",
         "test_the_mean_gradient_is_zero_at_the_truth",
     },
     "test_grid_medium.py": {

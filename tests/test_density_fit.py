@@ -177,3 +177,12 @@ def test_coarse_to_fine_splits_the_steps_and_resamples_the_field():
                                rtol=1e-6)  # clamped beyond them
     with pytest.raises(ValueError, match="coarse_levels"):
         jaxvpt.DensityAdam(max_steps=2, coarse_levels=2)
+
+
+def test_the_albedo_and_g_are_fitted_with_the_density(setup):
+    s, imgs, *_ = setup
+    r = jaxvpt.fit(s, list(imgs), views=VIEWS, params=("density", "sigma_s", "g"), config=CONFIG,
+                   solver=jaxvpt.DensityAdam(max_steps=2))
+    assert set(r.values) == {"density", "sigma_s", "g"} and np.all(np.isfinite(r.history["loss"]))
+    assert 0 < float(r.values["sigma_s"]) < float(s.medium.sigma_t) and -1 < float(r.values["g"]) < 1
+    assert abs(float(r.values["g"])) > 0  # it moved from the isotropic start

@@ -14,16 +14,10 @@ from .scene import settings
 
 
 def use_all_cpu_cores() -> None:
-    """Expose each CPU core as a JAX CPU device (before JAX's backends start).
-
-    ``fit`` calls it: one XLA program keeps about one core busy, and the fit's
-    renders spread their paths over the devices in one program
-    (:mod:`jaxvpt.runtime.devices`).  ``render`` does not: the second device's
-    compilation costs more than it saves on the default render
-    (``experiments/results/bench_distributed.md``); set
-    ``JAX_NUM_CPU_DEVICES`` for long renders.  It only affects the CPU platform
-    and does nothing once a backend is running, or where ``JAX_NUM_CPU_DEVICES`` is set.
-    """
+    """Expose each CPU core as a JAX CPU device (before JAX's backends start): ``fit`` calls it,
+    since one XLA program keeps about one core busy; ``render`` does not (a second device's
+    compilation costs more than it saves, ``experiments/results/bench_distributed.md``).  It
+    does nothing once a backend runs, or where ``JAX_NUM_CPU_DEVICES`` is set."""
     import jax
 
     if "JAX_NUM_CPU_DEVICES" in os.environ:  # the user's choice (e.g. 1: one device)
@@ -35,8 +29,7 @@ def use_all_cpu_cores() -> None:
 
 
 def _join(args) -> bool:
-    """Join a run of several processes where the flags or the environment describe one
-    (before anything uses JAX); whether this process writes the outputs."""
+    """Join a multi-process run if one is described (before JAX starts); whether this process writes."""
     from .runtime import distributed
 
     distributed.initialize(distributed.launch_settings(args.coordinator, args.num_processes, args.process_id),
@@ -155,12 +148,10 @@ def _fit(args) -> None:
 
 
 def _fit_volume(args, params, main, say) -> None:
-    """``jaxvpt fit V0.exr V1.exr ... --views VIEWS.toml --params density``: a density-grid fit."""
-    if not args.views:
+    if not args.views:  # (a density-grid fit: jaxvpt.fitting.volume.command)
         raise ValueError("--params density fits a density grid from several views: give --views VIEWS.toml (one "
                          "[[view]] table with eye and look_at per target image)")
     from .fitting.volume.command import fit_views
-
     fit_views(args, params, {k: v for k, v in settings.from_flags(args, FIT_FLAGS).items() if v is not None}, main,
               say)
 
@@ -168,9 +159,7 @@ def _fit_volume(args, params, main, say) -> None:
 def _export(args) -> None:
     from .io import files as io
     from .scene import load_scene
-
-    scene = load_scene(args.scene)
-    io.export_mesh(scene, args.output)
+    io.export_mesh(load_scene(args.scene), args.output)
     print(f"wrote {args.output}")
 
 
@@ -187,7 +176,7 @@ def _distributed_flags(p) -> None:
 RENDER_FLAGS = settings.NAMES
 FIT_FLAGS = ("width", "height", "estimator") + FIT_RENDER_SETTINGS  # the fit renders at the target's size
 FIT_HELP = {
-    "width": "camera width (only its aspect with --height matters: the fit renders at the target's size)",
+    "width": "camera width (only its aspect with --height matters: the fit renders at its size)",
     "height": "camera height (see --width)",
     "spp": "samples per pixel of one render (default 4; each iteration renders 2)",
     "max_depth": "path depth (default 24)",

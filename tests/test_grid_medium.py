@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import single_scatter
 
 import jaxvpt
 
@@ -127,9 +128,6 @@ def test_reverse_mode_is_forward_mode_through_the_render(grey):
 
 # ----------------------------------------------------------------------------- single scattering
 
-LIGHT_Y, FOG_TOP, ST, SS = 100.0, 80.0, 4e-3, 3e-3
-LE = np.array([2.0, 1.0, 0.5])
-O1, D1 = np.array([0.0, -100.0, -300.0]), np.array([0.0, 100.0, 300.0]) / math.hypot(100.0, 300.0)
 RHO_Y = np.array([3.0, 2.2, 0.4, 1.5, 0.8, 0.1, 2.5, 1.0])  # a density graded in y only, (1, 8, 1)
 CENTRES = -200.0 + (np.arange(8) + 0.5) * 280.0 / 8  # the voxel centres' heights (the box is y -200..80)
 
@@ -138,44 +136,13 @@ def _rho(y):
     return np.interp(y, CENTRES, RHO_Y)  # trilinear in y, clamped beyond the outer centres
 
 
-def _single_scatter_reference():
-    """``int T_cam sigma_s rho p int_light Le cos_l / r^2 T_shadow dA dt`` by quadrature over
-    the camera segment and the light, each optical depth integrated along its line."""
-    xt, wt = np.polynomial.legendre.leggauss(400)
-    xl, wl = np.polynomial.legendre.leggauss(24)
-    xs, ws = np.polynomial.legendre.leggauss(200)
-    ta, tb = 100.0 / D1[2], 500.0 / D1[2]  # z from -200 to 200
-    t, wt = ta + (xt + 1) * (tb - ta) / 2, wt * (tb - ta) / 2
-    lx, wl = (xl + 1) * 50 - 50, wl * 50
-    y = O1[1] + t * D1[1]
-    cam = np.array([np.sum(ws * (ti - ta) / 2 * _rho(O1[1] + (ta + (xs + 1) * (ti - ta) / 2) * D1[1])) for ti in t])
-    z = O1[2] + t * D1[2]
-    Y, Z, LX, LZ = (a[..., None, None] if a.ndim == 1 else a for a in (y, z, *np.meshgrid(lx, lx, indexing="ij")))
-    r2 = LX**2 + (LIGHT_Y - Y) ** 2 + (LZ - Z) ** 2
-    r = np.sqrt(r2)
-    frac = np.clip((FOG_TOP - Y) / (LIGHT_Y - Y), 0, 1)  # the shadow ray's part in the fog
-    shadow = np.sum(ws[:, None, None, None] * _rho(Y[None] + (xs[:, None, None, None] + 1) / 2 * (FOG_TOP - Y[None]))
-                    / 2, axis=0) * frac * r
-    W = wt[:, None, None] * wl[None, :, None] * wl[None, None, :]
-    inside = Y < FOG_TOP
-    val = np.sum(W * inside * np.exp(-ST * cam)[:, None, None] * SS * _rho(Y) / (4 * np.pi) * (LIGHT_Y - Y) / r / r2
-                 * np.exp(-ST * shadow))
-    return val * LE
-
-
 def test_single_scattering_in_a_graded_grid_matches_quadrature(tmp_path):
     """One ray rising through a grid whose density varies in y (piecewise linear between the
     voxel centres, so the quadrature integrates it exactly per piece) under a square light."""
     np.save(tmp_path / "rho.npy", RHO_Y.reshape(1, 8, 1).astype(np.float32))
-    d = dict(width=1, height=1, spp=1, max_depth=1,
-             camera=dict(eye=[0.0, 0.0, -300.0], look_at=[0.0, 0.0, 0.0], fov=10.0),
-             light=dict(corner=[-50.0, LIGHT_Y, -50.0], edge1=[100.0, 0.0, 0.0], edge2=[0.0, 0.0, 100.0],
-                        radiance=LE.tolist()),
-             medium=dict(sigma_t=ST, sigma_s=SS, box_min=[-200.0, -200.0, -200.0], box_max=[200.0, FOG_TOP, 200.0],
-                         density="rho.npy"))
-    scene = jaxvpt.scene_from_dict(d, "grid_single_scatter", base_dir=tmp_path)
-    m, se = helpers.trace_ray(scene, tuple(O1), tuple(D1), 1 << 18, jax.random.key(21))
-    ref = _single_scatter_reference()
+    scene = single_scatter.scene("grid_single_scatter", base_dir=tmp_path, density="rho.npy")
+    m, se = helpers.trace_ray(scene, tuple(single_scatter.O1), tuple(single_scatter.D1), 1 << 18, jax.random.key(21))
+    ref = single_scatter.reference(_rho, n_ray=400, n_light=24, n_depth=200)
     z = (m - ref) / se
     assert np.all(np.abs(z) < 4.0), (m, ref, z)
     assert np.all(se < 0.02 * ref)  # the test has power: 2% resolution

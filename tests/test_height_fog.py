@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import single_scatter
 from scipy import integrate, stats
 
 import jaxvpt
@@ -132,62 +133,19 @@ def test_free_flight_distances_follow_the_exact_density(d_y, H):
 
 # ----------------------------------------------------------------------------- renders
 
-LIGHT_Y, FOG_TOP, ST, SS, H1 = 100.0, 80.0, 4e-3, 3e-3, 60.0
-LE = np.array([2.0, 1.0, 0.5])
-O1, D1 = np.array([0.0, -100.0, -300.0]), np.array([0.0, 100.0, 300.0]) / math.hypot(100.0, 300.0)
-
-
-def _single_scatter_scene(estimator):
-    """One ray rising through height fog (y from -67 to 67 in the fog, density e-fold 60 mm,
-    base y = -200) under a square light at y = 100; the fog ends at y = 80."""
-    d = dict(
-        width=1, height=1, spp=1, max_depth=1, estimator=estimator,
-        camera=dict(eye=[0.0, 0.0, -300.0], look_at=[0.0, 0.0, 0.0], fov=10.0),
-        light=dict(corner=[-50.0, LIGHT_Y, -50.0], edge1=[100.0, 0.0, 0.0], edge2=[0.0, 0.0, 100.0],
-                   radiance=LE.tolist()),
-        medium=dict(sigma_t=ST, sigma_s=SS, box_min=[-200.0, -200.0, -200.0], box_max=[200.0, FOG_TOP, 200.0],
-                    scale_height=H1),
-    )
-    return jaxvpt.scene_from_dict(d, "height_single_scatter")
+H1 = 60.0  # the single-scatter ray's fog: density e-fold 60 mm, base y = -200
 
 
 def _rho(y):
     return np.exp(-(y + 200.0) / H1)
 
 
-def _single_scatter_reference():
-    """``int T_cam sigma_s rho p int_light Le cos_l / r^2 T_shadow dA dt`` by Gauss-Legendre
-    quadrature over the camera segment and the light, with each medium length (camera
-    segment, shadow ray) integrated numerically along its line."""
-    xt, wt = np.polynomial.legendre.leggauss(96)
-    xl, wl = np.polynomial.legendre.leggauss(32)
-    xs, ws = np.polynomial.legendre.leggauss(48)
-    ta, tb = 100.0 / D1[2], 500.0 / D1[2]  # z from -200 to 200
-    t, wt = ta + (xt + 1) * (tb - ta) / 2, wt * (tb - ta) / 2
-    lx, wl = (xl + 1) * 50 - 50, wl * 50
-    y = O1[1] + t * D1[1]
-    # camera medium length from ta to t: the density along the ray, integrated on [ta, t]
-    cam = np.array([np.sum(ws * (ti - ta) / 2 * _rho(O1[1] + (ta + (xs + 1) * (ti - ta) / 2) * D1[1])) for ti in t])
-    z = O1[2] + t * D1[2]
-    Y, Z, LX, LZ = (a[..., None, None] if a.ndim == 1 else a for a in (y, z, *np.meshgrid(lx, lx, indexing="ij")))
-    r2 = LX**2 + (LIGHT_Y - Y) ** 2 + (LZ - Z) ** 2
-    r = np.sqrt(r2)
-    frac = (FOG_TOP - Y) / (LIGHT_Y - Y)  # the shadow ray's part in the fog
-    # along the shadow ray the height rises linearly from y to FOG_TOP over frac * r
-    shadow = np.sum(ws[:, None, None, None] * _rho(Y[None] + (xs[:, None, None, None] + 1) / 2 * (FOG_TOP - Y[None]))
-                    / 2, axis=0) * frac * r
-    W = wt[:, None, None] * wl[None, :, None] * wl[None, None, :]
-    val = np.sum(W * np.exp(-ST * cam)[:, None, None] * SS * _rho(Y) / (4 * np.pi) * (LIGHT_Y - Y) / r / r2
-                 * np.exp(-ST * shadow))
-    return val * LE
-
-
 @pytest.mark.parametrize("estimator", ["freeflight", "seed", "transmittance-branch", "equiangular",
                                        "freeflight+equiangular"])
 def test_single_scattering_in_height_fog_matches_quadrature(estimator):
-    scene = _single_scatter_scene(estimator)
-    m, se = helpers.trace_ray(scene, tuple(O1), tuple(D1), 1 << 18, jax.random.key(21))
-    ref = _single_scatter_reference()
+    scene = single_scatter.scene("height_single_scatter", estimator=estimator, scale_height=H1)
+    m, se = helpers.trace_ray(scene, tuple(single_scatter.O1), tuple(single_scatter.D1), 1 << 18, jax.random.key(21))
+    ref = single_scatter.reference(_rho)
     z = (m - ref) / se
     assert np.all(np.abs(z) < 4.0), (m, ref, z)
     assert np.all(se < 0.02 * ref)  # the test has power: 2% resolution

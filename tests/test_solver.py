@@ -285,6 +285,22 @@ def test_mc_stderr_is_calibrated_on_ar1_iterates(rho):
     assert 0.75 < float(np.mean((mean / se) ** 2)) < 1.35
 
 
+def test_mc_stderr_counts_anticorrelation_only_above_its_floor():
+    """Rows of steps that overshoot are anti-correlated (here MA(1), ``e_i - 0.3 e_(i-1)``,
+    lag-1 autocorrelation -0.28): over 1000 series of 24, with the floor at 0 the error of
+    their mean is overstated (mean z^2 about 0.5); with the floor at -0.5 it is about right."""
+    rng = np.random.default_rng(2)
+    k, n = 24, 1000
+    e = rng.standard_normal((n, k + 1, 2))
+    x = e[:, 1:] - 0.3 * e[:, :-1]
+    z2 = {}
+    for floor in (0.0, -0.5):
+        f = jax.jit(jax.vmap(lambda s, fl=floor: averaging.mc_stderr(s, jnp.ones(k, bool), fl)))
+        mean, se = (np.asarray(a) for a in f(jnp.asarray(x, jnp.float32)))
+        z2[floor] = float(np.mean((mean / se) ** 2))
+    assert z2[0.0] < 0.65 and 0.7 < z2[-0.5] < 1.35, z2
+
+
 def test_drift_is_found_in_a_trend_and_not_in_noise():
     rng = np.random.default_rng(3)
     noise_only = rng.normal(size=(64, 2)).astype(np.float32)

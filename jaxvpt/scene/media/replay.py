@@ -25,12 +25,8 @@ from . import grid, tracking
 
 
 def _forward(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
-    m = tracking.medium(values, majorants, sigma_t, sigma_s, box_min, box_max)
-
-    def one(o_, d_, a, b, s):
-        ray, state = tracking.start(m, tuple(o_), tuple(d_), a, b, s)
-        return jax.lax.while_loop(lambda c: ~c["done"], lambda c: tracking.step(m, ray, c, ratio)[0], state)
-
+    one = lambda o_, d_, a, b, s: tracking.walk(  # noqa: E731
+        values, majorants, sigma_t, sigma_s, box_min, box_max, tuple(o_), tuple(d_), a, b, s, ratio)
     out = jax.vmap(one)(o, d, t0, t1, seed)
     return jnp.where(out["hit"], out["t"], t1), out["weight"], out["hit"]
 

@@ -148,7 +148,7 @@ def step(m: Medium, r: Ray, c: dict, ratio: bool):
     return new, dict(collide=collide, real=real, x=x, rho=rho, mu=mu_safe, a=a, p=p)
 
 
-def _walk(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio: bool):
+def walk(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio: bool):
     """The tracking loop's final state: ``t``, ``weight`` (the walk's product, shaped like
     ``sigma_t``), ``hit`` (a real collision at ``t``: delta tracking) and ``steps`` (cells
     entered and tentative collisions)."""
@@ -160,12 +160,12 @@ def _walk(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, s
 def sample_distance(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed):
     """Delta tracking from ``t0``: ``(t, weight, hit)``, the first real collision before ``t1``
     (``hit``) or ``t1``, and the walk's Monte Carlo weight (attached; see the module docstring)."""
-    out = _walk(values, sg(majorants), sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio=False)
+    out = walk(values, sg(majorants), sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio=False)
     return jnp.where(out["hit"], out["t"], t1), out["weight"], out["hit"]
 
 
 def transmittance(values, majorants, sigma_t, box_min, box_max, o, d, t0, t1, seed):
     """Ratio tracking over ``[t0, t1]``: an unbiased estimate of ``exp(-sigma_t int rho dt)``
     (per channel), attached to ``values`` and ``sigma_t``."""
-    return _walk(values, sg(majorants), sigma_t, jnp.zeros_like(sigma_t), box_min, box_max, o, d, t0, t1, seed,
+    return walk(values, sg(majorants), sigma_t, jnp.zeros_like(sigma_t), box_min, box_max, o, d, t0, t1, seed,
                  ratio=True)["weight"]

@@ -175,8 +175,10 @@ def test_coarse_to_fine_splits_the_steps_and_resamples_the_field():
     np.testing.assert_allclose(fine[0, 0, inside], 1.0 + 3.0 * xf[inside], rtol=1e-6)
     np.testing.assert_allclose(fine[0, 0, ~inside], np.where(xf[~inside] < 0.5, 1.0 + 3.0 * x[0], 1.0 + 3.0 * x[-1]),
                                rtol=1e-6)  # clamped beyond them
+    assert solver.stages((1, 1, 1)) == [(1, 1, 1)] and solver.stages((2, 1, 8)) == [(1, 1, 2), (1, 1, 4), (2, 1, 8)]
+    assert jaxvpt.DensityAdam(max_steps=2, coarse_levels=2).stage_steps(3) == [0, 1, 1]  # (the first is skipped)
     with pytest.raises(ValueError, match="coarse_levels"):
-        jaxvpt.DensityAdam(max_steps=2, coarse_levels=2)
+        jaxvpt.DensityAdam(coarse_levels=-1)
 
 
 def test_the_albedo_and_g_are_fitted_with_the_density(setup):

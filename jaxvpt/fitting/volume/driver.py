@@ -130,6 +130,8 @@ def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), 
     shapes = solver.stages(fit_scene.medium.density.shape) if "density" in params else [None]
     try:
         for k, (shape, steps) in enumerate(zip(shapes, solver.stage_steps(len(shapes)))):
+            if steps == 0:
+                continue
             if shape is not None:  # (coarse to fine: the last stage's grid resampled at this one's voxel centres)
                 theta = _resampled(theta, shape)
                 fit_scene = dataclasses.replace(fit_scene, medium=dataclasses.replace(

@@ -29,16 +29,16 @@ class DensityAdamState(eqx.Module):
 class DensityAdam(eqx.Module):
     """Adam with a cosine-decayed learning rate and an optional smoothness prior."""
 
-    learning_rate: float = 0.05  # per step, in log density (5% of the density)
+    learning_rate: float = 0.1  # per step, in log density (10% of the density)
     final_rate: float = 0.1  # the learning rate at max_steps, as a fraction of the first
     b1: float = 0.9
     b2: float = 0.99
     eps: float = 1e-8
     smoothness: float = 0.0  # weight of the roughness term against the relative image loss
-    max_steps: int = eqx.field(static=True, default=200)
+    max_steps: int = eqx.field(static=True, default=100)
     # coarse to fine: fit grids of 1/2^k the voxels per axis first, k = coarse_levels .. 1, each
     # stage resampled onto the next and given an equal share of max_steps (its own cosine)
-    coarse_levels: int = eqx.field(static=True, default=0)
+    coarse_levels: int = eqx.field(static=True, default=2)
 
     def __check_init__(self):
         if not (self.learning_rate > 0 and 0 < self.final_rate <= 1):
@@ -48,15 +48,18 @@ class DensityAdam(eqx.Module):
             raise ValueError(f"DensityAdam: smoothness must be >= 0, got {self.smoothness}")
         if self.max_steps < 1:
             raise ValueError(f"DensityAdam: max_steps must be >= 1, got {self.max_steps}")
-        if self.coarse_levels < 0 or self.max_steps < self.coarse_levels + 1:
-            raise ValueError(f"DensityAdam: coarse_levels must be >= 0 and below max_steps, got {self.coarse_levels}")
+        if self.coarse_levels < 0:
+            raise ValueError(f"DensityAdam: coarse_levels must be >= 0, got {self.coarse_levels}")
 
     def stages(self, shape: tuple) -> list:
-        """The grid shapes fitted one after another, coarsest first, ending with ``shape``."""
-        return [tuple(max(n >> k, 1) for n in shape) for k in range(self.coarse_levels, -1, -1)]
+        """The grid shapes fitted one after another, coarsest first, ending with ``shape``
+        (a shape that a coarser level leaves unchanged is fitted once)."""
+        shapes = [tuple(max(n >> k, 1) for n in shape) for k in range(self.coarse_levels, -1, -1)]
+        return [s for i, s in enumerate(shapes) if i == len(shapes) - 1 or s != shapes[i + 1]]
 
     def stage_steps(self, n: int) -> list:
-        """``max_steps`` split between ``n`` stages (the last ones get the remainder)."""
+        """``max_steps`` split between ``n`` stages (the last ones get the remainder; with fewer
+        steps than stages, the first get none and are skipped)."""
         q, r = divmod(self.max_steps, n)
         return [q + (1 if k >= n - r else 0) for k in range(n)]
 

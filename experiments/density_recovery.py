@@ -121,8 +121,9 @@ def fit_one(scene, tg, start, a, steps, lr, smoothness, key, levels=0):
 
 
 def end_to_end(a, tg, c):
-    """``jaxvpt fit`` of the 4 views from a constant 16^3 start, each in a fresh process with an
-    empty compilation cache (cold) and then again (warm), ``--e2e-steps`` iterations."""
+    """``jaxvpt fit`` of the 4 views from a constant 16^3 start with DensityAdam's defaults, each in
+    a fresh process with an empty compilation cache (cold) and then again (warm), ``--e2e-steps``
+    iterations."""
     import tempfile
 
     from bench import timed_command
@@ -225,7 +226,8 @@ def write(a, rows, images, e2e):
                      f"({r.get('start_density_error', r['density_error']):.3f}) | {r['seconds']:.0f} | "
                      f"{r['compile_s']:.0f} | {r['peak_mb']:.0f} |")
     if e2e:
-        table += ["", f"`jaxvpt fit` of the 4 views at {a.size}x{a.size} from a constant 16^3 start, each in a fresh "
+        table += ["", f"`jaxvpt fit` of the 4 views at {a.size}x{a.size} from a constant 16^3 start with "
+                  "DensityAdam's defaults (coarse to fine from 4^3, learning rate 0.1), each in a fresh "
                   "process (wall from process start to the grid written; compilation cache empty for 'cold', "
                   "filled by the run before for 'warm'):", "",
                   "| cache | iterations | wall s | first iteration s | peak RSS MB |",

@@ -227,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--tol", type=float, default=0.005,
                    help="gn: stop when the Monte Carlo error of the estimate is below this fraction (default 0.005)")
     f.add_argument("--max-steps", type=int, default=None,
-                   help="iterations at most (default 128, or 512 where g is fitted)")
+                   help="iterations at most (default 128, 512 where g is fitted, 100 with --views)")
     f.add_argument("--seed", type=int, default=1, help="the fit's random seed (default 1)")
     f.add_argument("--json", help="write the result here (atomically, after every iteration)")
     f.add_argument("--plot", help="convergence plot (.png/.pdf)")

@@ -227,7 +227,8 @@ def write(a, rows, images, e2e):
                      f"{r['compile_s']:.0f} | {r['peak_mb']:.0f} |")
     if e2e:
         table += ["", f"`jaxvpt fit` of the 4 views at {a.size}x{a.size} from a constant 16^3 start with "
-                  "DensityAdam's defaults (coarse to fine from 4^3, learning rate 0.1), each in a fresh "
+                  f"DensityAdam's defaults ({DensityAdam().coarse_levels} coarse levels, learning rate "
+                  f"{DensityAdam().learning_rate:g}), each in a fresh "
                   "process (wall from process start to the grid written; compilation cache empty for 'cold', "
                   "filled by the run before for 'warm'):", "",
                   "| cache | iterations | wall s | first iteration s | peak RSS MB |",

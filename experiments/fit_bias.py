@@ -23,6 +23,11 @@ error, and the RMS of error / reported error (calibrated error bars: about
 ``--out/fit_bias_KIND_SIZE.{json,md}`` (``..._dDEPTH`` at
 another max_depth than 24) after every key, so an interrupted run
 keeps its fits; ``--first-key K --merge`` adds keys to a stored run.
+
+``--shared-target``: every key fits the first key's target, so the target's
+noise is one offset common to all fits and the spread of their errors is the
+fits' Monte Carlo error alone: the table then adds the RMS of (error - mean
+error) / the reported Monte Carlo part (calibrated: about 1).
 """
 
 from __future__ import annotations
@@ -111,6 +116,8 @@ def summarise(rows: list) -> dict:
             mean_reported=bars.mean(0).tolist(),
             mean_mc=mc.mean(0).tolist(),
             z_rms=np.sqrt(np.mean((e / bars) ** 2, 0)).tolist(),
+            # (with a shared target: the spread about the mean against the Monte Carlo part alone)
+            z_mc_rms=(np.sqrt(np.mean(((e - e.mean(0)) / mc) ** 2, 0) * n / max(n - 1, 1))).tolist(),
         )
     its = [r["iterations"] for r in rows]
     return dict(
@@ -161,6 +168,8 @@ def parse(argv):
         help="a setting of the solver for both protocols, e.g. step_noise=1 (never damp), max_pairs=32 or "
         "average=iterates",
     )
+    p.add_argument("--shared-target", action="store_true",
+                   help="every key fits the first key's target (checks the Monte Carlo part of the error bars)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     a.protocols = tuple(x for x in a.protocols.split(",") if x)
@@ -184,6 +193,7 @@ def main(argv=None):
         + ("" if a.max_depth == 24 else f"_d{a.max_depth}")
         + "".join(f"_{k}_{shown(v)}" for k, v in a.settings.items())
         + ("" if set(a.protocols) == set(PROTOCOLS) else "_" + "_".join(a.protocols))
+        + ("_shared" if a.shared_target else "")
         + ".json"
     )
     stored = json.loads(path.read_text()) if a.merge else None
@@ -200,10 +210,12 @@ def main(argv=None):
         "start": image_solver(**extra) if a.tol is None else image_solver(tol=a.tol, **extra),
     }
     a.out.mkdir(parents=True, exist_ok=True)
+    target = None
     for k in range(a.first_key, a.first_key + a.keys):
-        target = gain * np.asarray(
-            jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=a.target_spp, estimator="freeflight")
-        )
+        if target is None or not a.shared_target:
+            target = gain * np.asarray(
+                jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=a.target_spp, estimator="freeflight")
+            )
         for proto in a.protocols:
             init = {q: plain(v) for q, v in truth.items()} if proto == "truth" else start_of(truth)
             t0 = time.perf_counter()
@@ -282,7 +294,9 @@ def markdown(a, summary: dict, runs: list, truth: dict) -> str:
         "",
         f"{scene_name} at {a.size}x{a.size}, max_depth {a.max_depth}"
         + (f", photographed at exposure {EXPOSURE}" if a.kind == "exposure" else "")
-        + f"; fitted: {', '.join(params)}. Every key fits its own {a.target_spp}-spp free-flight target, "
+        + f"; fitted: {', '.join(params)}. "
+        + (f"Every key fits the same {a.target_spp}-spp free-flight target (key {a.first_key}'s), "
+           if a.shared_target else f"Every key fits its own {a.target_spp}-spp free-flight target, ")
         + protocols_text(a, params, truth)
         + "".join(f"; the solver's {k} {shown(v)}" for k, v in a.settings.items())
         + ". Errors are relative (g: absolute); channels r/g/b.",
@@ -313,6 +327,12 @@ def markdown(a, summary: dict, runs: list, truth: dict) -> str:
             f"| {proto} | {s['keys']} | {s['converged'] if proto == 'start' else '(fixed iterations)'} | "
             f"{s['median_iterations']:.0f} | {s['max_iterations']} | {s['median_wall_s']:.1f} |"
         )
+    if a.shared_target:
+        lines += ["", "The keys share one target, so the spread of their errors is the fits' Monte Carlo error "
+                  "alone. RMS of (error - mean error) / the reported Monte Carlo part (calibrated: about 1): "
+                  + "; ".join(f"{proto} " + ", ".join(f"{LABELS[q]} " + "/".join(f"{z:.2f}" for z in v["z_mc_rms"])
+                                                      for q, v in s["values"].items())
+                              for proto, s in summary.items()) + "."]
     lines += ["", verdict(summary), ""]
     return "\n".join(lines)
 

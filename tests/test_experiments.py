@@ -99,6 +99,14 @@ def test_recovery_and_bias_studies_run_at_a_tiny_size(tmp_path):
     assert bias["fits"]["start"][0]["values"]["sigma_t"]["err"] != bias["fits"]["truth"][0]["values"]["sigma_t"]["err"]
     md = next(tmp_path.glob("fit_bias*.md")).read_text()
     assert "| truth | sigma_t |" in md and "| start | sigma_s |" in md
+    # one target for every key: the same fits' errors differ only by the fits' own noise
+    fb.main(["--keys", "2", "--truth-steps", "6", "--protocols", "truth", "--shared-target", "--target-spp", "64"]
+            + small)
+    stem = tmp_path / f"fit_bias_grey_{FIT_SIZE}_d{FIT_CONFIG.max_depth}_truth_shared"
+    shared = json.loads(stem.with_suffix(".json").read_text())
+    assert len(shared["fits"]["truth"]) == 2 and "z_mc_rms" in shared["summary"]["truth"]["values"]["sigma_s"]
+    assert shared["fits"]["truth"][0]["values"] == bias["fits"]["truth"][0]["values"]  # (key 0: its own target)
+    assert "share one target" in stem.with_suffix(".md").read_text()
 
 
 def test_fit_settings_report_from_rows(tmp_path):

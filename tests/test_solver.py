@@ -57,11 +57,13 @@ def solve(solver, key, y0=(2.0, -2.0), max_steps=48, options=OPTIONS):
                               max_steps=max_steps, throw=False)
 
 
-def test_estimate_is_unbiased_and_its_monte_carlo_error_calibrated():
+@pytest.mark.parametrize("error", ["rows", "model"])
+def test_estimate_is_unbiased_and_its_monte_carlo_error_calibrated(error):
     """Over 40 keys (one compiled, vmapped fit), from a start far off: the estimate
-    minus the truth, divided by the reported Monte Carlo error, has mean ~0 and
+    minus the truth, divided by the reported Monte Carlo error (from the landing rows'
+    scatter, or from the renders' noise through the normal matrix), has mean ~0 and
     variance ~1 in both coordinates."""
-    solver = StochasticGaussNewton(tol=0.0, history=48, step_noise=1e9)
+    solver = StochasticGaussNewton(tol=0.0, history=48, step_noise=1e9, error=error)
     out = jax.vmap(lambda k: solve(solver, k))(jax.random.split(jax.random.key(0), 40))
     z = (np.asarray(out.value) - Y_STAR) / np.asarray(out.stats["mc_stderr"])
     assert np.all(np.isfinite(z))
@@ -188,8 +190,28 @@ def test_presearch_goes_on_from_the_best_candidate():
     np.testing.assert_allclose(np.asarray(y), [0.32, -0.21])
 
 
+def test_step_covariance_of_colour_blocks_is_the_dense_sandwich():
+    """Per-pixel 3x3 blocks of the replicas' covariance give ``H^-1 J^T M J H^-1 / 2`` with
+    ``M`` the block-diagonal matrix, as one dense product does."""
+    rng = np.random.default_rng(4)
+    n, b, p = 5, 3, 2
+    J = rng.normal(size=(n * b, p))
+    R = rng.normal(size=(n, b, b))
+    M = R @ np.swapaxes(R, -1, -2)
+    H = J.T @ J + np.eye(p)
+    dense = np.zeros((n * b, n * b))
+    for i in range(n):
+        dense[i * b:(i + 1) * b, i * b:(i + 1) * b] = M[i]
+    Hi = np.linalg.inv(H)
+    want = 0.5 * Hi @ J.T @ dense @ J @ Hi
+    got = gauss_newton.step_covariance(jnp.asarray(M), jnp.asarray(J), jnp.asarray(H))
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4)
+    diag = gauss_newton.step_covariance(jnp.asarray(np.diagonal(dense)), jnp.asarray(J), jnp.asarray(H))
+    np.testing.assert_allclose(np.asarray(diag), 0.5 * Hi @ J.T @ np.diag(np.diagonal(dense)) @ J @ Hi, rtol=1e-4)
+
+
 def test_rejects_an_unknown_average():
-    with pytest.raises(ValueError, match="average must be 'landing' or 'iterates'"):
+    with pytest.raises(ValueError, match="average must be one of 'landing', 'iterates'"):
         StochasticGaussNewton(average="median")
 
 

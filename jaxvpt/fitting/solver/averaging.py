@@ -91,3 +91,17 @@ def landing_stderr_from_iterates(history, lo, hi, jacobian_of_map, gain):
     mean = jnp.sum(v * w, 0) / k
     var = jnp.sum(((v - mean) * w) ** 2, 0) / jnp.maximum(k - 1.0, 1.0)
     return jnp.sqrt(se_mean**2 + 2.0 * var / (gain * k) ** 2)
+
+
+def model_stderr(step_cov, jacobian_of_map, rows):
+    """The Monte Carlo error of the mean of ``rows`` landing rows from the renders' measured
+    noise: ``diag(T C T^T) / K`` with ``C`` one window step's noise covariance (``H^-1 Cov(g)
+    H^-1``, the window's normal matrix ``H``).  The landing mean is, to first order, the solution
+    of the window's averaged estimating equation whatever ``H`` the steps used, so its error is
+    the averaged renders' noise through the normal matrix; the rows' own scatter also holds the
+    steps' overshoot where ``H`` is noisy.  ``C`` takes each pixel's own measured noise: the smoothed
+    noise that weights the pixels is too small where the Jacobian is large beside quieter pixels
+    (``docs/fitting.md``).  inf for fewer than 3 rows."""
+    k = jnp.asarray(rows).astype(step_cov.dtype)
+    var = jnp.einsum("ij,jk,ik->i", jacobian_of_map, step_cov, jacobian_of_map)
+    return jnp.where(k >= 3, jnp.sqrt(jnp.maximum(var, 0.0) / jnp.maximum(k, 1.0)), jnp.inf)

@@ -86,6 +86,14 @@ def factor(cov, floor: float):
     return jnp.stack([jnp.stack(row, -1) for row in L], -2)
 
 
+def whitened_covariance(L, cov, block: int):
+    """``L cov L^T`` per block, flattened like a whitened residual: for blocks of 1 the
+    variance of each component, else ``(n, b, b)`` with ``n`` blocks."""
+    if block == 1:
+        return (L * L * cov[..., 0, 0]).ravel()
+    return jnp.einsum("...ab,...bc,...dc->...ad", L, cov, L).reshape(-1, block, block)
+
+
 def whiten(L, x, block: int):
     """``L x`` per block: ``L`` from :func:`factor`, ``x`` ``(..., *f)`` (blocks of
     ``block`` components in its last axis)."""

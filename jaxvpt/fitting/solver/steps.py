@@ -29,6 +29,7 @@ class Measured(eqx.Module):
     step: Any  # the whole Gauss-Newton step
     half_diff: Any  # half the difference of the replicas' steps (its noise)
     loss: Any
+    step_cov: Any  # the step's covariance from the renders' measured noise (``y`` coordinates)
 
 
 def solve_small(A, b):
@@ -171,3 +172,17 @@ def window_step_terms(ra, rb, J, mean_noise):
     (``mean_noise``: the estimated noise in ``J^T J``, removed in ``H_c``)."""
     H = J.T @ J
     return J.T @ ra, J.T @ rb, H, H - mean_noise
+
+
+def step_covariance(M, J, H):
+    """``H^-1 Cov(g) H^-1``, the covariance of the noise of a step ``H^-1 g`` with
+    ``g = J^T (r_a + r_b) / 2`` (``J`` ``(n, p)`` independent of the replicas) from the whitened
+    replicas' covariance ``M``: per component ``(n,)``, or per block ``(n / b, b, b)``."""
+    if M.ndim == 1:
+        B = J.T @ (M[:, None] * J)
+    else:
+        Jb = J.reshape(M.shape[0], M.shape[-1], J.shape[-1])
+        B = jnp.einsum("nap,nab,nbq->pq", Jb, M, Jb)
+    Hi = jnp.linalg.pinv(H) if H.shape[0] > 2 else inverse_small(H)
+    out = 0.5 * Hi @ B @ Hi
+    return jnp.where(jnp.all(jnp.isfinite(out)), out, jnp.inf)

@@ -40,40 +40,34 @@ from .steps import bounded_step, cross_step_terms, denoised, flat, inverse_small
 class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     """Stochastic Gauss-Newton with iterate averaging (see the module docstring).
 
-    ``tol``: stop once the Monte Carlo error of the estimate is below ``tol``
-    relative to each physical value (``Coordinates.scale``) (after at least ``min_average`` averaged
-    iterates and as many residuals summed since the window last restarted, which the error bars
-    need, and no drift).  ``max_step``: the step box per coordinate.
-    ``history``: iterates kept (the fit stops when it is full).  Burn-in ends
-    when every coordinate's step has changed sign, when the step is within
-    ``burn_in_z`` of its own noise, or after ``max_burn_in`` steps.
-    ``drift_z``: a window whose halves differ by more is still converging (its
-    older half is dropped).  ``noise_floor``: the least noise sd assumed per
-    residual component; ``noise_block``: the residual's last axis holds
-    components whose noise is correlated (3 for RGB); ``noise_smoothing``: a
-    linear map applied to the measured covariance (e.g. a box blur over
-    pixels); ``noise_shrink``: prior weight of the diagonal, in pairs.
-    ``min_shrink``: the noise correction of the normal matrix removes at most
-    ``1 - min_shrink`` of it.  ``jacobian_smoothing``: a linear map applied to
-    each replica's Jacobian ``(p, *f)`` in burn-in, where one render's Jacobian
-    is noisy (a blur biases it, which slows the approach to the fixed point but
-    not the fixed point; after burn-in the window's unsmoothed mean is used).
-    ``step_noise``: where one pair's step has a larger sd than this in the noise coordinates
-    (``Coordinates.noise``; measured from ``pairs_after`` steps with the window's Jacobian on),
-    later steps are damped (a fraction of the step, at least ``min_gain``; 1: never) and, where
-    that is not enough, average more pairs, at most ``max_pairs``: the mean of noisy iterates
-    leans where the image is curved, by about their variance times the curvature, and damping
-    shrinks that variance at no cost in the mean's error.  None (default): ``0.28 sqrt(tol)``
-    within ``[0.02, 0.06]`` (0.02 at the default tol), so the lean stays a fixed fraction of
-    ``tol`` (undamped, the grey fit leans +0.15%: ``fit_bias_grey_32_step_noise_1_truth.md``).
-    ``average``: the estimate is the mean of the points the whole steps land on
-    (``"landing"``: free of the damped approach) or of the iterates (``"iterates"``, whose
-    Monte Carlo error takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``: after a
-    change of damping or pairs, the window opens ``settle / a`` steps later (0: at once);
-    ``restart``: only a change that cuts the iterates' variance by this factor restarts it (1: every
-    change; 2 calibrates g's error bars better but lets coloured fits lean: ``docs/fitting.md``).
-    ``error``: the landing mean's Monte Carlo error from the rows' scatter (``"rows"``) or from the
-    iterates (``"iterates"``: too small for g from a 2x start, ``docs/fitting.md``).
+    ``tol``: stop once the Monte Carlo error of the estimate is below ``tol`` relative to each physical value
+    (``Coordinates.scale``) (after at least ``min_average`` averaged iterates and as many residuals summed since
+    the window last restarted, which the error bars need, and no drift).  ``max_step``: the step box per
+    coordinate. ``history``: iterates kept (the fit stops when it is full).  Burn-in ends when every coordinate's
+    step has changed sign, when the step is within ``burn_in_z`` of its own noise, or after ``max_burn_in`` steps.
+    ``drift_z``: a window whose halves differ by more is still converging (its older half is dropped).
+    ``noise_floor``: the least noise sd assumed per residual component; ``noise_block``: the residual's last axis
+    holds components whose noise is correlated (3 for RGB); ``noise_smoothing``: a linear map applied to the
+    measured covariance (e.g. a box blur over pixels); ``noise_shrink``: prior weight of the diagonal, in pairs.
+    ``min_shrink``: the noise correction of the normal matrix removes at most ``1 - min_shrink`` of it.
+    ``jacobian_smoothing``: a linear map applied to each replica's Jacobian ``(p, *f)`` in burn-in, where one
+    render's Jacobian is noisy (a blur biases it, which slows the approach to the fixed point but not the fixed
+    point; after burn-in the window's unsmoothed mean is used). ``step_noise``: where one pair's step has a larger
+    sd than this in the noise coordinates (``Coordinates.noise``; measured from ``pairs_after`` steps with the
+    window's Jacobian on), later steps are damped (a fraction of the step, at least ``min_gain``; 1: never) and,
+    where that is not enough, average more pairs, at most ``max_pairs``: the mean of noisy iterates leans where
+    the image is curved, by about their variance times the curvature, and damping shrinks that variance at no cost
+    in the mean's error.  None (default): ``0.28 sqrt(tol)`` within ``[0.02, 0.06]`` (0.02 at the default tol), so
+    the lean stays a fixed fraction of ``tol`` (undamped, the grey fit leans +0.15%:
+    ``fit_bias_grey_32_step_noise_1_truth.md``). ``average``: the estimate is the mean of the points the whole
+    steps land on (``"landing"``: free of the damped approach) or of the iterates (``"iterates"``, whose Monte
+    Carlo error takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``: after a change of damping or
+    pairs, the window opens ``settle / a`` steps later (0: at once); ``restart``: only a change that cuts the
+    iterates' variance by this factor restarts it (1: every change; 2 calibrates g's error bars better but lets
+    coloured fits lean: ``docs/fitting.md``). ``error``: the landing mean's Monte Carlo error from the rows'
+    scatter (``"rows"``), from the iterates (``"iterates"``: too small for g from a 2x start, ``docs/fitting.md``)
+    or from the renders' measured noise through the window's normal matrix (``"model"``,
+    :func:`.averaging.model_stderr`).
     """
 
     rtol: float = 0.0
@@ -102,9 +96,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     error: str = eqx.field(static=True, default="rows")
 
     def __check_init__(self):
-        for name, allowed in (("average", ("landing", "iterates")), ("error", ("rows", "iterates"))):
+        for name, allowed in (("average", ("landing", "iterates")), ("error", ("rows", "iterates", "model"))):
             if getattr(self, name) not in allowed:
-                raise ValueError(f"StochasticGaussNewton: {name} must be '{allowed[0]}' or '{allowed[1]}' "
+                raise ValueError(f"StochasticGaussNewton: {name} must be one of {', '.join(map(repr, allowed))} "
                                  f"(got {getattr(self, name)!r})")
 
     def init(self, fn, y, args, options, f_struct, aux_struct, tags) -> GNState:
@@ -147,7 +141,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
                                     landing=state.landing.at[row].set(y_land))
         state = self._burn_in(state, m, i, gn_i, probing)
         state, y_next = self._quieten(state, i, y_step)
-        state = self._window(state, i, coords)
+        state = self._window(state, i, coords, m)
         return y_next, dataclasses.replace(state, step=i + 1, loss=m.loss), None
 
     def noisy_step(self):
@@ -192,7 +186,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         half = 0.5 * solve_small(jnp.where(ok, H, 0.0), ga - gb)
         Jx = jnp.einsum("rj...,jk->rk...", J, inverse_small(T))  # Jacobians in physical coordinates
         loss = 0.25 * (ra @ ra + rb @ rb)
-        return steps.Measured(L, r, Jx, s, half, loss)
+        step_cov = H if self.error != "model" else jnp.where(  # (H: unused; the noise per pixel, unsmoothed)
+            have, steps.step_covariance(noise.whitened_covariance(L, noise.covariance(
+                state.noise, None, self.noise_shrink) / state.pairs.astype(dt), self.noise_block), j_bar, H), jnp.inf)
+        return steps.Measured(L, r, Jx, s, half, loss, step_cov)
 
     def _probe(self, state, m, probing, i, n_probe):
         """Record a presearch candidate's mismatch ``sum(r_a r_b) / 2`` (unbiased for
@@ -279,7 +276,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
                        pairs=jnp.where(up, pairs, sn.pairs), gain=gain)
         return dataclasses.replace(state, step_noise=sn), y_next
 
-    def _window(self, state, i, coords):
+    def _window(self, state, i, coords, m):
         """Drift check, the estimate, its Monte Carlo error and the stopping test."""
         hi, lo = i + 1, state.window
         averaging_on = state.start <= i
@@ -289,6 +286,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         if self.error == "iterates" and self.average == "landing":
             se = averaging.landing_stderr_from_iterates(state.history, lo, hi, T, state.gain)
             se_late = averaging.landing_stderr_from_iterates(state.history, lo + (hi - lo) // 2, hi, T, state.gain)
+        if self.error == "model":
+            se = averaging.model_stderr(m.step_cov, T, hi - lo)
+            se_late = averaging.model_stderr(m.step_cov, T, hi - (lo + (hi - lo) // 2))
         drift = averaging_on & drift
         state = restart_window(state, drift, lo + (hi - lo) // 2)
         lo = state.window

@@ -22,7 +22,8 @@ error, and the RMS of error / reported error (calibrated error bars: about
 1).  Errors are relative (g: absolute).  Writes
 ``--out/fit_bias_KIND_SIZE.{json,md}`` (``..._dDEPTH`` at
 another max_depth than 24) after every key, so an interrupted run
-keeps its fits; ``--first-key K --merge`` adds keys to a stored run.
+keeps its fits; ``--first-key K --merge`` adds keys to a stored run;
+``--report-only`` rewrites the table of a stored run.
 
 ``--shared-target``: every key fits the first key's target, so the target's
 noise is one offset common to all fits and the spread of their errors is the
@@ -99,6 +100,17 @@ def fit_row(r, truth: dict, wall: float) -> dict:
     return row
 
 
+def mc_rms(e, mc):
+    """With a shared target: the RMS of the errors' spread about their mean against the Monte
+    Carlo part, over the fits that report one (a window of fewer than 3 rows reports none)."""
+    ok = np.all(np.isfinite(mc), 1)
+    n = int(ok.sum())
+    if n < 2:
+        return np.full(e.shape[1], np.nan)
+    d = e[ok] - e[ok].mean(0)
+    return np.sqrt(np.sum((d / mc[ok]) ** 2, 0) / (n - 1))
+
+
 def summarise(rows: list) -> dict:
     """Per value (and channel): mean error, its standard error, spread, mean reported error, RMS z."""
     out = {}
@@ -116,8 +128,7 @@ def summarise(rows: list) -> dict:
             mean_reported=bars.mean(0).tolist(),
             mean_mc=mc.mean(0).tolist(),
             z_rms=np.sqrt(np.mean((e / bars) ** 2, 0)).tolist(),
-            # (with a shared target: the spread about the mean against the Monte Carlo part alone)
-            z_mc_rms=(np.sqrt(np.mean(((e - e.mean(0)) / mc) ** 2, 0) * n / max(n - 1, 1))).tolist(),
+            z_mc_rms=mc_rms(e, mc).tolist(),
         )
     its = [r["iterations"] for r in rows]
     return dict(
@@ -170,6 +181,8 @@ def parse(argv):
     )
     p.add_argument("--shared-target", action="store_true",
                    help="every key fits the first key's target (checks the Monte Carlo part of the error bars)")
+    p.add_argument("--report-only", action="store_true",
+                   help="rewrite the table from the stored run of the same arguments (no fits)")
     p.add_argument("--out", type=Path, default=HERE / "results")
     a = p.parse_args(argv)
     a.protocols = tuple(x for x in a.protocols.split(",") if x)
@@ -196,7 +209,9 @@ def main(argv=None):
         + ("_shared" if a.shared_target else "")
         + ".json"
     )
-    stored = json.loads(path.read_text()) if a.merge else None
+    stored = json.loads(path.read_text()) if a.merge or a.report_only else None
+    if a.report_only:
+        return write(a, path, stored["truth"], stored["fits"], stored["runs"])
     rows = {q: list(stored["fits"].get(q, [])) for q in a.protocols} if stored else {q: [] for q in a.protocols}
     runs = (stored or {}).get("runs", []) + [
         dict(
@@ -329,7 +344,8 @@ def markdown(a, summary: dict, runs: list, truth: dict) -> str:
         )
     if a.shared_target:
         lines += ["", "The keys share one target, so the spread of their errors is the fits' Monte Carlo error "
-                  "alone. RMS of (error - mean error) / the reported Monte Carlo part (calibrated: about 1): "
+                  "alone. RMS of (error - mean error) / the reported Monte Carlo part, over the fits that report "
+                  "one (calibrated: about 1): "
                   + "; ".join(f"{proto} " + ", ".join(f"{LABELS[q]} " + "/".join(f"{z:.2f}" for z in v["z_mc_rms"])
                                                       for q, v in s["values"].items())
                               for proto, s in summary.items()) + "."]

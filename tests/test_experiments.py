@@ -106,7 +106,12 @@ def test_recovery_and_bias_studies_run_at_a_tiny_size(tmp_path):
     shared = json.loads(stem.with_suffix(".json").read_text())
     assert len(shared["fits"]["truth"]) == 2 and "z_mc_rms" in shared["summary"]["truth"]["values"]["sigma_s"]
     assert shared["fits"]["truth"][0]["values"] == bias["fits"]["truth"][0]["values"]  # (key 0: its own target)
-    assert "share one target" in stem.with_suffix(".md").read_text()
+    md = stem.with_suffix(".md").read_text()
+    assert "share one target" in md
+    stem.with_suffix(".md").unlink()
+    fb.main(["--keys", "2", "--truth-steps", "6", "--protocols", "truth", "--shared-target", "--target-spp", "64",
+             "--report-only"] + small)
+    assert stem.with_suffix(".md").read_text() == md  # (rewritten from the stored fits, none run)
 
 
 def test_fit_settings_report_from_rows(tmp_path):

@@ -122,10 +122,11 @@ def test_a_process_that_dies_stops_the_others_with_a_clear_error(tmp_path):
     the run could not start; or JAX's abort after the heartbeat timeout, naming a dead
     task), and it writes no image."""
     flags = ["--coordinator", f"127.0.0.1:{_port()}", "--num-processes", "2", "--join-timeout", "30"]
-    big = [a if a not in ("16", "8") else {"16": "64", "8": "4096"}[a] for a in RENDER]
+    # (long enough that the kill comes mid-run on a fast machine too: 4096 spp finished within 15 s)
+    big = [a if a not in ("16", "8") else {"16": "64", "8": "65536"}[a] for a in RENDER]
     p0 = _jaxvpt(*big, "-o", str(tmp_path / "p0.exr"), *flags, "--process-id", "0")
     p1 = _jaxvpt(*big, "-o", str(tmp_path / "p1.exr"), *flags, "--process-id", "1")
-    time.sleep(15)  # (joined and compiling or rendering: a 64x64, 4096 spp render takes longer)
+    time.sleep(15)  # (joined and compiling or rendering: a 64x64, 65536 spp render takes far longer)
     p1.kill()
     _, err = p0.communicate(timeout=180)  # (a hang fails here)
     p1.communicate()

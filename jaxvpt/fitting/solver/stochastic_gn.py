@@ -186,7 +186,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         half = 0.5 * solve_small(jnp.where(ok, H, 0.0), ga - gb)
         Jx = jnp.einsum("rj...,jk->rk...", J, inverse_small(T))  # Jacobians in physical coordinates
         loss = 0.25 * (ra @ ra + rb @ rb)
-        step_cov = H if self.error != "model" else jnp.where(  # (H: unused; the noise per pixel, unsmoothed)
+        step_cov = None if self.error != "model" else jnp.where(  # (each pixel's own noise, unsmoothed)
             have, steps.step_covariance(noise.whitened_covariance(L, noise.covariance(
                 state.noise, None, self.noise_shrink) / state.pairs.astype(dt), self.noise_block), j_bar, H), jnp.inf)
         return steps.Measured(L, r, Jx, s, half, loss, step_cov)

@@ -151,6 +151,26 @@ def test_a_rise_in_pairs_restarts_the_window_only_where_it_halves_the_spread(nee
     assert int(every.window) == 21 + int(np.ceil(solver.settle / solver.min_gain))  # (restart = 1: always)
 
 
+@pytest.mark.parametrize("step, rises", [(60, True), (70, False)])
+def test_no_rise_in_pairs_so_late_that_the_restarted_window_would_be_short(step, rises):
+    """Steps that ask for more pairs at step ``step`` of a 96-step history: the rise (and the
+    restart it brings, opening the window ``settle / gain`` = 16 steps later) comes only where
+    ``2 min_average`` = 16 rows remain to average after that (a late restart left a fixed-budget
+    fit with no rows and the Gauss-Newton error bars)."""
+    solver = StochasticGaussNewton(tol=0.0, history=96, step_noise=0.1)
+    fn = lambda y, a: (linear_residual(y, a), None)  # noqa: E731
+    y0 = jnp.asarray(Y_STAR)
+    args = (jax.random.key(3), problem())
+    var = 12.5 * solver.step_noise**2 / (solver.min_gain / (2.0 - solver.min_gain))  # asks for 13 pairs
+    state = solver.init(fn, y0, args, OPTIONS, jax.ShapeDtypeStruct((2, N), jnp.float32), None, frozenset())
+    sn = dataclasses.replace(state.step_noise, var=jnp.full((P,), 1000 * var, jnp.float32),
+                             count=jnp.int32(1000), pairs=jnp.int32(6), gain=jnp.float32(solver.min_gain))
+    state = dataclasses.replace(state, start=jnp.int32(0), window=jnp.int32(0), step=jnp.int32(step), step_noise=sn)
+    _, after, _ = solver.step(fn, y0, args, OPTIONS, state, frozenset())
+    assert int(after.step_noise.pairs) == (13 if rises else 6)
+    assert int(after.window) == (step + 1 + int(np.ceil(solver.settle / solver.min_gain)) if rises else 0)
+
+
 def test_pairs_rise_only_when_one_pairs_step_is_too_noisy():
     loud = solve(StochasticGaussNewton(tol=0.0, history=48, step_noise=1e-6, max_pairs=3), jax.random.key(1))
     quiet = solve(StochasticGaussNewton(tol=0.0, history=48, step_noise=1e6, max_pairs=3), jax.random.key(1))

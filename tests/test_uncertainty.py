@@ -1,10 +1,13 @@
 """Error bars: the sandwich covariance of the target's part and the Gauss-Newton covariance."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from jaxvpt.fitting import goodness
-from jaxvpt.fitting.solver import uncertainty
+from jaxvpt.fitting.problem import BoxBlur
+from jaxvpt.fitting.solver import noise, uncertainty
 
 
 @pytest.mark.parametrize("target_scale", [0.0, 1.0, 3.0])
@@ -76,3 +79,42 @@ def test_misfit_of_independent_pixel_noise_is_one_with_the_stated_spread(shape, 
     assert 0.85 < m.std() / sd < 1.15, (m.std(), sd)
     ramp = np.linspace(-1.0, 1.0, shape[0])[:, None, None] * np.ones(shape)
     assert goodness.misfit(rng.normal(size=shape) + 0.6 * ramp, valid, 2)[0] > 1.0 + 5 * sd
+
+
+def test_target_part_takes_each_pixels_own_noise_not_the_smoothed_weights():
+    """The renders' share of the sandwich (``B_render``) from the noise measured by pair
+    differences: where a few bright pixels are 16x noisier than their neighbours and have
+    the large Jacobians, the box-smoothed covariance that weights the pixels is too low there,
+    so the target's part comes out too large; each pixel's own measured covariance gives it
+    unbiased.  Over 300 averaged residuals (render noise C / K, target noise C / 2K) the mean
+    reported part matches ``A^-1 J^T C_target J A^-1`` (within 15%) and the smoothed one is
+    over 1.3x too large."""
+    rng = np.random.default_rng(7)
+    h = w = 12
+    K, p, pairs = 16, 2, 400
+    var = np.ones((h, w, 3))
+    var[4:6, 4:6] = 16.0
+    sd = np.sqrt(var)
+    sums = noise.empty((h, w, 3), 3, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    for _ in range(pairs):
+        sums = noise.add(sums, jnp.asarray(sd * rng.normal(size=(h, w, 3)) * np.sqrt(2.0), sums.sums.dtype), 1.0)
+    own = np.asarray(noise.covariance(sums, None), np.float64)
+    smooth = np.asarray(noise.covariance(sums, BoxBlur(2)), np.float64)
+    L = uncertainty.whitening(smooth, 0.01)  # (the weights, as the fit's)
+    J_phys = rng.normal(size=(p, h, w, 3))
+    J_phys[:, 4:6, 4:6] *= 4.0
+    J = uncertainty.whiten(L[None], J_phys)
+    A = np.einsum("jhwc,khwc->jk", J, J)
+    Ai = np.linalg.inv(A)
+    C_target = np.einsum("hwc,cd->hwcd", var / (2 * K), np.eye(3))
+    Ct_w = np.einsum("hwab,hwbc,hwdc->hwad", L, C_target, L)
+    true = np.diag(Ai @ np.einsum("jhwa,hwab,khwb->jk", J, Ct_w, J) @ Ai)
+    got = {"own": [], "smoothed": []}
+    for _ in range(300):
+        residual = sd * (rng.normal(size=(h, w, 3)) / np.sqrt(K) - rng.normal(size=(h, w, 3)) / np.sqrt(2 * K))
+        r = uncertainty.whiten(L, residual)
+        for name, cov in (("own", own), ("smoothed", smooth)):
+            got[name].append(np.diag(uncertainty.target_covariance(J, r, L, cov, K)))
+    ratio = {k: np.mean(v, 0) / true for k, v in got.items()}
+    assert np.all(np.abs(ratio["own"] - 1) < 0.15), ratio
+    assert np.all(ratio["smoothed"] > 1.3), ratio

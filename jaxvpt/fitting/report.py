@@ -20,6 +20,13 @@ def _covariance(gn, sums):
     return noise.covariance(sums, gn.noise_smoothing, gn.noise_shrink)
 
 
+@eqx.filter_jit
+def _pixel_covariance(gn, sums):
+    """Each pixel's own measured noise, unsmoothed (the smoothed one that weights the pixels is too low where a
+    bright, noisy pixel with a large Jacobian sits beside quieter ones)."""
+    return noise.covariance(sums, None, gn.noise_shrink)
+
+
 def check_brightness(s, residual) -> None:
     """After the first render: a target far darker than the render at the start is
     in other units (or the scene's light is wrong)."""
@@ -83,7 +90,8 @@ def _errors(gn, s, state):
     cov, singular = uncertainty.gauss_newton_covariance(Jw, rw, dof(s.mask))
     target = None
     if not singular and n_res >= 2:
-        target = np.diag(uncertainty.target_covariance(Jw, rw, L, cov_one, 2 * n_res * pairs))
+        own = np.asarray(_pixel_covariance(gn, state.noise), dt)
+        target = np.diag(uncertainty.target_covariance(Jw, rw, L, own, 2 * n_res * pairs))
     valid = (np.asarray(s.mask) > 0) & (np.asarray(s.args[1].weight) > 0)
     fit = goodness.misfit(rw, np.broadcast_to(valid, rw.shape), s.config.misfit_radius)
     return cov, singular, target, params, fit

@@ -247,12 +247,11 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
                                    window=jnp.where(end, i + 1, state.window))
 
     def _quieten(self, state, i, y_step):
-        """Where one pair's step is noisier than ``step_noise``, take a fraction ``a`` of
-        later steps (at least ``min_gain``) and, where that is not enough, average more
-        pairs: the iterates then scatter by ``a / (2 - a)`` of the variance of one step
-        over the pairs, so the curvature leans less, while the estimate's error stays
-        that of the renders averaged.  The noisier rows leave the window and the next
-        step starts from their mean."""
+        """Where one pair's step is noisier than ``step_noise``, take a fraction ``a`` of later steps (at least
+        ``min_gain``) and, where that is not enough, average more pairs: the iterates then scatter by ``a / (2 - a)``
+        of the variance of one step over the pairs, so the curvature leans less, while the estimate's error stays
+        that of the renders averaged.  The noisier rows leave the window and the next step starts from their mean;
+        no change comes so late that the restarted window would have fewer than ``2 min_average`` rows."""
         dt = y_step.dtype
         sn = state.step_noise
         var = jnp.max(sn.var / jnp.maximum(sn.count, 1).astype(dt))  # one pair's, one step
@@ -262,7 +261,9 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         pairs = jnp.maximum(need, sn.pairs)
         q = allowed * pairs.astype(dt) / jnp.maximum(var, 1e-30)
         gain = jnp.clip(2.0 * q / (1.0 + q), self.min_gain, 1.0)
-        room = i + 1 + 2 * self.min_average <= self.history
+        # a restarted window opens once the damped approach from the rows' mean has decayed (settle / gain)
+        opens = lambda a: i + 1 + jnp.ceil(self.settle / a).astype(jnp.int32)  # noqa: E731
+        room = opens(jnp.minimum(gain, sn.gain)) + 2 * self.min_average <= self.history  # (rows left to average)
         measured = (state.start <= i) & (sn.count >= self.pairs_after) & room
         up = measured & (((need > sn.pairs) & (sn.pairs < self.max_pairs)) | (gain < 0.5 * sn.gain))
         gain = jnp.where(up, jnp.minimum(gain, sn.gain), sn.gain)
@@ -270,8 +271,7 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         restart = up & (self.restart * spread(gain, pairs) <= spread(sn.gain, sn.pairs))
         y_next = jnp.where(restart & (i >= state.window),
                            averaging.window_mean(state.history, state.window, i + 1), y_step)
-        # with settle > 0 the window opens once the damped approach from y_next has decayed
-        state = restart_window(state, restart, i + 1 + jnp.ceil(self.settle / gain).astype(jnp.int32))
+        state = restart_window(state, restart, opens(gain))
         sn = StepNoise(var=jnp.where(up, jnp.zeros_like(sn.var), sn.var), count=jnp.where(up, 0, sn.count),
                        pairs=jnp.where(up, pairs, sn.pairs), gain=gain)
         return dataclasses.replace(state, step_noise=sn), y_next

@@ -52,7 +52,8 @@ def target_covariance(J, r, L, cov_render, renders: int):
     expectation from the averaged renders' own noise (which the Monte Carlo
     error already holds).  ``J``: whitened Jacobian ``(p, h, w, b)``; ``r``: the
     whitened averaged residual ``(h, w, b)``; ``L``: the whitening;
-    ``cov_render``: one render's covariance per pixel ``(h, w, b, b)``;
+    ``cov_render``: one render's covariance, each pixel's own (not smoothed over its
+    neighbours, which would bias ``B_render``) ``(h, w, b, b)``;
     ``renders``: how many renders the averaged residual holds.  Clipped to be
     positive semi-definite.  It cannot see rare bright paths that the one target
     lacks (heavy-tailed dense fog; ``docs/fitting.md``).

@@ -17,7 +17,7 @@ class WindowSums(eqx.Module):
     """Running sums over the renders at averaged iterates (the averaging window)."""
 
     jacobian: Float[Array, "p *f"]  # sum of replica-mean Jacobians, physical coordinates
-    gram: Float[Array, "p p"]  # sum of the Grams of their whitened half-differences
+    jacobian_noise: Float[Array, "p *f"]  # sum of the replicas' half-differences (the mean's noise, whitened now)
     jacobians: Int[Array, ""]  # how many Jacobians are summed
     residual: Float[Array, "*f"]  # sum of replica-mean residuals
     point: Float[Array, " p"]  # sum of the points they were rendered at, physical coordinates
@@ -26,11 +26,11 @@ class WindowSums(eqx.Module):
     def restarted(self, when) -> WindowSums:
         """Where ``when``: the mean Jacobian stays as one term (with its noise) and the
         residual sums start again."""
-        dt = self.gram.dtype
+        dt = self.jacobian.dtype
         k = jnp.maximum(self.jacobians, 1).astype(dt)
         return WindowSums(
             jacobian=jnp.where(when, self.jacobian / k, self.jacobian),
-            gram=jnp.where(when, self.gram / (k * k), self.gram),
+            jacobian_noise=jnp.where(when, self.jacobian_noise / k, self.jacobian_noise),
             jacobians=jnp.where(when, jnp.minimum(self.jacobians, 1), self.jacobians),
             residual=jnp.where(when, 0.0, self.residual),
             point=jnp.where(when, 0.0, self.point),
@@ -99,7 +99,7 @@ def initial_state(y, f: tuple, dt, history: int, presearch: int, noise_block: in
         step=i0, history=jnp.broadcast_to(y, (history, p)).astype(dt),
         landing=jnp.broadcast_to(y, (history, p)).astype(dt), start=jnp.array(history, jnp.int32),
         window=jnp.array(history, jnp.int32), noise=noise.empty(f, noise_block, dt),
-        sums=WindowSums(jacobian=zj, gram=jnp.zeros((p, p), dt), jacobians=i0, residual=jnp.zeros(f, dt),
+        sums=WindowSums(jacobian=zj, jacobian_noise=zj, jacobians=i0, residual=jnp.zeros(f, dt),
                         point=zp, residuals=i0),
         last=LastStep(jacobian=zj, residual=jnp.zeros(f, dt)),
         step_noise=StepNoise(var=zp, count=i0, pairs=jnp.ones((), jnp.int32), gain=jnp.ones((), dt)),

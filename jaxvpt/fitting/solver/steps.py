@@ -7,7 +7,10 @@ residual is 0 (the fixed point is unbiased), and ``(J_a^T J_b + J_b^T J_a) / 2``
 estimates the noise-free ``J^T J`` (``J_a^T J_a`` is inflated by the
 Jacobian's noise, which shortens every step).  With a Jacobian ``J`` that is
 independent of both replicas (the window's mean, from earlier iterations),
-``g = J^T (r_a + r_b) / 2`` and ``H = J^T J`` less that mean's noise.
+``g = J^T (r_a + r_b) / 2`` and ``H = J^T J`` less that mean's noise: the Gram of the
+mean of the replicas' half-differences, whitened by the same weights (a sum of each step's
+Gram under the weights of its day overstated it up to 2.6x where the measured noise grew
+as the fit went on).
 """
 
 from __future__ import annotations

@@ -172,10 +172,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         ra, rb = white(r[0]).ravel(), white(r[1]).ravel()
         smooth = self.jacobian_smoothing or (lambda x: x)
         gc = cross_step_terms(ra, rb, flat(white(smooth(J[0]))), flat(white(smooth(J[1]))))
-        sums = state.sums
-        k = jnp.maximum(sums.jacobians, 1).astype(dt)
-        j_bar = flat(white(jnp.einsum("k...,kj->j...", sums.jacobian / k, T)))
-        gw = window_step_terms(ra, rb, j_bar, T.T @ (sums.gram / (k * k)) @ T)
+        sums, k = state.sums, jnp.maximum(state.sums.jacobians, 1).astype(dt)
+        j_bar, j_noise = (flat(white(jnp.einsum("k...,kj->j...", x / k, T)))
+                          for x in (sums.jacobian, sums.jacobian_noise))  # (whitened alike, by today's weights)
+        gw = window_step_terms(ra, rb, j_bar, j_noise.T @ j_noise)
         have = sums.jacobians > 0
         ga, gb, H, Hc = (jnp.where(have, w, c) for w, c in zip(gw, gc))
         H = denoised(H, Hc, self.min_shrink)
@@ -209,7 +209,6 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         sign test of burn-in."""
         dt = m.loss.dtype
         acc = ((i >= state.start) & ~probing).astype(dt)
-        half_j = flat(noise.whiten(m.white, 0.5 * (m.jacobian_x[0] - m.jacobian_x[1]), self.noise_block))
         rel = jax.jacfwd(coords.noise)(y) @ m.half_diff  # in the noise coordinates
         sums, sn, burn = state.sums, state.step_noise, state.burn_in
         use = ((sums.jacobians > 0) & ~probing).astype(dt)
@@ -220,7 +219,8 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
         return dataclasses.replace(
             state,
             sums=WindowSums(
-                jacobian=sums.jacobian + acc * mean_j, gram=sums.gram + acc * (half_j.T @ half_j),
+                jacobian=sums.jacobian + acc * mean_j,
+                jacobian_noise=sums.jacobian_noise + acc * 0.5 * (m.jacobian_x[0] - m.jacobian_x[1]),
                 jacobians=sums.jacobians + acc.astype(jnp.int32),
                 residual=sums.residual + acc * 0.5 * (m.residual[0] + m.residual[1]),
                 point=sums.point + acc * coords.physical(y),

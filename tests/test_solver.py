@@ -99,7 +99,10 @@ def test_landing_average_does_not_lean_toward_where_a_damped_window_opened():
     the whole Gauss-Newton steps land on, does not.  Over 40 keys: the estimate's z-scores have mean ~0 and variance
     ~1, the iterates' mean is many of its errors off.  (The Jacobian here is exact: a
     window's mean of a few noisy ones overshoots from far off.)"""
-    solver = StochasticGaussNewton(tol=0.0, history=48, step_noise=1e9, drift_z=1e9, max_step=2.0, average="landing")
+    # (error="rows": a window forced open at step 0 averages rows weighted by one or two pairs' noise, whose
+    # scatter the latest step's noise model does not describe)
+    solver = StochasticGaussNewton(tol=0.0, history=48, step_noise=1e9, drift_z=1e9, max_step=2.0, average="landing",
+                                   error="rows")
     fn = lambda y, a: (linear_residual(y, a), None)  # noqa: E731
     d = np.array([1.0, -1.0], np.float32)
     y0 = jnp.asarray(Y_STAR + d)
@@ -189,7 +192,10 @@ def test_stops_only_once_the_error_bars_have_their_residuals():
     of the iterates and restarts the residual sums the error bars are built from): a fit
     that stops has summed at least ``min_average`` residuals since (before the rule,
     most stopped with 3-7)."""
-    solver = StochasticGaussNewton(tol=0.05, history=160, step_noise=1e9, max_step=0.05, max_burn_in=8, drift_z=1.0)
+    # (error="rows": the steps here are clipped by the box, so the rows scatter less than the renders' noise
+    # model says, and most fits stop within the budget)
+    solver = StochasticGaussNewton(tol=0.05, history=160, step_noise=1e9, max_step=0.05, max_burn_in=8, drift_z=1.0,
+                                   error="rows")
     out = jax.vmap(lambda k: solve(solver, k, max_steps=160))(jax.random.split(jax.random.key(7), 40))
     done, summed = np.asarray(out.state.converged), np.asarray(out.state.sums.residuals)
     assert done.sum() >= 30 and np.all(summed[done] >= solver.min_average), summed[done]

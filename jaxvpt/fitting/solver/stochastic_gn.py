@@ -64,10 +64,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     Carlo error takes ``1 - a`` as the least lag-1 autocorrelation).  ``settle``: after a change of damping or
     pairs, the window opens ``settle / a`` steps later (0: at once); ``restart``: only a change that cuts the
     iterates' variance by this factor restarts it (1: every change; 2 calibrates g's error bars better but lets
-    coloured fits lean: ``docs/fitting.md``). ``error``: the landing mean's Monte Carlo error from the rows'
-    scatter (``"rows"``), from the iterates (``"iterates"``: too small for g from a 2x start, ``docs/fitting.md``)
-    or from the renders' measured noise through the window's normal matrix (``"model"``,
-    :func:`.averaging.model_stderr`).
+    coloured fits lean: ``docs/fitting.md``). ``error``: the landing mean's Monte Carlo error from the renders'
+    measured noise through the window's normal matrix (``"model"``, :func:`.averaging.model_stderr`), from the
+    rows' scatter (``"rows"``: too large where the normal matrix is noisy) or from the iterates (``"iterates"``:
+    too small for g from a 2x start); ``docs/fitting.md``.
     """
 
     rtol: float = 0.0
@@ -93,10 +93,10 @@ class StochasticGaussNewton(optx.AbstractLeastSquaresSolver):
     average: str = eqx.field(static=True, default="landing")
     settle: float = 2.0
     restart: float = 1.0
-    error: str = eqx.field(static=True, default="rows")
+    error: str = eqx.field(static=True, default="model")
 
     def __check_init__(self):
-        for name, allowed in (("average", ("landing", "iterates")), ("error", ("rows", "iterates", "model"))):
+        for name, allowed in (("average", ("landing", "iterates")), ("error", ("model", "rows", "iterates"))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"StochasticGaussNewton: {name} must be one of {', '.join(map(repr, allowed))} "
                                  f"(got {getattr(self, name)!r})")

@@ -161,13 +161,14 @@ def fit_target(scene, size):
 FIT_START = "sigma_s=1.5e-3,sigma_t=3e-3"  # about 2x and 3x the truth
 
 
-def timed_command(cmd, env):
-    """Wall seconds of a fresh process, its peak RSS (MB, from GNU time where present) and output."""
+def timed_command(cmd, env, cwd=None):
+    """Wall seconds of a fresh process, its peak RSS (MB, from GNU time where present) and output
+    (``cwd``: where it runs; ``python -m`` imports from there first)."""
     time_bin = "/usr/bin/time"
     use_time = os.path.exists(time_bin)
     full = [time_bin, "-f", "RSS_KB %M"] + cmd if use_time else cmd
     t0 = time.perf_counter()
-    out = subprocess.run(full, capture_output=True, text=True, env=env)
+    out = subprocess.run(full, capture_output=True, text=True, env=env, cwd=cwd)
     wall = time.perf_counter() - t0
     if out.returncode:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")

@@ -48,7 +48,7 @@ def fit_once(tree: Path, target: Path, cache: Path, out: Path) -> dict:
         str(out),
         "--no-progress",
     ]
-    wall, rss, _ = timed_command(cmd, env)
+    wall, rss, _ = timed_command(cmd, env, cwd=tree)  # (in the tree: ``-m`` would import the caller's directory)
     r = json.loads(out.read_text())
     return dict(
         wall_s=wall,

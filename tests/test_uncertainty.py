@@ -118,3 +118,12 @@ def test_target_part_takes_each_pixels_own_noise_not_the_smoothed_weights():
     ratio = {k: np.mean(v, 0) / true for k, v in got.items()}
     assert np.all(np.abs(ratio["own"] - 1) < 0.15), ratio
     assert np.all(ratio["smoothed"] > 1.3), ratio
+
+
+def test_total_stderr_is_never_below_the_monte_carlo_error():
+    """With a target part, ``sqrt(mc^2 + target)``; without one (a window restarted too recently),
+    at least the Monte Carlo error, and the Gauss-Newton error where there is no Monte Carlo error."""
+    mc, gn = np.array([0.03, 0.01]), np.array([0.02, 0.02])
+    np.testing.assert_allclose(uncertainty.total_stderr(mc, np.array([0.04**2, 0.0]), gn), [0.05, 0.01])
+    np.testing.assert_allclose(uncertainty.total_stderr(mc, None, gn), [0.03, 0.02])
+    np.testing.assert_allclose(uncertainty.total_stderr(None, None, gn), gn)

@@ -104,10 +104,7 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     se = np.sqrt(np.diag(cov))  # (flat, in coords.labels() order)
     est = hist["estimates"][-1]
     mc_flat = np.asarray(state.mc_stderr, np.float64) if hist["stderr"][-1] is not None else None
-    if mc_flat is not None and target is not None:
-        total_flat = np.sqrt(mc_flat**2 + target)
-    else:  # (too few residuals since the window restarted for the target's part: at least the Monte Carlo error)
-        total_flat = se if mc_flat is None else np.maximum(se, mc_flat)
+    total_flat = uncertainty.total_stderr(mc_flat, target, se)
     mc, total = (None if mc_flat is None else coords.group(mc_flat)), coords.group(total_flat)
     step_sd = None
     if int(state.step_noise.count):

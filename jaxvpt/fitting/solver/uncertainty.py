@@ -7,7 +7,7 @@
 * the target's part: the sandwich ``A^-1 (B - B_render) A^-1``
   (:func:`target_covariance`), robust to whatever the target's noise is per
   pixel.
-* ``total_stderr = sqrt(mc_stderr^2 + diag(target part))``.
+* ``total_stderr = sqrt(mc_stderr^2 + diag(target part))`` (:func:`total_stderr`).
 
 Host-side NumPy, once per fit.
 """
@@ -68,6 +68,14 @@ def target_covariance(J, r, L, cov_render, renders: int):
     Ai = np.linalg.inv(A)
     e, V = np.linalg.eigh(Ai @ B @ Ai)
     return (V * np.clip(e, 0.0, None)) @ V.T
+
+
+def total_stderr(mc, target, gauss_newton):
+    """The error to quote: ``sqrt(mc^2 + target)``; without a target part (too few residuals
+    since the window restarted) at least the Monte Carlo error ``mc``, else ``gauss_newton``."""
+    if mc is not None and target is not None:
+        return np.sqrt(mc**2 + target)
+    return gauss_newton if mc is None else np.maximum(gauss_newton, mc)
 
 
 def correlation(cov):

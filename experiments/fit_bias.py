@@ -221,8 +221,8 @@ def main(argv=None):
     ]
     extra = a.settings
     solvers = {
-        "truth": image_solver(tol=0.0, **extra),
-        "start": image_solver(**extra) if a.tol is None else image_solver(tol=a.tol, **extra),
+        "truth": image_solver(params, tol=0.0, **extra),
+        "start": image_solver(params, **extra) if a.tol is None else image_solver(params, tol=a.tol, **extra),
     }
     a.out.mkdir(parents=True, exist_ok=True)
     target = None

@@ -79,7 +79,7 @@ def main(argv=None):
         target = np.asarray(jaxvpt.render(scene, key=jax.random.key(2024 + k), spp=16384, estimator="freeflight"))
         log = []
         r = jaxvpt.fit(scene, target, params=params, init={q: float(np.ravel(v)[0]) for q, v in truth.items()},
-                       solver=image_solver(tol=0.0), config=FitConfig(max_depth=24), max_steps=a.truth_steps,
+                       solver=image_solver(params, tol=0.0), config=FitConfig(max_depth=24), max_steps=a.truth_steps,
                        key=jax.random.key(100 + k), callback=log.append)
         row = dict(key=k, gain=r.gain, pairs=r.pairs, values=window_stats(r, log, params, truth, r.gain))
         rows.append(row)

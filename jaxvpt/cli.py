@@ -109,7 +109,7 @@ def _fit(args) -> None:
     given = {k: v for k, v in settings.from_flags(args, FIT_FLAGS).items() if v is not None}
     scene = load_scene(args.scene, **{k: v for k, v in given.items() if k in ("width", "height")})
     config = FitConfig(**{k: v for k, v in given.items() if k not in ("width", "height")})
-    solver = image_solver(tol=args.tol) if args.solver == "gn" else args.solver
+    solver = image_solver(params, tol=args.tol) if args.solver == "gn" else args.solver
     json_path = Path(args.json) if args.json else None
 
     def fmt(x, spec):  # a value, or r/g/b of a chromatic coefficient

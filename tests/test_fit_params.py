@@ -138,3 +138,13 @@ def test_cli_init_reads_per_channel_values():
     assert parse_init("sigma_t=9e-4/1.3e-3/1.8e-3,g=0.3") == {"sigma_t": [9e-4, 1.3e-3, 1.8e-3], "g": 0.3}
     with pytest.raises(ValueError, match="r/g/b"):
         parse_init("sigma_t=1e-3/x")
+
+
+def test_the_default_solver_damps_harder_where_g_is_fitted():
+    """Where g is fitted the image solver's step noise limit is 0.014 (its steps no longer set the pairs
+    for sigma's, which then lean: docs/fitting.md); elsewhere the solver's own default, and a given one wins."""
+    from jaxvpt.fitting import image_solver
+
+    assert image_solver(("sigma_s", "sigma_t", "g")).step_noise == 0.014
+    assert image_solver(("sigma_s", "sigma_t")).step_noise is None
+    assert image_solver(("g",), step_noise=0.05).step_noise == 0.05

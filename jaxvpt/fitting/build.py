@@ -51,11 +51,19 @@ class FitSetup(NamedTuple):
     config: FitConfig
 
 
-def image_solver(**settings) -> StochasticGaussNewton:
+# where g is fitted: its steps no longer set the pairs for sigma's, whose iterates then lean where the image is curved
+# (+0.57% +- 0.13% in sigma_s from a 2x-dense start at 0.02, +0.02% +- 0.11% at this: docs/fitting.md)
+STEP_NOISE_G = 0.014
+
+
+def image_solver(params: Sequence[str] = (), **settings) -> StochasticGaussNewton:
     """:class:`StochasticGaussNewton` with the settings for images: the noise of a
     pixel's three channels measured as one block and smoothed over 2 pixels, and
     burn-in's one-render Jacobians smoothed over 2 pixels (the window's averaged
-    Jacobian is not smoothed: that would bias the step's length)."""
+    Jacobian is not smoothed: that would bias the step's length).  ``params``: the
+    fitted values; with ``g`` among them, ``step_noise`` defaults to 0.014."""
+    if "g" in params:
+        settings.setdefault("step_noise", STEP_NOISE_G)
     settings.setdefault("noise_block", 3)
     settings.setdefault("noise_smoothing", BoxBlur(2))
     settings.setdefault("jacobian_smoothing", BoxBlur(2, axes=(1, 2)))

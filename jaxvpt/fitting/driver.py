@@ -122,7 +122,7 @@ def fit(scene, target, *, params: Sequence[str] = SIGMA, init: Optional[dict] = 
 
             run = baselines.run(s, solver, max_steps, callback, status)
         else:
-            gn = image_solver() if isinstance(solver, str) else solver
+            gn = image_solver(s.coordinates.params) if isinstance(solver, str) else solver
             if gn.history < max_steps:
                 gn = eqx.tree_at(lambda g: g.history, gn, max_steps)
             run = _run(gn, s, max_steps, callback, status, progress, t0, timer)

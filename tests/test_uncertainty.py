@@ -127,3 +127,12 @@ def test_total_stderr_is_never_below_the_monte_carlo_error():
     np.testing.assert_allclose(uncertainty.total_stderr(mc, np.array([0.04**2, 0.0]), gn), [0.05, 0.01])
     np.testing.assert_allclose(uncertainty.total_stderr(mc, None, gn), [0.03, 0.02])
     np.testing.assert_allclose(uncertainty.total_stderr(None, None, gn), gn)
+
+
+def test_an_unfinished_fit_in_dense_fog_says_its_error_bars_are_too_small():
+    from jaxvpt.fitting.report import unfinished_warning
+
+    thin = unfinished_warning(0.005, 128, 2.0, 6.0)
+    dense = unfinished_warning(0.005, 128, 7.3, 6.0)
+    assert "error bars are valid" in thin and "1.45x their error bars" not in thin
+    assert "optical depth 7.3" in dense and "1.45x their error bars" in dense and "valid" not in dense

@@ -140,6 +140,21 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     )
 
 
+# RMS of error / error bar of fits from a 2x-dense start in fog of optical depth 7.3 that stopped at max_steps
+# (8 keys: experiments/results/fit_bias_dense_32.md)
+DENSE_UNFINISHED_RMS = 1.45
+
+
+def unfinished_warning(tol: float, iterations: int, camera_depth: float, dense_depth: float) -> str:
+    """What a fit that ended at max_steps without reaching ``tol`` (and without drifting) says."""
+    msg = f"the Monte Carlo error did not reach tol = {tol:g} in {iterations} iterations"
+    if camera_depth < dense_depth:
+        return msg + "; the error bars are valid, raise max_steps for smaller ones"
+    return (msg + f": in fog this dense (optical depth {camera_depth:.2g} along the camera's central ray) such fits "
+            f"from a far start came out with errors up to {DENSE_UNFINISHED_RMS:g}x their error bars "
+            "(docs/fitting.md); raise max_steps")
+
+
 def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list:
     out = []
     if singular:
@@ -156,8 +171,8 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
             out.append(f"the estimate was still moving when the fit stopped after {iterations} iterations: it has "
                        "not converged; raise max_steps")
         else:
-            out.append(f"the Monte Carlo error did not reach tol = {gn.tol:g} in {iterations} iterations; the error "
-                       "bars are valid, raise max_steps for smaller ones")
+            depth = float(np.max(est["sigma_t"])) * float(s.args[1].fog_length)
+            out.append(unfinished_warning(gn.tol, iterations, depth, s.config.dense_depth))
     bounds = s.args[1].scene.medium.bounds
     extent = float(np.linalg.norm(np.asarray(bounds.hi) - np.asarray(bounds.lo)))
     st = float(np.max(est["sigma_t"]))  # (chromatic: the densest channel)

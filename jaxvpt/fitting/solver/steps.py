@@ -9,8 +9,7 @@ Jacobian's noise, which shortens every step).  With a Jacobian ``J`` that is
 independent of both replicas (the window's mean, from earlier iterations),
 ``g = J^T (r_a + r_b) / 2`` and ``H = J^T J`` less that mean's noise: the Gram of the
 mean of the replicas' half-differences, whitened by the same weights (a sum of each step's
-Gram under the weights of its day overstated it up to 2.6x where the measured noise grew
-as the fit went on).
+Gram under that step's weights overstated it in g against an independent render's Jacobian).
 """
 
 from __future__ import annotations

@@ -219,9 +219,10 @@ def build_parser() -> argparse.ArgumentParser:
     settings.add_flags(f.add_argument_group("the fit's render settings (docs/fitting.md)"), FIT_FLAGS, help=FIT_HELP)
     f.add_argument("--solver", choices=SOLVERS, default="gn",
                    help="gn: stochastic Gauss-Newton with averaging (default; no bias measurable in grey, "
-                        "coloured, forward-scattering or unknown-exposure fog; error bars calibrated except "
-                        "sigma_s's in forward-scattering fits from a far start, about 1.5x too large, and dense "
-                        "fits that end at --max-steps, about 1.4x too small: docs/fitting.md, 'Bias and "
+                        "coloured, dense or unknown-exposure fog; forward-scattering fits from the truth lean "
+                        "+0.2%% (3 standard errors); error bars calibrated except the sigma's of forward-"
+                        "scattering fits from a far start, 1.5-1.75x too large, and dense fits that end at "
+                        "--max-steps, about 1.4x too small: docs/fitting.md, 'Bias and "
                         "calibration, measured'); lm, bfgs, adam: "
                         "optimistix on one fixed-key objective (biased at low spp, for comparison)")
     f.add_argument("--tol", type=float, default=0.005,

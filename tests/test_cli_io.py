@@ -121,3 +121,18 @@ def test_the_cli_leaves_a_set_device_count_alone():
     env = os.environ | {"JAX_NUM_CPU_DEVICES": "1"}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
     assert int(out.stdout.strip().splitlines()[-1]) == 1
+
+
+def test_every_command_prints_its_help():
+    """``--help`` of each command formats (a stray ``%`` in a help text breaks argparse)."""
+    import contextlib
+    import io
+
+    from jaxvpt.cli import build_parser
+
+    parser = build_parser()
+    for name in ("render", "fit", "export"):
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as stop:
+            parser.parse_args([name, "--help"])
+        assert stop.value.code == 0 and name in out.getvalue()

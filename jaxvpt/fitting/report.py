@@ -140,7 +140,7 @@ def finish(gn, s, run, timer, t0) -> FitResult:
     )
 
 
-# RMS of error / error bar of fits from a 2x-dense start in fog of optical depth 7.3 that stopped at max_steps
+# RMS of error / error bar of fits from a 2x-dense start in fog of optical depth 7.3 that ended at max_steps
 # (8 keys: experiments/results/fit_bias_dense_32.md)
 DENSE_UNFINISHED_RMS = 1.45
 
@@ -168,7 +168,7 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
                    f"{worst}): the estimate may lean by more than its error bars; a larger image or more spp helps")
     if not run["converged"] and not run["interrupted"]:
         if bool(state.drifting) or int(state.start) >= gn.history:
-            out.append(f"the estimate was still moving when the fit stopped after {iterations} iterations: it has "
+            out.append(f"the estimate was still moving when the fit ended after {iterations} iterations: it has "
                        "not converged; raise max_steps")
         else:
             depth = float(np.max(est["sigma_t"])) * float(s.args[1].fog_length)

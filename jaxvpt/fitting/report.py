@@ -16,15 +16,10 @@ from .solver import noise, uncertainty
 
 
 @eqx.filter_jit
-def _covariance(gn, sums):
-    return noise.covariance(sums, gn.noise_smoothing, gn.noise_shrink)
-
-
-@eqx.filter_jit
-def _pixel_covariance(gn, sums):
-    """Each pixel's own measured noise, unsmoothed (the smoothed one that weights the pixels is too low where a
-    bright, noisy pixel with a large Jacobian sits beside quieter ones)."""
-    return noise.covariance(sums, None, gn.noise_shrink)
+def _covariance(gn, sums, smoothed: bool = True):
+    """One render's measured noise: smoothed as it weights the pixels, or each pixel's own (the smoothed one is too
+    low where a bright, noisy pixel with a large Jacobian sits beside quieter ones)."""
+    return noise.covariance(sums, gn.noise_smoothing if smoothed else None, gn.noise_shrink)
 
 
 def check_brightness(s, residual) -> None:
@@ -90,7 +85,7 @@ def _errors(gn, s, state):
     cov, singular = uncertainty.gauss_newton_covariance(Jw, rw, dof(s.mask))
     target = None
     if not singular and n_res >= 2:
-        own = np.asarray(_pixel_covariance(gn, state.noise), dt)
+        own = np.asarray(_covariance(gn, state.noise, False), dt)
         target = np.diag(uncertainty.target_covariance(Jw, rw, L, own, 2 * n_res * pairs))
     valid = (np.asarray(s.mask) > 0) & (np.asarray(s.args[1].weight) > 0)
     fit = goodness.misfit(rw, np.broadcast_to(valid, rw.shape), s.config.misfit_radius)
@@ -157,6 +152,7 @@ def unfinished_warning(tol: float, iterations: int, camera_depth: float, dense_d
 
 def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list:
     out = []
+    st = float(np.max(est["sigma_t"]))  # (chromatic: the densest channel)
     if singular:
         out.append("the Jacobian is singular at the estimate: the image does not determine these coefficients")
     a = float(state.gain)
@@ -171,11 +167,9 @@ def _warnings(gn, s, state, run, est, se, singular, step_sd, iterations) -> list
             out.append(f"the estimate was still moving when the fit ended after {iterations} iterations: it has "
                        "not converged; raise max_steps")
         else:
-            depth = float(np.max(est["sigma_t"])) * float(s.args[1].fog_length)
-            out.append(unfinished_warning(gn.tol, iterations, depth, s.config.dense_depth))
+            out.append(unfinished_warning(gn.tol, iterations, st * float(s.args[1].fog_length), s.config.dense_depth))
     bounds = s.args[1].scene.medium.bounds
     extent = float(np.linalg.norm(np.asarray(bounds.hi) - np.asarray(bounds.lo)))
-    st = float(np.max(est["sigma_t"]))  # (chromatic: the densest channel)
     depth = st * extent
     no_fog = depth < s.config.no_fog_depth or ("sigma_t" in se and np.all(np.asarray(se["sigma_t"]) >
                                                                           np.asarray(est["sigma_t"])))

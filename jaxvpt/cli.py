@@ -218,12 +218,11 @@ def build_parser() -> argparse.ArgumentParser:
                                   "homogeneous fog as height fog")
     settings.add_flags(f.add_argument_group("the fit's render settings (docs/fitting.md)"), FIT_FLAGS, help=FIT_HELP)
     f.add_argument("--solver", choices=SOLVERS, default="gn",
-                   help="gn: stochastic Gauss-Newton with averaging (default; no bias measurable in grey, coloured, "
-                        "dense or unknown-exposure fog; forward-scattering fits from the truth lean +0.2%% (3 "
-                        "standard errors); error bars calibrated except the sigma's of forward-scattering fits from "
-                        "a far start, 1.5-1.75x too large, and dense fits that end at --max-steps, about 1.4x too "
-                        "small: docs/fitting.md, 'Bias and calibration, measured'); lm, bfgs, adam: optimistix on "
-                        "one fixed-key objective (biased at low spp, for comparison)")
+                   help="gn: stochastic Gauss-Newton with averaging (default; no bias measurable in grey, "
+                        "forward-scattering, coloured, dense or unknown-exposure fog; error bars calibrated except "
+                        "in dense fits that end at --max-steps, about 1.4x too small: docs/fitting.md, 'Bias and "
+                        "calibration, measured'); lm, bfgs, adam: optimistix on one fixed-key objective (biased at "
+                        "low spp, for comparison)")
     f.add_argument("--tol", type=float, default=0.005,
                    help="gn: stop when the Monte Carlo error of the estimate is below this fraction (default 0.005)")
     f.add_argument("--max-steps", type=int, default=None,

@@ -42,8 +42,8 @@ class FitConfig:
     warns that the target shows little fog.
     ``max_steps``, ``max_steps_g``: the fit's iterations at most where ``max_steps`` is
     not given, without and with ``g`` among the fitted values (a step tells less about
-    ``g``: from a 2x-off start 24 of 24 fits of g reached the default tolerance, at a median
-    of 73.5 and at most 159 iterations: ``experiments/results/fit_bias_hg_32.md``).
+    ``g``: from a 2x-off start 48 of 48 fits of g reached the default tolerance, at a median
+    of 74 and at most 159 iterations: ``experiments/results/fit_bias_hg_32.md``).
     ``albedo_clip``: a start's
     albedo is clipped into ``[albedo_clip, 1 - albedo_clip]``.  ``misfit_radius``,
     ``misfit_z``: the goodness of fit compares the residual with its box average over

@@ -17,7 +17,9 @@ Targets (``--size``, ``--target-spp`` spp, depth 64, ``freeflight+equiangular``,
 
 Starts: sigma 2.5x too dense or too thin (for ``rgb`` 2.5x or 0.4x the
 channels' mean, so 1.9-3.7x off per channel).  Each (target, start) runs
-``--keys`` fit keys with the default solver and settings.  Reports each
+``--keys`` fit keys with the default solver and settings; every fit has a key
+of its own (fits that shared one would share their Monte Carlo noise, so their
+errors would lean together).  Reports each
 value's error, error / reported error, the largest correlation, the fit's
 warnings, iterations and wall time.  Outputs under ``--out``:
 ``fit_real_fog.json``, ``.md`` and ``.png``.
@@ -118,30 +120,34 @@ def starts(case):
         yield label, {p: f * float(np.mean(truth[p])) for p in ("sigma_s", "sigma_t")} | others
 
 
-def run(args) -> list:
+def run(args, command: str) -> list:
     path = args.out / "fit_real_fog.json"
-    rows = json.loads(path.read_text())["rows"] if path.exists() else []
+    stored = json.loads(path.read_text()) if path.exists() else {}
+    rows = stored.get("rows", [])
+    commands = stored.get("commands", []) + [command]  # (the runs whose rows the file keeps, in order)
     rows = [r for r in rows if r["case"] not in args.cases]  # this run's cases are measured afresh
     for case in args.cases:
         _, fit_scene, params, truth = CASES[case]
         for t in range(args.targets):
             tgt = target(case, t, args)
-            for label, init in starts(case):
+            for si, (label, init) in enumerate(starts(case)):
                 for k in range(args.keys):
+                    fit_key = 100 + k + 1000 * t + 500 * si  # (distinct for every target, start and key)
                     r = jaxvpt.fit(
                         scene(fit_scene, args.size),
                         tgt,
                         params=params,
                         init=init,
-                        key=jax.random.key(100 + k),
+                        key=jax.random.key(fit_key),
                         config=config(args),
                         max_steps=args.max_steps,
                     )
-                    rows.append(row(case, t, label, k, r, truth))
+                    rows.append(row(case, t, label, fit_key, r, truth))
                     print(case, t, label, k, format_errors(rows[-1]), f"{r.iterations} it {r.wall_s:.1f} s", flush=True)
                     io.write_json(
                         path,
-                        dict(rows=rows, commit=head_commit(), config=dict(size=args.size, target_spp=args.target_spp)),
+                        dict(rows=rows, commit=head_commit(), commands=commands,
+                             config=dict(size=args.size, target_spp=args.target_spp)),
                     )
     return rows
 
@@ -194,6 +200,22 @@ def within(r, n=3) -> bool:
     return all(abs(z) <= n for p in r["params"] for z in r["z"][p])
 
 
+def mean_error(rs) -> str:
+    """The mean error over the targets (each target's fits averaged first: its noise is common to them)
+    with its standard error."""
+    targets = sorted({r["target"] for r in rs})
+    out = []
+    for p in rs[0]["params"]:
+        per = np.array([np.mean([r["err"][p] for r in rs if r["target"] == t], axis=0) for t in targets])
+        m = per.mean(0)
+        se = per.std(0, ddof=1) / np.sqrt(len(targets)) if len(targets) > 1 else None
+        one = (lambda a, b: f"{a:+.3f} +- {b:.3f}") if p == "g" else (lambda a, b: f"{a:+.2%} +- {b:.2%}")
+        if se is None:  # (one target: no spread to estimate the mean's error from)
+            se, one = m, (lambda a, b: f"{a:+.3f}") if p == "g" else (lambda a, b: f"{a:+.2%}")
+        out.append(f"{p} " + "/".join(one(a, b) for a, b in zip(np.ravel(m), np.ravel(se))))
+    return ", ".join(out) + f" over {len(targets)} targets"
+
+
 def report(data, args) -> str:
     rows = data["rows"]
     size, spp = data["config"]["size"], data["config"]["target_spp"]
@@ -207,7 +229,8 @@ def report(data, args) -> str:
         "and the thin one with g = 0.9, "
         "exposure 1. Default solver and settings.",
         "",
-        f"Command: `python experiments/fit_real_fog.py`; commit "
+        "Command: " + "; then ".join(f"`{c}`" for c in data.get("commands", ["python experiments/fit_real_fog.py"]))
+        + "; commit "
         f"{stored_commit(data, Path(args.out) / 'fit_real_fog.json')}.",
         "",
         "| case | target | start | key | errors (g: absolute; rgb: r/g/b) | error / reported error | "
@@ -227,12 +250,11 @@ def report(data, args) -> str:
         if not rs:
             continue
         warned = sum(any("strongly correlated" in w for w in r["warnings"]) for r in rs)
-        mean = {p: np.mean([r["err"][p] for r in rs], axis=0) for p in rs[0]["params"]}
-        mean = format_errors(dict(params=rs[0]["params"], err={p: np.ravel(m).tolist() for p, m in mean.items()}))
+        reached = sum(r["result"] == "successful" for r in rs)
         md.append(
             f"- `{case}`: {sum(map(close, rs))} of {len(rs)} fits within 2% (g within 0.01) in every value, "
-            f"{sum(map(within, rs))} within 3 reported errors; {warned} warned of a strong correlation; "
-            f"mean error {mean} over {len({r['target'] for r in rs})} targets."
+            f"{sum(map(within, rs))} within 3 reported errors, {reached} reached the tolerance; {warned} warned of "
+            f"a strong correlation; mean error {mean_error(rs)}."
         )
     return "\n".join(md) + "\n"
 
@@ -269,7 +291,7 @@ def plot(data, path):
 def main(argv=None):
     args = parse_args(argv)
     if not args.report_only:
-        run(args)
+        run(args, ("python experiments/fit_real_fog.py " + " ".join(sys.argv[1:] if argv is None else argv)).strip())
     data = json.loads((args.out / "fit_real_fog.json").read_text())
     (args.out / "fit_real_fog.md").write_text(report(data, args))
     plot(data, args.out / "fit_real_fog.png")

@@ -166,11 +166,14 @@ def test_real_fog_study_runs_at_a_tiny_size(tmp_path):
     assert [len(rows[-1]["err"][p]) for p in ("sigma_s", "sigma_t")] == [3, 3]
     assert [r["start"] for r in rows[:2]] == ["2.5x-dense, g 0.3", "2.5x-thin, g 0.9"]
     md = (tmp_path / "fit_real_fog.md").read_text()
-    assert "Command: `python experiments/fit_real_fog.py`" in md and "| rgb | 0 | 2.5x-thin | 0 |" in md
+    assert all(len({r["key"] for r in rows if r["case"] == c}) == 2 for c in ("hg", "exposure", "rgb"))  # (own keys)
+    assert "Command: `python experiments/fit_real_fog.py --size" in md and "| rgb | 0 | 2.5x-thin | 600 |" in md
+    assert "reached the tolerance" in md
     assert (tmp_path / "fit_real_fog.png").stat().st_size > 0
     study.main(common + ["--cases", "exposure"])
     again = json.loads((tmp_path / "fit_real_fog.json").read_text())["rows"]
     assert [r["case"] for r in again] == ["hg"] * 2 + ["rgb"] * 2 + ["exposure"] * 2
+    assert "; then `python experiments/fit_real_fog.py --size" in (tmp_path / "fit_real_fog.md").read_text()
     with pytest.raises(SystemExit):
         study.parse_args(["--cases", "smoke"])
 

@@ -60,22 +60,20 @@ def lookup(table, shape: tuple, box_min, box_max, x, y, z):
     return c[..., 0] * (1 - wz) + c[..., 1] * wz
 
 
-def corner_weights(shape: tuple, box_min, box_max, x, y, z):
-    """The flat indices into the grid's ``values`` of the 8 voxels a trilinear lookup at
-    ``(x, y, z)`` blends and their weights, each ``(..., 8)`` in :func:`corner_table`'s order
-    (``sum(w * values.ravel()[idx], -1)`` is :func:`density`)."""
+def corner_cell(shape: tuple, box_min, box_max, x, y, z):
+    """The row of the grid's :func:`corner_table` that a trilinear lookup at ``(x, y, z)``
+    reads (flat index into its first three axes, ``(...,)``) and its 8 corners' weights
+    ``(..., 8)`` in the table's order (``sum(w * table.reshape(-1, 8)[cell], -1)`` is
+    :func:`density`): a derivative scatters one row of 8 per lookup instead of 8 voxels."""
     nz, ny, nx = shape
     fx, fy, fz = ((c - lo) / (hi - lo) for c, lo, hi in zip((x, y, z), box_min, box_max))
-    ix = _corners(voxel_coordinates(fx, nx), nx)
-    iy = _corners(voxel_coordinates(fy, ny), ny)
-    iz = _corners(voxel_coordinates(fz, nz), nz)
-    idx, w = [], []
-    for a in (0, 1):
-        for b in (0, 1):
-            for c in (0, 1):
-                idx.append((iz[a] * ny + iy[b]) * nx + ix[c])
-                w.append((iz[2] if a else 1 - iz[2]) * (iy[2] if b else 1 - iy[2]) * (ix[2] if c else 1 - ix[2]))
-    return jnp.stack(idx, -1), jnp.stack(w, -1)
+    ix, _, wx = _corners(voxel_coordinates(fx, nx), nx)
+    iy, _, wy = _corners(voxel_coordinates(fy, ny), ny)
+    iz, _, wz = _corners(voxel_coordinates(fz, nz), nz)
+    cell = (iz * max(ny - 1, 1) + iy) * max(nx - 1, 1) + ix
+    w = [(wz if a else 1 - wz) * (wy if b else 1 - wy) * (wx if c else 1 - wx)
+         for a in (0, 1) for b in (0, 1) for c in (0, 1)]
+    return cell, jnp.stack(w, -1)
 
 
 def density(values, box_min, box_max, x, y, z):

@@ -7,8 +7,10 @@ delta tracking, ``p`` detached) or ``sigma_s rho / (mu p)`` (its real collision)
 weight times that factor's log-derivative (``-(sigma_t / mu) / (1 - a)`` for a null one), and
 ``rho`` is a trilinear blend of 8 voxels.  The backward pass keeps nothing of the forward
 walk but its inputs and final weight: it walks again from the same seed (the same events,
-bit for bit), and every collision adds its 8 voxels' share to one grid-shaped cotangent
-(a scatter-add over the batch), so memory does not grow with the number of collisions.
+bit for bit), and every collision adds its 8 corners' share to one row of a cotangent of
+the grid's corner table (a scatter-add of rows over the batch, which the corner table's own
+derivative turns into the grid's once at the end), so memory does not grow with the number
+of collisions.
 :func:`walks` is a ``jax.custom_vjp`` over a batch of rays: ``jax.grad`` works through it,
 ``jax.jvp`` does not (use the plain walks of :mod:`.tracking` for forward mode).  The
 majorants need headroom (``a < 1``): a null factor's log-derivative divides by ``1 - a``.
@@ -52,7 +54,8 @@ def _bwd(ratio, res, cts):
     begin = jax.vmap(lambda o_, d_, a, b, s: tracking.start(m, tuple(o_), tuple(d_), a, b, s))
     rays, states = begin(o, d, t0, t1, seed)
     step = jax.vmap(lambda r, c: tracking.step(m, r, c, ratio))
-    zero = dict(values=jnp.zeros(values.size, values.dtype), sigma_t=jnp.zeros_like(sigma_t),
+    table, to_values = jax.vjp(grid.corner_table, values)
+    zero = dict(table=jnp.zeros((table.size // 8, 8), table.dtype), sigma_t=jnp.zeros_like(sigma_t),
                 sigma_s=jnp.zeros_like(sigma_s))
 
     lanes = (lambda v: v[None]) if jnp.ndim(sigma_t) else (lambda v: v)  # a coefficient against (n, 3) weights
@@ -75,8 +78,8 @@ def _bwd(ratio, res, cts):
         d_st = jnp.where(chan(null), -weight * rho / mu * inv, 0.0)
         d_ss = jnp.where(chan(real), run * rho / mp, 0.0)
         g_rho = jnp.sum(ct * d_rho, axis=-1) if jnp.ndim(sigma_t) else ct * d_rho
-        idx, w = grid.corner_weights(values.shape, box_min, box_max, *ev["x"])
-        g = dict(values=g["values"].at[idx.reshape(-1)].add((g_rho[:, None] * w).reshape(-1)),
+        cell, w = grid.corner_cell(values.shape, box_min, box_max, *ev["x"])
+        g = dict(table=g["table"].at[cell].add(g_rho[:, None] * w),
                  sigma_t=g["sigma_t"] + jnp.sum(ct * d_st, axis=0), sigma_s=g["sigma_s"] + jnp.sum(ct * d_ss, axis=0))
         if not ratio:  # the null factors so far (a real collision's derivative needs them)
             factor = one_minus / chan(jnp.where(ev["p"] < 1.0, 1.0 - ev["p"], 1.0))
@@ -86,7 +89,7 @@ def _bwd(ratio, res, cts):
 
     _, _, g = jax.lax.while_loop(lambda carry: jnp.any(~carry[0]["done"]), body, (states, jnp.ones_like(weight), zero))
     none = lambda x: jax.tree.map(jnp.zeros_like, x)  # noqa: E731
-    return (g["values"].reshape(values.shape), g["sigma_t"], g["sigma_s"], none(majorants), none(box_min),
+    return (to_values(g["table"].reshape(table.shape))[0], g["sigma_t"], g["sigma_s"], none(majorants), none(box_min),
             none(box_max), none(o), none(d), none(t0), none(t1), None)
 
 

@@ -47,13 +47,20 @@ def corner_table(values):
     return jnp.stack(parts, -1)
 
 
-def lookup(table, shape: tuple, box_min, box_max, x, y, z):
-    """:func:`density` from a grid's :func:`corner_table` (``shape``: the grid's ``(nz, ny, nx)``)."""
+def _cell(shape: tuple, box_min, box_max, x, y, z):
+    """The lower corner voxel ``(iz, iy, ix)`` of the cell between voxel centres that holds
+    ``(x, y, z)`` and the upper corners' weights ``(wz, wy, wx)``."""
     nz, ny, nx = shape
     fx, fy, fz = ((c - lo) / (hi - lo) for c, lo, hi in zip((x, y, z), box_min, box_max))
     ix, _, wx = _corners(voxel_coordinates(fx, nx), nx)
     iy, _, wy = _corners(voxel_coordinates(fy, ny), ny)
     iz, _, wz = _corners(voxel_coordinates(fz, nz), nz)
+    return (iz, iy, ix), (wz, wy, wx)
+
+
+def lookup(table, shape: tuple, box_min, box_max, x, y, z):
+    """:func:`density` from a grid's :func:`corner_table` (``shape``: the grid's ``(nz, ny, nx)``)."""
+    (iz, iy, ix), (wz, wy, wx) = _cell(shape, box_min, box_max, x, y, z)
     v = table[iz, iy, ix]  # (..., 8)
     c = v[..., 0::2] * (1 - wx[..., None]) + v[..., 1::2] * wx[..., None]
     c = c[..., 0::2] * (1 - wy[..., None]) + c[..., 1::2] * wy[..., None]
@@ -66,10 +73,7 @@ def corner_cell(shape: tuple, box_min, box_max, x, y, z):
     ``(..., 8)`` in the table's order (``sum(w * table.reshape(-1, 8)[cell], -1)`` is
     :func:`density`): a derivative scatters one row of 8 per lookup instead of 8 voxels."""
     nz, ny, nx = shape
-    fx, fy, fz = ((c - lo) / (hi - lo) for c, lo, hi in zip((x, y, z), box_min, box_max))
-    ix, _, wx = _corners(voxel_coordinates(fx, nx), nx)
-    iy, _, wy = _corners(voxel_coordinates(fy, ny), ny)
-    iz, _, wz = _corners(voxel_coordinates(fz, nz), nz)
+    (iz, iy, ix), (wz, wy, wx) = _cell(shape, box_min, box_max, x, y, z)
     cell = (iz * max(ny - 1, 1) + iy) * max(nx - 1, 1) + ix
     w = [(wz if a else 1 - wz) * (wy if b else 1 - wy) * (wx if c else 1 - wx)
          for a in (0, 1) for b in (0, 1) for c in (0, 1)]

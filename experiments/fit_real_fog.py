@@ -143,7 +143,8 @@ def run(args, command: str) -> list:
                         max_steps=args.max_steps,
                     )
                     rows.append(row(case, t, label, fit_key, r, truth))
-                    print(case, t, label, k, format_errors(rows[-1]), f"{r.iterations} it {r.wall_s:.1f} s", flush=True)
+                    print(case, t, label, fit_key, format_errors(rows[-1]), f"{r.iterations} it {r.wall_s:.1f} s",
+                          flush=True)
                     io.write_json(
                         path,
                         dict(rows=rows, commit=head_commit(), commands=commands,
@@ -208,11 +209,11 @@ def mean_error(rs) -> str:
     for p in rs[0]["params"]:
         per = np.array([np.mean([r["err"][p] for r in rs if r["target"] == t], axis=0) for t in targets])
         m = per.mean(0)
-        se = per.std(0, ddof=1) / np.sqrt(len(targets)) if len(targets) > 1 else None
-        one = (lambda a, b: f"{a:+.3f} +- {b:.3f}") if p == "g" else (lambda a, b: f"{a:+.2%} +- {b:.2%}")
-        if se is None:  # (one target: no spread to estimate the mean's error from)
-            se, one = m, (lambda a, b: f"{a:+.3f}") if p == "g" else (lambda a, b: f"{a:+.2%}")
-        out.append(f"{p} " + "/".join(one(a, b) for a, b in zip(np.ravel(m), np.ravel(se))))
+        se = per.std(0, ddof=1) / np.sqrt(len(targets)) if len(targets) > 1 else None  # (one target: no spread)
+        fmt = "{:+.3f}" if p == "g" else "{:+.2%}"
+        bars = [None] * np.size(m) if se is None else np.ravel(se)
+        out.append(f"{p} " + "/".join(fmt.format(a) + ("" if b is None else " +- " + fmt.format(b).lstrip("+"))
+                                      for a, b in zip(np.ravel(m), bars)))
     return ", ".join(out) + f" over {len(targets)} targets"
 
 

@@ -1,2 +1,2 @@
 """Numerical building blocks: three-vectors, counter-based random numbers, vectorised
-trigonometry and compute-once stages."""
+trigonometry, compute-once stages and loops that narrow as lanes finish."""

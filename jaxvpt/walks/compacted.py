@@ -21,6 +21,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ..numerics.narrowing import live_first
 from ..transport.bounce import bounce, initial_paths, stratified
 from .thinning import thin_in_place, thinning_depths
 from .uniforms import bounce_uniforms
@@ -34,17 +35,6 @@ def block_size(n: int, target: int) -> int:
     while n % b:
         b -= 1
     return b
-
-
-def _live_first(alive):
-    """Lane indices, live lanes first in order (a stable partition from prefix sums,
-    O(n); a sort is far slower on the CPU), and the number of live lanes."""
-    with jax.named_scope("compaction"):
-        a = alive.astype(jnp.int32)
-        live = jnp.sum(a)
-        dest = jnp.where(a > 0, jnp.cumsum(a) - 1, live + jnp.cumsum(1 - a) - 1)
-        order = jnp.zeros_like(dest).at[dest].set(jnp.arange(dest.shape[0], dtype=dest.dtype), unique_indices=True)
-    return order, live
 
 
 def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = False, block: int = BLOCK,
@@ -89,11 +79,11 @@ def trace_compacted(scene, origin, direction, seeds, index, derivatives: bool = 
             with jax.named_scope("thinning"):
                 state = jax.lax.cond(jnp.any(cuts == k + 1), lambda s: thin_in_place(s, index, level, row),
                                      lambda s: s, state)
-        return (state,) + _live_first(state.alive), None
+        return (state,) + live_first(state.alive), None
 
     if scene.checkpoint:  # reverse mode stores only the carry between bounces
         one_bounce = jax.checkpoint(one_bounce)
-    carry = (state,) + _live_first(state.alive)
+    carry = (state,) + live_first(state.alive)
     if reversible:
         (state, _, _), _ = jax.lax.scan(one_bounce, carry, jnp.arange(steps))
     else:  # until every path has ended

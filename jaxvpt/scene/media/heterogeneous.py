@@ -100,14 +100,10 @@ class GridMedium(BoxMedium):
             out = replay.walks(ratio, self.density, self.sigma_t, sigma_s, maj, lo, hi, jnp.stack(flat[:3], -1),
                                jnp.stack(flat[3:6], -1), *flat[6:])
         else:
-            def one(ox, oy, oz, dx, dy, dz, a, b, s):
-                if ratio:
-                    w = tracking.transmittance(self.density, maj, self.sigma_t, lo, hi, (ox, oy, oz), (dx, dy, dz),
-                                               a, b, s)
-                    return b, w, jnp.array(False)
-                return tracking.sample_distance(self.density, maj, self.sigma_t, sigma_s, lo, hi, (ox, oy, oz),
-                                                (dx, dy, dz), a, b, s)
-            out = jax.vmap(one)(*flat)
+            c = tracking.walks(self.density, maj, self.sigma_t, sigma_s, lo, hi, tuple(flat[:3]), tuple(flat[3:6]),
+                               *flat[6:], ratio=ratio)
+            out = (flat[7], c["weight"], c["hit"]) if ratio else (jnp.where(c["hit"], c["t"], flat[7]), c["weight"],
+                                                                   c["hit"])
         return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
     def scattering(self, x):

@@ -23,13 +23,13 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from ...numerics.narrowing import narrowing_while
 from . import grid, tracking
 
 
 def _forward(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
-    one = lambda o_, d_, a, b, s: tracking.walk(  # noqa: E731
-        values, majorants, sigma_t, sigma_s, box_min, box_max, tuple(o_), tuple(d_), a, b, s, ratio)
-    out = jax.vmap(one)(o, d, t0, t1, seed)
+    out = tracking.walks(values, majorants, sigma_t, sigma_s, box_min, box_max, tuple(o.T), tuple(d.T), t0, t1, seed,
+                         ratio)
     return jnp.where(out["hit"], out["t"], t1), out["weight"], out["hit"]
 
 
@@ -51,18 +51,18 @@ def _bwd(ratio, res, cts):
     values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed, weight = res
     ct = cts[1]  # (the distances and hits are detached)
     m = tracking.medium(values, majorants, sigma_t, sigma_s, box_min, box_max)
-    begin = jax.vmap(lambda o_, d_, a, b, s: tracking.start(m, tuple(o_), tuple(d_), a, b, s))
-    rays, states = begin(o, d, t0, t1, seed)
+    rays, states = jax.vmap(lambda o_, d_, a, b, s: tracking.start(m, o_, d_, a, b, s))(tuple(o.T), tuple(d.T), t0, t1,
+                                                                                           seed)
     step = jax.vmap(lambda r, c: tracking.step(m, r, c, ratio))
     table, to_values = jax.vjp(grid.corner_table, values)
     zero = dict(table=jnp.zeros((table.size // 8, 8), table.dtype), sigma_t=jnp.zeros_like(sigma_t),
                 sigma_s=jnp.zeros_like(sigma_s))
 
-    lanes = (lambda v: v[None]) if jnp.ndim(sigma_t) else (lambda v: v)  # a coefficient against (n, 3) weights
-    st, ss = lanes(sigma_t), lanes(sigma_s)
+    against = (lambda v: v[None]) if jnp.ndim(sigma_t) else (lambda v: v)  # a coefficient against (n, 3) weights
+    st, ss = against(sigma_t), against(sigma_s)
 
-    def body(carry):
-        c, run, g = carry
+    def body(lanes, g):
+        rays, c, run, ct, weight = lanes
         new, ev = step(rays, c)
         live = ev["collide"] & ~c["done"]
         chan = lambda v: v if jnp.ndim(sigma_t) == 0 else v[:, None]  # noqa: E731  (a per-ray value per channel)
@@ -84,10 +84,10 @@ def _bwd(ratio, res, cts):
         if not ratio:  # the null factors so far (a real collision's derivative needs them)
             factor = one_minus / chan(jnp.where(ev["p"] < 1.0, 1.0 - ev["p"], 1.0))
             run = jnp.where(chan(null), run * factor, run)
-        c = jax.tree.map(lambda a, b: jnp.where(c["done"].reshape((-1,) + (1,) * (a.ndim - 1)), a, b), c, new)
-        return c, run, g
+        return (rays, tracking.keep_done(c, new), run, ct, weight), g
 
-    _, _, g = jax.lax.while_loop(lambda carry: jnp.any(~carry[0]["done"]), body, (states, jnp.ones_like(weight), zero))
+    lanes = (rays, states, jnp.ones_like(weight), ct, weight)
+    _, g = narrowing_while(body, lambda lanes: lanes[1]["done"], lanes, zero)
     none = lambda x: jax.tree.map(jnp.zeros_like, x)  # noqa: E731
     return (to_values(g["table"].reshape(table.shape))[0], g["sigma_t"], g["sigma_s"], none(majorants), none(box_min),
             none(box_max), none(o), none(d), none(t0), none(t1), None)

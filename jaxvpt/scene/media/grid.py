@@ -69,15 +69,20 @@ def lookup(table, shape: tuple, box_min, box_max, x, y, z):
 
 def corner_cell(shape: tuple, box_min, box_max, x, y, z):
     """The row of the grid's :func:`corner_table` that a trilinear lookup at ``(x, y, z)``
-    reads (flat index into its first three axes, ``(...,)``) and its 8 corners' weights
-    ``(..., 8)`` in the table's order (``sum(w * table.reshape(-1, 8)[cell], -1)`` is
-    :func:`density`): a derivative scatters one row of 8 per lookup instead of 8 voxels."""
+    reads (flat index into its first three axes, ``(...,)``) and the upper corners' weights
+    ``(wz, wy, wx)`` (:func:`corner_weights` makes the row's 8 weights: ``sum(w *
+    table.reshape(-1, 8)[cell], -1)`` is :func:`density`): a derivative scatters one row of 8
+    per lookup instead of 8 voxels."""
     nz, ny, nx = shape
-    (iz, iy, ix), (wz, wy, wx) = _cell(shape, box_min, box_max, x, y, z)
-    cell = (iz * max(ny - 1, 1) + iy) * max(nx - 1, 1) + ix
+    (iz, iy, ix), upper = _cell(shape, box_min, box_max, x, y, z)
+    return (iz * max(ny - 1, 1) + iy) * max(nx - 1, 1) + ix, upper
+
+
+def corner_weights(wz, wy, wx):
+    """The 8 trilinear weights ``(..., 8)`` of a :func:`corner_table` row, in its order."""
     w = [(wz if a else 1 - wz) * (wy if b else 1 - wy) * (wx if c else 1 - wx)
          for a in (0, 1) for b in (0, 1) for c in (0, 1)]
-    return cell, jnp.stack(w, -1)
+    return jnp.stack(w, -1)
 
 
 def density(values, box_min, box_max, x, y, z):

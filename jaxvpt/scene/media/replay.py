@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from ...numerics.narrowing import narrowing_while
+from ...numerics.stage import stage
 from . import grid, tracking
 
 
@@ -56,14 +57,16 @@ def _bwd(ratio, res, cts):
     step = jax.vmap(lambda r, c: tracking.step(m, r, c, ratio))
     table, to_values = jax.vjp(grid.corner_table, values)
     zero = dict(table=jnp.zeros((table.size // 8, 8), table.dtype), sigma_t=jnp.zeros_like(sigma_t),
-                sigma_s=jnp.zeros_like(sigma_s))
+                sigma_s=jnp.zeros_like(sigma_s), steps=jnp.int32(0))  # (steps: a stage's traced True)
 
     against = (lambda v: v[None]) if jnp.ndim(sigma_t) else (lambda v: v)  # a coefficient against (n, 3) weights
     st, ss = against(sigma_t), against(sigma_s)
 
-    def body(lanes, g):
-        rays, c, run, ct, weight = lanes
+    def terms(rays, c, run, ct, weight):
+        """A step and its derivative terms per lane (a stage: the row scatter's ``(n, 8)``
+        update would otherwise recompute the whole step for each of its 8 corners)."""
         new, ev = step(rays, c)
+        new["weight"] = c["weight"]  # (the replay reads the final weight, not the running one)
         live = ev["collide"] & ~c["done"]
         chan = lambda v: v if jnp.ndim(sigma_t) == 0 else v[:, None]  # noqa: E731  (a per-ray value per channel)
         if ratio:
@@ -77,14 +80,20 @@ def _bwd(ratio, res, cts):
         d_rho = jnp.where(chan(null), -weight * st / mu * inv, 0.0) + jnp.where(chan(real), run * ss / mp, 0.0)
         d_st = jnp.where(chan(null), -weight * rho / mu * inv, 0.0)
         d_ss = jnp.where(chan(real), run * rho / mp, 0.0)
-        g_rho = jnp.sum(ct * d_rho, axis=-1) if jnp.ndim(sigma_t) else ct * d_rho
-        cell, w = grid.corner_cell(values.shape, box_min, box_max, *ev["x"])
-        g = dict(table=g["table"].at[cell].add(g_rho[:, None] * w),
-                 sigma_t=g["sigma_t"] + jnp.sum(ct * d_st, axis=0), sigma_s=g["sigma_s"] + jnp.sum(ct * d_ss, axis=0))
+        share = jnp.sum(ct * d_rho, axis=-1) if jnp.ndim(sigma_t) else ct * d_rho
+        cell, upper = grid.corner_cell(values.shape, box_min, box_max, *ev["x"])
         if not ratio:  # the null factors so far (a real collision's derivative needs them)
             factor = one_minus / chan(jnp.where(ev["p"] < 1.0, 1.0 - ev["p"], 1.0))
             run = jnp.where(chan(null), run * factor, run)
-        return (rays, tracking.keep_done(c, new), run, ct, weight), g
+        return (tracking.keep_done(c, new), run, share, cell, upper, jnp.sum(ct * d_st, axis=0),
+                jnp.sum(ct * d_ss, axis=0))
+
+    def body(lanes, g):
+        rays, c, run, ct, weight = lanes
+        c, run, share, cell, upper, d_st, d_ss = stage(g["steps"] >= 0, terms, rays, c, run, ct, weight)
+        g = dict(table=g["table"].at[cell].add(share[:, None] * grid.corner_weights(*upper)),
+                 sigma_t=g["sigma_t"] + d_st, sigma_s=g["sigma_s"] + d_ss, steps=g["steps"] + 1)
+        return (rays, c, run, ct, weight), g
 
     lanes = (rays, states, jnp.ones_like(weight), ct, weight)
     _, g = narrowing_while(body, lambda lanes: lanes[1]["done"], lanes, zero)

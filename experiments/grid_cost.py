@@ -8,8 +8,10 @@ Renders ``blobs`` (16^3 density grid) with majorant grids of 1, 2, 4, 8 and 16 c
 axis and ``cornell_fog`` (homogeneous) at ``--size``^2, ``--spp``, ``max_depth`` 8, each
 compiled once (trace and compile timed apart) and then rendered ``--repeats`` times,
 interleaved across configurations.  The derivative row is ``jax.jvp`` of the ``blobs``
-render (default majorants) along every voxel at once, the gradient row ``jax.grad`` of the
-image's sum with respect to every voxel (``gradients = "reverse"``: walks replayed).
+render (default majorants) along every voxel at once, the gradient rows ``jax.grad`` of the
+image's sum with respect to every voxel (``gradients = "reverse"``: walks replayed), with
+the bounces' intermediates stored or recomputed (``checkpoint``), also at the settings of
+the multi-view fit (4 spp, depth 64, Russian roulette after 3 bounces).
 Writes ``--out/grid_cost.{md,json,png}``.
 """
 
@@ -35,6 +37,7 @@ from provenance import head_commit  # noqa: E402
 import jaxvpt  # noqa: E402
 
 CELLS = (1, 2, 4, 8, 16)
+FIT_RENDER = "fit settings (4 spp, depth 64, roulette after 3): blobs render"
 
 
 def programs(size: int, spp: int):
@@ -60,6 +63,13 @@ def programs(size: int, spp: int):
                                       key=k).sum()
         return jax.grad(f)(s.medium.density)
     out["blobs, reverse-mode gradient in every voxel"] = (grad, rev)
+    out["blobs, reverse-mode gradient, checkpointed"] = (grad, rev.replace(checkpoint=True))
+    # the multi-view fit's settings (jaxvpt.VolumeConfig: 4 spp, Russian roulette after 3 bounces, depth 64)
+    fit = jaxvpt.load_scene("blobs", width=size, height=size, spp=4, max_depth=64, rr_depth=3)
+    fit_rev = dataclasses.replace(fit, medium=dataclasses.replace(fit.medium, gradients="reverse"))
+    out[FIT_RENDER] = (lambda s, k: jaxvpt.render(s, key=k), fit)
+    out["fit settings: reverse-mode gradient"] = (grad, fit_rev)
+    out["fit settings: reverse-mode gradient, checkpointed"] = (grad, fit_rev.replace(checkpoint=True))
     return out
 
 
@@ -97,6 +107,7 @@ def main(argv=None) -> int:
     paths = a.size * a.size * a.spp
     homog = statistics.median(rows["cornell_fog (homogeneous)"]["run_s"])
     render = statistics.median(rows["blobs, default majorants"]["run_s"])
+    fit_render = statistics.median(rows[FIT_RENDER]["run_s"])
     command = "python experiments/grid_cost.py " + " ".join(sys.argv[1:] if argv is None else argv)
     lines = ["# What a density grid costs", "",
              f"Command: `{command.strip()}` (commit {commit}); {os.cpu_count()} cores, {jax.devices()[0].platform}; "
@@ -106,8 +117,12 @@ def main(argv=None) -> int:
     for name, r in rows.items():
         t = statistics.median(r["run_s"])
         r["median_s"] = t
-        lines.append(f"| {name} | {r['trace_s']:.2f} | {r['compile_s']:.1f} | {t:.3f} | {paths / t / 1e6:.3f} | "
-                     f"{t / homog:.1f}x | {t / render:.2f}x | {r['memory_mb']:.0f} |")
+        fit = name.startswith("fit settings")  # (against the render at the fit's settings; 4 spp)
+        n = a.size * a.size * 4 if fit else paths
+        lines.append(f"| {name} | {r['trace_s']:.2f} | {r['compile_s']:.1f} | {t:.3f} | {n / t / 1e6:.3f} | "
+                     f"{t / homog:.1f}x | {t / (fit_render if fit else render):.2f}x | {r['memory_mb']:.0f} |")
+    lines += ["", "Rows from 'fit settings' are at 4 spp, depth 64 with Russian roulette after 3 bounces (the multi-view "
+              "fit's), their last ratio against the render at those settings."]
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "grid_cost.md").write_text("\n".join(lines) + "\n")
     (a.out / "grid_cost.json").write_text(json.dumps(dict(command=command, commit=commit, size=a.size, spp=a.spp,

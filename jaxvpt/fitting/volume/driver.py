@@ -31,16 +31,19 @@ from .views import load_views, view_cameras
 class VolumeConfig(eqx.Module):
     """The fit's render settings: ``spp`` of the differentiated render, ``weight_spp`` of the
     independent render that weights its derivative (None: 4x ``spp``; the derivative costs
-    about 5 renders, so 4x the weighting paths cost 1.5x the time and cut the gradient's
+    about 3.3 renders, so 4x the weighting paths cost 1.9x the time and cut the gradient's
     variance about 5x on the test scene), Russian roulette after ``rr_depth`` bounces (0: off;
     it keeps depth 64 affordable and is unbiased), ``max_depth`` (None: the scene's, which
-    should be the targets')."""
+    should be the targets'), ``checkpoint``: the derivative recomputes each bounce instead of
+    storing it (a 64x64 view at 4 spp, depth 64: XLA plans 55 MB instead of 265, and it runs
+    6% faster, ``experiments/results/grid_cost.md``)."""
 
     spp: int = 4
     weight_spp: Optional[int] = None
     rr_depth: int = 3
     max_depth: Optional[int] = None
     relative_floor: float = 0.1  # the residuals' weights' floor, relative to a view's mean (objective.py)
+    checkpoint: bool = True
 
     def __check_init__(self):
         for k in ("spp", "weight_spp", "rr_depth", "max_depth"):
@@ -98,7 +101,7 @@ def prepare(scene, targets, views, params, config, mask):
         raise FitError("a target is black where the mask selects pixels: check its exposure and the light")
     weights = np.stack([relative_weights(t, m, config.relative_floor)[0] ** 2 for t in imgs]) / (len(imgs) * m.sum())
     fit_scene = scene.replace(width=w, height=h, spp=config.spp, rr_depth=config.rr_depth,
-                              max_depth=config.max_depth)
+                              max_depth=config.max_depth, checkpoint=config.checkpoint)
     med = dataclasses.replace(fit_scene.medium, gradients="reverse")
     if "g" in params and med.g is None:
         med = dataclasses.replace(med, g=jnp.zeros((), med.sigma_t.dtype))

@@ -120,7 +120,8 @@ def main(argv=None) -> int:
         fit = name.startswith("fit settings")  # (against the render at the fit's settings; 4 spp)
         n = a.size * a.size * 4 if fit else paths
         lines.append(f"| {name} | {r['trace_s']:.2f} | {r['compile_s']:.1f} | {t:.3f} | {n / t / 1e6:.3f} | "
-                     f"{t / homog:.1f}x | {t / (fit_render if fit else render):.2f}x | {r['memory_mb']:.0f} |")
+                     f"{'-' if fit else f'{t / homog:.1f}x'} | {t / (fit_render if fit else render):.2f}x | "
+                     f"{r['memory_mb']:.0f} |")
     lines += ["", "Rows from 'fit settings' are at 4 spp, depth 64 with Russian roulette after 3 bounces (the multi-view "
               "fit's), their last ratio against the render at those settings."]
     a.out.mkdir(parents=True, exist_ok=True)

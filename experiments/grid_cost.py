@@ -122,8 +122,8 @@ def main(argv=None) -> int:
         lines.append(f"| {name} | {r['trace_s']:.2f} | {r['compile_s']:.1f} | {t:.3f} | {n / t / 1e6:.3f} | "
                      f"{'-' if fit else f'{t / homog:.1f}x'} | {t / (fit_render if fit else render):.2f}x | "
                      f"{r['memory_mb']:.0f} |")
-    lines += ["", "Rows from 'fit settings' are at 4 spp, depth 64 with Russian roulette after 3 bounces (the multi-view "
-              "fit's), their last ratio against the render at those settings."]
+    lines += ["", "Rows from 'fit settings' are at 4 spp, depth 64 with Russian roulette after 3 bounces (the "
+              "multi-view fit's), their last ratio against the render at those settings."]
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "grid_cost.md").write_text("\n".join(lines) + "\n")
     (a.out / "grid_cost.json").write_text(json.dumps(dict(command=command, commit=commit, size=a.size, spp=a.spp,

@@ -1,18 +1,18 @@
 """Recovery study: a density grid reconstructed from 4 views, checked on a 5th held out.
 
-    python experiments/density_recovery.py                       # 64x64, 16^3 and 8^3 grids
+    python experiments/density_recovery.py                       # 64x64, 8^3 and 16^3 grids (~35 min)
     python experiments/density_recovery.py --size 32 --depth 8 --steps 40 --fits 8:0   # a quick look
 
 The truth is ``grid_scenes.py``'s smooth field (two blobs over a thin floor layer) on a
 32^3 grid over the room, finer than any fitted one; targets are rendered at depth
 ``--depth`` with ``--target-spp`` from 4 views outside the room's open side and a 5th,
-held out (cached in ``--out``).  For each fitted grid size the study first fits the best
-homogeneous fog (a 1^3 grid: one density), then the grid from that constant start, and
-reports for both: a fitted view's and the held-out view's relative RMS error with both images' Monte Carlo
-noise removed (``sqrt(mean (I - T)^2 - se_I^2 - se_T^2) / mean T``, ``I`` at
-``--eval-spp``), the density's relative L2 error against the truth at the grid's voxel
-centres, the wall time and the peak memory (``ru_maxrss``).  Writes
-``--out/density_recovery.{md,json,png}``.
+held out (cached in ``--out``).  The study first finds the best homogeneous fog (the
+constant density that minimises the fitted views' loss, :func:`best_constant`), then fits
+each grid from that constant, and reports for both: a fitted view's and the held-out
+view's relative RMS error with both images' Monte Carlo noise removed
+(``sqrt(mean (I - T)^2 - se_I^2 - se_T^2) / mean T``, ``I`` at ``--eval-spp``), the
+density's relative L2 error against the truth at the grid's voxel centres, the wall time
+and the peak memory (``ru_maxrss``).  Writes ``--out/density_recovery.{md,json,png}``.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ import grid_scenes  # noqa: E402
 from provenance import head_commit  # noqa: E402
 
 import jaxvpt  # noqa: E402
+from jaxvpt.fitting.checks import relative_weights  # noqa: E402
 from jaxvpt.fitting.volume import DensityAdam, VolumeConfig, reconstruct  # noqa: E402
 from jaxvpt.fitting.volume.views import view_cameras  # noqa: E402
 
@@ -112,6 +113,32 @@ def density_error(rho):
     return float(np.linalg.norm(rho - truth) / np.linalg.norm(truth))
 
 
+def best_constant(scene, tg, tse, a):
+    """The constant density that minimises the fitted views' loss (the fit's relative weights,
+    both images' noise removed, the same keys for every constant), from ``--constants``
+    constants spaced evenly in log density and a parabola through the lowest three:
+    ``(density, [(constant, loss), ...])``.  (The loss is nearly flat in the constant, so an
+    optimiser's iterate ends anywhere near the minimum; the held-out error is not flat.)"""
+    cams = view_cameras(scene, [view(*v) for v in VIEWS], a.size, a.size)
+    keep = np.ones(tg.shape[1:], bool)
+    weights = [relative_weights(t, keep, VolumeConfig().relative_floor)[0] ** 2 for t in tg[:4]]
+    cs = np.geomspace(0.01, 0.16, a.constants)
+    losses = []
+    for c in cs:
+        s = with_density(scene, np.full((1, 1, 1), c, np.float32)).replace(max_depth=a.depth, rr_depth=a.rr_depth)
+        terms = []
+        for i, cam in enumerate(cams):
+            img, se = render_stats(s, cam, a.eval_spp, jax.random.key(300 + i))
+            terms.append(np.sum(weights[i] * ((img - tg[i]) ** 2 - se ** 2 - tse[i] ** 2)) / keep.sum())
+        losses.append(float(np.mean(terms)))
+        print(f"constant {c:.4f}: loss {losses[-1]:.5f}", flush=True)
+    i = int(np.clip(np.argmin(losses), 1, len(cs) - 2))
+    x, y = np.log(cs[i - 1:i + 2]), np.asarray(losses[i - 1:i + 2])
+    curve = np.polyfit(x, y, 2)
+    best = -curve[1] / (2 * curve[0]) if curve[0] > 0 else x[np.argmin(y)]
+    return float(np.exp(np.clip(best, x[0], x[-1]))), [(float(c), v) for c, v in zip(cs, losses)]
+
+
 def fit_one(scene, tg, start, a, steps, lr, smoothness, key, levels=0):
     t = time.perf_counter()
     r = reconstruct(with_density(scene, start), list(tg[:4]), [view(*v) for v in VIEWS],
@@ -161,12 +188,12 @@ def main(argv=None):
     p.add_argument("--rr-depth", type=int, default=3)
     p.add_argument("--target-spp", type=int, default=256)
     p.add_argument("--eval-spp", type=int, default=256)
-    p.add_argument("--spp", type=int, default=4, help="the fit's spp per render (2 renders per view and step)")
-    p.add_argument("--fits", nargs="+", default=["16:0", "16:0:2", "8:0:1"],
+    p.add_argument("--spp", type=int, default=8, help="the fit's spp per render (2 renders per view and step)")
+    p.add_argument("--fits", nargs="+", default=["8:0:1", "16:0:2"],
                    help="grid fits as VOXELS:SMOOTHNESS[:LEVELS] (voxels per axis, the prior's weight, coarse-to-fine "
                         "levels)")
     p.add_argument("--steps", type=int, default=200)
-    p.add_argument("--homogeneous-steps", type=int, default=60)
+    p.add_argument("--constants", type=int, default=13, help="constant densities scanned for the best homogeneous fog")
     p.add_argument("--lr", type=float, default=DensityAdam().learning_rate)
     p.add_argument("--e2e-steps", type=int, default=20, help="iterations of the command-line runs (0: none)")
     p.add_argument("--out", type=Path, default=HERE / "results")
@@ -178,14 +205,14 @@ def main(argv=None):
     tg, tse = targets(a, scene)
     print(f"targets: {time.perf_counter() - t0:.0f} s", flush=True)
     rows, images = [], {"target": (tg[0], tg[4], grid_scenes.grid(32))}
-    homog, ht = fit_one(scene, tg, np.full((1, 1, 1), 0.1, np.float32), a, a.homogeneous_steps, 0.1, 0.0,
-                        jax.random.key(5))
-    c = float(homog.density.ravel()[0])
-    h_err, imgs = evaluate(scene, homog.density, tg, tse, a)
+    t0 = time.perf_counter()
+    c, scan = best_constant(scene, tg, tse, a)
+    ht = time.perf_counter() - t0
+    h_err, imgs = evaluate(scene, np.full((1, 1, 1), c, np.float32), tg, tse, a)
     images["homogeneous"] = (*imgs, np.full((16, 16, 16), c, np.float32))
-    rows.append(dict(fit="homogeneous (1^3)", grid=1, smoothness=0.0, steps=homog.iterations, **h_err, density=c,
-                     density_error=density_error(np.full((16, 16, 16), c, np.float32)), seconds=ht,
-                     compile_s=homog.compile_s, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
+    rows.append(dict(fit="homogeneous (best constant)", grid=1, smoothness=0.0, steps=f"scan of {len(scan)}", **h_err,
+                     density=c, scan=scan, density_error=density_error(np.full((16, 16, 16), c, np.float32)),
+                     seconds=ht, compile_s=0.0, peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024))
     print(rows[-1], flush=True)
     for spec in a.fits:
         n, sm, levels = (list(map(float, spec.split(":"))) + [0])[:3]
@@ -214,7 +241,9 @@ def write(a, rows, images, e2e):
             f"depth {a.depth} (Russian roulette after {a.rr_depth}), targets {a.target_spp} spp from a 32^3 truth; "
             f"the fit {a.spp} + {4 * a.spp} spp per view and step; errors at {a.eval_spp} spp with both images' "
             f"noise removed, relative to the target's mean, over all pixels and over the fog's (the pixels that "
-            f"see the light, whose target exceeds 1, left out).\n\n")
+            f"see the light, whose target exceeds 1, left out). The homogeneous fog is the constant density with the "
+            f"lowest loss on the 4 fitted views among {a.constants} from 0.01 to 0.16 (a parabola through the lowest "
+            f"three in log density); each grid fit starts from it.\n\n")
     table = ["| fit | smoothness | steps | fitted view 0: error (fog pixels) | held-out: error (fog pixels) | "
              "held-out vs homogeneous (fog pixels) | density rel. L2 error (start) | wall s | first iteration s | "
              "peak RSS MB |", "|---|---|---|---|---|---|---|---|---|---|"]

@@ -5,10 +5,11 @@ is the batch width times the longest lane's steps.  Here, once no more than a
 ``1 / factor`` of the lanes are still running, they are moved to the front (a stable
 partition, :func:`live_first`) and the loop goes on over that many lanes only, and so on
 down to ``min_width``; the results are put back in their lanes at the end.  Every
-width is static, so it is one program; forward and reverse mode differentiate the
-gathers and scatters.  A delta-tracking walk through ``blobs`` takes 3 steps at the
-median and 14 at most over 65536 rays: the narrowing loop spends about a third of
-the steps of a full-width one.
+width is static, so it is one program; forward mode differentiates it (a
+``while_loop`` has no reverse mode: the replay's custom VJP runs it in its backward
+pass instead).  A delta-tracking walk through ``blobs`` takes 3 steps at the median
+and 14 at most over 65536 rays: the narrowing loop runs 2.4-2.9x faster than a
+full-width one.
 """
 
 from __future__ import annotations

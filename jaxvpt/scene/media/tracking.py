@@ -173,7 +173,8 @@ def walks(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, s
 
     def body(lanes, shared):
         r, c = lanes
-        return (r, keep_done(c, one_step(r, c))), shared
+        with jax.named_scope("density_grid"):  # (batch level: under vmap the step's own scope reads vmap(...))
+            return (r, keep_done(c, one_step(r, c))), shared
 
     (_, out), _ = narrowing_while(body, lambda lanes: lanes[1]["done"], (rays, states))
     return out

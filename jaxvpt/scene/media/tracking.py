@@ -165,8 +165,8 @@ def walks(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, s
     ``(n,)`` arrays; ``t0``, ``t1``, ``seed``: ``(n,)``): ``t``, ``weight`` (each walk's
     product, ``(n,) + shape(sigma_t)``) and ``hit`` (a real collision at ``t``: delta
     tracking).  The loop narrows to the lanes still walking as the others finish
-    (:func:`jaxvpt.numerics.narrowing.narrowing_while`: 2.4-2.9x faster than a full-width
-    loop through ``blobs``)."""
+    (:func:`jaxvpt.numerics.narrowing.narrowing_while`: 1.6-1.7x faster than a full-width
+    loop through ``blobs``, ``narrowing_cost.md``)."""
     m = medium(values, majorants, sigma_t, sigma_s, box_min, box_max)
     rays, states = jax.vmap(lambda o_, d_, a, b, s: start(m, o_, d_, a, b, s))(o, d, t0, t1, seed)
     one_step = jax.vmap(lambda r, c: step(m, r, c, ratio)[0])

@@ -36,7 +36,7 @@ class VolumeConfig(eqx.Module):
     it keeps depth 64 affordable and is unbiased), ``max_depth`` (None: the scene's, which
     should be the targets'), ``checkpoint``: the derivative recomputes each bounce instead of
     storing it (a 64x64 view at 4 spp, depth 64: XLA plans 55 MB instead of 265, and it runs
-    6% faster, ``experiments/results/grid_cost.md``)."""
+    13% faster, ``experiments/results/grid_cost.md``)."""
 
     spp: int = 4
     weight_spp: Optional[int] = None

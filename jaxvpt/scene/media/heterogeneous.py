@@ -103,8 +103,7 @@ class GridMedium(BoxMedium):
         else:
             c = tracking.walks(self.density, maj, self.sigma_t, sigma_s, lo, hi, tuple(flat[:3]), tuple(flat[3:6]),
                                *flat[6:], ratio=ratio)
-            out = (flat[7], c["weight"], c["hit"]) if ratio else (jnp.where(c["hit"], c["t"], flat[7]), c["weight"],
-                                                                   c["hit"])
+            out = (jnp.where(c["hit"], c["t"], flat[7]), c["weight"], c["hit"])  # (ratio tracking never hits)
         return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 
     def scattering(self, x):

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from .fitting.config import RENDER_SETTINGS as FIT_RENDER_SETTINGS
 from .fitting.driver import SOLVERS
+from .fitting.volume.command import volume_flags
 from .runtime.distributed import DistributedError
 from .scene import settings
 
@@ -232,17 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--plot", help="convergence plot (.png/.pdf)")
     f.add_argument("--no-progress", action="store_true", help="no progress bar")
     f.add_argument("-v", "--verbose", action="store_true", help="one line per iteration instead of the bar")
-    v = f.add_argument_group("density grids from several views (docs/fitting.md, 'Density grids')")
-    v.add_argument("--views", help="TOML file with one [[view]] table (eye, look_at, optionally up and fov) per "
-                                   "target; the scene's medium.density grid is the start and sets the grid's shape")
-    v.add_argument("--out-density", help="write the fitted grid here (.npy, float32 (nz, ny, nx); also when "
-                                         "interrupted)")
-    v.add_argument("--smoothness", type=float, default=None,
-                   help="weight of the smoothness prior on the density (default: DensityAdam's)")
-    v.add_argument("--learning-rate", type=float, default=None,
-                   help="Adam's first step size in log density (default: DensityAdam's)")
-    v.add_argument("--coarse-levels", type=int, default=None,
-                   help="coarse to fine: fit grids of 1/2, 1/4, ... the voxels per axis first (default: DensityAdam's)")
+    volume_flags(f)
     _distributed_flags(f)
     f.set_defaults(func=_fit)
 

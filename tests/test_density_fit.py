@@ -15,7 +15,7 @@ import pytest
 
 import jaxvpt
 from jaxvpt import cli
-from jaxvpt.fitting.volume import objective
+from jaxvpt.fitting.volume import objective, replicas
 from jaxvpt.fitting.volume.driver import prepare
 from jaxvpt.io import files as io
 from jaxvpt.scene.media import grid
@@ -188,3 +188,52 @@ def test_the_albedo_and_g_are_fitted_with_the_density(setup):
     assert set(r.values) == {"density", "sigma_s", "g"} and np.all(np.isfinite(r.history["loss"]))
     assert 0 < float(r.values["sigma_s"]) < float(s.medium.sigma_t) and -1 < float(r.values["g"]) < 1
     assert abs(float(r.values["g"])) > 0  # it moved from the isotropic start
+
+
+def test_replicas_return_the_mean_of_independent_fits_and_its_standard_error(setup):
+    """``replicas = R``: the mean of the R fits that ``replica_key`` keys one by one, with
+    ``std(ddof=1) / sqrt(R)`` per value; an interrupted replica after the first is left out."""
+    s, imgs, *_ = setup
+    solver, key = jaxvpt.DensityAdam(max_steps=3), jax.random.key(9)
+    fit = lambda config, **kw: jaxvpt.fit(s, list(imgs), views=VIEWS, params=("density", "sigma_s"),  # noqa: E731
+                                          config=config, solver=solver, **kw)
+    r = fit(dataclasses.replace(CONFIG, replicas=3), key=key)
+    one = [fit(CONFIG, key=replicas.replica_key(key, i)) for i in range(3)]
+    assert r.replicas == 3 and r.iterations == 9 and r.history["replica"] == [0] * 3 + [1] * 3 + [2] * 3
+    for k in ("density", "sigma_s"):
+        each = np.stack([f.values[k] for f in one])
+        np.testing.assert_allclose(r.values[k], each.mean(0), rtol=1e-6)
+        np.testing.assert_allclose(r.stderr[k], each.std(0, ddof=1) / np.sqrt(3), rtol=1e-5)
+        assert np.all(r.stderr[k] > 0)  # (independent keys: the replicas differ)
+    np.testing.assert_allclose(r.density_stderr, r.stderr["density"])
+    assert one[0].stderr is None and one[0].density_stderr is None
+
+    def stop(info):
+        if info["replica"] == 1 and info["iteration"] == 5:
+            raise KeyboardInterrupt
+
+    cut = fit(dataclasses.replace(CONFIG, replicas=3), key=key, callback=stop)
+    assert cut.interrupted and cut.replicas == 1 and cut.stderr is None and cut.iterations == 5
+    np.testing.assert_allclose(cut.values["density"], one[0].values["density"], rtol=1e-6)
+
+
+def test_the_command_line_writes_the_replicas_error_grid(setup, tmp_path):
+    s, imgs, *_ = setup
+    names = []
+    for i, t in enumerate(imgs):
+        io.write_exr(tmp_path / f"v{i}.exr", t)
+        names.append(str(tmp_path / f"v{i}.exr"))
+    np.save(tmp_path / "start.npy", np.full(GRID, TRUTH, np.float32))
+    text = (helpers.SCENES / "blobs.toml").read_text().replace('density = "blobs.npy"', 'density = "start.npy"')
+    (tmp_path / "scene.toml").write_text(text)
+    base = ["fit", *names, "--scene", str(tmp_path / "scene.toml"), "--views", str(_views_file(tmp_path)),
+            "--spp", "4", "--max-depth", "3", "--max-steps", "2", "--no-progress"]
+    se, js = tmp_path / "stderr.npy", tmp_path / "fit.json"
+    assert cli.main(base + ["--out-density-stderr", str(se)]) == 2  # (one fit has no error bars)
+    assert cli.main(base + ["--replicas", "2", "--out-density-stderr", str(se), "--json", str(js)]) == 0
+    err = np.load(se)
+    assert err.shape == GRID and err.dtype == np.float32 and np.all(np.isfinite(err)) and np.all(err > 0)
+    report = json.loads(js.read_text())
+    assert report["replicas"] == 2 and report["density_stderr_stats"]["median"] > 0
+    with pytest.raises(ValueError, match="replicas = 0 must be a positive integer"):
+        jaxvpt.VolumeConfig(replicas=0)

@@ -22,7 +22,7 @@ import numpy as np
 from ...scene.media import grid
 from ..checks import check_mask, load_target, relative_weights
 from ..params import FitError
-from . import objective
+from . import objective, replicas
 from .result import VolumeFit
 from .solver import DensityAdam
 from .views import load_views, view_cameras
@@ -36,7 +36,9 @@ class VolumeConfig(eqx.Module):
     it keeps depth 64 affordable and is unbiased), ``max_depth`` (None: the scene's, which
     should be the targets'), ``checkpoint``: the derivative recomputes each bounce instead of
     storing it (a 64x64 view at 4 spp, depth 64: XLA plans 55 MB instead of 265, and it runs
-    13% faster, ``experiments/results/grid_cost.md``)."""
+    13% faster, ``experiments/results/grid_cost.md``); ``replicas``: independent fits (each its
+    own keys) whose mean is returned, their spread giving its Monte Carlo error bars
+    (:mod:`.replicas`)."""
 
     spp: int = 4
     weight_spp: Optional[int] = None
@@ -44,12 +46,14 @@ class VolumeConfig(eqx.Module):
     max_depth: Optional[int] = None
     relative_floor: float = 0.1  # the residuals' weights' floor, relative to a view's mean (objective.py)
     checkpoint: bool = True
+    replicas: int = 1
 
     def __check_init__(self):
-        for k in ("spp", "weight_spp", "rr_depth", "max_depth"):
+        for k in ("spp", "weight_spp", "rr_depth", "max_depth", "replicas"):
             v = getattr(self, k)
-            if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < (0 if k != "spp" else 1)):
-                raise ValueError(f"VolumeConfig: {k} = {v!r} must be a {'positive' if k == 'spp' else 'non-negative'} "
+            positive = k in ("spp", "replicas")
+            if v is not None and (not isinstance(v, int) or isinstance(v, bool) or v < (1 if positive else 0)):
+                raise ValueError(f"VolumeConfig: {k} = {v!r} must be a {'positive' if positive else 'non-negative'} "
                                  "integer")
 
     @property
@@ -126,11 +130,41 @@ def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), 
     devices = jax.local_devices()
     placed = [jax.device_put((c, jnp.asarray(t), jnp.asarray(wv)), devices[i % len(devices)])
               for i, (c, t, wv) in enumerate(zip(cams, imgs, weight))]
-    theta = objective.start(fit_scene.medium, params)
-    hist = {"loss": [], "prior": [], "time": []}
+    hist = {"loss": [], "prior": [], "time": [], "replica": []}
     run = dict(t0=t0, hist=hist, bar=None, compile_s=None, interrupted=False, devices=devices, placed=placed,
-               callback=callback, status=status, progress=progress, total=solver.max_steps)
+               callback=callback, status=status, progress=progress, total=solver.max_steps * config.replicas,
+               sizes=(imgs.shape[2], imgs.shape[1], len(cams)))
+    fits = []  # the replicas' last parameters, a partial one (interrupted) last
+    try:
+        for r in range(config.replicas):
+            if status and config.replicas > 1:
+                status(f"replica {r + 1} of {config.replicas}")
+            run["replica"] = r
+            fits.append(_one_fit(solver, fit_scene, params, config, replicas.replica_key(key, r), run))
+            if run["interrupted"]:
+                break
+    except KeyboardInterrupt:  # (between replicas)
+        run["interrupted"] = True
+    finally:
+        if run["bar"] is not None:
+            run["bar"].close()
+    if not hist["loss"]:
+        raise KeyboardInterrupt  # interrupted before the first iterate: nothing to return
+    complete = len(fits) - run.get("partial", 0)
+    done = fits[:max(complete, 1)]  # (the mean of the whole replicas; the first one's last grid if none is)
+    vals = [jax.device_get(solver.postprocess(fit_scene.medium, th)) for th in done]
+    mean, stderr = replicas.combine([{k: np.asarray(v) for k, v in d.items()} for d in vals])
+    return VolumeFit(values=mean, params=params, history=hist, iterations=len(hist["loss"]),
+                     interrupted=run["interrupted"], compile_s=run["compile_s"], total_s=time.perf_counter() - t0,
+                     views=len(cams), replicas=len(done), stderr=stderr)
+
+
+def _one_fit(solver, fit_scene, params, config, key, run) -> dict:
+    """One replica: the stages of coarse to fine from ``fit_scene``'s grid; its last parameters
+    (at the full grid's shape, also when interrupted)."""
+    theta = objective.start(fit_scene.medium, params)
     shapes = solver.stages(fit_scene.medium.density.shape) if "density" in params else [None]
+    run["theta"] = theta
     try:
         for k, (shape, steps) in enumerate(zip(shapes, solver.stage_steps(len(shapes)))):
             if steps == 0:
@@ -139,29 +173,20 @@ def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), 
                 theta = _resampled(theta, shape)
                 fit_scene = dataclasses.replace(fit_scene, medium=dataclasses.replace(
                     fit_scene.medium, density=jnp.exp(theta["density"])))
-            if status:
-                h, w = imgs.shape[1:3]
+            if run["status"] and run["replica"] == 0:
+                w, h, n = run["sizes"]
                 what = "" if shape is None or len(shapes) == 1 else f", grid {'x'.join(map(str, shape))}"
-                status(f"compiling the fit's view program ({w}x{h}, {config.spp} + {config.weighting_spp} spp, "
-                       f"max_depth {fit_scene.max_depth}, {len(cams)} views on {min(len(devices), len(cams))} "
-                       f"device(s){what}; once per size and settings)")
+                run["status"](f"compiling the fit's view program ({w}x{h}, {config.spp} + {config.weighting_spp} "
+                              f"spp, max_depth {fit_scene.max_depth}, {n} views on {min(len(run['devices']), n)} "
+                              f"device(s){what}; once per size and settings)")
             theta = _stage(dataclasses.replace(solver, max_steps=steps, coarse_levels=0), fit_scene, theta, config,
                            key if k == 0 else jax.random.fold_in(key, 1_000_003 + k), run)
     except KeyboardInterrupt:
-        run["interrupted"] = True
-    finally:
-        if run["bar"] is not None:
-            run["bar"].close()
-    interrupted, compile_s = run["interrupted"], run["compile_s"]
-    if not hist["loss"]:
-        raise KeyboardInterrupt  # interrupted before the first iterate: nothing to return
-    theta = run.get("theta", theta)
+        run["interrupted"], run["partial"] = True, 1
+    theta = run["theta"]
     if shapes[-1] is not None and theta["density"].shape != shapes[-1]:  # (interrupted in a coarse stage)
         theta = _resampled(theta, shapes[-1])
-    vals = jax.device_get(solver.postprocess(fit_scene.medium, theta))
-    return VolumeFit(values={k: np.asarray(v) for k, v in vals.items()}, params=params, history=hist,
-                     iterations=len(hist["loss"]), interrupted=interrupted, compile_s=compile_s,
-                     total_s=time.perf_counter() - t0, views=len(cams))
+    return theta
 
 
 def _resampled(theta: dict, shape: tuple) -> dict:
@@ -192,7 +217,8 @@ def _stage(solver, scene, theta, config, key, run) -> dict:
                 from tqdm.auto import tqdm
 
                 run["bar"] = tqdm(total=run["total"], unit="it", leave=False)
-        for k, v in (("loss", loss), ("prior", prior), ("time", time.perf_counter() - run["t0"])):
+        for k, v in (("loss", loss), ("prior", prior), ("time", time.perf_counter() - run["t0"]),
+                     ("replica", run["replica"])):
             hist[k].append(v)
         if run["bar"] is not None:
             run["bar"].update(1)
@@ -200,7 +226,7 @@ def _stage(solver, scene, theta, config, key, run) -> dict:
         if run["callback"] is not None:
             vals = jax.device_get(solver.postprocess(scene.medium, theta))
             run["callback"](dict(iteration=len(hist["loss"]), loss=loss, prior=prior, time=hist["time"][-1],
-                                 values={k: np.asarray(v) for k, v in vals.items()}))
+                                 replica=run["replica"], values={k: np.asarray(v) for k, v in vals.items()}))
         if bool(done):
             break
     return theta

@@ -8,8 +8,8 @@ each group is one ``reconstruct(..., config=VolumeConfig(replicas=R))`` with Den
 and VolumeConfig's defaults from the best homogeneous fog (``density_recovery.json``'s, or
 ``--start``), its own key.  Reported: every replica's and every mean's held-out error and
 density error; the groups' relative error bars; their calibration for the Monte Carlo noise
-(``z = (mean_A - mean_B) / sqrt(se_A^2 + se_B^2)`` per voxel between independent groups: an
-RMS near 1 if the error bars are right); and how far the truth lies in error bars (the
+(``z = (mean_A - mean_B) / sqrt(se_A^2 + se_B^2)`` per voxel between independent groups,
+against Student's t, :func:`expected_z`); and how far the truth lies in error bars (the
 fit's bias, which the error bars do not hold).  Writes ``--out/density_replicas.{md,json,png}``.
 """
 
@@ -91,6 +91,17 @@ def main(argv=None):
     write(a, c, rows, stats, groups, truth)
 
 
+def expected_z(ra: int, rb: int) -> dict:
+    """What calibrated error bars give: with the replicas' noise Gaussian and alike in both
+    groups, ``z`` follows Student's t with ``ra + rb - 2`` degrees of freedom (the error bars
+    are estimated from the replicas), so its RMS is ``sqrt(nu / (nu - 2))``, not 1."""
+    from scipy import stats
+
+    nu = ra + rb - 2
+    return dict(z_dof=nu, z_rms_expected=float(np.sqrt(nu / (nu - 2))) if nu > 2 else float("inf"),
+                z_abs_over_3_expected=float(2 * stats.t.sf(3.0, nu)))
+
+
 def calibration(groups, truth) -> dict:
     """The error bars' size and calibration between the first two groups, and the truth's distance in error bars."""
     rel = [gr["stderr"] / gr["mean"] for gr in groups]
@@ -100,7 +111,7 @@ def calibration(groups, truth) -> dict:
         a, b = groups[0], groups[1]
         z = (a["mean"] - b["mean"]) / np.sqrt(a["stderr"] ** 2 + b["stderr"] ** 2)
         out.update(z_rms=float(np.sqrt(np.mean(z ** 2))), z_abs_over_3=float(np.mean(np.abs(z) > 3)),
-                   voxels=int(z.size))
+                   voxels=int(z.size), **expected_z(len(a["each"]), len(b["each"])))
     bias = [np.abs(gr["mean"] - truth) / gr["stderr"] for gr in groups]
     out.update(truth_within_2_stderr=[float(np.mean(x < 2)) for x in bias],
                truth_distance_median=[float(np.median(x)) for x in bias])
@@ -123,9 +134,11 @@ def write(a, c, rows, stats, groups, truth):
              f"{', '.join(f'{v:.3g}' for v in s['relative_stderr_median'])}, 90th percentile "
              f"{', '.join(f'{v:.3g}' for v in s['relative_stderr_p90'])}."]
     if "z_rms" in s:
-        lines.append(f"Calibration between groups 0 and 1 over {s['voxels']} voxels: RMS of z = {s['z_rms']:.3f} "
-                     f"(1 if the error bars hold the Monte Carlo noise), |z| > 3 in {100 * s['z_abs_over_3']:.1f}% "
-                     "of the voxels.")
+        lines.append(f"Calibration between groups 0 and 1 over {s['voxels']} voxels, `z = (mean_0 - mean_1) / "
+                     f"sqrt(se_0^2 + se_1^2)`: RMS {s['z_rms']:.3f}, |z| > 3 in {100 * s['z_abs_over_3']:.1f}% of the "
+                     f"voxels; error bars that hold the Monte Carlo noise give {s['z_rms_expected']:.3f} and "
+                     f"{100 * s['z_abs_over_3_expected']:.1f}% (Student's t with {s['z_dof']} degrees of freedom: "
+                     "the error bars are estimated from the replicas; the voxels are not independent).")
     lines.append(f"The truth (at the voxel centres) lies within 2 error bars of the mean in "
                  f"{', '.join(f'{100 * v:.0f}%' for v in s['truth_within_2_stderr'])} of the voxels (median distance "
                  f"{', '.join(f'{v:.1f}' for v in s['truth_distance_median'])} error bars): the fit's bias, which "

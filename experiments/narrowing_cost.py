@@ -1,8 +1,9 @@
 """What the narrowing loop saves: a batch of tracking walks through ``blobs`` as one
 full-width loop (``jax.vmap`` of the single-ray walk) against the narrowing loop of
-:func:`jaxvpt.scene.media.tracking.walks`, interleaved, same rays, same numbers.
+:func:`jaxvpt.scene.media.tracking.walks` down to each ``--min-widths`` lanes, interleaved,
+same rays, same numbers.
 
-    python experiments/narrowing_cost.py             # 65536 rays, 9 repeats (~1 min)
+    python experiments/narrowing_cost.py     # 65536 and 1024 rays (a renderer's block), 9 repeats (~1 min)
 
 Rays start uniformly in the medium box with uniform directions and run 400 mm (or to the
 box); prints each walk's steps (cells entered and tentative collisions: median, 99th
@@ -41,21 +42,11 @@ def rays(m, n: int):
                                                                                                dtype=np.uint32)
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--rays", type=int, default=65536)
-    p.add_argument("--repeats", type=int, default=9)
-    p.add_argument("--out", type=Path, default=HERE / "results")
-    a = p.parse_args(argv)
-    m = jaxvpt.load_scene("blobs").medium
-    lo, hi, o, d, t0, t1, seed = rays(m, a.rays)
+def rows(m, n: int, a) -> list:
+    """The table's rows for ``n`` rays: ratio and delta tracking."""
+    lo, hi, o, d, t0, t1, seed = rays(m, n)
     args = (m.density, m.majorants(), m.sigma_t, m.sigma_s, lo, hi)
-    lines = ["# What the narrowing loop saves", "",
-             f"Command: `python experiments/narrowing_cost.py --rays {a.rays} --repeats {a.repeats}` (commit "
-             f"{head_commit()}); {a.rays} walks through `blobs` (uniform starts and directions, 400 mm), medians of "
-             f"{a.repeats} interleaved runs, 2 cores.", "",
-             "| walk | steps: median, 99th percentile, max | full-width loop s | narrowing loop s | ratio | same |",
-             "|---|---|---|---|---|---|"]
+    out = []
     for ratio in (True, False):
         med = tracking.medium(*args)
 
@@ -68,20 +59,44 @@ def main(argv=None) -> int:
         k = np.asarray(jax.jit(jax.vmap(steps))(o, d, t0, t1, seed))
         one = lambda o_, d_, a_, b_, s_, ratio=ratio: tracking.walk(*args, tuple(o_), tuple(d_), a_, b_, s_,  # noqa: E731
                                                                      ratio)
-        full = jax.jit(lambda one=one: jax.vmap(one)(o, d, t0, t1, seed)["weight"])
-        narrow = jax.jit(lambda ratio=ratio: tracking.walks(*args, tuple(o.T), tuple(d.T), t0, t1, seed,
-                                                            ratio)["weight"])
-        same = bool(jnp.array_equal(full(), narrow()))
-        times = {"full": [], "narrow": []}
+        fns = {"full": jax.jit(lambda one=one: jax.vmap(one)(o, d, t0, t1, seed)["weight"])}
+        for w in a.min_widths:
+            fns[w] = jax.jit(lambda ratio=ratio, w=w: tracking.walks(*args, tuple(o.T), tuple(d.T), t0, t1, seed,
+                                                                     ratio, min_width=w)["weight"])
+        ref = fns["full"]()
+        same = all(bool(jnp.array_equal(ref, f())) for f in fns.values())
+        times = {name: [] for name in fns}
         for _ in range(a.repeats):
-            for name, f in (("full", full), ("narrow", narrow)):
+            for name, f in fns.items():
                 t = time.perf_counter()
                 jax.block_until_ready(f())
                 times[name].append(time.perf_counter() - t)
-        tf, tn = statistics.median(times["full"]), statistics.median(times["narrow"])
-        lines.append(f"| {'ratio tracking' if ratio else 'delta tracking'} | {np.median(k):.0f}, "
-                     f"{np.percentile(k, 99):.0f}, {k.max()} | {tf:.4f} | {tn:.4f} | {tf / tn:.2f}x | "
-                     f"{'bit for bit' if same else 'NO'} |")
+        med_t = {name: statistics.median(v) for name, v in times.items()}
+        cells = " | ".join(f"{1e3 * med_t[w]:.3g} ({med_t['full'] / med_t[w]:.2f}x)" for w in a.min_widths)
+        out.append(f"| {n} | {'ratio tracking' if ratio else 'delta tracking'} | {np.median(k):.0f}, "
+                   f"{np.percentile(k, 99):.0f}, {k.max()} | {1e3 * med_t['full']:.3g} | {cells} | "
+                   f"{'bit for bit' if same else 'NO'} |")
+        print(out[-1], flush=True)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--rays", type=int, nargs="+", default=[65536, 1024])
+    p.add_argument("--min-widths", type=int, nargs="+", default=[1024, 256, 64])
+    p.add_argument("--repeats", type=int, default=9)
+    p.add_argument("--out", type=Path, default=HERE / "results")
+    a = p.parse_args(argv)
+    m = jaxvpt.load_scene("blobs").medium
+    widths = " | ".join(f"narrowing to {w} ms" for w in a.min_widths)
+    lines = ["# What the narrowing loop saves", "",
+             f"Command: `python experiments/narrowing_cost.py {' '.join(sys.argv[1:])}` (commit {head_commit()}); "
+             f"walks through `blobs` (uniform starts and directions, 400 mm), medians of {a.repeats} interleaved runs, "
+             "2 cores; the speed-ups are against the full-width loop.", "",
+             f"| rays | walk | steps: median, 99th percentile, max | full-width loop ms | {widths} | same |",
+             "|---|---|---|---|" + "---|" * len(a.min_widths) + "---|"]
+    for n in a.rays:
+        lines += rows(m, n, a)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "narrowing_cost.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))

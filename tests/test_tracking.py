@@ -178,7 +178,7 @@ def test_replayed_reverse_mode_is_forward_mode(ratio, colour):
 
     def replayed(v, st, ss):
         ss = jnp.zeros_like(st) if ratio else ss
-        return jnp.sum(c * replay.walks(ratio, v, st, ss, maj, BOX_MIN, BOX_MAX, o, dirs, a, b, seeds)[1])
+        return jnp.sum(c * replay.walks(ratio, 256, v, st, ss, maj, BOX_MIN, BOX_MAX, o, dirs, a, b, seeds)[1])
 
     args = (values, sigma_t, 0.7 * sigma_t)
     assert float(plain(*args)) == float(replayed(*args))

@@ -29,7 +29,7 @@ def live_first(alive):
     return order, live
 
 
-def narrowing_while(body, done, lanes, shared=(), factor: int = 4, min_width: int = 1024):
+def narrowing_while(body, done, lanes, shared=(), factor: int = 4, min_width: int = 256):
     """``(lanes, shared)`` after ``body`` has run until ``done(lanes)`` holds in every lane.
 
     ``lanes``: a pytree of arrays with one leading lane axis; ``shared``: a pytree

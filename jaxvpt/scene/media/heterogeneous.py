@@ -10,7 +10,9 @@ quarter of the voxels per axis, 1 to 8: on ``blobs``' 16^3 grid 1^3, 2^3 and 4^3
 25% of each other, 8^3 and 16^3 cells 1.45x and 2.5x slower than 4^3, ``grid_cost.md``; a finer
 split bounds a high-contrast grid more tightly);
 ``headroom`` scales them above the density's bound, so that no tentative collision is
-certainly real (the null-collision weights' derivatives need ``1 - sigma_t rho / mu > 0``).
+certainly real (the null-collision weights' derivatives need ``1 - sigma_t rho / mu > 0``);
+a batch of walks narrows to the lanes still walking down to ``narrow_to`` lanes (static:
+the renderer's blocks of 1024 lanes narrow once, to 256, ``narrowing_cost.md``).
 
 A walk's random numbers are hashed from the path's own uniforms (two per walk: the
 distance's and the light sample's), so the image is a deterministic function of the key
@@ -57,6 +59,7 @@ class GridMedium(BoxMedium):
     majorant_cells: Optional[tuple] = eqx.field(static=True, default=None)
     headroom: float = eqx.field(static=True, default=1.1)
     gradients: str = eqx.field(static=True, default="forward")
+    narrow_to: int = eqx.field(static=True, default=256)
     sigma_sample: None = None  # (no proposal: tracking samples the current sigma_t)
 
     def __check_init__(self):
@@ -98,11 +101,11 @@ class GridMedium(BoxMedium):
         shape = jnp.shape(t0)
         flat = [jnp.broadcast_to(v, shape).reshape(-1) for v in (o.x, o.y, o.z, d.x, d.y, d.z, t0, t1, seed)]
         if self.gradients == "reverse":
-            out = replay.walks(ratio, self.density, self.sigma_t, sigma_s, maj, lo, hi, jnp.stack(flat[:3], -1),
-                               jnp.stack(flat[3:6], -1), *flat[6:])
+            out = replay.walks(ratio, self.narrow_to, self.density, self.sigma_t, sigma_s, maj, lo, hi,
+                               jnp.stack(flat[:3], -1), jnp.stack(flat[3:6], -1), *flat[6:])
         else:
             c = tracking.walks(self.density, maj, self.sigma_t, sigma_s, lo, hi, tuple(flat[:3]), tuple(flat[3:6]),
-                               *flat[6:], ratio=ratio)
+                               *flat[6:], ratio=ratio, min_width=self.narrow_to)
             out = (jnp.where(c["hit"], c["t"], flat[7]), c["weight"], c["hit"])  # (ratio tracking never hits)
         return jax.tree.map(lambda x: x.reshape(shape + x.shape[1:]), out)
 

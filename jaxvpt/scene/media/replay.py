@@ -28,27 +28,28 @@ from ...numerics.stage import stage
 from . import grid, tracking
 
 
-def _forward(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
+def _forward(ratio, min_width, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
     out = tracking.walks(values, majorants, sigma_t, sigma_s, box_min, box_max, tuple(o.T), tuple(d.T), t0, t1, seed,
-                         ratio)
+                         ratio, min_width)
     return jnp.where(out["hit"], out["t"], t1), out["weight"], out["hit"]
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(0,))
-def walks(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
+@partial(jax.custom_vjp, nondiff_argnums=(0, 1))
+def walks(ratio, min_width, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
     """``(t, weight, hit)`` of a batch of walks (``o``, ``d``: ``(n, 3)``; ``t0``, ``t1``, ``seed``:
     ``(n,)``): ratio tracking (``ratio``) or delta tracking, as :func:`.tracking.sample_distance`
     and :func:`.tracking.transmittance`, differentiable in reverse mode with respect to
-    ``values``, ``sigma_t`` and ``sigma_s``."""
-    return _forward(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed)
+    ``values``, ``sigma_t`` and ``sigma_s``; both loops narrow down to ``min_width`` lanes
+    (:func:`.tracking.walks`)."""
+    return _forward(ratio, min_width, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed)
 
 
-def _fwd(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
-    out = _forward(ratio, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed)
+def _fwd(ratio, min_width, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed):
+    out = _forward(ratio, min_width, values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed)
     return out, (values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed, out[1])
 
 
-def _bwd(ratio, res, cts):
+def _bwd(ratio, min_width, res, cts):
     values, sigma_t, sigma_s, majorants, box_min, box_max, o, d, t0, t1, seed, weight = res
     ct = cts[1]  # (the distances and hits are detached)
     m = tracking.medium(values, majorants, sigma_t, sigma_s, box_min, box_max)
@@ -96,7 +97,7 @@ def _bwd(ratio, res, cts):
         return (rays, c, run, ct, weight), g
 
     lanes = (rays, states, jnp.ones_like(weight), ct, weight)
-    _, g = narrowing_while(body, lambda lanes: lanes[1]["done"], lanes, zero)
+    _, g = narrowing_while(body, lambda lanes: lanes[1]["done"], lanes, zero, min_width=min_width)
     none = lambda x: jax.tree.map(jnp.zeros_like, x)  # noqa: E731
     return (to_values(g["table"].reshape(table.shape))[0], g["sigma_t"], g["sigma_s"], none(majorants), none(box_min),
             none(box_max), none(o), none(d), none(t0), none(t1), None)

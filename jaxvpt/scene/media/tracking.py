@@ -160,13 +160,14 @@ def keep_done(c: dict, new: dict) -> dict:
     return jax.tree.map(lambda a, b: jnp.where(c["done"].reshape((-1,) + (1,) * (a.ndim - 1)), a, b), c, new)
 
 
-def walks(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio: bool):
+def walks(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, seed, ratio: bool,
+          min_width: int = 256):
     """The tracking loops' final states over a batch of rays (``o``, ``d``: 3-tuples of
     ``(n,)`` arrays; ``t0``, ``t1``, ``seed``: ``(n,)``): ``t``, ``weight`` (each walk's
     product, ``(n,) + shape(sigma_t)``) and ``hit`` (a real collision at ``t``: delta
-    tracking).  The loop narrows to the lanes still walking as the others finish
-    (:func:`jaxvpt.numerics.narrowing.narrowing_while`: 1.6-1.7x faster than a full-width
-    loop through ``blobs``, ``narrowing_cost.md``)."""
+    tracking).  The loop narrows to the lanes still walking as the others finish, down to
+    ``min_width`` lanes (:func:`jaxvpt.numerics.narrowing.narrowing_while`; faster than a
+    full-width loop through ``blobs``, ``narrowing_cost.md``)."""
     m = medium(values, majorants, sigma_t, sigma_s, box_min, box_max)
     rays, states = jax.vmap(lambda o_, d_, a, b, s: start(m, o_, d_, a, b, s))(o, d, t0, t1, seed)
     one_step = jax.vmap(lambda r, c: step(m, r, c, ratio)[0])
@@ -176,7 +177,7 @@ def walks(values, majorants, sigma_t, sigma_s, box_min, box_max, o, d, t0, t1, s
         with jax.named_scope("density_grid"):  # (batch level: under vmap the step's own scope reads vmap(...))
             return (r, keep_done(c, one_step(r, c))), shared
 
-    (_, out), _ = narrowing_while(body, lambda lanes: lanes[1]["done"], (rays, states))
+    (_, out), _ = narrowing_while(body, lambda lanes: lanes[1]["done"], (rays, states), min_width=min_width)
     return out
 
 

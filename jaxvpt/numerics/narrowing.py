@@ -8,8 +8,9 @@ down to ``min_width``; the results are put back in their lanes at the end.  Ever
 width is static, so it is one program; forward mode differentiates it (a
 ``while_loop`` has no reverse mode: the replay's custom VJP runs it in its backward
 pass instead).  A delta-tracking walk through ``blobs`` takes 3 steps at the median
-and 14 at most over 65536 rays: the narrowing loop runs 1.6-1.7x faster than a
-full-width one (``experiments/results/narrowing_cost.md``).
+and 14 at most over 65536 rays: the narrowing loop runs 1.8-1.9x faster than a
+full-width one there, and 1.15-1.2x over 1024 rays narrowing down to 256
+(``experiments/results/narrowing_cost.md``).
 """
 
 from __future__ import annotations

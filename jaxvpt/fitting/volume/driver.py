@@ -36,7 +36,7 @@ class VolumeConfig(eqx.Module):
     it keeps depth 64 affordable and is unbiased), ``max_depth`` (None: the scene's, which
     should be the targets'), ``checkpoint``: the derivative recomputes each bounce instead of
     storing it (a 64x64 view at 4 spp, depth 64: XLA plans 55 MB instead of 265, and it runs
-    13% faster, ``experiments/results/grid_cost.md``); ``replicas``: independent fits (each its
+    11% faster, ``experiments/results/grid_cost.md``); ``replicas``: independent fits (each its
     own keys) whose mean is returned, their spread giving its Monte Carlo error bars
     (:mod:`.replicas`)."""
 
@@ -120,8 +120,10 @@ def reconstruct(scene, targets, views, *, params: Sequence[str] = ("density",), 
                 progress: bool = False) -> VolumeFit:
     """Fit ``scene``'s density grid so that its renders from ``views`` match ``targets``
     (see :func:`jaxvpt.fit`, which calls this where ``views`` are given).  ``callback(info)``
-    after every iteration, with ``iteration``, ``loss``, ``prior`` (the smoothness term),
-    ``time`` and ``values`` (the current grid and other fitted values, NumPy)."""
+    after every iteration, with ``iteration`` (counted through the replicas), ``replica``,
+    ``loss``, ``prior`` (the smoothness term), ``time`` and ``values`` (the current grid and
+    other fitted values, NumPy).  With ``config.replicas`` > 1 the fit runs that many times
+    with independent keys and returns their mean and its error (:mod:`.replicas`)."""
     t0 = time.perf_counter()
     solver, config = solver or DensityAdam(), config or VolumeConfig()
     params = check_volume_params(params)

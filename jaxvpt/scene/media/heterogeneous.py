@@ -7,7 +7,7 @@ form, so distances are sampled by delta tracking and shadow rays attenuated by r
 tracking against a majorant grid (:mod:`.tracking`), both unbiased in every channel and
 without truncation.  ``majorant_cells`` (static) splits the box for the majorants (None: a
 quarter of the voxels per axis, 1 to 8: on ``blobs``' 16^3 grid 1^3, 2^3 and 4^3 cells render within
-25% of each other, 8^3 and 16^3 cells 1.45x and 2.5x slower than 4^3, ``grid_cost.md``; a finer
+20% of each other, 8^3 and 16^3 cells 1.5x and 2.5x slower than 4^3, ``grid_cost.md``; a finer
 split bounds a high-contrast grid more tightly);
 ``headroom`` scales them above the density's bound, so that no tentative collision is
 certainly real (the null-collision weights' derivatives need ``1 - sigma_t rho / mu > 0``);

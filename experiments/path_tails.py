@@ -37,7 +37,8 @@ FRACTIONS = (2e-4, 6e-4, 2e-3, 6e-3)  # the top k of all paths the Hill estimate
 
 def hill(x_desc: np.ndarray, k: int) -> float:
     """Hill's estimate of the tail index from the ``k`` largest of ``x_desc`` (sorted, descending)."""
-    return float(1.0 / np.mean(np.log(x_desc[:k] / x_desc[k])))
+    m = float(np.mean(np.log(x_desc[:k] / x_desc[k])))
+    return float("inf") if m == 0 else 1.0 / m  # (the k largest all equal: no tail to measure)
 
 
 def tails(values: np.ndarray) -> dict:

@@ -181,13 +181,18 @@ def end_to_end(a, tg, c):
     return rows
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def scene_flags(p) -> None:
+    """The image size, depth and spp flags that this study and density_replicas.py share."""
     p.add_argument("--size", type=int, default=64)
     p.add_argument("--depth", type=int, default=64)
     p.add_argument("--rr-depth", type=int, default=3)
     p.add_argument("--target-spp", type=int, default=256)
     p.add_argument("--eval-spp", type=int, default=256)
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    scene_flags(p)
     p.add_argument("--spp", type=int, default=8, help="the fit's spp per render (2 renders per view and step)")
     p.add_argument("--fits", nargs="+", default=["8:0:1", "16:0:2"],
                    help="grid fits as VOXELS:SMOOTHNESS[:LEVELS] (voxels per axis, the prior's weight, coarse-to-fine "

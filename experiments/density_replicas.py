@@ -46,11 +46,7 @@ def start_density(a) -> float:
 
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--size", type=int, default=64)
-    p.add_argument("--depth", type=int, default=64)
-    p.add_argument("--rr-depth", type=int, default=3)
-    p.add_argument("--target-spp", type=int, default=256)
-    p.add_argument("--eval-spp", type=int, default=256)
+    dr.scene_flags(p)
     p.add_argument("--grid", type=int, default=8, help="voxels per axis")
     p.add_argument("--groups", type=int, default=2, help="independent replica sets (2 or more: calibration)")
     p.add_argument("--replicas", type=int, default=3, help="replicas per group")
